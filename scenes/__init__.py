@@ -1,0 +1,1 @@
+"""Scene definitions (TOML plus small Python builders), imported as ``warpmuscle.scenes``."""

@@ -1,0 +1,193 @@
+"""Generated surfaces: closed tubes swept along a path (capsules, bent tubes, fusiform muscles).
+
+All generators are deterministic (same input, same mesh) and return closed, consistently wound
+(outward normals) 2-manifold triangle meshes as ``(vertices, faces)`` in metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "rotation_minimizing_frames",
+    "swept_tube",
+    "capsule",
+    "bent_tube",
+    "fusiform_muscle",
+    "polygon_area_normal",
+]
+
+
+def polygon_area_normal(points: np.ndarray) -> np.ndarray:
+    """Newell's vector area of a closed 3D polygon: direction = normal, length = area."""
+    p = np.asarray(points, dtype=np.float64)
+    q = np.roll(p, -1, axis=0)
+    return 0.5 * np.cross(p, q).sum(axis=0)
+
+
+def rotation_minimizing_frames(centres: np.ndarray, up=None):
+    """Tangents and normals along a polyline by the double-reflection method (Wang et al. 2008).
+
+    Returns ``(tangent, normal, binormal)``, each ``(k, 3)``; ``normal`` starts perpendicular to the
+    first tangent (from ``up`` if given) and turns as little as possible along the path.
+    """
+    c = np.asarray(centres, dtype=np.float64)
+    t = np.gradient(c, axis=0)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    if up is None:
+        up = np.eye(3)[np.argmin(np.abs(t[0]))]
+    r = np.asarray(up, float) - np.dot(up, t[0]) * t[0]
+    r /= np.linalg.norm(r)
+    normals = [r]
+    for i in range(len(c) - 1):
+        v1 = c[i + 1] - c[i]
+        c1 = v1 @ v1
+        if c1 < 1e-30:
+            normals.append(normals[-1])
+            continue
+        rl = normals[-1] - (2.0 / c1) * (v1 @ normals[-1]) * v1
+        tl = t[i] - (2.0 / c1) * (v1 @ t[i]) * v1
+        v2 = t[i + 1] - tl
+        c2 = v2 @ v2
+        rn = rl if c2 < 1e-30 else rl - (2.0 / c2) * (v2 @ rl) * v2
+        rn -= (rn @ t[i + 1]) * t[i + 1]
+        normals.append(rn / np.linalg.norm(rn))
+    n = np.array(normals)
+    b = np.cross(t, n)
+    return t, n, b
+
+
+def swept_tube(centres, radii, n_around: int = 24, up=None):
+    """A closed tube through ``centres`` with circular sections of ``radii``, capped by pole vertices.
+
+    ``radii[0]`` and ``radii[-1]`` may be 0, in which case the first and last centres become the
+    poles; otherwise flat caps are closed by a pole at the end centre.
+    """
+    c = np.asarray(centres, dtype=np.float64)
+    r = np.asarray(radii, dtype=np.float64)
+    if c.ndim != 2 or c.shape[1] != 3 or len(c) < 2 or r.shape != (len(c),):
+        raise ValueError("centres must be (k, 3) with k >= 2 and radii (k,)")
+    if n_around < 3:
+        raise ValueError("n_around must be at least 3")
+    t, n, b = rotation_minimizing_frames(c, up)
+    ring_ids = np.flatnonzero(r > 0)
+    start_pole = c[0]
+    end_pole = c[-1]
+    phi = 2 * np.pi * np.arange(n_around) / n_around
+    ca, sa = np.cos(phi), np.sin(phi)
+    rings = [c[i] + r[i] * (ca[:, None] * n[i] + sa[:, None] * b[i]) for i in ring_ids]
+    verts = [start_pole[None]] + rings + [end_pole[None]]
+    v = np.concatenate(verts)
+    nr = len(ring_ids)
+    faces = []
+    j = np.arange(n_around)
+    jn = (j + 1) % n_around
+    ring0 = 1
+    # start cap: pole 0, winding so the normal points away from the path direction
+    faces.append(np.stack([np.zeros(n_around, int), ring0 + jn, ring0 + j], axis=1))
+    for k in range(nr - 1):
+        a = ring0 + k * n_around
+        bb = a + n_around
+        faces.append(np.stack([a + j, a + jn, bb + jn], axis=1))
+        faces.append(np.stack([a + j, bb + jn, bb + j], axis=1))
+    last = ring0 + (nr - 1) * n_around
+    pole = len(v) - 1
+    faces.append(np.stack([np.full(n_around, pole), last + j, last + jn], axis=1))
+    f = np.concatenate(faces).astype(np.int64)
+    # orient outward (positive volume)
+    tri = v[f]
+    vol = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6
+    if vol < 0:
+        f = f[:, ::-1].copy()
+    return v, f
+
+
+def capsule(length: float = 0.1, radius: float = 0.01, n_around: int = 24, n_along: int = 40,
+            n_cap: int = 8, axis=(0.0, 0.0, 1.0)):
+    """A capsule: cylinder of ``length`` [m] and ``radius`` [m] with hemispherical caps, centred at 0.
+
+    The cylinder spans ``-length/2 .. length/2`` along ``axis``; caps add ``radius`` at each end.
+    """
+    ax = np.asarray(axis, float)
+    ax /= np.linalg.norm(ax)
+    th = np.linspace(0, np.pi / 2, n_cap + 1)[1:-1]  # cap rings, poles excluded
+    z_cap = radius * np.sin(th)
+    r_cap = radius * np.cos(th)
+    z_cyl = np.linspace(-length / 2, length / 2, n_along + 1)
+    z = np.concatenate([[-length / 2 - radius], -length / 2 - z_cap[::-1], z_cyl,
+                        length / 2 + z_cap, [length / 2 + radius]])
+    r = np.concatenate([[0.0], r_cap[::-1], np.full(len(z_cyl), radius), r_cap, [0.0]])
+    return swept_tube(z[:, None] * ax, r, n_around)
+
+
+def bent_tube(bend_radius: float = 0.06, angle: float = np.pi / 2, radius: float = 0.01,
+              n_around: int = 24, n_along: int = 48, n_cap: int = 6):
+    """A torus segment: a tube of ``radius`` along a circular arc of ``bend_radius`` and ``angle`` [rad].
+
+    The arc lies in the xy-plane, centred at the origin, starting at (bend_radius, 0, 0); both ends
+    are closed by hemispherical caps that continue the arc's tangent.
+    """
+    a = np.linspace(0, angle, n_along + 1)
+    arc = np.stack([bend_radius * np.cos(a), bend_radius * np.sin(a), np.zeros_like(a)], axis=1)
+    t0 = np.array([0.0, -1.0, 0.0])
+    t1 = np.array([-np.sin(angle), np.cos(angle), 0.0])
+    th = np.linspace(0, np.pi / 2, n_cap + 1)[1:]
+    d = radius * np.sin(th)
+    rc = radius * np.cos(th)
+    rc[-1] = 0.0
+    start = arc[0] + d[::-1, None] * t0
+    end = arc[-1] + d[:, None] * t1
+    centres = np.concatenate([start, arc, end])
+    radii = np.concatenate([rc[::-1], np.full(len(arc), radius), rc])
+    return swept_tube(centres, radii, n_around, up=(0.0, 0.0, 1.0))
+
+
+def fusiform_muscle(path, volume: float | None = None, max_radius: float | None = None,
+                    tendon_radius_ratio: float = 0.25, n_around: int = 32, n_along: int = 64,
+                    n_cap: int = 6):
+    """A smooth fusiform (spindle) surface swept along a path (origin, via points..., insertion).
+
+    The path is resampled by arc length into ``n_along`` sections; the section radius follows
+    ``r(s) = r_max * (ratio + (1 - ratio) * sin(pi s)^2)`` for arc-length fraction ``s``; the ends
+    are closed by hemispherical caps of the end radius, so the ends sit at the path's end points.
+    Give ``max_radius`` [m] directly or ``volume`` [m^3] to size it (the radius is then solved so
+    that the tube's volume equals ``volume``).
+    """
+    p = np.asarray(path, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 2:
+        raise ValueError("path must be (k, 3) with k >= 2")
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    total = s[-1]
+    if total <= 0:
+        raise ValueError("path has zero length")
+    # smooth the polyline: resample by arc length, then a few passes of Laplacian smoothing
+    u = np.linspace(0, total, n_along + 1)
+    c = np.stack([np.interp(u, s, p[:, k]) for k in range(3)], axis=1)
+    for _ in range(20):
+        c[1:-1] = 0.5 * c[1:-1] + 0.25 * (c[:-2] + c[2:])
+    frac = u / total
+    shape = tendon_radius_ratio + (1 - tendon_radius_ratio) * np.sin(np.pi * frac) ** 2
+    integral = float(np.trapezoid(shape ** 2, u))
+    if max_radius is None:
+        if volume is None or volume <= 0:
+            raise ValueError("give a positive volume or max_radius")
+        # tube volume pi * r_max^2 * integral(shape^2 ds) plus two half-ellipsoid caps of depth
+        # r_end / 2, each (2/3) pi r_end^2 (r_end / 2); solved by fixed-point iteration
+        max_radius = float(np.sqrt(volume / (np.pi * integral)))
+        for _ in range(20):
+            r_end = max_radius * tendon_radius_ratio
+            caps = 2 * (2.0 / 3.0) * np.pi * r_end ** 2 * (0.5 * r_end)
+            max_radius = float(np.sqrt(max(volume - caps, 1e-30) / (np.pi * integral)))
+    radius = max_radius * shape
+    t, _, _ = rotation_minimizing_frames(c)
+    th = np.linspace(0, np.pi / 2, n_cap + 1)[1:]
+    # caps: half-ellipsoids of depth r_end / 2 beyond each end, closing to a pole (radius exactly 0)
+    r0, r1 = radius[0], radius[-1]
+    cosine = np.cos(th)
+    cosine[-1] = 0.0
+    cap_c0 = c[0] - (0.5 * r0 * np.sin(th))[::-1, None] * t[0]
+    cap_c1 = c[-1] + (0.5 * r1 * np.sin(th))[:, None] * t[-1]
+    centres = np.concatenate([cap_c0, c, cap_c1])
+    radii = np.concatenate([r0 * cosine[::-1], radius, r1 * cosine])
+    return swept_tube(centres, radii, n_around)

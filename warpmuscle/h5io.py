@@ -1,0 +1,102 @@
+"""HDF5 conventions shared by every file warpmuscle writes (see docs/hdf5.md).
+
+Root attributes carry the format version, package versions, git revision, UTC time and command
+line; every dataset carries a ``unit`` attribute (``"1"`` for dimensionless, ``"index"`` for ids) and
+``dims`` (dimension labels); numeric arrays are gzip+shuffle compressed. Files are written to a
+temporary name in the same folder and renamed into place, so an interrupted write never leaves a
+truncated file under the real name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import os
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+
+__all__ = ["FORMAT_VERSION", "root_attributes", "write_array", "atomic_h5", "package_versions",
+           "git_revision"]
+
+FORMAT_VERSION = "1"
+
+
+def package_versions() -> dict:
+    from importlib import metadata
+
+    out = {"python": sys.version.split()[0]}
+    for name in ("warpmuscle", "warp-lang", "numpy", "scipy", "trimesh", "h5py"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def git_revision() -> str:
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        out = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=5)
+        if out.returncode == 0:
+            dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=5).stdout.strip()
+            return out.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return "unknown"
+
+
+def root_attributes(h5, *, kind: str, seed=None, device: str = "cpu", command=None) -> None:
+    """Write the standard root attributes to an open ``h5py.File``."""
+    import json
+
+    h5.attrs["format"] = f"warpmuscle-{kind}"
+    h5.attrs["format_version"] = FORMAT_VERSION
+    h5.attrs["package_versions"] = json.dumps(package_versions(), sort_keys=True)
+    h5.attrs["git_revision"] = git_revision()
+    h5.attrs["created_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    h5.attrs["command_line"] = " ".join(command if command is not None else sys.argv)
+    h5.attrs["device"] = device
+    if seed is not None:
+        h5.attrs["seed"] = int(seed)
+
+
+def write_array(group, name: str, data, unit: str, dims, **attrs):
+    """Create a dataset with ``unit`` and ``dims`` attributes (gzip+shuffle for numeric arrays)."""
+    arr = np.asarray(data)
+    kw = {}
+    if arr.ndim and arr.size > 64 and arr.dtype.kind in "biuf":
+        kw = dict(compression="gzip", compression_opts=4, shuffle=True)
+    ds = group.create_dataset(name, data=arr, **kw)
+    ds.attrs["unit"] = unit
+    dims = [dims] if isinstance(dims, str) else list(dims)
+    if len(dims) != arr.ndim:
+        raise ValueError(f"dataset {name}: {len(dims)} dimension labels for {arr.ndim} dimensions")
+    ds.attrs["dims"] = dims
+    for k, v in attrs.items():
+        ds.attrs[k] = v
+    return ds
+
+
+@contextlib.contextmanager
+def atomic_h5(path, mode: str = "w"):
+    """Open ``path`` for writing through a temporary file renamed into place on success."""
+    import h5py
+
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, mode) as h5:
+            yield h5
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
