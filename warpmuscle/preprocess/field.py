@@ -125,7 +125,8 @@ def harmonic_field(mesh: Mesh, origin: np.ndarray, insertion: np.ndarray, k_min:
         rhs = -(L[fid][:, np.flatnonzero(fixed)] @ u[fixed])
         try:
             lu = splu(L_ii)
-            u[fid] = lu.solve(rhs)
+            # the exact solution lies in [k_min, k_max] (maximum principle); clip the round-off
+            u[fid] = np.clip(lu.solve(rhs), k_min, k_max)
         except RuntimeError as exc:
             raise FieldError(f"muscle '{mesh.name}': the field's linear system is singular ({exc}); "
                              "is every part of the mesh connected to an attachment area?") from None
