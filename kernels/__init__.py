@@ -1,5 +1,13 @@
 """Warp kernels of warpmuscle, imported as ``warpmuscle.kernels`` (setuptools package-dir mapping).
 
-The simulator's kernels (springs, integrators, collision) are added here by the simulator work;
-preprocessing is host-side numpy/scipy and needs none.
+Each module holds ``@wp.kernel`` functions named with a verb (``eval_``, ``apply_``, ``solve_``)
+and one host launcher per kernel. Warp's start-up banner is silenced unless
+``WARPMUSCLE_WARP_VERBOSE=1``.
 """
+
+import os
+
+import warp as wp
+
+if not os.environ.get("WARPMUSCLE_WARP_VERBOSE"):
+    wp.config.quiet = True

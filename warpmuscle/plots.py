@@ -71,3 +71,68 @@ def plot_preprocessed(res, *, show_mesh: bool = True):
         ax.set_zlabel("z (cm)")
     fig.suptitle(f"{res.name}: {res.mesh.vertex_count} vertices, {res.n_slices} slices, {res.n_fibres} fibres")
     return fig
+
+
+_MUSCLE_COLOURS = ["tab:red", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan",
+                   "darkred", "gold", "navy", "lime"]
+
+
+def plot_scene(scene, preprocessed: dict | None = None, *, max_bone_faces: int = 12000, q: dict | None = None):
+    """Bones, muscles and attachment areas of a scene in two views (anterior and lateral); with
+    ``preprocessed`` ({muscle: MuscleFibres}) also the contours and fibres (thesis Figures 10, 12, 16)."""
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
+
+    from .scene import attachment_ids
+
+    fig = _figure(figsize=(13, 7), layout="constrained")
+    poses = scene.skeleton.poses(q)
+    rng = np.random.default_rng(0)
+    allpts = []
+    views = [(0, -90, "anterior view"), (0, 0, "lateral view")]
+    bones = {}
+    for body, bs in scene.bodies.items():
+        if bs.mesh is None:
+            continue
+        m = scene.bone_mesh(body)
+        v = poses[body].apply(m.vertices)[0] * 100
+        f = m.faces
+        if len(f) > max_bone_faces:
+            f = f[np.sort(rng.choice(len(f), max_bone_faces, replace=False))]
+        bones[body] = (v, f)
+        allpts.append(v)
+    muscles = {}
+    for k, name in enumerate(scene.muscles):
+        mm = scene.muscle_mesh(name)
+        o, i = attachment_ids(scene, name)
+        muscles[name] = (mm.vertices * 100, mm.faces, o, i, _MUSCLE_COLOURS[k % len(_MUSCLE_COLOURS)])
+        allpts.append(mm.vertices * 100)
+    allpts = np.concatenate(allpts)
+    for p, (elev, azim, title) in enumerate(views):
+        ax = fig.add_subplot(1, 2, p + 1, projection="3d")
+        for body, (v, f) in bones.items():
+            ax.add_collection3d(Poly3DCollection(v[f], facecolors=(0.85, 0.82, 0.75, 0.25), linewidths=0))
+        for name, (v, f, o, i, col) in muscles.items():
+            show = preprocessed is None or name not in preprocessed
+            ax.add_collection3d(Poly3DCollection(v[f], facecolors=col, alpha=0.35 if show else 0.08, linewidths=0))
+            ax.scatter(*v[o].T, s=3, c="k")
+            ax.scatter(*v[i].T, s=3, c="tab:blue")
+            if preprocessed and name in preprocessed:
+                res = preprocessed[name]
+                for kk in range(res.n_slices):
+                    c = res.contour(kk) * 100
+                    ax.plot(*np.vstack([c, c[:1]]).T, color=col, lw=0.6)
+                nodes = res.network.nodes * 100
+                seg = np.stack([nodes[res.network.springs[:, 0]], nodes[res.network.springs[:, 1]]], axis=1)
+                ax.add_collection(Line3DCollection(seg, colors="k", linewidths=0.2, alpha=0.4))
+        _equal_3d(ax, allpts)
+        ax.view_init(elev=elev, azim=azim)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("x (cm)")
+        ax.set_ylabel("y (cm)")
+        ax.set_zlabel("z (cm)")
+    handles = [__import__("matplotlib.patches", fromlist=["Patch"]).Patch(color=c, label=n)
+               for n, (_, _, _, _, c) in muscles.items()]
+    fig.legend(handles=handles, loc="lower center", ncol=min(6, len(handles)), fontsize=8)
+    fig.suptitle(f"scene '{scene.name}': {len(bones)} bones, {len(muscles)} muscles "
+                 "(black: origin areas, blue: insertion areas)")
+    return fig

@@ -1,0 +1,116 @@
+"""Scene TOML: loading a bring-your-own scene, kinematic facts, and clear validation messages."""
+
+import textwrap
+
+import numpy as np
+import pytest
+import trimesh
+
+from warpmuscle.geometry import capsule
+from warpmuscle.scene import SceneError, attachment_ids, load_scene
+
+
+@pytest.fixture()
+def byo(tmp_path):
+    """A bring-your-own scene: two 'bones' (capsules, in mm) joined by a hinge, one muscle mesh."""
+    v, f = capsule(length=200.0, radius=15.0, n_around=16, n_along=20)
+    trimesh.Trimesh(v + [0, 0, 120.0], f).export(tmp_path / "upper.stl")
+    trimesh.Trimesh(v - [0, 0, 120.0], f).export(tmp_path / "lower.stl")
+    mv, mf = capsule(length=180.0, radius=8.0, n_around=24, n_along=40)
+    trimesh.Trimesh(mv + [30.0, 0, 0], mf).export(tmp_path / "muscle.stl")
+    text = textwrap.dedent("""
+        [scene]
+        name = "byo"
+        description = "two capsules and a muscle"
+        units = "mm"
+
+        [bodies.upper]
+        mesh = "upper.stl"
+
+        [bodies.lower]
+        mesh = "lower.stl"
+        parent = "upper"
+
+        [joints.hinge]
+        body = "lower"
+        anchor = [0, 0, 0]
+        axis = [0, 1, 0]
+        range_deg = [0, 90]
+
+        [sweeps.flexion]
+        joint = "hinge"
+        range_deg = [0, 90]
+        step_deg = 10
+
+        [muscles.m]
+        mesh = "muscle.stl"
+        origin = { body = "upper", end = "max", distance = 10, axis = [0, 0, 1] }
+        insertion = { body = "lower", end = "min", distance = 10, axis = [0, 0, 1] }
+        n_slices = 8
+        n_fibres = 16
+    """)
+    path = tmp_path / "byo.toml"
+    path.write_text(text)
+    return path, text
+
+
+def test_bring_your_own_scene_loads(byo):
+    """A user's TOML with relative mesh paths loads; sweeps, crossing and reachable bones are right."""
+    path, _ = byo
+    s = load_scene(path)
+    assert list(s.bodies) == ["upper", "lower"] and list(s.muscles) == ["m"]
+    np.testing.assert_allclose(np.rad2deg(s.sweeps["flexion"].angles), np.arange(0, 91, 10))
+    assert s.crosses("m", "flexion")
+    assert s.muscle("m").params.n_slices == 8
+    o, i = attachment_ids(s, "m")
+    mv = s.muscle_mesh("m").vertices
+    assert mv[o, 2].min() > mv[:, 2].max() - 0.0101 and mv[i, 2].max() < mv[:, 2].min() + 0.0101
+    # the bone mesh is in metres in its body frame (rest frame = world here)
+    assert np.ptp(s.bone_mesh("upper").vertices[:, 2]) == pytest.approx(0.23, rel=1e-6)
+    # the hinge turns the lower bone about y: its tip moves from -z towards -x... at 90 deg
+    tip = np.array([[0.0, 0.0, -0.235]])
+    world = s.skeleton.poses({"hinge": np.array([0.0, np.pi / 2])})["lower"].apply(tip)
+    np.testing.assert_allclose(world[1, 0], [-0.235, 0, 0], atol=1e-12)
+    assert set(s.reachable_bones("m")) == {"upper", "lower"}
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("n_slices = 8", "n_slice = 8"), "unknown key 'n_slice' (did you mean 'n_slices'?)"),
+    (('mesh = "muscle.stl"', 'mesh = "nope.stl"'), "nope.stl not found"),
+    (('insertion = { body = "lower"', 'insertion = { body = "shin"'), "body 'shin' does not exist"),
+    (("axis = [0, 1, 0]", "axis = [0, 0, 0]"), "joints.hinge.axis: has zero length"),
+    (('range_deg = [0, 90]\n        step', 'range_deg = [0, 120]\n        step'), "leaves joint 'hinge' range"),
+    (('joint = "hinge"', 'joint = "hing"'), "did you mean 'hinge'"),
+    (('units = "mm"', 'units = "m"'), "units look wrong"),
+    (('parent = "upper"', 'parent = "uper"'), "did you mean 'upper'"),
+    (("[sweeps.flexion]", "[sweep.flexion]"), "unknown key 'sweep' (did you mean 'sweeps'?)"),
+])
+def test_bad_scene_files_give_clear_messages(byo, tmp_path, edit, message):
+    """Each mistake is reported with the file, the table and what is wrong."""
+    path, text = byo
+    old, new = edit
+    text = textwrap.dedent(text)
+    assert old.replace("\n        ", "\n") in text or old in text
+    bad = text.replace(old.replace("\n        ", "\n"), new.replace("\n        ", "\n"))
+    p = tmp_path / "bad.toml"
+    p.write_text(bad)
+    with pytest.raises(Exception) as e:
+        s = load_scene(p)
+        s.bone_mesh("upper")  # the units check happens when the mesh is read
+    assert message in str(e.value)
+    assert "bad.toml" in str(e.value) or "upper" in str(e.value)
+
+
+def test_unknown_scene_name_suggests():
+    """A misspelt bundled scene name suggests the nearest."""
+    with pytest.raises(SceneError, match="did you mean 'lower_limb'"):
+        load_scene("lower_limbs")
+
+
+def test_overrides_apply_before_validation(byo):
+    """Dotted overrides change a parameter; a bad one is refused like a bad file."""
+    path, _ = byo
+    s = load_scene(path, {"muscles.m.n_slices": 12})
+    assert s.muscle("m").params.n_slices == 12
+    with pytest.raises(SceneError, match="unknown key 'n_slicez'"):
+        load_scene(path, {"muscles.m.n_slicez": 12})
