@@ -95,8 +95,18 @@ def cmd_scene_info(args) -> int:
         rng = "" if not np.isfinite(j.range[0]) else (
             f" range [{np.rad2deg(j.range[0]):.0f}, {np.rad2deg(j.range[1]):.0f}] deg" if j.type == "hinge"
             else f" range [{j.range[0]:.3f}, {j.range[1]:.3f}] m")
-        coupled = f" coupled to {j.coupled_to} (poly {list(np.round(j.polynomial, 6))})" if j.coupled_to else ""
+        coupled = (f" coupled to {j.coupled_to} (poly {[round(float(c), 6) for c in j.polynomial]})"
+                   if j.coupled_to else "")
         print(f"  {j.name:30s} {j.type:5s} on {j.body:10s} axis {np.round(j.axis, 4).tolist()}{rng}{coupled}")
+    for where, fit in s.fits.items():
+        if fit["fit"] == "femoral_head":
+            extra = (f"; {fit['landmark_distance_m'] * 1e3:.2f} mm from the dataset landmark"
+                     if "landmark_distance_m" in fit else "")
+            print(f"  fit {where}: femoral head sphere centre {np.round(np.array(fit['centre_m']) * 1e3, 2).tolist()} mm, "
+                  f"radius {fit['radius_m'] * 1e3:.2f} mm{extra}")
+        else:
+            print(f"  fit {where}: knee axis through the condyle centres, point "
+                  f"{np.round(np.array(fit['point_m']) * 1e3, 2).tolist()} mm, axis {np.round(fit['axis'], 4).tolist()}")
     print("sweeps:")
     for sw in s.sweeps.values():
         lo, hi = sw.range_deg

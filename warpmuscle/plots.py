@@ -17,11 +17,14 @@ def _figure(**kw):
 
 
 def _equal_3d(ax, pts):
+    """Equal scale on all axes, the box fitted to the data (no wasted cube)."""
     lo, hi = pts.min(axis=0), pts.max(axis=0)
-    c, r = (lo + hi) / 2, (hi - lo).max() / 2
-    ax.set_xlim(c[0] - r, c[0] + r)
-    ax.set_ylim(c[1] - r, c[1] + r)
-    ax.set_zlim(c[2] - r, c[2] + r)
+    ext = np.maximum(hi - lo, 1e-9 + 0.05 * (hi - lo).max())
+    c = (lo + hi) / 2
+    ax.set_xlim(c[0] - ext[0] / 2, c[0] + ext[0] / 2)
+    ax.set_ylim(c[1] - ext[1] / 2, c[1] + ext[1] / 2)
+    ax.set_zlim(c[2] - ext[2] / 2, c[2] + ext[2] / 2)
+    ax.set_box_aspect(ext)
 
 
 def plot_preprocessed(res, *, show_mesh: bool = True):
@@ -77,16 +80,15 @@ _MUSCLE_COLOURS = ["tab:red", "tab:orange", "tab:purple", "tab:brown", "tab:pink
                    "darkred", "gold", "navy", "lime"]
 
 
-def plot_scene(scene, preprocessed: dict | None = None, *, max_bone_faces: int = 12000, q: dict | None = None):
+def plot_scene(scene, preprocessed: dict | None = None, *, max_bone_faces: int = 6000, q: dict | None = None):
     """Bones, muscles and attachment areas of a scene in two views (anterior and lateral); with
     ``preprocessed`` ({muscle: MuscleFibres}) also the contours and fibres (thesis Figures 10, 12, 16)."""
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
     from .scene import attachment_ids
 
-    fig = _figure(figsize=(13, 7), layout="constrained")
+    fig = _figure(figsize=(12, 9), layout="constrained")
     poses = scene.skeleton.poses(q)
-    rng = np.random.default_rng(0)
     allpts = []
     views = [(0, -90, "anterior view"), (0, 0, "lateral view")]
     bones = {}
@@ -94,10 +96,13 @@ def plot_scene(scene, preprocessed: dict | None = None, *, max_bone_faces: int =
         if bs.mesh is None:
             continue
         m = scene.bone_mesh(body)
-        v = poses[body].apply(m.vertices)[0] * 100
-        f = m.faces
-        if len(f) > max_bone_faces:
-            f = f[np.sort(rng.choice(len(f), max_bone_faces, replace=False))]
+        v, f = m.vertices, m.faces
+        if len(f) > max_bone_faces:  # decimate for display (quadric edge collapse, fast-simplification)
+            import trimesh
+
+            d = trimesh.Trimesh(v, f, process=False).simplify_quadric_decimation(face_count=max_bone_faces)
+            v, f = np.asarray(d.vertices), np.asarray(d.faces)
+        v = poses[body].apply(v)[0] * 100
         bones[body] = (v, f)
         allpts.append(v)
     muscles = {}
@@ -110,7 +115,7 @@ def plot_scene(scene, preprocessed: dict | None = None, *, max_bone_faces: int =
     for p, (elev, azim, title) in enumerate(views):
         ax = fig.add_subplot(1, 2, p + 1, projection="3d")
         for body, (v, f) in bones.items():
-            ax.add_collection3d(Poly3DCollection(v[f], facecolors=(0.85, 0.82, 0.75, 0.25), linewidths=0))
+            ax.add_collection3d(Poly3DCollection(v[f], facecolors=(0.75, 0.72, 0.65, 0.35), linewidths=0))
         for name, (v, f, o, i, col) in muscles.items():
             show = preprocessed is None or name not in preprocessed
             ax.add_collection3d(Poly3DCollection(v[f], facecolors=col, alpha=0.35 if show else 0.08, linewidths=0))
@@ -125,6 +130,10 @@ def plot_scene(scene, preprocessed: dict | None = None, *, max_bone_faces: int =
                 seg = np.stack([nodes[res.network.springs[:, 0]], nodes[res.network.springs[:, 1]]], axis=1)
                 ax.add_collection(Line3DCollection(seg, colors="k", linewidths=0.2, alpha=0.4))
         _equal_3d(ax, allpts)
+        from matplotlib.ticker import MaxNLocator
+
+        for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+            axis.set_major_locator(MaxNLocator(4))
         ax.view_init(elev=elev, azim=azim)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("x (cm)")

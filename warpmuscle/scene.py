@@ -140,6 +140,7 @@ class Scene:
     muscles: dict
     text: str = ""  #: the scene file as read (stored in results)
     credits: str = ""
+    fits: dict = field(default_factory=dict)  #: anatomical fits made while loading (joint centres, axes)
     _bone_cache: dict = field(default_factory=dict, repr=False)
     _muscle_cache: dict = field(default_factory=dict, repr=False)
 
@@ -270,6 +271,7 @@ class _Ctx:
     def __init__(self, file: str):
         self.file = file
         self.cache = {}
+        self.fits = {}
 
     def err(self, where: str, msg: str, cls=SceneError):
         return cls(f"{self.file}: {where}: {msg}")
@@ -451,7 +453,7 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
     if not muscles:
         raise ctx.err("muscles", "the scene has no muscle")
     return Scene(name=name, description=sc.get("description", ""), path=path, bodies=bodies, skeleton=skel,
-                 sweeps=sweeps, muscles=muscles, text=text, credits=built.get("credits", ""))
+                 sweeps=sweeps, muscles=muscles, text=text, credits=built.get("credits", ""), fits=ctx.fits)
 
 
 def _read(name_or_path):
@@ -503,7 +505,7 @@ def _mesh_path(spec: str, base: Path, ctx: _Ctx, where: str, scene: str) -> str:
 def _fitted(val, what, bodies, base, ctx, where, skel, scene, scale):
     """A vector, or a fitted anatomical feature {fit = "femoral_head"|"knee_condyles", body = ...}."""
     if isinstance(val, dict):
-        ctx.keys(val, {"fit", "body", "towards"}, f"{where}.{what}")
+        ctx.keys(val, {"fit", "body", "towards", "landmark"}, f"{where}.{what}")
         fit, body = val.get("fit"), val.get("body")
         if body not in bodies or bodies[body].mesh is None:
             raise ctx.err(f"{where}.{what}.body", f"body {body!r} with a mesh does not exist{suggest(str(body), bodies)}")
@@ -516,10 +518,19 @@ def _fitted(val, what, bodies, base, ctx, where, skel, scene, scale):
             ctx.cache[key] = (anatomy.femoral_head_centre(mesh) if fit == "femoral_head"
                               else anatomy.knee_axis(mesh))
         if fit == "femoral_head":
-            centre, _, _ = ctx.cache[key]
+            centre, radius, info = ctx.cache[key]
+            rec = {"fit": fit, "body": body, "centre_m": np.asarray(centre, float).tolist(), "radius_m": float(radius),
+                   "rms_m": float(info.get("rms", np.nan)) if isinstance(info, dict) else None}
+            if "landmark" in val:
+                lm = ctx.vec(val["landmark"], 3, f"{where}.{what}.landmark", scale)
+                rec["landmark_m"] = lm.tolist()
+                rec["landmark_distance_m"] = float(np.linalg.norm(lm - centre))
+            ctx.fits[f"{where}.{what}"] = rec
             return np.asarray(centre, float)
         if fit == "knee_condyles":
-            point, axis, _ = ctx.cache[key]
+            point, axis, info = ctx.cache[key]
+            ctx.fits[f"{where}.{what}"] = {"fit": fit, "body": body, "point_m": np.asarray(point, float).tolist(),
+                                           "axis": np.asarray(axis, float).tolist()}
             if what == "anchor":
                 return np.asarray(point, float)
             axis = np.asarray(axis, float)
