@@ -10,4 +10,7 @@ import os
 import warp as wp
 
 if not os.environ.get("WARPMUSCLE_WARP_VERBOSE"):
-    wp.config.quiet = True
+    if hasattr(wp, "LOG_WARNING"):  # Warp >= 1.10: a log level
+        wp.config.log_level = wp.LOG_WARNING
+    else:
+        wp.config.quiet = True

@@ -42,8 +42,13 @@ def generate_muscle_mesh(scene, spec):
                            n_around=int(g.get("n_around", 24)), n_along=int(g.get("n_along", 48)))
     moved, max_move = clear_bones(scene, v, float(g.get("clearance", 0.001)), exclude=g.get("ignore_bones", ()))
     mesh = clean_mesh(v, f, units="m", name=spec.name, source=f"generated ({kind}) along the {spec.source} path")
-    mesh.report.__dict__["bone_clearance_moved"] = int(moved)
-    mesh.report.__dict__["bone_clearance_max_move"] = float(max_move)
+    # end-section radii: the attachment areas are the end caps (see scene.attachment_ids)
+    ends = scene.path_world(spec.name)[0][[0, -1]]
+    for key, p in zip(("start_radius", "end_radius"), ends):
+        d = np.linalg.norm(mesh.vertices - p, axis=1)
+        g[key] = float(np.sort(d)[min(len(d) - 1, int(g.get("n_around", 24)))])
+    scene.generated[spec.name] = {"kind": kind, "vertices_moved_out_of_bones": int(moved),
+                                   "largest_move_m": float(max_move), **g}
     return mesh
 
 
@@ -83,3 +88,6 @@ def clear_bones(scene, vertices, clearance: float, exclude=(), iterations: int =
             break
     disp = np.linalg.norm(vertices - start, axis=1)
     return int(moved.sum()), float(disp.max()) if len(disp) else 0.0
+
+
+from . import myosuite_leg  # noqa: E402,F401  (registers the builder)

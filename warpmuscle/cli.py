@@ -88,6 +88,8 @@ def cmd_scene_info(args) -> int:
         if b.mesh:
             m = s.bone_mesh(name)
             print(f"  {name:12s} parent={b.parent or '-':10s} {m.vertex_count:6d} vertices  {m.report.summary()}")
+            if name in s.repairs:
+                print(f"  {'':12s} repaired: {s.repairs[name].get('summary', s.repairs[name])}")
         else:
             print(f"  {name:12s} parent={b.parent or '-':10s} (no mesh)")
     print("joints:")
@@ -115,6 +117,13 @@ def cmd_scene_info(args) -> int:
     for name, m in s.muscles.items():
         mesh = s.muscle_mesh(name)
         o, i = attachment_ids(s, name)
+        if name in s.repairs:
+            print(f"  {name:14s} repaired: {s.repairs[name].get('summary', s.repairs[name])}")
+        if name in s.generated:
+            g = s.generated[name]
+            print(f"  {name:14s} generated {g['kind']} surface, volume {g.get('volume', 0) * 1e6:.1f} cm3, "
+                  f"{g['vertices_moved_out_of_bones']} vertices moved out of bones (at most "
+                  f"{g['largest_move_m'] * 1e3:.1f} mm)")
         crossing = [sw for sw in s.sweeps if s.crosses(name, sw)]
         reach = s.reachable_bones(name)
         print(f"  {name:14s} {mesh.vertex_count:6d} vertices, origin {m.origin_body} ({len(o)} vertices), "

@@ -90,7 +90,7 @@ def plot_scene(scene, preprocessed: dict | None = None, *, max_bone_faces: int =
     fig = _figure(figsize=(12, 9), layout="constrained")
     poses = scene.skeleton.poses(q)
     allpts = []
-    views = [(0, -90, "anterior view"), (0, 0, "lateral view")]
+    views = [(0, -90, "seen along +y"), (0, 0, "seen along -x")]
     bones = {}
     for body, bs in scene.bodies.items():
         if bs.mesh is None:

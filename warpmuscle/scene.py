@@ -93,6 +93,7 @@ class BodySpec:
     keep_largest: bool = True
     repair: bool = False
     mesh_transform: tuple | None = None  #: (R (3, 3), t (3,)) mesh -> body, set by builders
+    loader: object = None  #: builders: callable returning (vertices in the body frame [m], faces)
 
 
 @dataclass
@@ -141,6 +142,8 @@ class Scene:
     text: str = ""  #: the scene file as read (stored in results)
     credits: str = ""
     fits: dict = field(default_factory=dict)  #: anatomical fits made while loading (joint centres, axes)
+    generated: dict = field(default_factory=dict)  #: facts about generated muscle surfaces
+    repairs: dict = field(default_factory=dict)  #: mesh -> pymeshfix repair report (never silent)
     _bone_cache: dict = field(default_factory=dict, repr=False)
     _muscle_cache: dict = field(default_factory=dict, repr=False)
 
@@ -153,11 +156,17 @@ class Scene:
             b = self.bodies[body]
             if b.mesh is None:
                 raise SceneError(f"scene '{self.name}': body '{body}' has no mesh")
+            if b.loader is not None:
+                v, f = b.loader()
+                m = clean_mesh(v, f, units="m", require_closed=False, allow_components=True, name=body,
+                               source=b.mesh)
+                self._bone_cache[body] = m
+                return m
             m = load_mesh(b.mesh, units=b.units, keep_largest=b.keep_largest, require_closed=False, name=body)
             if b.repair and not m.report.watertight:
                 from .anatomy import repair_mesh
 
-                m, _ = repair_mesh(m)
+                m, self.repairs[body] = repair_mesh(m)
             v = m.vertices
             if b.mesh_transform is not None:
                 R, t = b.mesh_transform
@@ -187,7 +196,7 @@ class Scene:
                 if spec.repair and not m.report.watertight:
                     from .anatomy import repair_mesh
 
-                    m, _ = repair_mesh(m)
+                    m, self.repairs[muscle] = repair_mesh(m)
                 self._muscle_cache[muscle] = m
         return self._muscle_cache[muscle]
 
@@ -600,10 +609,12 @@ def attachment_ids(scene: Scene, muscle: str):
             # generated muscles: the vertices around the path's end point, within radius_factor
             # times the end section's radius (their cap and the first ring)
             pts = scene.path_world(muscle)[0]
-            p = pts[0] if sel["path_end"] == "origin" else pts[-1]
+            start = sel["path_end"] == "origin"
+            p = pts[0] if start else pts[-1]
             dist = np.linalg.norm(mesh.vertices - p, axis=1)
-            r = float(sel.get("radius", 0.0)) * UNITS[sel.get("units", "m")] or 1.6 * float(
-                np.sort(dist)[min(len(dist) - 1, 3 * int(spec.generator.get("n_around", 24)))])
+            info = scene.generated.get(muscle, {})
+            r = float(sel.get("radius", 0.0)) * UNITS[sel.get("units", "m")] or 1.05 * info.get(
+                "start_radius" if start else "end_radius", float(np.sort(dist)[min(len(dist) - 1, 24)]))
             sels.append({"ids": np.flatnonzero(dist <= r).tolist()})
         else:
             sels.append({k: v for k, v in sel.items() if k != "end_fraction"})

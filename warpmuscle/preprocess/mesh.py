@@ -185,13 +185,15 @@ def load_mesh(path, *, units: str, keep_largest: bool = False, require_closed: b
 
 
 def clean_mesh(vertices, faces, *, units: str, keep_largest: bool = False, require_closed: bool = True,
-               name: str = "mesh", source: str | None = None, merge_tolerance: float | None = None) -> Mesh:
+               name: str = "mesh", source: str | None = None, merge_tolerance: float | None = None,
+               allow_components: bool = False) -> Mesh:
     """Clean an in-memory triangle mesh exactly as :func:`load_mesh` does a file.
 
     Steps: unit conversion; NaN/inf check; merge of vertices with equal positions (to
     ``merge_tolerance`` metres, default 1e-9 m); removal of duplicate and degenerate (repeated index
     or zero-area) faces; connected components (by shared vertices); unreferenced vertices dropped;
-    boundary and non-manifold edges counted.
+    boundary and non-manifold edges counted. ``allow_components`` keeps every component (a bone
+    made of several pieces, such as tibia and fibula in one body).
     """
     src = source or name
     if units not in UNITS:
@@ -255,7 +257,7 @@ def clean_mesh(vertices, faces, *, units: str, keep_largest: bool = False, requi
     real = np.flatnonzero(comp_faces > 0)
     sizes = sorted(comp_faces[real].tolist(), reverse=True)
     rep.components = sizes
-    if len(real) > 1:
+    if len(real) > 1 and not allow_components:
         if not keep_largest:
             shown = ", ".join(str(s) for s in sizes[:8]) + (", ..." if len(sizes) > 8 else "")
             raise MeshError(

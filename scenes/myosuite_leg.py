@@ -1,0 +1,79 @@
+"""Builder of the ``lower_limb`` scene: bones, joints and muscle paths of the MyoSuite leg.
+
+Bones and kinematics come from PyPI ``myo-sim`` (Apache-2.0; its bone meshes are OpenSim
+gait2392's, CC BY 3.0) read with ``mujoco`` (:mod:`warpmuscle.myosuite`), so bone poses equal
+MuJoCo's, knee couplings included. Eight thesis muscles have MyoSuite paths; inferior gemellus,
+pectineus and quadratus femoris take their origin and insertion from gait2392's path points
+(same pelvis and femur frames; see :data:`warpmuscle.myosuite.GAIT2392_MUSCLES`).
+
+Muscle surfaces are generated: a fusiform tube along the path, of volume ``F_max * L_opt / sigma``
+with the specific tension of the model the strength came from: 60 N/cm^2 for MyoSuite's muscles
+(Rajagopal et al. 2016 scaled forces with 60 N/cm^2) and 25 N/cm^2 for gait2392's (Delp 1990).
+``L_opt`` of the MyoSuite muscles is MuJoCo's derived optimal length; for bflh, piri and recfem the
+model's normalised length range is exactly the (0.1, 1.8) bound, so their L_opt and volumes are
+doubtful (recfem comes out at 629 cm^3, about twice MRI volumes); ``scene info`` prints every
+volume. The study compares action lines on the same surface, so volume only sets the thickness.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import register
+
+SIGMA = {"myosuite": 0.60e6, "gait2392": 0.25e6}  #: specific tension [Pa] by source model
+
+THESIS_MUSCLES = ["bflh_r", "bfsh_r", "grac_r", "psoas_r", "iliacus_r", "gem_r", "pect_r", "piri_r",
+                  "quad_fem_r", "recfem_r", "sart_r"]
+
+
+@register("myosuite_leg")
+def build(options: dict, ctx) -> dict:
+    from ..errors import WarpMuscleError, suggest
+    from ..myosuite import load_leg
+    from ..preprocess.pipeline import PreprocessParams
+    from ..scene import BodySpec, MuscleSpec
+
+    allowed = {"side", "muscles", "n_around", "n_along", "clearance", "tendon_radius_ratio"}
+    ctx.keys(options, allowed, "[builder]")
+    side = options.get("side", "r")
+    try:
+        leg = load_leg(side)
+    except WarpMuscleError as exc:
+        raise ctx.err("[builder]", str(exc)) from None
+    bodies = {}
+    for name, b in leg.skeleton.bodies.items():
+        meshes = leg.meshes.get(name, [])
+
+        def loader(meshes=meshes):
+            vs, fs, off = [], [], 0
+            for bm in meshes:
+                v, f = bm.load()
+                vs.append(v)
+                fs.append(f + off)
+                off += len(v)
+            return np.concatenate(vs), np.concatenate(fs)
+
+        bodies[name] = BodySpec(name=name, mesh=", ".join(str(m.file.name) for m in meshes) or None,
+                                units="m", parent=b.parent, pos=b.pos, quat=b.quat, mesh_frame="body",
+                                loader=loader if meshes else None)
+    names = options.get("muscles", [m.replace("_r", f"_{side}") for m in THESIS_MUSCLES])
+    muscles = {}
+    for name in names:
+        if name not in leg.muscles:
+            raise ctx.err("[builder] muscles", f"unknown muscle '{name}'{suggest(name, leg.muscles)}")
+        mp = leg.muscles[name]
+        path = [(p.body, np.asarray(p.pos, float)) for p in mp.points]
+        gen = {"kind": "fusiform", "volume": mp.volume(SIGMA[mp.source]),
+               "n_around": int(options.get("n_around", 24)), "n_along": int(options.get("n_along", 48)),
+               "clearance": float(options.get("clearance", 0.001)),
+               "tendon_radius_ratio": float(options.get("tendon_radius_ratio", 0.25))}
+        muscles[name] = MuscleSpec(
+            name=name, origin_body=path[0][0], insertion_body=path[-1][0],
+            origin={"path_end": "origin", "units": "m"}, insertion={"path_end": "insertion", "units": "m"},
+            params=PreprocessParams(), generator=gen, path=path, via_points=path[1:-1], source=mp.source,
+            wrapping=list(mp.wrap_geoms))
+    joints = list(leg.skeleton.joints.values())
+    credits = ("Bones, joints and muscle paths: MyoSuite leg (myo-sim, Apache-2.0), after Rajagopal et al. "
+               "2016; bone meshes: OpenSim gait2392 (CC BY 3.0); gem/pect/quad_fem paths: OpenSim gait2392.")
+    return {"bodies": bodies, "joints": joints, "muscles": muscles, "credits": credits}
