@@ -147,12 +147,13 @@ def integrate_semi_implicit(
     particle_local: wp.array(dtype=wp.vec3),
     world_gravity: wp.array(dtype=wp.vec3),
     world_node_damping: wp.array(dtype=float),
+    world_dt_scale: wp.array(dtype=float),
     world_status: wp.array(dtype=wp.int32),
     # Control:
     pose_prev: wp.array(dtype=wp.transform),
     pose_next: wp.array(dtype=wp.transform),
     alpha: float,
-    dt: float,
+    dt0: float,
     # State in:
     q: wp.array(dtype=wp.vec3),
     qd: wp.array(dtype=wp.vec3),
@@ -162,13 +163,14 @@ def integrate_semi_implicit(
     qd_out: wp.array(dtype=wp.vec3),
 ):
     """Symplectic Euler: v' = v + dt (f/m + g - c_d v / m) (eq. 8, 9, 11), x' = x + dt v'; bone-attached
-    particles follow their bone rigidly, their velocity the finite difference."""
+    particles follow their bone rigidly, their velocity the finite difference. dt = dt0 x world_dt_scale."""
     i = wp.tid()
     w = particle_world[i]
     if world_status[w] != 0:
         q_out[i] = q[i]
         qd_out[i] = qd[i]
         return
+    dt = dt0 * world_dt_scale[w % world_dt_scale.shape[0]]
     b = particle_bone[i]
     if b >= 0:
         x = wp.transform_point(interp_pose(pose_prev[b], pose_next[b], alpha), particle_local[i])
@@ -187,11 +189,13 @@ def solve_bone_contacts(
     # Model:
     particle_world: wp.array(dtype=wp.int32),
     particle_bone: wp.array(dtype=wp.int32),
+    particle_collide: wp.array(dtype=wp.int32),
     world_contact_start: wp.array(dtype=wp.int32),
     contact_bone: wp.array(dtype=wp.int32),
     bone_mesh: wp.array(dtype=wp.uint64),
     bone_watertight: wp.array(dtype=wp.int32),
     margin: float,
+    band: float,
     world_status: wp.array(dtype=wp.int32),
     # Control:
     pose_prev: wp.array(dtype=wp.transform),
@@ -204,10 +208,12 @@ def solve_bone_contacts(
 ):
     """Push a free particle that is inside, or closer than ``margin`` to, a bone its world may touch
     onto the bone surface plus margin (signed distance from ``wp.Mesh`` queries in the bone frame:
-    normal sign for watertight bones, winding number otherwise); the inward velocity is removed."""
+    normal sign for watertight bones, winding number otherwise); the inward velocity is removed.
+    Only surfaces within ``margin + band`` are searched: contacts are resolved often enough that no
+    particle gets deeper than ``band`` between two resolutions."""
     i = wp.tid()
     w = particle_world[i]
-    if world_status[w] != 0 or particle_bone[i] >= 0:
+    if world_status[w] != 0 or particle_bone[i] >= 0 or particle_collide[i] == 0:
         return
     x = q[i]
     for c in range(world_contact_start[w], world_contact_start[w + 1]):
@@ -221,14 +227,14 @@ def solve_bone_contacts(
         v = float(0.0)
         found = bool(False)
         if bone_watertight[b] != 0:
-            qr = wp.mesh_query_point_sign_normal(mid, xl, margin + 0.05)
+            qr = wp.mesh_query_point_sign_normal(mid, xl, margin + band)
             found = qr.result
             sign = qr.sign
             face = qr.face
             u = qr.u
             v = qr.v
         else:
-            qw = wp.mesh_query_point_sign_winding_number(mid, xl, margin + 0.05, 2.0, 0.5)
+            qw = wp.mesh_query_point_sign_winding_number(mid, xl, margin + band, 2.0, 0.5)
             found = qw.result
             sign = qw.sign
             face = qw.face

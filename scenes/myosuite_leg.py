@@ -56,7 +56,7 @@ def build(options: dict, ctx) -> dict:
 
         bodies[name] = BodySpec(name=name, mesh=", ".join(str(m.file.name) for m in meshes) or None,
                                 units="m", parent=b.parent, pos=b.pos, quat=b.quat, mesh_frame="body",
-                                loader=loader if meshes else None)
+                                loader=loader if meshes else None, repair=True)
     names = options.get("muscles", [m.replace("_r", f"_{side}") for m in THESIS_MUSCLES])
     muscles = {}
     for name in names:

@@ -123,7 +123,8 @@ def cmd_scene_info(args) -> int:
             g = s.generated[name]
             print(f"  {name:14s} generated {g['kind']} surface, volume {g.get('volume', 0) * 1e6:.1f} cm3, "
                   f"{g['vertices_moved_out_of_bones']} vertices moved out of bones (at most "
-                  f"{g['largest_move_m'] * 1e3:.1f} mm)")
+                  f"{g['largest_move_m'] * 1e3:.1f} mm), centre line moved up to {g['centre_line_largest_move_m'] * 1e3:.1f} mm, "
+                  f"{g['sections_thinned']} sections thinned to fit")
         crossing = [sw for sw in s.sweeps if s.crosses(name, sw)]
         reach = s.reachable_bones(name)
         print(f"  {name:14s} {mesh.vertex_count:6d} vertices, origin {m.origin_body} ({len(o)} vertices), "

@@ -14,6 +14,8 @@ __all__ = [
     "capsule",
     "bent_tube",
     "fusiform_muscle",
+    "fusiform_profile",
+    "fusiform_surface",
     "polygon_area_normal",
 ]
 
@@ -142,16 +144,11 @@ def bent_tube(bend_radius: float = 0.06, angle: float = np.pi / 2, radius: float
     return swept_tube(centres, radii, n_around, up=(0.0, 0.0, 1.0))
 
 
-def fusiform_muscle(path, volume: float | None = None, max_radius: float | None = None,
-                    tendon_radius_ratio: float = 0.25, n_around: int = 32, n_along: int = 64,
-                    n_cap: int = 6):
-    """A smooth fusiform (spindle) surface swept along a path (origin, via points..., insertion).
+def fusiform_profile(path, volume: float | None = None, max_radius: float | None = None,
+                     tendon_radius_ratio: float = 0.25, n_along: int = 64, smoothing: int = 20):
+    """Centre line and section radii of a fusiform muscle along ``path`` (see :func:`fusiform_muscle`).
 
-    The path is resampled by arc length into ``n_along`` sections; the section radius follows
-    ``r(s) = r_max * (ratio + (1 - ratio) * sin(pi s)^2)`` for arc-length fraction ``s``; the ends
-    are closed by hemispherical caps of the end radius, so the ends sit at the path's end points.
-    Give ``max_radius`` [m] directly or ``volume`` [m^3] to size it (the radius is then solved so
-    that the tube's volume equals ``volume``).
+    Returns ``(centres (n_along + 1, 3), radii (n_along + 1,))``.
     """
     p = np.asarray(path, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3 or len(p) < 2:
@@ -164,7 +161,7 @@ def fusiform_muscle(path, volume: float | None = None, max_radius: float | None 
     # smooth the polyline: resample by arc length, then a few passes of Laplacian smoothing
     u = np.linspace(0, total, n_along + 1)
     c = np.stack([np.interp(u, s, p[:, k]) for k in range(3)], axis=1)
-    for _ in range(20):
+    for _ in range(smoothing):
         c[1:-1] = 0.5 * c[1:-1] + 0.25 * (c[:-2] + c[2:])
     frac = u / total
     shape = tendon_radius_ratio + (1 - tendon_radius_ratio) * np.sin(np.pi * frac) ** 2
@@ -179,15 +176,34 @@ def fusiform_muscle(path, volume: float | None = None, max_radius: float | None 
             r_end = max_radius * tendon_radius_ratio
             caps = 2 * (2.0 / 3.0) * np.pi * r_end ** 2 * (0.5 * r_end)
             max_radius = float(np.sqrt(max(volume - caps, 1e-30) / (np.pi * integral)))
-    radius = max_radius * shape
+    return c, max_radius * shape
+
+
+def fusiform_surface(centres, radii, n_around: int = 32, n_cap: int = 6):
+    """A closed tube through ``centres`` with ``radii``, closed at both ends by half-ellipsoid caps
+    of depth ``radius / 2`` that end in a pole."""
+    c = np.asarray(centres, float)
+    radius = np.asarray(radii, float)
     t, _, _ = rotation_minimizing_frames(c)
     th = np.linspace(0, np.pi / 2, n_cap + 1)[1:]
-    # caps: half-ellipsoids of depth r_end / 2 beyond each end, closing to a pole (radius exactly 0)
     r0, r1 = radius[0], radius[-1]
     cosine = np.cos(th)
     cosine[-1] = 0.0
     cap_c0 = c[0] - (0.5 * r0 * np.sin(th))[::-1, None] * t[0]
     cap_c1 = c[-1] + (0.5 * r1 * np.sin(th))[:, None] * t[-1]
-    centres = np.concatenate([cap_c0, c, cap_c1])
-    radii = np.concatenate([r0 * cosine[::-1], radius, r1 * cosine])
-    return swept_tube(centres, radii, n_around)
+    return swept_tube(np.concatenate([cap_c0, c, cap_c1]), np.concatenate([r0 * cosine[::-1], radius, r1 * cosine]),
+                      n_around)
+
+
+def fusiform_muscle(path, volume: float | None = None, max_radius: float | None = None,
+                    tendon_radius_ratio: float = 0.25, n_around: int = 32, n_along: int = 64,
+                    n_cap: int = 6):
+    """A smooth fusiform (spindle) surface swept along a path (origin, via points..., insertion).
+
+    The path is resampled by arc length into ``n_along`` sections and smoothed; the section radius
+    follows ``r(s) = r_max * (ratio + (1 - ratio) * sin(pi s)^2)`` for arc-length fraction ``s``; the
+    ends are closed by half-ellipsoid caps of the end radius. Give ``max_radius`` [m] directly or
+    ``volume`` [m^3] (``r_max`` is then solved so that the tube's volume equals ``volume``).
+    """
+    c, r = fusiform_profile(path, volume, max_radius, tendon_radius_ratio, n_along)
+    return fusiform_surface(c, r, n_around, n_cap)

@@ -160,6 +160,10 @@ class Scene:
                 v, f = b.loader()
                 m = clean_mesh(v, f, units="m", require_closed=False, allow_components=True, name=body,
                                source=b.mesh)
+                if b.repair and not m.report.watertight:
+                    from .anatomy import repair_mesh
+
+                    m, self.repairs[body] = repair_mesh(m)
                 self._bone_cache[body] = m
                 return m
             m = load_mesh(b.mesh, units=b.units, keep_largest=b.keep_largest, require_closed=False, name=body)

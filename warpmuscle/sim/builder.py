@@ -1,0 +1,255 @@
+"""Pack muscles x variants ("worlds") and their bones into one :class:`~warpmuscle.sim.model.Model`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from ..errors import ParameterError
+from ..preprocess.mesh import edge_topology
+from .model import Model, SimParams
+
+__all__ = ["ModelBuilder", "WorldSpec", "SPRING_KINDS"]
+
+#: spring kind codes in Model.spring_kind
+SPRING_KINDS = {"surface": 0, "bending": 1, "fibre": 2, "slice": 3, "mesh": 4}
+
+
+@dataclass
+class WorldSpec:
+    """One world: a muscle surface (rest frame), optional fibre network, attachments, parameters."""
+
+    name: str
+    vertices: np.ndarray  #: (v, 3) surface at rest [m]
+    faces: np.ndarray  #: (f, 3) closed, outward
+    attachments: list  #: [(vertex ids, bone index, (R, t) bone rest pose)] — fixed to bones
+    params: SimParams = field(default_factory=SimParams)
+    fibres: object = None  #: MuscleFibres (its network) or None for a surface-only world
+    contact_bones: list = field(default_factory=list)  #: bone indices this world may touch
+    spring_damping_ratio: float = 0.05  #: thesis c_s as a fraction of critical damping
+    node_damping_ratio: float = 0.00003  #: thesis c_d likewise
+    extra_particles: np.ndarray | None = None  #: (p, 3) extra free particles (tests)
+    extra_springs: np.ndarray | None = None  #: (s, 2) springs between any particles of the world (tests)
+    extra_rest: np.ndarray | None = None
+    extra_stiffness: np.ndarray | None = None
+    particle_mass: float | None = None  #: override: every particle this mass [kg] (tests)
+
+
+def _bending_pairs(faces: np.ndarray) -> np.ndarray:
+    """For each edge shared by two triangles, the two vertices opposite it."""
+    edges, fe, use = edge_topology(faces)
+    flat = fe.reshape(-1)
+    order = np.argsort(flat, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(use)])
+    two = np.flatnonzero(use == 2)
+    a, b = order[starts[two]], order[starts[two] + 1]  # face*3 + corner (corner opposite the edge)
+    fa, ca, fb, cb = a // 3, a % 3, b // 3, b % 3
+    return np.stack([faces[fa, ca], faces[fb, cb]], axis=1), edges
+
+
+class ModelBuilder:
+    """Collects bones (shared by all worlds) and worlds, then :meth:`finalize` packs them."""
+
+    def __init__(self):
+        self.bones = []  # (name, vertices (body frame), faces, watertight)
+        self.worlds: list[WorldSpec] = []
+
+    def add_bone(self, name: str, vertices, faces, watertight: bool | None = None) -> int:
+        """Add a rigid bone (mesh in its body frame, or None for a body without a mesh, which can
+        carry attachments but no contacts); returns its index."""
+        if vertices is None:
+            self.bones.append((name, None, None, False))
+            return len(self.bones) - 1
+        v = np.asarray(vertices, float)
+        f = np.asarray(faces, np.int64)
+        if watertight is None:
+            _, _, use = edge_topology(f)
+            watertight = bool((use == 2).all())
+        self.bones.append((name, v, f, bool(watertight)))
+        return len(self.bones) - 1
+
+    def add_world(self, spec: WorldSpec) -> int:
+        for ids, bone, _ in spec.attachments:
+            if not 0 <= bone < len(self.bones):
+                raise ParameterError(f"world '{spec.name}': attachment bone {bone} does not exist")
+        for b in spec.contact_bones:
+            if not 0 <= b < len(self.bones) or self.bones[b][1] is None:
+                raise ParameterError(f"world '{spec.name}': contact bone {b} does not exist or has no mesh")
+        self.worlds.append(spec)
+        return len(self.worlds) - 1
+
+    def replicate(self, spec: WorldSpec, params_list: list, names: list | None = None) -> list:
+        """Add one world per SimParams in ``params_list`` (variants of one muscle)."""
+        import dataclasses
+
+        out = []
+        for k, p in enumerate(params_list):
+            nm = names[k] if names else f"{spec.name}#{k}"
+            out.append(self.add_world(dataclasses.replace(spec, params=p, name=nm)))
+        return out
+
+    # ------------------------------------------------------------------ finalize
+    def finalize(self, device=None) -> Model:
+        if not self.worlds:
+            raise ParameterError("the model has no world")
+        device = wp.get_device(device)
+        parts = [self._world_arrays(w, k) for k, w in enumerate(self.worlds)]
+        pstart = np.concatenate([[0], np.cumsum([p["q0"].shape[0] for p in parts])])
+        sstart = np.concatenate([[0], np.cumsum([p["springs"].shape[0] for p in parts])])
+
+        def cat(key, offset=None):
+            arrs = []
+            for k, p in enumerate(parts):
+                a = p[key]
+                if offset is not None:
+                    a = a + pstart[k]
+                arrs.append(a)
+            return np.concatenate(arrs)
+
+        W = len(self.worlds)
+        q0 = cat("q0")
+        springs = cat("springs", offset=True)
+        tris = cat("tris", offset=True)
+        anchors_p = cat("anchor_particle", offset=True)
+        # per-world parameter rows: one shared row unless worlds differ
+        def rows(fn, dtype=float):
+            vals = [fn(w.params) for w in self.worlds]
+            if all(np.array_equal(np.asarray(v), np.asarray(vals[0])) for v in vals):
+                vals = vals[:1]
+            return np.asarray(vals, dtype)
+
+        cstart = np.concatenate([[0], np.cumsum([len(w.contact_bones) for w in self.worlds])]).astype(np.int32)
+        contact = np.asarray([b for w in self.worlds for b in w.contact_bones] or [0], np.int32)
+        meshes, ids, tight = [], [], []
+        for name, v, f, wt in self.bones:
+            if v is None:
+                ids.append(0)
+                tight.append(0)
+                continue
+            pts = wp.array(v.astype(np.float32), dtype=wp.vec3, device=device)
+            idx = wp.array(f.astype(np.int32).reshape(-1), dtype=wp.int32, device=device)
+            m = wp.Mesh(points=pts, indices=idx, support_winding_number=True)
+            meshes.append((m, pts, idx))
+            ids.append(m.id)
+            tight.append(1 if wt else 0)
+        counts = np.zeros(len(q0), np.float32)
+        np.add.at(counts, springs.reshape(-1), 1)
+        np.add.at(counts, anchors_p, 1)
+
+        def arr(a, dtype):
+            return wp.array(a, dtype=dtype, device=device)
+
+        node_damp = np.array([p["node_damping"] for p in parts])
+        if np.all(node_damp == node_damp[0]):
+            node_damp = node_damp[:1]
+        return Model(
+            device=device, world_count=W, particle_count=len(q0),
+            particle_q0=arr(q0.astype(np.float32), wp.vec3),
+            particle_mass=arr(cat("mass").astype(np.float32), float),
+            particle_inv_mass=arr(cat("inv_mass").astype(np.float32), float),
+            particle_world=arr(np.repeat(np.arange(W), np.diff(pstart)).astype(np.int32), wp.int32),
+            particle_bone=arr(cat("bone").astype(np.int32), wp.int32),
+            particle_local=arr(cat("local").astype(np.float32), wp.vec3),
+            particle_collide=arr(cat("collide").astype(np.int32), wp.int32),
+            particle_world_start=pstart,
+            spring_indices=arr(springs.astype(np.int32), wp.int32),
+            spring_rest=arr(cat("rest").astype(np.float32), float),
+            spring_stiffness=arr(cat("stiffness").astype(np.float32), float),
+            spring_damping=arr(cat("damping").astype(np.float32), float),
+            spring_world=arr(np.repeat(np.arange(W), np.diff(sstart)).astype(np.int32), wp.int32),
+            spring_world_start=sstart, spring_kind=cat("kind").astype(np.int8),
+            anchor_particle=arr(anchors_p.astype(np.int32), wp.int32),
+            anchor_bone=arr(cat("anchor_bone").astype(np.int32), wp.int32),
+            anchor_local=arr(cat("anchor_local").astype(np.float32).reshape(-1, 3), wp.vec3),
+            anchor_stiffness=arr(cat("anchor_stiffness").astype(np.float32), float),
+            tri_indices=arr(tris.astype(np.int32).reshape(-1, 3), wp.int32),
+            tri_world=arr(np.concatenate([np.full(len(p["tris"]), k) for k, p in enumerate(parts)]).astype(np.int32),
+                          wp.int32),
+            world_rest_volume=arr(np.array([p["volume"] for p in parts], np.float32), float),
+            world_stiffness_scale=arr(rows(lambda p: p.stiffness_scale, np.float32), float),
+            world_volume_stiffness=arr(rows(lambda p: p.volume_stiffness, np.float32), float),
+            world_gravity=arr(rows(lambda p: p.gravity, np.float32).reshape(-1, 3), wp.vec3),
+            world_node_damping=arr(node_damp.astype(np.float32), float),
+            world_dt_scale=arr(rows(lambda p: p.dt_scale, np.float32), float),
+            world_contact_start=arr(cstart, wp.int32), contact_bone=arr(contact, wp.int32),
+            bone_count=len(self.bones), bone_mesh=arr(np.array(ids or [0], np.uint64), wp.uint64),
+            bone_watertight=arr(np.array(tight or [0], np.int32), wp.int32),
+            bone_names=[b[0] for b in self.bones], params=[w.params for w in self.worlds],
+            world_names=[w.name for w in self.worlds],
+            surface_count=np.array([len(w.vertices) for w in self.worlds]), meshes=meshes,
+            particle_constraint_count=arr(counts, float))
+
+    def _world_arrays(self, w: WorldSpec, index: int) -> dict:
+        p = w.params
+        V = np.asarray(w.vertices, float)
+        F = np.asarray(w.faces, np.int64)
+        nodes = np.zeros((0, 3)) if w.fibres is None else np.asarray(w.fibres.network.nodes, float)
+        extra = np.zeros((0, 3)) if w.extra_particles is None else np.asarray(w.extra_particles, float)
+        q0 = np.concatenate([V, nodes, extra])
+        N = len(q0)
+        vol = float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0) if len(F) else 0.0
+        if len(F) and vol <= 0:
+            raise ParameterError(f"world '{w.name}': the surface encloses no positive volume (faces inward?)")
+        total_mass = p.density * vol if vol > 0 else p.density * 1e-6
+        mass = np.full(N, total_mass / N if w.particle_mass is None else float(w.particle_mass))
+        bone = np.full(N, -1)
+        local = np.zeros((N, 3))
+        for ids, b, (R, t) in w.attachments:
+            ids = np.asarray(ids, np.int64)
+            bone[ids] = b
+            local[ids] = (q0[ids] - t) @ np.asarray(R)
+        inv_mass = np.where(bone >= 0, 0.0, 1.0 / mass)
+        springs, rest, stiff, kind = [], [], [], []
+        if len(F):
+            bend, edges = _bending_pairs(F)
+            springs += [edges, bend]
+            stiff += [np.full(len(edges), p.surface_stiffness), np.full(len(bend), p.bending_stiffness)]
+            kind += [np.full(len(edges), 0), np.full(len(bend), 1)]
+        if w.fibres is not None:
+            net = w.fibres.network
+            off = len(V)
+            springs += [net.springs + off, np.stack([net.mesh_springs[:, 0] + off, net.mesh_springs[:, 1]], 1)]
+            stiff += [net.spring_stiffness, net.mesh_spring_stiffness]
+            kind += [np.where(net.spring_kind == 0, 2, 3), np.full(len(net.mesh_springs), 4)]
+        if w.extra_springs is not None:
+            springs.append(np.asarray(w.extra_springs, np.int64))
+            stiff.append(np.asarray(w.extra_stiffness, float))
+            kind.append(np.full(len(w.extra_springs), 2))
+        springs = np.concatenate(springs) if springs else np.zeros((0, 2), np.int64)
+        stiff = np.concatenate(stiff) if stiff else np.zeros(0)
+        kind = np.concatenate(kind) if kind else np.zeros(0)
+        rest = np.linalg.norm(q0[springs[:, 1]] - q0[springs[:, 0]], axis=1)
+        if w.extra_springs is not None and w.extra_rest is not None:
+            rest[-len(w.extra_springs):] = w.extra_rest
+        # damping: a fraction of each spring's critical damping 2 sqrt(k m_eff), m_eff = m/2
+        k_n = stiff * p.stiffness_scale
+        damping = w.spring_damping_ratio * 2.0 * np.sqrt(k_n * mass[0] / 2.0)
+        # anchors: one-ring neighbours of attached vertices follow zero-length springs to their bone
+        anchor_p, anchor_b, anchor_l = [], [], []
+        if len(F) and w.attachments:
+            edges = edge_topology(F)[0]
+            taken = bone >= 0
+            for ids, b, (R, t) in w.attachments:
+                mask = np.zeros(N, bool)
+                mask[np.asarray(ids, np.int64)] = True
+                nb = np.unique(np.concatenate([edges[mask[edges[:, 0]], 1], edges[mask[edges[:, 1]], 0]]))
+                nb = nb[~taken[nb]]
+                taken[nb] = True
+                anchor_p.append(nb)
+                anchor_b.append(np.full(len(nb), b))
+                anchor_l.append((q0[nb] - t) @ np.asarray(R))
+        anchor_p = np.concatenate(anchor_p) if anchor_p else np.zeros(0, np.int64)
+        anchor_b = np.concatenate(anchor_b) if anchor_b else np.zeros(0, np.int64)
+        anchor_l = np.concatenate(anchor_l) if anchor_l else np.zeros((0, 3))
+        return {
+            "collide": np.concatenate([np.ones(len(V)), np.full(len(nodes), 1 if p.collide_fibres else 0),
+                                       np.ones(len(extra))]),
+            "q0": q0, "mass": mass, "inv_mass": inv_mass, "bone": bone, "local": local,
+            "springs": springs, "rest": rest, "stiffness": stiff, "damping": damping, "kind": kind,
+            "tris": F, "volume": max(vol, 1e-30),
+            "anchor_particle": anchor_p, "anchor_bone": anchor_b, "anchor_local": anchor_l,
+            "anchor_stiffness": np.full(len(anchor_p), p.anchor_stiffness * p.stiffness_scale),
+            "node_damping": w.node_damping_ratio * 2.0 * np.sqrt(p.stiffness_scale * mass[0]),
+        }

@@ -1,0 +1,129 @@
+"""Model, State and Control of the batched soft-body simulator (the Newton / MuJoCo Warp split).
+
+Every world (a muscle, or one variant of it) lives in the same flat arrays; ``*_world_start``
+arrays give each world's slice, ``*_world`` arrays each element's world. Parameters that a sweep
+varies have one row per world, the others one shared row (read as ``arr[world % len(arr)]``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+__all__ = ["Model", "State", "Control", "SimParams"]
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Physical and numerical parameters of one world (defaults documented in docs/simulator.md).
+
+    Stiffness coefficients ``c`` are the thesis's dimensionless values; a spring's stiffness is
+    ``c * stiffness_scale`` [N/m]. Damping coefficients are fractions of the critical damping of the
+    spring (``c_s``) or of a unit spring on the node (``c_d``), the thesis's values by default.
+    """
+
+    density: float = 1060.0  #: muscle density [kg/m^3] (mass = density x rest volume, spread evenly)
+    stiffness_scale: float = 200.0  #: [N/m] per unit stiffness coefficient
+    surface_stiffness: float = 1.0  #: edge springs of the surface (Bullet's maximum, thesis 6.1.2)
+    bending_stiffness: float = 0.2  #: springs across each pair of adjacent triangles
+    anchor_stiffness: float = 5.0  #: one-ring neighbours of attached vertices to their bone targets
+    volume_stiffness: float = 2.0e4  #: pressure per relative volume change [Pa]
+    gravity: tuple = (0.0, 0.0, -9.81)  #: [m/s^2]
+    global_damping: float = 20.0  #: viscous settling rate of the quasi-static sweep [1/s]
+    contact_margin: float = 1.0e-3  #: particles are kept this far outside bones [m]
+    contact_band: float = 5.0e-3  #: bone surfaces searched up to margin + band away [m]
+    collide_fibres: bool = False  #: resolve contacts of fibre nodes too (they follow the surface otherwise)
+    dt_scale: float = 1.0  #: this world steps with dt x dt_scale (semi-implicit; stability studies)
+    max_speed: float = 100.0  #: a world faster than this is flagged diverged [m/s]
+
+    def replace(self, **kw) -> "SimParams":
+        import dataclasses
+
+        return dataclasses.replace(self, **kw)
+
+
+@dataclass
+class Model:
+    """Topology, rest state and parameters of all worlds (device arrays unless noted)."""
+
+    device: object
+    world_count: int
+    particle_count: int
+    particle_q0: wp.array  #: (particle_count,) vec3 rest positions [m]
+    particle_mass: wp.array  #: (particle_count,) [kg]
+    particle_inv_mass: wp.array  #: (particle_count,) [1/kg], 0 for bone-attached particles
+    particle_world: wp.array  #: (particle_count,) int32
+    particle_bone: wp.array  #: (particle_count,) int32, -1 free, else the bone it is fixed to
+    particle_local: wp.array  #: (particle_count,) vec3 position in that bone's frame [m]
+    particle_collide: wp.array  #: (particle_count,) int32, 1 where bone contacts are resolved
+    particle_world_start: np.ndarray  #: (world_count + 1,) host
+    spring_indices: wp.array  #: (spring_count, 2) int32
+    spring_rest: wp.array  #: (spring_count,) [m]
+    spring_stiffness: wp.array  #: (spring_count,) coefficient (x world_stiffness_scale -> N/m)
+    spring_damping: wp.array  #: (spring_count,) [N s/m]
+    spring_world: wp.array  #: (spring_count,) int32
+    spring_world_start: np.ndarray  #: host
+    spring_kind: np.ndarray  #: host (spring_count,) int8: 0 surface, 1 bending, 2 fibre, 3 slice, 4 mesh
+    anchor_particle: wp.array
+    anchor_bone: wp.array
+    anchor_local: wp.array
+    anchor_stiffness: wp.array  #: [N/m]
+    tri_indices: wp.array  #: (tri_count, 3) int32, surface triangles of every world
+    tri_world: wp.array
+    world_rest_volume: wp.array  #: (world_count,) [m^3]
+    world_stiffness_scale: wp.array  #: (1 or world_count,) [N/m]
+    world_volume_stiffness: wp.array  #: (1 or world_count,) [Pa]
+    world_gravity: wp.array  #: (1 or world_count,) vec3 [m/s^2]
+    world_node_damping: wp.array  #: (1 or world_count,) [N s/m]
+    world_dt_scale: wp.array  #: (1 or world_count,) a world's time step is dt x this (semi-implicit)
+    world_contact_start: wp.array  #: (world_count + 1,) int32
+    contact_bone: wp.array  #: bones each world may touch
+    bone_count: int
+    bone_mesh: wp.array  #: (bone_count,) uint64 wp.Mesh ids
+    bone_watertight: wp.array  #: (bone_count,) int32
+    bone_names: list
+    params: list  #: SimParams per world (host)
+    world_names: list  #: host labels
+    surface_count: np.ndarray  #: (world_count,) host: particles [start, start + n) are the surface
+    meshes: list = field(default_factory=list, repr=False)  #: keeps wp.Mesh objects alive
+    particle_constraint_count: wp.array | None = None  #: XPBD Jacobi averaging
+
+    @property
+    def spring_count(self) -> int:
+        return int(self.spring_indices.shape[0])
+
+    def state(self) -> "State":
+        """A state at rest: positions ``particle_q0``, zero velocities."""
+        return State(q=wp.clone(self.particle_q0), qd=wp.zeros_like(self.particle_q0),
+                     f=wp.zeros_like(self.particle_q0))
+
+    def control(self) -> "Control":
+        """Bone poses at rest (identity), with nothing moving."""
+        ident = np.tile(np.array([0, 0, 0, 0, 0, 0, 1], np.float32), (max(self.bone_count, 1), 1))
+        return Control(pose_prev=wp.array(ident, dtype=wp.transform, device=self.device),
+                       pose_next=wp.array(ident, dtype=wp.transform, device=self.device), alpha=1.0)
+
+
+@dataclass
+class State:
+    """Positions, velocities and the force buffer of every particle."""
+
+    q: wp.array  #: (particle_count,) vec3 [m]
+    qd: wp.array  #: (particle_count,) vec3 [m/s]
+    f: wp.array  #: (particle_count,) vec3 [N], scratch
+
+
+@dataclass
+class Control:
+    """Bone poses: inside a step the bones are at ``interp(pose_prev, pose_next, alpha)``."""
+
+    pose_prev: wp.array  #: (bone_count,) transform in the world
+    pose_next: wp.array
+    alpha: float = 1.0
+
+    def set_poses(self, prev: np.ndarray, nxt: np.ndarray) -> None:
+        """Set (bone_count, 7) float poses ``(px, py, pz, qx, qy, qz, qw)`` (Warp's order)."""
+        self.pose_prev.assign(np.asarray(prev, np.float32))
+        self.pose_next.assign(np.asarray(nxt, np.float32))
