@@ -358,6 +358,8 @@ def solve_springs_xpbd(
     spring_world: wp.array(dtype=wp.int32),
     world_stiffness_scale: wp.array(dtype=float),
     particle_inv_mass: wp.array(dtype=float),
+    particle_constraint_count: wp.array(dtype=float),
+    relaxation: float,
     world_status: wp.array(dtype=wp.int32),
     dt: float,
     # State in:
@@ -367,7 +369,9 @@ def solve_springs_xpbd(
     dq: wp.array(dtype=wp.vec3),
 ):
     """XPBD distance constraint C = |x_j - x_i| - l0 with compliance 1/k (Macklin et al. 2016),
-    Jacobi: corrections are accumulated in ``dq`` and averaged by :func:`apply_corrections`."""
+    Jacobi: each constraint's update is scaled by relaxation / (most constraints on either end) and
+    the same scaled update enters lambda, so the fixed point is the true equilibrium; corrections
+    are accumulated in ``dq`` and added by :func:`apply_corrections`."""
     s = wp.tid()
     w = spring_world[s]
     if world_status[w] != 0:
@@ -386,7 +390,8 @@ def solve_springs_xpbd(
     k = spring_stiffness[s] * world_stiffness_scale[w % world_stiffness_scale.shape[0]]
     at = 1.0 / (k * dt * dt)
     C = l - spring_rest[s]
-    dl = (-C - at * lam[s]) / (wi + wj + at)
+    sc = relaxation / wp.max(wp.max(particle_constraint_count[i], particle_constraint_count[j]), 1.0)
+    dl = sc * (-C - at * lam[s]) / (wi + wj + at)
     lam[s] = lam[s] + dl
     wp.atomic_sub(dq, i, n * (wi * dl))
     wp.atomic_add(dq, j, n * (wj * dl))
@@ -400,6 +405,8 @@ def solve_anchors_xpbd(
     anchor_local: wp.array(dtype=wp.vec3),
     anchor_stiffness: wp.array(dtype=float),
     particle_inv_mass: wp.array(dtype=float),
+    particle_constraint_count: wp.array(dtype=float),
+    relaxation: float,
     particle_world: wp.array(dtype=wp.int32),
     world_status: wp.array(dtype=wp.int32),
     dt: float,
@@ -428,7 +435,8 @@ def solve_anchors_xpbd(
     if l < 1.0e-12:
         return
     at = 1.0 / (anchor_stiffness[a] * dt * dt)
-    dl = (l - at * lam[a]) / (wi + at)
+    sc = relaxation / wp.max(particle_constraint_count[i], 1.0)
+    dl = sc * (l - at * lam[a]) / (wi + at)
     lam[a] = lam[a] + dl
     wp.atomic_add(dq, i, d * (wi * dl / l))
 
@@ -514,16 +522,14 @@ def eval_volume_denominator(
 def apply_corrections(
     # Model:
     particle_inv_mass: wp.array(dtype=float),
-    particle_constraint_count: wp.array(dtype=float),
-    relaxation: float,
     # State in/out:
     q: wp.array(dtype=wp.vec3),
     dq: wp.array(dtype=wp.vec3),
 ):
-    """Jacobi averaging: x += relaxation * dx / (number of constraints on the particle)."""
+    """x += dx (the accumulated, already relaxed Jacobi corrections), then clear dx."""
     i = wp.tid()
     if particle_inv_mass[i] > 0.0:
-        q[i] = q[i] + dq[i] * (relaxation / wp.max(particle_constraint_count[i], 1.0))
+        q[i] = q[i] + dq[i]
     dq[i] = wp.vec3(0.0, 0.0, 0.0)
 
 

@@ -206,16 +206,17 @@ class SolverXPBD(_Solver):
         for _ in range(self.iterations):
             wp.launch(K.solve_springs_xpbd, dim=m.spring_count,
                       inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_world,
-                              m.world_stiffness_scale, m.particle_inv_mass, self.world_status, float(dt), state_out.q],
+                              m.world_stiffness_scale, m.particle_inv_mass, m.particle_constraint_count,
+                              self.relaxation, self.world_status, float(dt), state_out.q],
                       outputs=[self.lam, self.dq], device=m.device)
             if m.anchor_particle.shape[0]:
                 wp.launch(K.solve_anchors_xpbd, dim=m.anchor_particle.shape[0],
                           inputs=[m.anchor_particle, m.anchor_bone, m.anchor_local, m.anchor_stiffness,
-                                  m.particle_inv_mass, m.particle_world, self.world_status, float(dt),
+                                  m.particle_inv_mass, m.particle_constraint_count, self.relaxation,
+                                  m.particle_world, self.world_status, float(dt),
                                   control.pose_prev, control.pose_next, float(control.alpha), state_out.q],
                           outputs=[self.lam_anchor, self.dq], device=m.device)
-            wp.launch(K.apply_corrections, dim=m.particle_count,
-                      inputs=[m.particle_inv_mass, m.particle_constraint_count, self.relaxation],
+            wp.launch(K.apply_corrections, dim=m.particle_count, inputs=[m.particle_inv_mass],
                       outputs=[state_out.q, self.dq], device=m.device)
             if m.tri_indices.shape[0]:
                 self._volume_projection(state_out)
@@ -240,13 +241,8 @@ class SolverXPBD(_Solver):
                   inputs=[m.tri_indices, m.tri_world, m.world_rest_volume, self.vol_den, self.vol_lam,
                           m.particle_inv_mass, self.world_status, state.q, self.world_volume],
                   outputs=[self.dq], device=m.device)
-        wp.launch(K.apply_corrections, dim=m.particle_count,
-                  inputs=[m.particle_inv_mass, self._ones(), 1.0], outputs=[state.q, self.dq], device=m.device)
-
-    def _ones(self):
-        if not hasattr(self, "_ones_arr"):
-            self._ones_arr = wp.ones(self.model.particle_count, dtype=float, device=self.model.device)
-        return self._ones_arr
+        wp.launch(K.apply_corrections, dim=m.particle_count, inputs=[m.particle_inv_mass],
+                  outputs=[state.q, self.dq], device=m.device)
 
 
 def make_solver(model: Model, integrator: str, **kw):

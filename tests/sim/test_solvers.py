@@ -1,0 +1,252 @@
+"""Simulator correctness: analytic spring, chain and contact cases, batching, divergence."""
+
+import numpy as np
+import pytest
+import trimesh
+import warp as wp
+
+import warpmuscle.kernels  # noqa: F401  (quiet Warp)
+from warpmuscle.geometry import capsule
+from warpmuscle.sim import ModelBuilder, SimParams, SolverSemiImplicit, SolverXPBD, WorldSpec, stability_bound
+
+NO_FACES = np.zeros((0, 3), np.int64)
+NO_VERTS = np.zeros((0, 3))
+
+
+def _anchor_bone(b):
+    v, f = capsule(0.01, 0.005, 8, 2)
+    return b.add_bone("anchor", v + [0, 0, 5.0], f)
+
+
+def _spring_model(k=100.0, m=0.01, L=0.1, stretch=0.01, damping=0.0):
+    b = ModelBuilder()
+    bone = _anchor_bone(b)
+    b.add_world(WorldSpec("spring", NO_VERTS, NO_FACES, attachments=[([0], bone, (np.eye(3), np.zeros(3)))],
+                          params=SimParams(stiffness_scale=k, gravity=(0, 0, 0), global_damping=0.0),
+                          extra_particles=np.array([[0, 0, 0], [L + stretch, 0, 0]]), extra_springs=np.array([[0, 1]]),
+                          extra_rest=np.array([L]), extra_stiffness=np.array([1.0]), particle_mass=m,
+                          spring_damping_ratio=damping, node_damping_ratio=0.0))
+    return b.finalize("cpu")
+
+
+def _run(model, solver, steps, dt, every=1, control=None):
+    s0, s1 = model.state(), model.state()
+    c = control or model.control()
+    out = []
+    for n in range(steps):
+        solver.step(s0, s1, c, dt)
+        s0, s1 = s1, s0
+        if n % every == 0:
+            out.append((s0.q.numpy().copy(), s0.qd.numpy().copy()))
+    return s0, out
+
+
+def test_one_spring_oscillates_with_the_analytic_period():
+    """A mass on a spring fixed at one end oscillates with T = 2 pi sqrt(m / k) (0.1%)."""
+    k, m, L = 100.0, 0.01, 0.1
+    model = _spring_model(k, m, L)
+    dt = 1e-4
+    _, out = _run(model, SolverSemiImplicit(model), 4000, dt)
+    x = np.array([q[1, 0] for q, _ in out]) - L
+    zc = np.flatnonzero((x[:-1] > 0) & (x[1:] <= 0))
+    T = np.diff(zc).mean() * dt
+    np.testing.assert_allclose(T, 2 * np.pi * np.sqrt(m / k), rtol=1e-3)
+
+
+def test_undamped_spring_energy_stays_bounded_with_symplectic_euler():
+    """Without damping, the symplectic integrator keeps the energy within 1% over 30 periods."""
+    k, m, L = 100.0, 0.01, 0.1
+    model = _spring_model(k, m, L)
+    _, out = _run(model, SolverSemiImplicit(model), 19000, 1e-4, every=10)
+    q = np.array([o[0][1] for o in out])
+    v = np.array([o[1][1] for o in out])
+    e = 0.5 * m * (v ** 2).sum(axis=1) + 0.5 * k * (np.linalg.norm(q, axis=1) - L) ** 2
+    e0 = 0.5 * k * 0.01 ** 2
+    assert np.abs(e - e0).max() < 0.01 * e0
+
+
+def _chain(n=5, k=50.0, m=0.002, L=0.02, params=None):
+    b = ModelBuilder()
+    bone = _anchor_bone(b)
+    pts = np.array([[0, 0, -L * i] for i in range(n + 1)], float)
+    springs = np.array([[i, i + 1] for i in range(n)])
+    p = params or SimParams(stiffness_scale=k, gravity=(0, 0, -9.81), global_damping=30.0)
+    b.add_world(WorldSpec("chain", NO_VERTS, NO_FACES, attachments=[([0], bone, (np.eye(3), np.zeros(3)))],
+                          params=p, extra_particles=pts, extra_springs=springs, extra_rest=np.full(n, L),
+                          extra_stiffness=np.ones(n), particle_mass=m, spring_damping_ratio=0.5))
+    return b.finalize("cpu")
+
+
+def _settle(model, solver, dt, steps):
+    s0, s1 = model.state(), model.state()
+    c = model.control()
+    f = float(np.exp(-model.params[0].global_damping * dt))
+    for _ in range(steps):
+        solver.step(s0, s1, c, dt)
+        s0, s1 = s1, s0
+        solver.damp(s0, f)
+    return s0
+
+
+@pytest.mark.parametrize("solver_cls, rtol", [(SolverSemiImplicit, 3e-4), (SolverXPBD, 2e-3)])
+def test_hanging_chain_reaches_the_analytic_equilibrium(solver_cls, rtol):
+    """Spring j of a hanging chain stretches by (masses below it) m g / k (to float32 positions)."""
+    n, k, m, L = 5, 50.0, 0.002, 0.02
+    model = _chain(n, k, m, L)
+    solver = solver_cls(model) if solver_cls is SolverSemiImplicit else solver_cls(model, iterations=50)
+    s = _settle(model, solver, 2e-4 if solver_cls is SolverSemiImplicit else 2e-3, 20000 if solver_cls is SolverSemiImplicit else 3000)
+    z = s.q.numpy()[:, 2]
+    ext = -np.diff(z) - L
+    expected = (n - np.arange(n)) * m * 9.81 / k
+    np.testing.assert_allclose(ext, expected, rtol=rtol)
+
+
+@pytest.mark.parametrize("shape", ["sphere", "box"])
+def test_falling_particle_rests_on_the_bone_surface(shape):
+    """A particle dropped on a sphere- or box-shaped bone comes to rest on its surface, within the
+    contact margin, and is never found inside the bone (contacts are frictionless, so it is dropped
+    on the top, where it can stay)."""
+    from warpmuscle.kernels.sdf import BoneSurface, signed_distance
+
+    if shape == "sphere":
+        tm = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
+    else:
+        tm = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    margin = 1e-3
+    b = ModelBuilder()
+    bone = b.add_bone(shape, tm.vertices, tm.faces)
+    p = SimParams(gravity=(0, 0, -9.81), global_damping=5.0, contact_margin=margin)
+    b.add_world(WorldSpec("drop", NO_VERTS, NO_FACES, attachments=[], params=p, contact_bones=[bone],
+                          extra_particles=np.array([[0.0, 0.0, 0.09]]), particle_mass=1e-3))
+    model = b.finalize("cpu")
+    solver = SolverSemiImplicit(model)
+    surf = BoneSurface(tm.vertices, tm.faces)
+    s0, s1 = model.state(), model.state()
+    c = model.control()
+    dt = 1e-4
+    worst = np.inf
+    for n in range(6000):
+        solver.step(s0, s1, c, dt)
+        s0, s1 = s1, s0
+        solver.collide(s0, c)
+        if n % 20 == 0:
+            d, _ = signed_distance(surf, s0.q.numpy(), max_dist=1.0)
+            worst = min(worst, float(d[0]))
+    d, _ = signed_distance(surf, s0.q.numpy(), max_dist=1.0)
+    assert worst > 0.0, f"particle went {worst} m inside the {shape}"
+    np.testing.assert_allclose(d[0], margin, atol=2e-4)
+    assert np.linalg.norm(s0.qd.numpy()[0]) < 0.05
+
+
+def _example_worlds(variants):
+    import warpmuscle as wm
+    from warpmuscle.examples import EXAMPLE_ATTACHMENTS as A
+    from warpmuscle.preprocess import PreprocessParams, select_vertices
+
+    mesh = wm.example_muscle(16, 24)
+    res = wm.preprocess(mesh, A["origin"], A["insertion"], PreprocessParams(n_fibres=16, n_slices=6))
+    o = select_vertices(mesh, A["origin"])
+    i = select_vertices(mesh, A["insertion"])
+    b = ModelBuilder()
+    v, f = capsule(0.05, 0.01, 12, 4)
+    b0 = b.add_bone("top", v + [0, 0, 0.3], f)
+    b1 = b.add_bone("bottom", v - [0, 0, 0.1], f)
+    ident = (np.eye(3), np.zeros(3))
+    spec = WorldSpec("example", mesh.vertices, mesh.faces, attachments=[(o, b0, ident), (i, b1, ident)], fibres=res)
+    return b, spec, variants
+
+
+def _build(variants):
+    b, spec, variants = _example_worlds(variants)
+    b.replicate(spec, variants)
+    return b.finalize("cpu")
+
+
+def _moving_control(model, t):
+    """Bottom bone rotated about x through the origin by t radians (a hinge sweep)."""
+    from scipy.spatial.transform import Rotation
+
+    c = model.control()
+    prev = np.tile([0, 0, 0, 0, 0, 0, 1.0], (2, 1))
+    nxt = prev.copy()
+    nxt[1, 3:] = Rotation.from_rotvec([t, 0, 0]).as_quat()
+    c.set_poses(prev, nxt)
+    return c
+
+
+VARIANTS = [SimParams(), SimParams(stiffness_scale=300.0), SimParams(volume_stiffness=5e4, global_damping=10.0)]
+
+
+def _steps(model, steps=300):
+    solver = SolverSemiImplicit(model)
+    c = _moving_control(model, 0.3)
+    s0, s1 = model.state(), model.state()
+    for n in range(steps):
+        c.alpha = min(1.0, (n + 1) / 200)
+        solver.step(s0, s1, c, 1e-4)
+        s0, s1 = s1, s0
+        solver.damp(s0, 0.998)
+    return s0.q.numpy(), solver
+
+
+def test_batched_equals_looped_bit_for_bit():
+    """N variant worlds in one batch give exactly the numbers of N separate runs, on the CPU, and a
+    rerun gives identical results."""
+    batched = _build(VARIANTS)
+    qb, _ = _steps(batched)
+    for k, p in enumerate(VARIANTS):
+        single = _build([p])
+        qs, _ = _steps(single)
+        a, b = batched.particle_world_start[k], batched.particle_world_start[k + 1]
+        np.testing.assert_array_equal(qb[a:b], qs)
+    qb2, _ = _steps(_build(VARIANTS))
+    np.testing.assert_array_equal(qb, qb2)
+
+
+def test_a_world_with_too_large_a_step_diverges_alone():
+    """A world stepping with 60x the time step is flagged diverged, with its step and reason; its
+    neighbours finish normally and match their own separate runs."""
+    bad = SimParams(dt_scale=60.0)
+    model = _build([VARIANTS[0], bad, VARIANTS[1]])
+    solver = SolverSemiImplicit(model)
+    c = _moving_control(model, 0.3)
+    s0, s1 = model.state(), model.state()
+    for n in range(300):
+        c.alpha = min(1.0, (n + 1) / 200)
+        solver.step(s0, s1, c, 1e-4)
+        s0, s1 = s1, s0
+        solver.damp(s0, 0.998)
+        if n % 10 == 0:
+            solver.check_divergence(s0)
+    st = solver.status()
+    assert [w["diverged"] for w in st] == [False, True, False]
+    assert st[1]["status"] in ("NaN or inf", "runaway velocity") and st[1]["step"] is not None
+    q = s0.q.numpy()
+    for k, p in ((0, VARIANTS[0]), (2, VARIANTS[1])):
+        qs, _ = _steps(_build([p]))
+        a, b = model.particle_world_start[k], model.particle_world_start[k + 1]
+        np.testing.assert_array_equal(q[a:b], qs)
+
+
+def test_stability_bound_warns_with_numbers():
+    """A time step above the explicit bound of the stiffest spring warns, naming both numbers."""
+    model = _spring_model(k=1e4, m=1e-4)
+    rep = stability_bound(model, 1e-2)
+    assert not rep.stable
+    np.testing.assert_allclose(rep.dt_max, 2 / np.sqrt(2 * 1e4 / 1e-4), rtol=1e-6)
+    with pytest.warns(RuntimeWarning, match="exceeds the explicit stability bound"):
+        SolverSemiImplicit(model).check_stability(1e-2)
+
+
+@pytest.mark.cuda
+def test_cuda_matches_cpu():
+    """The same model stepped on CUDA gives the CPU's positions to float32 round-off."""
+    if wp.get_cuda_device_count() == 0:
+        pytest.skip("no CUDA device")
+    b, spec, v = _example_worlds(VARIANTS[:2])
+    b.replicate(spec, v)
+    cpu = b.finalize("cpu")
+    gpu = b.finalize("cuda:0")
+    qc, _ = _steps(cpu, 100)
+    qg, _ = _steps(gpu, 100)
+    np.testing.assert_allclose(qg, qc, atol=1e-5)
