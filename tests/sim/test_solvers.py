@@ -22,7 +22,7 @@ def _spring_model(k=100.0, m=0.01, L=0.1, stretch=0.01, damping=0.0):
     b = ModelBuilder()
     bone = _anchor_bone(b)
     b.add_world(WorldSpec("spring", NO_VERTS, NO_FACES, attachments=[([0], bone, (np.eye(3), np.zeros(3)))],
-                          params=SimParams(stiffness_scale=k, gravity=(0, 0, 0), global_damping=0.0),
+                          params=SimParams(stiffness_frequency=None, stiffness_scale=k, gravity=(0, 0, 0), global_damping=0.0),
                           extra_particles=np.array([[0, 0, 0], [L + stretch, 0, 0]]), extra_springs=np.array([[0, 1]]),
                           extra_rest=np.array([L]), extra_stiffness=np.array([1.0]), particle_mass=m,
                           spring_damping_ratio=damping, node_damping_ratio=0.0))
@@ -70,7 +70,7 @@ def _chain(n=5, k=50.0, m=0.002, L=0.02, params=None):
     bone = _anchor_bone(b)
     pts = np.array([[0, 0, -L * i] for i in range(n + 1)], float)
     springs = np.array([[i, i + 1] for i in range(n)])
-    p = params or SimParams(stiffness_scale=k, gravity=(0, 0, -9.81), global_damping=30.0)
+    p = params or SimParams(stiffness_frequency=None, stiffness_scale=k, gravity=(0, 0, -9.81), global_damping=30.0)
     b.add_world(WorldSpec("chain", NO_VERTS, NO_FACES, attachments=[([0], bone, (np.eye(3), np.zeros(3)))],
                           params=p, extra_particles=pts, extra_springs=springs, extra_rest=np.full(n, L),
                           extra_stiffness=np.ones(n), particle_mass=m, spring_damping_ratio=0.5))
@@ -174,7 +174,7 @@ def _moving_control(model, t):
     return c
 
 
-VARIANTS = [SimParams(), SimParams(stiffness_scale=300.0), SimParams(volume_stiffness=5e4, global_damping=10.0)]
+VARIANTS = [SimParams(), SimParams(stiffness_frequency=2000.0), SimParams(volume_stiffness=5e4, global_damping=10.0)]
 
 
 def _steps(model, steps=300):

@@ -141,9 +141,11 @@ class ModelBuilder:
         def arr(a, dtype):
             return wp.array(a, dtype=dtype, device=device)
 
-        node_damp = np.array([p["node_damping"] for p in parts])
-        if np.all(node_damp == node_damp[0]):
-            node_damp = node_damp[:1]
+        def collapse(vals):
+            a = np.asarray(vals, np.float32)
+            return a[:1] if np.all(a == a[0]) else a
+
+        node_damp = collapse([p["node_damping"] for p in parts])
         return Model(
             device=device, world_count=W, particle_count=len(q0),
             particle_q0=arr(q0.astype(np.float32), wp.vec3),
@@ -168,7 +170,7 @@ class ModelBuilder:
             tri_world=arr(np.concatenate([np.full(len(p["tris"]), k) for k, p in enumerate(parts)]).astype(np.int32),
                           wp.int32),
             world_rest_volume=arr(np.array([p["volume"] for p in parts], np.float32), float),
-            world_stiffness_scale=arr(rows(lambda p: p.stiffness_scale, np.float32), float),
+            world_stiffness_scale=arr(collapse([p["scale"] for p in parts]), float),
             world_volume_stiffness=arr(rows(lambda p: p.volume_stiffness, np.float32), float),
             world_gravity=arr(rows(lambda p: p.gravity, np.float32).reshape(-1, 3), wp.vec3),
             world_node_damping=arr(node_damp.astype(np.float32), float),
@@ -223,8 +225,10 @@ class ModelBuilder:
         rest = np.linalg.norm(q0[springs[:, 1]] - q0[springs[:, 0]], axis=1)
         if w.extra_springs is not None and w.extra_rest is not None:
             rest[-len(w.extra_springs):] = w.extra_rest
+        # stiffness per unit coefficient [N/m]: mass-normalised (Bullet-like) or absolute
+        scale = float(mass[0] * p.stiffness_frequency ** 2) if p.stiffness_frequency else float(p.stiffness_scale)
         # damping: a fraction of each spring's critical damping 2 sqrt(k m_eff), m_eff = m/2
-        k_n = stiff * p.stiffness_scale
+        k_n = stiff * scale
         damping = w.spring_damping_ratio * 2.0 * np.sqrt(k_n * mass[0] / 2.0)
         # anchors: one-ring neighbours of attached vertices follow zero-length springs to their bone
         anchor_p, anchor_b, anchor_l = [], [], []
@@ -250,6 +254,6 @@ class ModelBuilder:
             "springs": springs, "rest": rest, "stiffness": stiff, "damping": damping, "kind": kind,
             "tris": F, "volume": max(vol, 1e-30),
             "anchor_particle": anchor_p, "anchor_bone": anchor_b, "anchor_local": anchor_l,
-            "anchor_stiffness": np.full(len(anchor_p), p.anchor_stiffness * p.stiffness_scale),
-            "node_damping": w.node_damping_ratio * 2.0 * np.sqrt(p.stiffness_scale * mass[0]),
+            "anchor_stiffness": np.full(len(anchor_p), p.anchor_stiffness * scale),
+            "node_damping": w.node_damping_ratio * 2.0 * np.sqrt(scale * mass[0]), "scale": scale,
         }

@@ -19,13 +19,18 @@ __all__ = ["Model", "State", "Control", "SimParams"]
 class SimParams:
     """Physical and numerical parameters of one world (defaults documented in docs/simulator.md).
 
-    Stiffness coefficients ``c`` are the thesis's dimensionless values; a spring's stiffness is
-    ``c * stiffness_scale`` [N/m]. Damping coefficients are fractions of the critical damping of the
-    spring (``c_s``) or of a unit spring on the node (``c_d``), the thesis's values by default.
+    Stiffness coefficients ``c`` are the thesis's dimensionless values. Bullet's soft-body
+    stiffness, which the thesis tuned them in, is normalised by mass (position based), so by default
+    they are here too: a spring's stiffness is ``c * m * stiffness_frequency^2`` [N/m] with ``m`` the
+    world's particle mass, which makes every muscle, large or small, equally stiff relative to its
+    inertia and equally stable in dt. With ``stiffness_frequency = None`` a spring is
+    ``c * stiffness_scale`` [N/m] instead. Damping coefficients are fractions of the critical damping
+    of the spring (``c_s``) or of a unit spring on the node (``c_d``), the thesis's values by default.
     """
 
     density: float = 1060.0  #: muscle density [kg/m^3] (mass = density x rest volume, spread evenly)
-    stiffness_scale: float = 200.0  #: [N/m] per unit stiffness coefficient
+    stiffness_frequency: float | None = 1500.0  #: [rad/s] omega of a unit-coefficient spring on a particle
+    stiffness_scale: float = 200.0  #: [N/m] per unit coefficient, used when stiffness_frequency is None
     surface_stiffness: float = 1.0  #: edge springs of the surface (Bullet's maximum, thesis 6.1.2)
     bending_stiffness: float = 0.2  #: springs across each pair of adjacent triangles
     anchor_stiffness: float = 5.0  #: one-ring neighbours of attached vertices to their bone targets

@@ -1,0 +1,109 @@
+"""Simulate a scene: preprocess its muscles (cached), then, for every sweep, all muscles (x variants)
+that cross it in one batched model, quasi-statically; return per muscle and sweep what the action
+lines need (fibre nodes, deformed contours, template centre, attachment centroids per frame)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .preprocess import preprocess
+from .scene import Scene, attachment_ids
+from .sim import SimParams
+from .sim.sweep import SweepSettings, build_scene_model, poses_array, run_sweep
+
+__all__ = ["SweepFrames", "preprocess_scene", "simulate_sweep", "approach_angles"]
+
+
+@dataclass
+class SweepFrames:
+    """One muscle (one variant) through one sweep."""
+
+    muscle: str
+    variant: str
+    sweep: str
+    joint: str
+    angles: np.ndarray  #: (F,) [rad]
+    fibre_nodes: np.ndarray  #: (F, S, n_fibres, 3) [m]
+    contour_points: list  #: S arrays (F, m_k, 3) [m]
+    template_centre: np.ndarray  #: (F, S, 3) [m]
+    origin_centroid: np.ndarray  #: (F, 3) [m]
+    insertion_centroid: np.ndarray  #: (F, 3) [m]
+    surface: np.ndarray  #: (F, V, 3) [m] the muscle surface
+    volume: np.ndarray  #: (F,) [m^3]
+    rest_volume: float
+    steps: np.ndarray  #: (F,) substeps each frame took
+    settled: np.ndarray  #: (F,) bool
+    status: dict  #: {"status", "diverged", "step"}
+    contact_bones: list  #: bones this muscle collided with (its swept bounding box meets them)
+    wall_time: float = 0.0
+    stats: dict = field(default_factory=dict)
+
+
+def preprocess_scene(scene: Scene, muscles=None, cache_dir=".warpmuscle_cache", progress=None) -> dict:
+    """{muscle: MuscleFibres} for the scene's muscles, reusing the cache when nothing changed."""
+    out = {}
+    names = list(muscles or scene.muscles)
+    for k, name in enumerate(names):
+        spec = scene.muscle(name)
+        o, i = attachment_ids(scene, name)
+        out[name] = preprocess(scene.muscle_mesh(name), {"ids": o}, {"ids": i}, spec.params, cache_dir=cache_dir)
+        if progress:
+            progress(k + 1, len(names), name)
+    return out
+
+
+def approach_angles(target: float, step_deg: float) -> np.ndarray:
+    """Angles from 0 (the rest pose) to ``target`` in steps of at most ``step_deg``."""
+    n = int(np.ceil(abs(target) / np.deg2rad(step_deg))) if target != 0 else 0
+    return np.linspace(0.0, target, n + 1)
+
+
+def simulate_sweep(scene: Scene, sweep: str, fibres: dict, variants: dict | None = None,
+                   settings: SweepSettings = SweepSettings(), device=None, progress=None) -> list[SweepFrames]:
+    """Run one sweep for every muscle in ``fibres`` that crosses it, all in one batch.
+
+    ``variants`` maps a variant label to SimParams (default: one variant, ``"default"``); every
+    muscle x variant is a world.
+    """
+    variants = variants or {"default": SimParams()}
+    muscles = [m for m in fibres if scene.crosses(m, sweep)]
+    if not muscles:
+        return []
+    worlds = [(m, fibres[m], p, f"{m}/{v}") for m in muscles for v, p in variants.items()]
+    t0 = time.perf_counter()
+    model, order = build_scene_model(scene, worlds, device=device)
+    sw = scene.sweeps[sweep]
+    frames = poses_array(scene.skeleton.poses({sw.joint: sw.angles}), order)
+    app = approach_angles(float(sw.angles[0]), settings.approach_step_deg)
+    approach = poses_array(scene.skeleton.poses({sw.joint: app}), order)
+    res = run_sweep(model, frames, settings, approach_poses=approach, angles=sw.angles, progress=progress)
+    out = []
+    for w, (m, fib, _, label) in enumerate(worlds):
+        q = res.world(model, w)
+        nv = int(model.surface_count[w])
+        surf = q[:, :nv].astype(np.float64)
+        S, F = fib.n_slices, fib.n_fibres
+        nodes = q[:, nv:nv + S * F].astype(np.float64).reshape(len(sw.angles), S, F, 3)
+        contours = []
+        centre = np.zeros((len(sw.angles), S, 3))
+        for k in range(S):
+            a, b = fib.contour_offsets[k], fib.contour_offsets[k + 1]
+            pts = np.einsum("mc,fmcd->fmd", fib.contour_vertex_weights[a:b], surf[:, fib.contour_vertex_ids[a:b]])
+            contours.append(pts)
+            wgt = fib.centre_weights[a:b]
+            centre[:, k] = np.einsum("m,fmd->fd", wgt, pts) / wgt.sum()
+        out.append(SweepFrames(
+            muscle=m, variant=label.split("/", 1)[1], sweep=sweep, joint=sw.joint, angles=sw.angles,
+            fibre_nodes=nodes, contour_points=contours, template_centre=centre,
+            origin_centroid=surf[:, fib.origin].mean(axis=1), insertion_centroid=surf[:, fib.insertion].mean(axis=1),
+            surface=surf, volume=res.volume[:, w], rest_volume=float(res.rest_volume[w]), steps=res.steps,
+            settled=res.settled, status=res.status[w], contact_bones=list(scene.reachable_bones(m)),
+            wall_time=time.perf_counter() - t0,
+            stats={"particles": int(model.particle_world_start[w + 1] - model.particle_world_start[w]),
+                   "springs": int(model.spring_world_start[w + 1] - model.spring_world_start[w]),
+                   "worlds_in_batch": model.world_count, "batch_wall_time_s": res.wall_time,
+                   "stability_dt_max_s": float(res.stability.dt_max) if res.stability else None}))
+    return out
