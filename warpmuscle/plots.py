@@ -145,3 +145,71 @@ def plot_scene(scene, preprocessed: dict | None = None, *, max_bone_faces: int =
     fig.suptitle(f"scene '{scene.name}': {len(bones)} bones, {len(muscles)} muscles "
                  "(black: origin areas, blue: insertion areas)")
     return fig
+
+
+def plot_metrics_heatmap(rows, method: str = "fd_poly"):
+    """RMS error [cm] per (muscle, joint) x line as a heatmap (thesis Figures 18 and 20)."""
+    sel = [r for r in rows if r["method"] == method]
+    keys = sorted({(r["muscle"], r["joint"]) for r in sel})
+    lines = list(dict.fromkeys(r["line"] for r in sel))
+    M = np.full((len(keys), len(lines)), np.nan)
+    for r in sel:
+        M[keys.index((r["muscle"], r["joint"])), lines.index(r["line"])] = r["rms_cm"]
+    fig = _figure(figsize=(1.2 + 0.55 * len(lines), 1.5 + 0.4 * len(keys)), layout="constrained")
+    ax = fig.add_subplot(1, 1, 1)
+    from matplotlib.colors import LogNorm
+
+    finite = M[np.isfinite(M) & (M > 0)]
+    norm = LogNorm(vmin=max(finite.min(), 1e-2), vmax=finite.max()) if finite.size else None
+    im = ax.imshow(M, aspect="auto", cmap="viridis", norm=norm)
+    ax.set_xticks(range(len(lines)), lines, rotation=60, ha="right", fontsize=8)
+    ax.set_yticks(range(len(keys)), [f"{m} / {j}" for m, j in keys], fontsize=8)
+    for i in range(len(keys)):
+        for j in range(len(lines)):
+            if np.isfinite(M[i, j]):
+                ax.text(j, i, f"{M[i, j]:.1f}", ha="center", va="center", fontsize=6,
+                        color="w" if norm is not None and M[i, j] < np.sqrt(norm.vmin * norm.vmax) else "k")
+    fig.colorbar(im, ax=ax, label="RMS error vs fibres (cm)")
+    ax.set_title(f"Moment-arm RMS error against the fibres' mean ({method})", fontsize=10)
+    return fig
+
+
+def plot_muscle_joint(h5group, muscle: str, joint: str):
+    """Thesis Appendix A style: the fibres' moment arms with the common lines, the via-point count
+    per threshold, and the adaptive moment arms per threshold (all methods' smoothed curves)."""
+    ang = np.rad2deg(h5group["angle"][()])
+    joint_label = joint.replace("_", " ").capitalize()
+    fig = _figure(figsize=(14, 9), layout="constrained")
+    axs = fig.subplots(2, 2)
+    fib = h5group["fibers/moment_arm_smoothed"][()] * 100
+    common = ["straight", "via_points", "quadratic", "cubic", "contour_center", "fiber_centroid", "template_center"]
+    lines = h5group["lines"]
+    adaptive = sorted([n for n in lines if n.startswith("adaptive_")], key=lambda n: float(n[9:-3]))
+    for ax, title, names, ds in [
+        (axs[0, 0], "Common and built lines (thesis method, smoothed)", common, "moment_arm_smoothed"),
+        (axs[0, 1], "Common and built lines (virtual work)", common, "moment_arm_virtual_work"),
+        (axs[1, 1], "Adaptive lines per threshold (thesis method, smoothed)", adaptive, "moment_arm_smoothed"),
+    ]:
+        f = fib if "smoothed" in ds else h5group["fibers/" + ds][()] * 100
+        ax.fill_between(ang, f.min(axis=1), f.max(axis=1), color="0.85", label="fibres (range)")
+        ax.plot(ang, f.mean(axis=1), "k--", lw=1.5, label="fibres (mean)")
+        cmap = __import__("matplotlib").colormaps["viridis" if names is adaptive else "tab10"]
+        for k, n in enumerate(names):
+            if n in lines:
+                col = cmap(k / max(len(names) - 1, 1)) if names is adaptive else cmap(k)
+                ax.plot(ang, lines[n][ds][()] * 100, color=col, lw=1, label=n)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel(f"{joint_label} (deg)")
+        ax.set_ylabel("Moment arm (cm)")
+        ax.legend(fontsize=6, ncol=2)
+    ax = axs[1, 0]
+    cmap = __import__("matplotlib").colormaps["viridis"]
+    for k, n in enumerate(adaptive):
+        ax.plot(ang, lines[n]["via_point_count"][()], color=cmap(k / max(len(adaptive) - 1, 1)), label=n)
+    ax.set_yscale("symlog")
+    ax.set_title("Via points of the adaptive line per threshold", fontsize=10)
+    ax.set_xlabel(f"{joint_label} (deg)")
+    ax.set_ylabel("Via points")
+    ax.legend(fontsize=6, ncol=2)
+    fig.suptitle(f"{muscle}, {joint_label}: moment arms (OpenSim sign r = -dL/dq)")
+    return fig

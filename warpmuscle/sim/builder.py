@@ -225,6 +225,8 @@ class ModelBuilder:
         rest = np.linalg.norm(q0[springs[:, 1]] - q0[springs[:, 0]], axis=1)
         if w.extra_springs is not None and w.extra_rest is not None:
             rest[-len(w.extra_springs):] = w.extra_rest
+        if p.fibre_pretension:
+            rest = np.where(kind == 2, rest * (1.0 - p.fibre_pretension), rest)
         # stiffness per unit coefficient [N/m]: mass-normalised (Bullet-like) or absolute
         scale = float(mass[0] * p.stiffness_frequency ** 2) if p.stiffness_frequency else float(p.stiffness_scale)
         # damping: a fraction of each spring's critical damping 2 sqrt(k m_eff), m_eff = m/2

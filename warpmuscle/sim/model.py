@@ -40,6 +40,7 @@ class SimParams:
     contact_margin: float = 1.0e-3  #: particles are kept this far outside bones [m]
     contact_band: float = 5.0e-3  #: bone surfaces searched up to margin + band away [m]
     collide_fibres: bool = False  #: resolve contacts of fibre nodes too (they follow the surface otherwise)
+    fibre_pretension: float = 0.0  #: fibre springs rest at (1 - this) x their preprocessed length (resting tension)
     dt_scale: float = 1.0  #: this world steps with dt x dt_scale (semi-implicit; stability studies)
     max_speed: float = 100.0  #: a world faster than this is flagged diverged [m/s]
 

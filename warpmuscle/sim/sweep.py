@@ -168,8 +168,15 @@ def build_scene_model(scene, worlds: list, device=None):
         spec = scene.muscle(muscle)
         mesh = scene.muscle_mesh(muscle)
         o, i = attachment_ids(scene, muscle)
-        att = [(o, index[spec.origin_body], (rest[spec.origin_body].R[0], rest[spec.origin_body].t[0])),
-               (i, index[spec.insertion_body], (rest[spec.insertion_body].R[0], rest[spec.insertion_body].t[0]))]
+        po = (rest[spec.origin_body].R[0], rest[spec.origin_body].t[0])
+        pi = (rest[spec.insertion_body].R[0], rest[spec.insertion_body].t[0])
+        att = [(o, index[spec.origin_body], po), (i, index[spec.insertion_body], pi)]
+        if fibres is not None:
+            # fibres begin on the origin area and end on the insertion area: the first and last
+            # slices' nodes (on those areas' outlines) follow the bones like the areas themselves
+            nv, nf, ns = len(mesh.vertices), fibres.n_fibres, fibres.n_slices
+            att += [(nv + np.arange(nf), index[spec.origin_body], po),
+                    (nv + (ns - 1) * nf + np.arange(nf), index[spec.insertion_body], pi)]
         reach = [index[bn] for bn in scene.reachable_bones(muscle)]
         b.add_world(WorldSpec(name=label or muscle, vertices=mesh.vertices, faces=mesh.faces, attachments=att,
                               params=params or SimParams(), fibres=fibres, contact_bones=reach,

@@ -1,0 +1,134 @@
+"""The study pipeline: moment arms against MuJoCo, a small run's HDF5 schema, and the report."""
+
+import h5py
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from warpmuscle import lines as L  # noqa: E402
+from warpmuscle.scene import load_scene  # noqa: E402
+from warpmuscle.study import StudyConfig, kinematics_for, run_study  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def leg():
+    return load_scene("lower_limb")
+
+
+def _path_line(scene, muscle, sweep):
+    """The muscle's model path (its sites) as an action line of bone-fixed points."""
+    spec = scene.muscle(muscle)
+    kin = kinematics_for(scene, sweep)
+    pts = scene.path_world(muscle, scene.sweep_q(sweep))  # (F, C, 3)
+    bodies = list(dict.fromkeys(b for b, _ in spec.path))
+    idx = np.array([bodies.index(b) for b, _ in spec.path])
+    F = pts.shape[0]
+    line = L.ActionLine("path", pts[:, None], np.broadcast_to(idx, (F, 1, len(idx))).copy(), bodies)
+    return kin, line
+
+
+def test_via_point_moment_arms_equal_mujoco(leg):
+    """For every sites-only MyoSuite muscle, the moment arms of its path by finite differences,
+    fixed topology and virtual work equal MuJoCo's tendon moment arms over both sweeps (1e-4 m)."""
+    from warpmuscle.myosuite import mujoco_moment_arms
+
+    checked = 0
+    for name, spec in leg.muscles.items():
+        if spec.source != "myosuite" or spec.wrapping:
+            continue
+        for sw in leg.sweeps:
+            if not leg.crosses(name, sw):
+                continue
+            kin, line = _path_line(leg, name, sw)
+            ref = mujoco_moment_arms(name, leg.sweeps[sw].joint, leg.sweeps[sw].angles, convention="opensim")
+            vw = L.moment_arm_virtual_work(line, kin)[:, 0]
+            ft = L.moment_arm_fixed_topology(line, kin)[:, 0]
+            fd = L.moment_arm_fd(line.lengths, kin.angles)[:, 0]
+            np.testing.assert_allclose(vw, ref, atol=1e-4, err_msg=f"{name} {sw} virtual work")
+            np.testing.assert_allclose(ft, ref, atol=1e-4, err_msg=f"{name} {sw} fixed topology")
+            # finite differences along a 5 deg sweep: second-order error, looser
+            np.testing.assert_allclose(fd[1:-1], ref[1:-1], atol=1e-3, err_msg=f"{name} {sw} fd")
+            checked += 1
+    assert checked >= 5
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """A small real run: two muscles of the default scene, coarse sweeps, few fibres."""
+    tmp = tmp_path_factory.mktemp("run")
+    over = {"muscles.gem_r.n_fibres": 16, "muscles.bfsh_r.n_fibres": 16, "muscles.bfsh_r.n_slices": 8,
+            "sweeps.hip_flexion.step_deg": 25, "sweeps.knee_flexion.step_deg": 15}
+    scene = load_scene("lower_limb", over)
+    cfg = StudyConfig(muscles=("gem_r", "bfsh_r"), thresholds_deg=(2, 10), cache_dir=str(tmp / "cache"))
+    out = tmp / "run.h5"
+    res = run_study(scene, str(out), cfg, quiet=True)
+    return res, out, tmp
+
+
+def test_run_writes_the_documented_schema(small_run):
+    """The run file has the root attributes, every documented group and dataset, units and dims."""
+    res, out, _ = small_run
+    with h5py.File(out) as h5:
+        for a in ("format", "format_version", "package_versions", "git_revision", "created_utc", "command_line",
+                  "device", "seed", "scene_text", "config", "sign_convention"):
+            assert a in h5.attrs, a
+        assert h5.attrs["format"] == "warpmuscle-run"
+        assert set(h5["muscles"]) == {"gem_r", "bfsh_r"}
+        assert set(h5["muscles/gem_r"]) == {"hip_flexion"} and set(h5["muscles/bfsh_r"]) == {"knee_flexion"}
+        g = h5["muscles/bfsh_r/knee_flexion"]
+        F = len(g["angle"])
+        assert F == 7 and g["angle"].attrs["unit"] == "rad"
+        for line in ("straight", "via_points", "quadratic", "cubic", "contour_center", "fiber_centroid",
+                     "template_center", "adaptive_2deg", "adaptive_10deg"):
+            for ds in ("length", "moment_arm", "moment_arm_smoothed", "moment_arm_fixed_topology",
+                       "moment_arm_virtual_work"):
+                assert g[f"lines/{line}/{ds}"].shape == (F,), (line, ds)
+                assert g[f"lines/{line}/{ds}"].attrs["unit"] == "m"
+        assert g["lines/adaptive_2deg/via_point_count"].shape == (F,)
+        assert g["fibers/length"].shape == (F, 16) and g["fibers/moment_arm"].shape == (F, 16)
+        assert g["simulation/volume"].attrs["unit"] == "m^3"
+        m = h5["metrics"][()]
+        for c in ("muscle", "joint", "line", "rms_cm", "std_cm", "in_range", "max_jump_cm"):
+            assert c in m.dtype.names
+        assert len(m) == 2 * 9 * 4  # 2 muscle-sweeps x 9 lines x 4 methods
+        visit = []
+        h5.visititems(lambda n, o: visit.append((n, o)) if isinstance(o, h5py.Dataset) else None)
+        for n, o in visit:
+            assert "unit" in o.attrs, n
+
+
+def test_run_result_api_and_physics(small_run):
+    """The Python result gives angles and moment arms; the simulated worlds stayed healthy."""
+    res, _, _ = small_run
+    ang, ma = res.moment_arms("bfsh_r", "knee_flexion", "straight")
+    assert ang.shape == ma.shape == (7,) and np.isfinite(ma).all()
+    ang, fib = res.moment_arms("bfsh_r", "knee_flexion", "fibres")
+    assert fib.shape == (7, 16)
+    for fr in res.frames.values():
+        assert not fr.status["diverged"]
+        assert np.abs(fr.volume / fr.rest_volume - 1).max() < 0.05
+
+
+def test_report_writes_tables_and_figures(small_run):
+    """`report` writes CSV and Markdown metrics, the RMS heatmap and one figure per muscle and joint."""
+    from warpmuscle.cli import main
+
+    _, out, tmp = small_run
+    rep = tmp / "report"
+    assert main(["report", str(out), "--out", str(rep)]) == 0
+    names = {p.name for p in rep.iterdir()}
+    assert {"metrics.csv", "metrics.md", "rms_heatmap_fd_poly.png", "gem_r_hip_flexion.png",
+            "bfsh_r_knee_flexion.png"} <= names
+    assert len((rep / "metrics.csv").read_text().splitlines()) == 1 + 72
+    assert main(["report", str(tmp / "nope.h5"), "--out", str(rep)]) == 2
+
+
+def test_run_refuses_unknown_muscles_and_sweeps(capsys):
+    """Unknown muscle or sweep names are one clear error with a suggestion."""
+    from warpmuscle.cli import main
+
+    assert main(["run", "--muscles", "psoas", "--output", "/tmp/x.h5"]) == 2
+    assert "did you mean 'psoas_r'" in capsys.readouterr().err
+    assert main(["run", "--sweeps", "hip", "--output", "/tmp/x.h5"]) == 2
+    assert "no sweep 'hip'" in capsys.readouterr().err
