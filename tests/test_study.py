@@ -132,3 +132,15 @@ def test_run_refuses_unknown_muscles_and_sweeps(capsys):
     assert "did you mean 'psoas_r'" in capsys.readouterr().err
     assert main(["run", "--sweeps", "hip", "--output", "/tmp/x.h5"]) == 2
     assert "no sweep 'hip'" in capsys.readouterr().err
+
+
+def test_python_api_mirrors_the_command(tmp_path):
+    """`wm.load_scene` + `wm.run` give a result whose moment arms are numpy arrays per frame."""
+    import warpmuscle as wm
+
+    scene = wm.load_scene("lower_limb", {"muscles.gem_r.n_fibres": 9, "sweeps.hip_flexion.step_deg": 25})
+    res = wm.run(scene, output=str(tmp_path / "api.h5"), muscles=("gem_r",), thresholds_deg=(5,),
+                 cache_dir=str(tmp_path / "c"))
+    ang, r = res.moment_arms("gem_r", "hip_flexion", "adaptive_5deg", method="virtual_work")
+    assert isinstance(r, np.ndarray) and r.shape == ang.shape == (6,)
+    assert (tmp_path / "api.h5").exists()

@@ -21,8 +21,32 @@ from .preprocess import (
     save_preprocessed,
 )
 
+def load_scene(name_or_path, overrides=None):
+    """Load a bundled scene by name (``"lower_limb"``) or a scene TOML by path (see :mod:`warpmuscle.scene`)."""
+    from .scene import load_scene as _load
+
+    return _load(name_or_path, overrides)
+
+
+def run(scene="lower_limb", output=None, config=None, *, quiet=True, **config_changes):
+    """Run the whole study on a scene; returns a :class:`warpmuscle.study.StudyResult`.
+
+    ``config`` is a :class:`warpmuscle.study.StudyConfig`; keyword arguments change its fields
+    (``muscles=("psoas_r",)``, ``thresholds_deg=(3, 10)``...). ``result.moment_arms(muscle, joint,
+    line)`` gives angles [rad] and moment arms [m] (OpenSim sign r = -dL/dq).
+    """
+    import dataclasses
+
+    from .study import StudyConfig, run_study
+
+    cfg = dataclasses.replace(config or StudyConfig(), **config_changes)
+    return run_study(scene, output, cfg, quiet=quiet)
+
+
 __all__ = [
     "__version__",
+    "load_scene",
+    "run",
     "WarpMuscleError",
     "Mesh",
     "MuscleFibres",
