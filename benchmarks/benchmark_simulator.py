@@ -280,9 +280,7 @@ class NumpySemiImplicit:
         idx = m.spring_indices.numpy()
         self.N = m.particle_count
         self.si, self.sj = idx[:, 0].astype(np.intp), idx[:, 1].astype(np.intp)
-        sw = m.spring_world.numpy()
-        scale = m.world_stiffness_scale.numpy()
-        self.k = (m.spring_stiffness.numpy() * scale[sw % len(scale)]).astype(f32)
+        self.k = m.spring_stiffness.numpy().astype(f32)  # [N/m] per spring
         self.rest = m.spring_rest.numpy().astype(f32)
         self.damp = m.spring_damping.numpy().astype(f32)[:, None]
         self.ap = m.anchor_particle.numpy().astype(np.intp)
@@ -535,8 +533,8 @@ def spring_pass_time(model, target_s: float) -> float:
 
     def launch():
         wp.launch(K.eval_spring_forces, dim=m.spring_count,
-                  inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_damping, m.spring_world,
-                          m.world_stiffness_scale, solver.world_status, s.q, s.qd], outputs=[s.f], device=m.device)
+                  inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_damping, s.q, s.qd],
+                  outputs=[s.f], device=m.device)
 
     return _best_per_call(launch, m.device, target_s)[0]
 
@@ -549,16 +547,19 @@ def kernel_breakdown(model, dt: float, target_s: float) -> dict:
     s, s1 = m.state(), m.state()
     c = m.control()
     ws, vol = solver.world_status, solver.world_volume
+    solver.bones(c)
+    bx = solver.bone_X
     stages = {
         "f.zero_()": lambda: s.f.zero_(),
+        "eval_bone_transforms": lambda: solver.bones(c),
         "eval_spring_forces": lambda: wp.launch(
             K.eval_spring_forces, dim=m.spring_count,
-            inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_damping, m.spring_world,
-                    m.world_stiffness_scale, ws, s.q, s.qd], outputs=[s.f], device=m.device),
+            inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_damping, s.q, s.qd],
+            outputs=[s.f], device=m.device),
         "eval_anchor_forces": lambda: wp.launch(
             K.eval_anchor_forces, dim=m.anchor_particle.shape[0],
             inputs=[m.anchor_particle, m.anchor_bone, m.anchor_local, m.anchor_stiffness, m.particle_world, ws,
-                    c.pose_prev, c.pose_next, float(c.alpha), s.q], outputs=[s.f], device=m.device),
+                    bx, s.q], outputs=[s.f], device=m.device),
         "eval_world_volume": lambda: wp.launch(
             K.eval_world_volume, dim=m.tri_indices.shape[0], inputs=[m.tri_indices, m.tri_world, s.q],
             outputs=[vol], device=m.device),
@@ -569,7 +570,7 @@ def kernel_breakdown(model, dt: float, target_s: float) -> dict:
         "integrate_semi_implicit": lambda: wp.launch(
             K.integrate_semi_implicit, dim=m.particle_count,
             inputs=[m.particle_inv_mass, m.particle_world, m.particle_bone, m.particle_local, m.world_gravity,
-                    m.world_node_damping, m.world_dt_scale, ws, c.pose_prev, c.pose_next, float(c.alpha), float(dt),
+                    m.world_node_damping, m.world_dt_scale, ws, bx, float(dt),
                     s.q, s.qd, s.f], outputs=[s1.q, s1.qd], device=m.device),
         "whole step": lambda: solver.step(s, s1, c, dt),
     }

@@ -6,7 +6,8 @@ skipped, so it stops while the others go on. Per-world parameters are read as
 ``param[world % param.shape[0]]``: one row serves all worlds, one row per world varies it.
 
 Bone poses are ``wp.transform`` (position, quaternion); inside a frame change the bones move
-smoothly from ``pose_prev`` to ``pose_next`` (linear position, slerp rotation) by ``alpha``.
+smoothly from ``pose_prev`` to ``pose_next`` (linear position, slerp rotation) by ``alpha``; :func:`eval_bone_transforms` evaluates
+that once per bone and step, and the other kernels read ``bone_X``.
 """
 
 from __future__ import annotations
@@ -28,33 +29,45 @@ def interp_pose(prev: wp.transform, nxt: wp.transform, alpha: float):
 
 
 @wp.kernel
+def eval_bone_transforms(
+    # Control:
+    pose_prev: wp.array(dtype=wp.transform),
+    pose_next: wp.array(dtype=wp.transform),
+    alpha: float,
+    # State out:
+    bone_X: wp.array(dtype=wp.transform),
+    bone_X_inv: wp.array(dtype=wp.transform),
+):
+    """Each bone's pose for this step, interp(prev, next, alpha), and its inverse (once per bone)."""
+    b = wp.tid()
+    X = interp_pose(pose_prev[b], pose_next[b], alpha)
+    bone_X[b] = X
+    bone_X_inv[b] = wp.transform_inverse(X)
+
+
+@wp.kernel
 def eval_spring_forces(
     # Model:
     spring_indices: wp.array(dtype=wp.int32, ndim=2),
     spring_rest: wp.array(dtype=float),
     spring_stiffness: wp.array(dtype=float),
     spring_damping: wp.array(dtype=float),
-    spring_world: wp.array(dtype=wp.int32),
-    world_stiffness_scale: wp.array(dtype=float),
-    world_status: wp.array(dtype=wp.int32),
     # State in:
     q: wp.array(dtype=wp.vec3),
     qd: wp.array(dtype=wp.vec3),
     # State out:
     f: wp.array(dtype=wp.vec3),
 ):
-    """F = s k (|l| - l0) l/|l| + c (v_j - v_i) on i, the opposite on j (eq. 7 and 10) [N]."""
+    """F = k (|l| - l0) l/|l| + c (v_j - v_i) on i, the opposite on j (eq. 7 and 10) [N]; ``k`` [N/m]
+    per spring (a diverged world's NaNs stay in its own particles, which are frozen)."""
     s = wp.tid()
-    w = spring_world[s]
-    if world_status[w] != 0:
-        return
     i = spring_indices[s, 0]
     j = spring_indices[s, 1]
     d = q[j] - q[i]
     l = wp.length(d)
     if l < 1.0e-12:
         return
-    k = spring_stiffness[s] * world_stiffness_scale[w % world_stiffness_scale.shape[0]]
+    k = spring_stiffness[s]
     fs = d * (k * (l - spring_rest[s]) / l) + (qd[j] - qd[i]) * spring_damping[s]
     wp.atomic_add(f, i, fs)
     wp.atomic_sub(f, j, fs)
@@ -70,9 +83,7 @@ def eval_anchor_forces(
     particle_world: wp.array(dtype=wp.int32),
     world_status: wp.array(dtype=wp.int32),
     # Control:
-    pose_prev: wp.array(dtype=wp.transform),
-    pose_next: wp.array(dtype=wp.transform),
-    alpha: float,
+    bone_X: wp.array(dtype=wp.transform),
     # State in:
     q: wp.array(dtype=wp.vec3),
     # State out:
@@ -84,7 +95,7 @@ def eval_anchor_forces(
     if world_status[particle_world[i]] != 0:
         return
     b = anchor_bone[a]
-    X = interp_pose(pose_prev[b], pose_next[b], alpha)
+    X = bone_X[b]
     target = wp.transform_point(X, anchor_local[a])
     wp.atomic_add(f, i, (target - q[i]) * anchor_stiffness[a])
 
@@ -150,9 +161,7 @@ def integrate_semi_implicit(
     world_dt_scale: wp.array(dtype=float),
     world_status: wp.array(dtype=wp.int32),
     # Control:
-    pose_prev: wp.array(dtype=wp.transform),
-    pose_next: wp.array(dtype=wp.transform),
-    alpha: float,
+    bone_X: wp.array(dtype=wp.transform),
     dt0: float,
     # State in:
     q: wp.array(dtype=wp.vec3),
@@ -173,7 +182,7 @@ def integrate_semi_implicit(
     dt = dt0 * world_dt_scale[w % world_dt_scale.shape[0]]
     b = particle_bone[i]
     if b >= 0:
-        x = wp.transform_point(interp_pose(pose_prev[b], pose_next[b], alpha), particle_local[i])
+        x = wp.transform_point(bone_X[b], particle_local[i])
         qd_out[i] = (x - q[i]) / dt
         q_out[i] = x
         return
@@ -194,13 +203,12 @@ def solve_bone_contacts(
     contact_bone: wp.array(dtype=wp.int32),
     bone_mesh: wp.array(dtype=wp.uint64),
     bone_watertight: wp.array(dtype=wp.int32),
-    margin: float,
-    band: float,
+    world_margin: wp.array(dtype=float),
+    world_band: wp.array(dtype=float),
     world_status: wp.array(dtype=wp.int32),
     # Control:
-    pose_prev: wp.array(dtype=wp.transform),
-    pose_next: wp.array(dtype=wp.transform),
-    alpha: float,
+    bone_X: wp.array(dtype=wp.transform),
+    bone_X_inv: wp.array(dtype=wp.transform),
     # State in/out:
     q: wp.array(dtype=wp.vec3),
     qd: wp.array(dtype=wp.vec3),
@@ -216,10 +224,12 @@ def solve_bone_contacts(
     if world_status[w] != 0 or particle_bone[i] >= 0 or particle_collide[i] == 0:
         return
     x = q[i]
+    margin = world_margin[w]
+    band = world_band[w]
     for c in range(world_contact_start[w], world_contact_start[w + 1]):
         b = contact_bone[c]
-        X = interp_pose(pose_prev[b], pose_next[b], alpha)
-        xl = wp.transform_point(wp.transform_inverse(X), x)
+        X = bone_X[b]
+        xl = wp.transform_point(bone_X_inv[b], x)
         mid = bone_mesh[b]
         sign = float(1.0)
         face = int(0)
@@ -265,7 +275,7 @@ def solve_bone_contacts(
 def eval_divergence(
     # Model:
     particle_world: wp.array(dtype=wp.int32),
-    max_speed: float,
+    world_max_speed_limit: wp.array(dtype=float),
     step: int,
     # State in:
     q: wp.array(dtype=wp.vec3),
@@ -286,7 +296,7 @@ def eval_divergence(
     bad = int(0)
     if not (wp.isfinite(x) and wp.isfinite(v)):
         bad = 1
-    elif sp > max_speed:
+    elif sp > world_max_speed_limit[w]:
         bad = 2
     if bad != 0:
         old = wp.atomic_max(world_status, w, bad)
@@ -300,15 +310,16 @@ def eval_divergence(
 def apply_global_damping(
     # Model:
     particle_world: wp.array(dtype=wp.int32),
-    factor: float,
+    world_damping_factor: wp.array(dtype=float),
     world_status: wp.array(dtype=wp.int32),
     # State in/out:
     qd: wp.array(dtype=wp.vec3),
 ):
-    """v <- v * factor (viscous settling of the quasi-static sweep)."""
+    """v <- v * factor_w (viscous settling of the quasi-static sweep; factor = exp(-rate dt))."""
     i = wp.tid()
-    if world_status[particle_world[i]] == 0:
-        qd[i] = qd[i] * factor
+    w = particle_world[i]
+    if world_status[w] == 0:
+        qd[i] = qd[i] * world_damping_factor[w]
 
 
 # ----------------------------------------------------------------------------- XPBD
@@ -324,9 +335,7 @@ def integrate_predict(
     world_gravity: wp.array(dtype=wp.vec3),
     world_status: wp.array(dtype=wp.int32),
     # Control:
-    pose_prev: wp.array(dtype=wp.transform),
-    pose_next: wp.array(dtype=wp.transform),
-    alpha: float,
+    bone_X: wp.array(dtype=wp.transform),
     dt: float,
     # State in:
     q: wp.array(dtype=wp.vec3),
@@ -343,7 +352,7 @@ def integrate_predict(
         return
     b = particle_bone[i]
     if b >= 0:
-        q_pred[i] = wp.transform_point(interp_pose(pose_prev[b], pose_next[b], alpha), particle_local[i])
+        q_pred[i] = wp.transform_point(bone_X[b], particle_local[i])
         return
     a = f[i] * particle_inv_mass[i] + world_gravity[w % world_gravity.shape[0]]
     q_pred[i] = q[i] + dt * qd[i] + (dt * dt) * a
@@ -356,7 +365,6 @@ def solve_springs_xpbd(
     spring_rest: wp.array(dtype=float),
     spring_stiffness: wp.array(dtype=float),
     spring_world: wp.array(dtype=wp.int32),
-    world_stiffness_scale: wp.array(dtype=float),
     particle_inv_mass: wp.array(dtype=float),
     particle_constraint_count: wp.array(dtype=float),
     relaxation: float,
@@ -387,7 +395,7 @@ def solve_springs_xpbd(
     if l < 1.0e-12:
         return
     n = d / l
-    k = spring_stiffness[s] * world_stiffness_scale[w % world_stiffness_scale.shape[0]]
+    k = spring_stiffness[s]
     at = 1.0 / (k * dt * dt)
     C = l - spring_rest[s]
     sc = relaxation / wp.max(wp.max(particle_constraint_count[i], particle_constraint_count[j]), 1.0)
@@ -411,9 +419,7 @@ def solve_anchors_xpbd(
     world_status: wp.array(dtype=wp.int32),
     dt: float,
     # Control:
-    pose_prev: wp.array(dtype=wp.transform),
-    pose_next: wp.array(dtype=wp.transform),
-    alpha: float,
+    bone_X: wp.array(dtype=wp.transform),
     # State in:
     q: wp.array(dtype=wp.vec3),
     # State in/out:
@@ -429,7 +435,7 @@ def solve_anchors_xpbd(
     if wi == 0.0:
         return
     b = anchor_bone[a]
-    target = wp.transform_point(interp_pose(pose_prev[b], pose_next[b], alpha), anchor_local[a])
+    target = wp.transform_point(bone_X[b], anchor_local[a])
     d = target - q[i]
     l = wp.length(d)
     if l < 1.0e-12:

@@ -80,11 +80,10 @@ def _chain(n=5, k=50.0, m=0.002, L=0.02, params=None):
 def _settle(model, solver, dt, steps):
     s0, s1 = model.state(), model.state()
     c = model.control()
-    f = float(np.exp(-model.params[0].global_damping * dt))
     for _ in range(steps):
         solver.step(s0, s1, c, dt)
         s0, s1 = s1, s0
-        solver.damp(s0, f)
+        solver.damp(s0, dt)
     return s0
 
 
@@ -185,7 +184,7 @@ def _steps(model, steps=300):
         c.alpha = min(1.0, (n + 1) / 200)
         solver.step(s0, s1, c, 1e-4)
         s0, s1 = s1, s0
-        solver.damp(s0, 0.998)
+        solver.damp(s0, 1e-4)
     return s0.q.numpy(), solver
 
 
@@ -215,7 +214,7 @@ def test_a_world_with_too_large_a_step_diverges_alone():
         c.alpha = min(1.0, (n + 1) / 200)
         solver.step(s0, s1, c, 1e-4)
         s0, s1 = s1, s0
-        solver.damp(s0, 0.998)
+        solver.damp(s0, 1e-4)
         if n % 10 == 0:
             solver.check_divergence(s0)
     st = solver.status()

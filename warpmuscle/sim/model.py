@@ -67,7 +67,7 @@ class Model:
     particle_world_start: np.ndarray  #: (world_count + 1,) host
     spring_indices: wp.array  #: (spring_count, 2) int32
     spring_rest: wp.array  #: (spring_count,) [m]
-    spring_stiffness: wp.array  #: (spring_count,) coefficient (x world_stiffness_scale -> N/m)
+    spring_stiffness: wp.array  #: (spring_count,) [N/m] (coefficient x its world's stiffness scale)
     spring_damping: wp.array  #: (spring_count,) [N s/m]
     spring_world: wp.array  #: (spring_count,) int32
     spring_world_start: np.ndarray  #: host
@@ -79,11 +79,14 @@ class Model:
     tri_indices: wp.array  #: (tri_count, 3) int32, surface triangles of every world
     tri_world: wp.array
     world_rest_volume: wp.array  #: (world_count,) [m^3]
-    world_stiffness_scale: wp.array  #: (1 or world_count,) [N/m]
+    world_stiffness_scale: wp.array  #: (1 or world_count,) [N/m] per unit coefficient (already in spring_stiffness)
     world_volume_stiffness: wp.array  #: (1 or world_count,) [Pa]
     world_gravity: wp.array  #: (1 or world_count,) vec3 [m/s^2]
     world_node_damping: wp.array  #: (1 or world_count,) [N s/m]
     world_dt_scale: wp.array  #: (1 or world_count,) a world's time step is dt x this (semi-implicit)
+    world_margin: wp.array  #: (world_count,) contact margin [m]
+    world_band: wp.array  #: (world_count,) contact search band [m]
+    world_max_speed: wp.array  #: (world_count,) divergence speed limit [m/s]
     world_contact_start: wp.array  #: (world_count + 1,) int32
     contact_bone: wp.array  #: bones each world may touch
     bone_count: int

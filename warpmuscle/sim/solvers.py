@@ -42,13 +42,11 @@ class StabilityReport:
 
 
 def stability_bound(model: Model, dt: float, world: int | None = None) -> StabilityReport:
-    """Gershgorin bound omega^2 <= 2 sum(k) / m per free particle, over springs, anchors and the
-    stiffness the volume pressure adds."""
+    """Gershgorin bound omega^2 <= 2 sum(k) / m per free particle, over springs and anchors, with
+    each world's own dt (``dt x dt_scale``). The volume pressure is left out (its stiffness per
+    particle is orders of magnitude below the springs')."""
     idx = model.spring_indices.numpy()
     k = model.spring_stiffness.numpy().astype(float)
-    scale = model.world_stiffness_scale.numpy()
-    sw = model.spring_world.numpy()
-    k = k * scale[sw % len(scale)]
     c = model.spring_damping.numpy().astype(float)
     m = model.particle_mass.numpy().astype(float)
     inv = model.particle_inv_mass.numpy()
@@ -67,7 +65,11 @@ def stability_bound(model: Model, dt: float, world: int | None = None) -> Stabil
         free &= pw == world
     if not free.any():
         return StabilityReport(dt, np.inf, np.inf, -1)
-    w2 = np.where(free, 2.0 * ksum / m, 0.0)
+    # a world stepping with dt x dt_scale: compare dt with the bound divided by its scale
+    dts = model.world_dt_scale.numpy()
+    pw_all = model.particle_world.numpy()
+    scale = dts[pw_all % len(dts)]
+    w2 = np.where(free, 2.0 * ksum / m, 0.0) * scale ** 2
     node = int(np.argmax(w2))
     dt_max = 2.0 / np.sqrt(w2[node]) if w2[node] > 0 else np.inf
     with np.errstate(divide="ignore"):
@@ -87,6 +89,8 @@ class _Solver:
         self.world_volume = wp.zeros(m.world_count, dtype=float, device=m.device)
         self.contact_count = wp.zeros(m.world_count, dtype=wp.int32, device=m.device)
         self.steps = 0
+        self.bone_X = wp.zeros(max(m.bone_count, 1), dtype=wp.transform, device=m.device)
+        self.bone_X_inv = wp.zeros(max(m.bone_count, 1), dtype=wp.transform, device=m.device)
 
     def check_stability(self, dt: float, warn: bool = True) -> StabilityReport:
         rep = stability_bound(self.model, dt)
@@ -102,40 +106,53 @@ class _Solver:
                   outputs=[self.world_volume], device=m.device)
         return self.world_volume.numpy().astype(float)
 
+    def bones(self, control: Control) -> None:
+        """Evaluate every bone's pose for this step (once per bone) into ``bone_X``."""
+        m = self.model
+        if m.bone_count:
+            wp.launch(K.eval_bone_transforms, dim=m.bone_count,
+                      inputs=[control.pose_prev, control.pose_next, float(control.alpha)],
+                      outputs=[self.bone_X, self.bone_X_inv], device=m.device)
+
     def collide(self, state: State, control: Control) -> None:
         m = self.model
         if m.bone_count == 0:
             return
+        self.bones(control)
         wp.launch(K.solve_bone_contacts, dim=m.particle_count,
-                  inputs=[m.particle_world, m.particle_bone, m.particle_collide, m.world_contact_start, m.contact_bone, m.bone_mesh,
-                          m.bone_watertight, float(m.params[0].contact_margin), float(m.params[0].contact_band),
-                          self.world_status,
-                          control.pose_prev, control.pose_next, float(control.alpha)],
+                  inputs=[m.particle_world, m.particle_bone, m.particle_collide, m.world_contact_start, m.contact_bone,
+                          m.bone_mesh, m.bone_watertight, m.world_margin, m.world_band, self.world_status,
+                          self.bone_X, self.bone_X_inv],
                   outputs=[state.q, state.qd, self.contact_count], device=m.device)
 
     def check_divergence(self, state: State) -> None:
         m = self.model
         wp.launch(K.eval_divergence, dim=m.particle_count,
-                  inputs=[m.particle_world, float(m.params[0].max_speed), int(self.steps), state.q, state.qd],
+                  inputs=[m.particle_world, m.world_max_speed, int(self.steps), state.q, state.qd],
                   outputs=[self.world_status, self.world_status_step, self.world_max_speed], device=m.device)
 
-    def damp(self, state: State, factor: float) -> None:
+    def damp(self, state: State, dt: float) -> None:
+        """Global viscous damping over ``dt``: v <- v exp(-rate_w dt) with each world's rate."""
         m = self.model
+        key = float(dt)
+        if getattr(self, "_damp_dt", None) != key:
+            rates = np.array([p.global_damping for p in m.params])
+            self._damp = wp.array(np.exp(-rates * key).astype(np.float32), dtype=float, device=m.device)
+            self._damp_dt = key
         wp.launch(K.apply_global_damping, dim=m.particle_count,
-                  inputs=[m.particle_world, float(factor), self.world_status], outputs=[state.qd], device=m.device)
+                  inputs=[m.particle_world, self._damp, self.world_status], outputs=[state.qd], device=m.device)
 
     def _forces(self, state: State, control: Control) -> None:
         """Accumulate spring, anchor and pressure forces into ``state.f``."""
         m = self.model
         state.f.zero_()
         wp.launch(K.eval_spring_forces, dim=m.spring_count,
-                  inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_damping, m.spring_world,
-                          m.world_stiffness_scale, self.world_status, state.q, state.qd], outputs=[state.f],
-                  device=m.device)
+                  inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_damping, state.q, state.qd],
+                  outputs=[state.f], device=m.device)
         if m.anchor_particle.shape[0]:
             wp.launch(K.eval_anchor_forces, dim=m.anchor_particle.shape[0],
                       inputs=[m.anchor_particle, m.anchor_bone, m.anchor_local, m.anchor_stiffness, m.particle_world,
-                              self.world_status, control.pose_prev, control.pose_next, float(control.alpha), state.q],
+                              self.world_status, self.bone_X, state.q],
                       outputs=[state.f], device=m.device)
         if m.tri_indices.shape[0]:
             self.world_volume.zero_()
@@ -162,12 +179,12 @@ class SolverSemiImplicit(_Solver):
 
     def step(self, state_in: State, state_out: State, control: Control, dt: float) -> None:
         m = self.model
+        self.bones(control)
         self._forces(state_in, control)
         wp.launch(K.integrate_semi_implicit, dim=m.particle_count,
                   inputs=[m.particle_inv_mass, m.particle_world, m.particle_bone, m.particle_local, m.world_gravity,
-                          m.world_node_damping, m.world_dt_scale, self.world_status, control.pose_prev,
-                          control.pose_next,
-                          float(control.alpha), float(dt), state_in.q, state_in.qd, state_in.f],
+                          m.world_node_damping, m.world_dt_scale, self.world_status, self.bone_X,
+                          float(dt), state_in.q, state_in.qd, state_in.f],
                   outputs=[state_out.q, state_out.qd], device=m.device)
         self.steps += 1
 
@@ -195,26 +212,26 @@ class SolverXPBD(_Solver):
 
     def step(self, state_in: State, state_out: State, control: Control, dt: float) -> None:
         m = self.model
+        self.bones(control)
         wp.copy(self.q_prev, state_in.q)
         state_in.f.zero_()
         wp.launch(K.integrate_predict, dim=m.particle_count,
                   inputs=[m.particle_inv_mass, m.particle_world, m.particle_bone, m.particle_local, m.world_gravity,
-                          self.world_status, control.pose_prev, control.pose_next, float(control.alpha), float(dt),
+                          self.world_status, self.bone_X, float(dt),
                           state_in.q, state_in.qd, state_in.f], outputs=[state_out.q], device=m.device)
         self.lam.zero_()
         self.lam_anchor.zero_()
         for _ in range(self.iterations):
             wp.launch(K.solve_springs_xpbd, dim=m.spring_count,
                       inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_world,
-                              m.world_stiffness_scale, m.particle_inv_mass, m.particle_constraint_count,
+                              m.particle_inv_mass, m.particle_constraint_count,
                               self.relaxation, self.world_status, float(dt), state_out.q],
                       outputs=[self.lam, self.dq], device=m.device)
             if m.anchor_particle.shape[0]:
                 wp.launch(K.solve_anchors_xpbd, dim=m.anchor_particle.shape[0],
                           inputs=[m.anchor_particle, m.anchor_bone, m.anchor_local, m.anchor_stiffness,
                                   m.particle_inv_mass, m.particle_constraint_count, self.relaxation,
-                                  m.particle_world, self.world_status, float(dt),
-                                  control.pose_prev, control.pose_next, float(control.alpha), state_out.q],
+                                  m.particle_world, self.world_status, float(dt), self.bone_X, state_out.q],
                           outputs=[self.lam_anchor, self.dq], device=m.device)
             wp.launch(K.apply_corrections, dim=m.particle_count, inputs=[m.particle_inv_mass],
                       outputs=[state_out.q, self.dq], device=m.device)

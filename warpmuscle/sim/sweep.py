@@ -89,8 +89,6 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
     s0, s1 = model.state(), model.state()
     control = model.control()
     dt = settings.dt
-    damping = np.array([p.global_damping for p in model.params])
-    factor = float(np.exp(-damping[0] * dt))
     frames = len(frame_poses)
     q_out = np.zeros((frames, model.particle_count, 3), np.float32)
     steps = np.zeros(frames, np.int64)
@@ -110,7 +108,7 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
             control.alpha = min(1.0, (n + 1) / ramp)
             solver.step(s0, s1, control, dt)
             s0, s1 = s1, s0
-            solver.damp(s0, factor)
+            solver.damp(s0, dt)
             n += 1
             if n % settings.contact_interval == 0:
                 solver.collide(s0, control)
