@@ -70,6 +70,16 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--method", default="fd_poly", help="moment-arm method of the heatmap")
     rp.set_defaults(func=cmd_report)
 
+    bp = sub.add_parser("bench", help="benchmarks: throughput, accuracy against speed, stability, scaling",
+                        description="Run benchmarks; writes JSON (with machine, device, versions, command) and "
+                                    "PNG charts to --out and prints a summary.")
+    bp.add_argument("what", nargs="?", default="all", choices=["throughput", "accuracy", "stability", "scaling", "all"])
+    bp.add_argument("--out", default="bench", help="output folder")
+    bp.add_argument("--quick", action="store_true", help="fewer points, for a smoke run")
+    bp.add_argument("--device", default="cpu")
+    bp.add_argument("--cache-dir", default=".warpmuscle_cache")
+    bp.set_defaults(func=cmd_bench)
+
     sc = sub.add_parser("scene", help="list, describe and render scenes")
     ssub = sc.add_subparsers(dest="scene_command", metavar="ACTION")
     sl = ssub.add_parser("list", help="the bundled scenes")
@@ -139,6 +149,58 @@ def cmd_report(args) -> int:
     files = write_report(args.file, args.out, method=args.method)
     print(f"wrote {len(files)} files to {args.out}/: " + ", ".join(os.path.basename(f) for f in files[:6])
           + (" ..." if len(files) > 6 else ""))
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import machine_info, save_json
+
+    os.makedirs(args.out, exist_ok=True)
+    kinds = ["throughput", "accuracy", "stability", "scaling"] if args.what == "all" else [args.what]
+    log = print
+    for kind in kinds:
+        t0 = time.perf_counter()
+        print(f"== {kind}")
+        if kind == "throughput":
+            from .bench import throughput as T
+
+            res = T.run(quick=args.quick, device=args.device, log=lambda *a, **k: None)
+            print(T.report(res))
+            if hasattr(T, "figure"):
+                T.figure(res).savefig(os.path.join(args.out, "throughput.png"), dpi=110)
+        elif kind == "accuracy":
+            from .bench import accuracy as A
+
+            res = A.run(quick=args.quick, cache_dir=args.cache_dir, log=log)
+            for r in res["rows"]:
+                print(f"  {r['setting']:18s} {r['wall_s']:6.1f} s  fibres vs finest "
+                      f"{r.get('fibres_vs_finest_cm', float('nan')):7.3f} cm  line vs own fibres "
+                      f"{r.get('line_vs_own_fibres_cm', float('nan')):7.3f} cm")
+            print(f"  cheapest setting within 0.1 cm of the finest: {res['cheapest_within_0.1cm']}")
+            A.figure(res).savefig(os.path.join(args.out, "accuracy_pareto.png"), dpi=110)
+        elif kind == "stability":
+            from .bench import stability as S
+            from .study import StudyConfig, run_study
+
+            res = S.integrator_map(quick=args.quick, log=log)
+            S.figure_map(res).savefig(os.path.join(args.out, "stability_map.png"), dpi=110)
+            study = run_study("lower_limb", None, StudyConfig(muscles=("psoas_r", "pect_r"), sweeps=("hip_flexion",),
+                                                              cache_dir=args.cache_dir), quiet=True)
+            res["adaptive"] = S.adaptive_blowup(study)
+            S.figure_adaptive(res["adaptive"]).savefig(os.path.join(args.out, "adaptive_blowup.png"), dpi=110)
+            for r in res["adaptive"]["rows"]:
+                print(f"  {r['muscle']:10s} T={r['threshold_deg']:4g} deg: up to {r['max_via_points']:4d} via points"
+                      f"{' (BLOWN UP)' if r['blown_up'] else ''}; max jump FD {r['max_jump_fd_cm']:7.2f} cm, "
+                      f"fixed topology {r['max_jump_fixed_topology_cm']:6.2f} cm, virtual work "
+                      f"{r['max_jump_virtual_work_cm']:6.2f} cm")
+        else:
+            from .bench import scaling as C
+
+            res = C.run(quick=args.quick, cache_dir=args.cache_dir, log=log)
+            C.figure(res).savefig(os.path.join(args.out, "scaling.png"), dpi=110)
+        res = {"kind": kind, "machine": machine_info(args.device), "wall_s": time.perf_counter() - t0, **res}
+        save_json(res, os.path.join(args.out, f"{kind}.json"))
+        print(f"   ({kind}: {res['wall_s']:.0f} s; wrote {args.out}/{kind}.json)")
     return 0
 
 

@@ -1,0 +1,905 @@
+"""Simulator speed: the batched semi-implicit Warp step against world count, mesh size, numpy and PyBullet.
+
+Run:  python benchmarks/benchmark_simulator.py [--quick] [--device cpu|cuda] [--worlds 1,64] [--json out.json]
+
+About 2.5 min by default and 25 s with ``--quick`` on a 2-core machine (PyBullet's loadSoftBody alone
+takes ~9 s on the 5k mesh); progress goes to stderr, the table to stdout.
+
+Measured side by side in one run, all on this machine:
+
+1. ``SolverSemiImplicit.step`` throughput (spring-steps/s = springs x steps / s, particle-steps/s)
+   against world count (1 ... 1024 copies of the generated ~1.2k-vertex example muscle, made with
+   ``ModelBuilder.replicate``; ``--quick`` stops at 64) and against mesh size (the example muscle at
+   ~1k / 5k / 20k vertices, and the LHDL psoas when ../shared/data is present), each surface-only
+   and with the fibre network of :func:`warpmuscle.preprocess` (100 fibres x 20 slices). Every step
+   is timed uncaptured (a Python ``wp.launch`` per kernel) and, where this Warp supports it on the
+   device, replayed from a graph (``wp.ScopedCapture`` + ``wp.capture_launch``).
+2. A plain numpy step (the same spring, anchor and pressure forces, ``np.bincount`` accumulation,
+   the same symplectic Euler) on the Model's own arrays, checked against the Warp step, and timed.
+3. PyBullet's mass-spring soft body (``loadSoftBody(useMassSpring=1, useBendingSprings=1)`` in a
+   ``RESET_USE_DEFORMABLE_WORLD``, DIRECT mode, the same dt and step count, the attached vertices
+   anchored), the thesis's engine, timed per step on the same meshes (and, for reference, at its
+   default step of 1/240 s, where its CG solve costs more per step and the anchored body explodes).
+4. The memory bandwidth of this machine (a STREAM-like triad, single-threaded numpy, and the same
+   triad as a Warp kernel on the device) and the share of it the Warp spring-force pass reaches
+   under an explicit byte model (:data:`SPRING_BYTES`), with the time of each stage of the step.
+
+On ``--device cuda`` the models live on the GPU; numpy and PyBullet still run on the CPU (for the
+ratios) and the bandwidth reference is the Warp triad on the GPU.
+
+The targets: Warp at least 10x numpy and at least 100x PyBullet per muscle-step. Warp CPU kernels
+run on one thread (NVIDIA/warp #1309), so every CPU figure here is single-core.
+Also importable: :func:`run` returns everything as a dict, and :class:`SimulatorSuite` is an
+asv-style suite (params, setup, time_*).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+import warpmuscle as wm
+from warpmuscle.examples import EXAMPLE_ATTACHMENTS
+from warpmuscle.geometry import capsule
+from warpmuscle.kernels import softbody as K
+from warpmuscle.preprocess import PreprocessParams, attachment_areas, load_mesh, preprocess
+from warpmuscle.sim import ModelBuilder, SimParams, SolverSemiImplicit, WorldSpec, stability_bound
+
+def _shared():
+    from ..scene import shared_data_dir
+
+    return shared_data_dir() or Path("/nonexistent")
+
+
+SHARED = _shared()
+PSOAS = SHARED / "lhdl" / "LHDL_R_psoas.stl"
+
+WORLDS = [1, 4, 16, 64, 256, 1024]
+WORLDS_QUICK = [1, 4, 16, 64]
+WORLDS_QUICK_CUDA = [1, 16, 256, 1024]  #: a GPU only fills up with many worlds
+BATCH = 64  #: world count of the "batched" per-muscle figures
+DT_MAX = 1.0e-4  #: [s] the sweeps' default step; lowered to half the stability bound where needed
+
+#: byte model of one spring in the force pass (float32 / int32; see spring_bytes())
+SPRING_BYTES = {
+    "indices i, j (2 x int32)": 8, "rest length": 4, "stiffness": 4, "damping": 4, "world id": 4,
+    "q[i], q[j] read (2 x vec3)": 24, "qd[i], qd[j] read (2 x vec3)": 24,
+    "f[i], f[j] atomic add, read + write (2 x 2 x vec3)": 48,
+}
+
+
+def spring_bytes() -> int:
+    """Logical bytes one spring moves in ``eval_spring_forces`` (120 B): every operand counted
+    once per spring, the per-world rows (status, stiffness scale) not (they stay in L1)."""
+    return int(sum(SPRING_BYTES.values()))
+
+
+# ----------------------------------------------------------------------------- cases
+
+
+def mesh_cases(quick: bool = False):
+    """(name, mesh thunk, origin selection, insertion selection) for the mesh-size sweep."""
+    o, i = EXAMPLE_ATTACHMENTS["origin"], EXAMPLE_ATTACHMENTS["insertion"]
+    out = [("example 1k", lambda: wm.example_muscle(24, 40), o, i),
+           ("example 5k", lambda: wm.example_muscle(48, 96), o, i),
+           ("example 20k", lambda: wm.example_muscle(96, 200), o, i)]
+    if PSOAS.exists():
+        out.append(("LHDL psoas", lambda: load_mesh(PSOAS, units="mm", keep_largest=True),
+                    {"end": "max", "distance": 15, "units": "mm", "axis": [0, 0, 1]},
+                    {"end": "min", "distance": 10, "units": "mm", "axis": [0, 0, 1]}))
+    return out
+
+
+class Muscle:
+    """A benchmarked muscle: mesh, attached end vertices, fibre network (lazy)."""
+
+    def __init__(self, name, make, origin, insertion):
+        self.name = name
+        self.mesh = make()
+        self.origin_sel, self.insertion_sel = origin, insertion
+        o, i = attachment_areas(self.mesh, origin, insertion)
+        self.ends = np.unique(np.concatenate([o, i]))
+        self._fibres = None
+        self.preprocess_s = None
+
+    def fibres(self):
+        if self._fibres is None:
+            t = time.perf_counter()
+            self._fibres = preprocess(self.mesh, self.origin_sel, self.insertion_sel,
+                                      PreprocessParams(n_fibres=100, n_slices=20))
+            self.preprocess_s = time.perf_counter() - t
+        return self._fibres
+
+
+def build_model(muscle: Muscle, worlds: int, fibres: bool, device):
+    """``worlds`` copies of the muscle (surface-only or with its fibre network), its end vertices
+    fixed to a tiny dummy capsule bone at rest; returns (model, build seconds)."""
+    t = time.perf_counter()
+    b = ModelBuilder()
+    cv, cf = capsule(length=0.01, radius=0.002, n_around=8, n_along=2, n_cap=2)
+    b.add_bone("dummy", cv, cf)
+    spec = WorldSpec(muscle.name, muscle.mesh.vertices, muscle.mesh.faces,
+                     attachments=[(muscle.ends, 0, (np.eye(3), np.zeros(3)))],
+                     params=SimParams(gravity=(0.0, 0.0, -9.81)), fibres=muscle.fibres() if fibres else None)
+    b.replicate(spec, [spec.params] * worlds)
+    model = b.finalize(device)
+    return model, time.perf_counter() - t
+
+
+def choose_dt(model) -> float:
+    """DT_MAX, or half the explicit stability bound where that is smaller (per mesh, not per copy)."""
+    rep = stability_bound(model, DT_MAX)
+    bound = min(rep.dt_max, rep.dt_damping)
+    return float(min(DT_MAX, 0.5 * bound))
+
+
+# ----------------------------------------------------------------------------- timing helpers
+
+
+def _sync(device):
+    wp.synchronize_device(device)
+
+
+def _best_per_call(fn, device, target_s: float, repeats: int = 5, min_calls: int = 1) -> tuple[float, int]:
+    """Seconds per call of ``fn`` (best of ``repeats`` blocks, each about ``target_s / repeats``),
+    and the number of calls made."""
+    t = time.perf_counter()
+    fn()
+    _sync(device)
+    one = max(time.perf_counter() - t, 1e-7)
+    n = max(min_calls, int(math.ceil(target_s / repeats / one)))
+    best, calls = math.inf, 1
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(n):
+            fn()
+        _sync(device)
+        best = min(best, (time.perf_counter() - t) / n)
+        calls += n
+    return best, calls
+
+
+def _best_interleaved(fns: dict, device, target_s: float, repeats: int = 5) -> dict:
+    """Like :func:`_best_per_call` for several functions, their timed blocks interleaved, so that
+    a slow spell of this (shared, noisy) machine hits all of them alike."""
+    n = {}
+    for k, fn in fns.items():
+        t = time.perf_counter()
+        fn()
+        _sync(device)
+        n[k] = max(1, int(math.ceil(target_s / repeats / max(time.perf_counter() - t, 1e-7))))
+    best = dict.fromkeys(fns, math.inf)
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            for _ in range(n[k]):
+                fn()
+            _sync(device)
+            best[k] = min(best[k], (time.perf_counter() - t) / n[k])
+    return best
+
+
+def capture_support(device) -> tuple[bool, str]:
+    """Whether this Warp can capture graphs on ``device`` (tried for real by :func:`warp_step_times`)."""
+    if not (hasattr(wp, "ScopedCapture") and hasattr(wp, "capture_launch")):
+        return False, f"Warp {wp.__version__} has no wp.ScopedCapture / wp.capture_launch"
+    dev = wp.get_device(device)
+    if not hasattr(dev, "is_capturing"):
+        return False, f"Warp {wp.__version__}: device has no is_capturing (no graph capture)"
+    return True, ""
+
+
+def warp_step_times(model, dt: float, target_s: float, capture: bool = True) -> dict:
+    """Per-step seconds of ``SolverSemiImplicit.step``, uncaptured and graph-captured.
+
+    Steps go in pairs s0 -> s1 -> s0, so the captured graph (two steps) replays on the same
+    buffers; the captured result is checked bit for bit against the uncaptured one first."""
+    dev = model.device
+    solver = SolverSemiImplicit(model)
+    s0, s1 = model.state(), model.state()
+    control = model.control()
+
+    def pair():
+        solver.step(s0, s1, control, dt)
+        solver.step(s1, s0, control, dt)
+
+    t = time.perf_counter()
+    solver.step(s0, s1, control, dt)  # first launch: module load (compiles if not cached)
+    _sync(dev)
+    first = time.perf_counter() - t
+    out = {"first_step_s": first}
+    fns = {"uncaptured_s": pair}
+    out["captured_s"], out["capture_note"], out["capture_exact"] = None, "", None
+    ok, why = capture_support(dev) if capture else (False, "not requested")
+    if ok:
+        try:
+            # reference: two uncaptured steps from a copy of the current state
+            q_ref, qd_ref = wp.clone(s0.q), wp.clone(s0.qd)
+            pair()
+            want = s0.q.numpy().copy(), s0.qd.numpy().copy()
+            wp.copy(s0.q, q_ref)
+            wp.copy(s0.qd, qd_ref)
+            with wp.ScopedCapture(device=dev) as cap:
+                pair()
+            graph = cap.graph
+            wp.capture_launch(graph)
+            _sync(dev)
+            got = s0.q.numpy(), s0.qd.numpy()
+            out["capture_exact"] = bool(np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]))
+            if not out["capture_exact"]:
+                err = float(np.abs(got[0] - want[0]).max())
+                out["capture_note"] = f"captured graph differs from uncaptured steps (max |dq| {err:.3g} m)"
+            fns["captured_s"] = lambda: wp.capture_launch(graph)
+        except Exception as e:  # noqa: BLE001 - fall back to uncaptured
+            out["capture_note"] = f"capture failed: {type(e).__name__}: {e}"
+    else:
+        out["capture_note"] = why
+    for k, v in _best_interleaved(fns, dev, target_s).items():
+        out[k] = v / 2  # a call is two steps
+    out["final_finite"] = bool(np.isfinite(s0.q.numpy()).all())
+    return out
+
+
+# ----------------------------------------------------------------------------- numpy step
+
+
+def _quat_slerp(a, b, t):
+    d = float(np.dot(a, b))
+    if d < 0:
+        b, d = -b, -d
+    if d > 0.9995:
+        q = a + t * (b - a)
+        return q / np.linalg.norm(q)
+    th = math.acos(min(d, 1.0))
+    return (math.sin((1 - t) * th) * a + math.sin(t * th) * b) / math.sin(th)
+
+
+def _quat_matrix(q):
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+class NumpySemiImplicit:
+    """The semi-implicit step of :class:`SolverSemiImplicit` in plain numpy (float32 like Warp),
+    on the arrays of a Model (read once with ``.numpy()``): spring forces with damping (eq. 7, 10),
+    anchor springs, volume pressure, symplectic Euler with node damping (eq. 8, 9, 11), bone-attached
+    particles following their bone. Forces accumulate with one ``np.bincount`` per component over
+    the concatenated spring, anchor and triangle contributions (``accumulate="add.at"``: one
+    ``np.add.at`` instead). Worlds are all live (no divergence flags), as in the benchmark."""
+
+    def __init__(self, model, accumulate: str = "bincount"):
+        m = model
+        self.accumulate = accumulate
+        f32 = np.float32
+        idx = m.spring_indices.numpy()
+        self.N = m.particle_count
+        self.si, self.sj = idx[:, 0].astype(np.intp), idx[:, 1].astype(np.intp)
+        self.k = m.spring_stiffness.numpy().astype(f32)  # [N/m] per spring
+        self.rest = m.spring_rest.numpy().astype(f32)
+        self.damp = m.spring_damping.numpy().astype(f32)[:, None]
+        self.ap = m.anchor_particle.numpy().astype(np.intp)
+        self.ab = m.anchor_bone.numpy().astype(np.intp)
+        self.al = m.anchor_local.numpy().astype(f32)
+        self.ak = m.anchor_stiffness.numpy().astype(f32)[:, None]
+        tri = m.tri_indices.numpy().astype(np.intp)
+        self.t0, self.t1, self.t2 = tri[:, 0], tri[:, 1], tri[:, 2]
+        self.tw = m.tri_world.numpy().astype(np.intp)
+        self.W = m.world_count
+        self.V0 = m.world_rest_volume.numpy().astype(f32)
+        kv = m.world_volume_stiffness.numpy()
+        self.Kv = kv[np.arange(self.W) % len(kv)].astype(f32)
+        pw = m.particle_world.numpy()
+        self.im = m.particle_inv_mass.numpy().astype(f32)[:, None]
+        self.bone = m.particle_bone.numpy()
+        self.attached = np.flatnonzero(self.bone >= 0)
+        self.local = m.particle_local.numpy().astype(f32)
+        g = m.world_gravity.numpy()
+        self.g = g[pw % len(g)].astype(f32)
+        c = m.world_node_damping.numpy()
+        self.cim = (c[pw % len(c)][:, None] * self.im).astype(f32)
+        ds = m.world_dt_scale.numpy()
+        self.dts = ds[pw % len(ds)].astype(f32)[:, None]
+        self.acc = np.concatenate([self.si, self.sj, self.ap, self.t0, self.t1, self.t2])
+
+    @staticmethod
+    def bone_frames(pose_prev, pose_next, alpha):
+        """(B, 3, 3) rotations and (B, 3) translations of interp(prev, next, alpha)."""
+        R, T = [], []
+        for a, b in zip(np.asarray(pose_prev, float), np.asarray(pose_next, float)):
+            T.append(a[:3] + alpha * (b[:3] - a[:3]))
+            R.append(_quat_matrix(_quat_slerp(a[3:], b[3:], alpha)))
+        return np.asarray(R, np.float32), np.asarray(T, np.float32)
+
+    def step(self, q, qd, R, T, dt):
+        """One step from (q, qd) with bone frames (R, T); returns (q', qd')."""
+        d = q[self.sj] - q[self.si]
+        l = np.sqrt(np.einsum("ij,ij->i", d, d))
+        good = l >= np.float32(1e-12)
+        s = np.where(good, self.k * (l - self.rest) / np.where(good, l, np.float32(1)), np.float32(0))
+        fs = d * s[:, None] + (qd[self.sj] - qd[self.si]) * (self.damp * good[:, None])
+        target = np.einsum("aij,aj->ai", R[self.ab], self.al) + T[self.ab]
+        fa = (target - q[self.ap]) * self.ak
+        x0, x1, x2 = q[self.t0], q[self.t1], q[self.t2]
+        vol = np.bincount(self.tw, weights=np.einsum("ij,ij->i", x0, np.cross(x1, x2)), minlength=self.W) / 6.0
+        p = (self.Kv * (self.V0 - vol.astype(np.float32)) / self.V0)[self.tw]
+        n = np.cross(x1 - x0, x2 - x0) * (p / np.float32(6))[:, None]
+        w = np.concatenate([fs, -fs, fa, n, n, n])
+        if self.accumulate == "add.at":
+            f = np.zeros_like(q)
+            np.add.at(f, self.acc, w)
+        else:
+            f = np.empty_like(q)
+            for c in range(3):
+                f[:, c] = np.bincount(self.acc, weights=w[:, c], minlength=self.N)
+        h = np.float32(dt) * self.dts
+        v = qd + h * (f * self.im + self.g - qd * self.cim)
+        q_new = q + h * v
+        if len(self.attached):
+            a = self.attached
+            x = np.einsum("aij,aj->ai", R[self.bone[a]], self.local[a]) + T[self.bone[a]]
+            v[a] = (x - q[a]) / h[a]
+            q_new[a] = x
+        return q_new, v
+
+
+def numpy_check(model, dt: float, steps: int = 10) -> dict:
+    """Run ``steps`` Warp and numpy steps from rest with a slightly moved bone (so the bone
+    transform is exercised); the largest position and velocity differences."""
+    rot = np.array([0.0, 0.0, math.sin(0.5e-4), math.cos(0.5e-4)])  # 1e-4 rad about z
+    pose = np.concatenate([[1e-5, 0.0, 0.0], rot])[None].repeat(model.bone_count, 0)
+    solver = SolverSemiImplicit(model)
+    s0, s1 = model.state(), model.state()
+    control = model.control()
+    control.set_poses(pose, pose)
+    ref = NumpySemiImplicit(model)
+    R, T = ref.bone_frames(pose, pose, 1.0)
+    q, qd = model.particle_q0.numpy().copy(), np.zeros((model.particle_count, 3), np.float32)
+    for _ in range(steps):
+        solver.step(s0, s1, control, dt)
+        s0, s1 = s1, s0
+        q, qd = ref.step(q, qd, R, T, dt)
+    qw, vw = s0.q.numpy(), s0.qd.numpy()
+    dq = float(np.abs(qw - q).max())
+    dv = float(np.abs(vw - qd).max())
+    moved = float(np.abs(qw - model.particle_q0.numpy()).max())
+    tol = 1e-8 + 32 * float(np.finfo(np.float32).eps) * float(np.abs(qw).max())  # 32 float32 ulp of the coordinates
+    return {"steps": steps, "max_dq_m": dq, "max_dv_m_s": dv, "max_v_m_s": float(np.abs(vw).max()),
+            "moved_m": moved, "tol_m": tol, "ok": bool(dq <= tol and np.isfinite(qw).all())}
+
+
+def numpy_step_time(model, dt: float, target_s: float, accumulate: str = "bincount") -> float:
+    ref = NumpySemiImplicit(model, accumulate)
+    R, T = ref.bone_frames(model.control().pose_prev.numpy(), model.control().pose_next.numpy(), 1.0)
+    st = {"q": model.particle_q0.numpy().copy(), "qd": np.zeros((model.particle_count, 3), np.float32)}
+
+    def one():
+        st["q"], st["qd"] = ref.step(st["q"], st["qd"], R, T, dt)
+
+    return _best_per_call(one, "cpu", target_s, repeats=3)[0]
+
+
+# ----------------------------------------------------------------------------- PyBullet
+
+
+def pybullet_available() -> tuple[bool, str]:
+    try:
+        import pybullet  # noqa: F401
+    except Exception as e:  # noqa: BLE001
+        return False, f"pybullet not importable ({type(e).__name__}: {e}); pip install pybullet==3.2.7"
+    return True, ""
+
+
+def pybullet_time(muscle: Muscle, model, dt: float, steps: int, ref_steps: int = 10) -> dict:
+    """PyBullet's mass-spring soft body on the muscle's surface (the thesis's setup: surface and
+    bending springs, the end vertices anchored to the world), ``steps`` steps of ``dt`` timed."""
+    import pybullet as p
+    from scipy.spatial import cKDTree
+
+    V, F = np.asarray(muscle.mesh.vertices, float), np.asarray(muscle.mesh.faces, np.int64)
+    prm = model.params[0]
+    kind = model.spring_kind
+    damping = model.spring_damping.numpy()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "muscle.obj")
+        with open(path, "w") as fh:
+            fh.write("".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in V))
+            fh.write("".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in F))
+        cid = p.connect(p.DIRECT)
+        try:
+            p.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD, physicsClientId=cid)
+            p.setGravity(*prm.gravity, physicsClientId=cid)
+            p.setPhysicsEngineParameter(fixedTimeStep=dt, physicsClientId=cid)
+            t = time.perf_counter()
+            sb = p.loadSoftBody(path, basePosition=[0, 0, 0], scale=1.0,
+                                mass=float(model.particle_mass.numpy()[:model.surface_count[0]].sum()),
+                                useNeoHookean=0, useMassSpring=1, useBendingSprings=1,
+                                springElasticStiffness=prm.surface_stiffness * prm.stiffness_scale,
+                                springDampingStiffness=float(damping[kind == 0][0]),
+                                springBendingStiffness=prm.bending_stiffness * prm.stiffness_scale,
+                                useSelfCollision=0, useFaceContact=0, frictionCoeff=0.5,
+                                collisionMargin=prm.contact_margin, physicsClientId=cid)
+            load = time.perf_counter() - t
+            eng = p.getPhysicsEngineParameters(physicsClientId=cid)
+            nodes = np.asarray(p.getMeshData(sb, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
+            _, near = cKDTree(nodes).query(V[muscle.ends])
+            for k in np.unique(near):
+                p.createSoftBodyAnchor(sb, int(k), -1, -1, physicsClientId=cid)
+            for _ in range(3):
+                p.stepSimulation(physicsClientId=cid)
+            t = time.perf_counter()
+            for _ in range(steps):
+                p.stepSimulation(physicsClientId=cid)
+            per = (time.perf_counter() - t) / steps
+            after = np.asarray(p.getMeshData(sb, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
+            # for reference: the same body at PyBullet's default step 1/240 s (more CG work per step)
+            p.setPhysicsEngineParameter(fixedTimeStep=1.0 / 240.0, physicsClientId=cid)
+            p.stepSimulation(physicsClientId=cid)
+            t = time.perf_counter()
+            for _ in range(ref_steps):
+                p.stepSimulation(physicsClientId=cid)
+            per_ref = (time.perf_counter() - t) / ref_steps
+            after_ref = np.asarray(p.getMeshData(sb, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
+        finally:
+            p.disconnect(physicsClientId=cid)
+    return {"load_s": load, "step_s": per, "steps": steps, "nodes": len(nodes), "anchors": int(len(np.unique(near))),
+            "finite": bool(np.isfinite(after).all()), "max_move_m": float(np.abs(after - nodes).max()),
+            "step_s_dt_1_240": per_ref, "max_move_m_dt_1_240": float(np.abs(after_ref - nodes).max()),
+            "engine": {k: eng.get(k) for k in ("fixedTimeStep", "numSubSteps", "numSolverIterations",
+                                               "numNonContactInnerIterations")}}
+
+
+def warp_fixed_steps(model, dt: float, steps: int) -> float:
+    """Seconds per step of exactly ``steps`` uncaptured Warp steps (after a warm-up step)."""
+    solver = SolverSemiImplicit(model)
+    s0, s1 = model.state(), model.state()
+    control = model.control()
+    solver.step(s0, s1, control, dt)
+    _sync(model.device)
+    t = time.perf_counter()
+    for _ in range(steps):
+        solver.step(s0, s1, control, dt)
+        s0, s1 = s1, s0
+    _sync(model.device)
+    return (time.perf_counter() - t) / steps
+
+
+# ----------------------------------------------------------------------------- bandwidth
+
+
+@wp.kernel
+def _triad_kernel(a: wp.array(dtype=float), b: wp.array(dtype=float), c: wp.array(dtype=float), s: float):
+    i = wp.tid()
+    a[i] = b[i] + s * c[i]
+
+
+def numpy_bandwidth(mbytes: float = 200.0, repeats: int = 5) -> dict:
+    """STREAM-like triad ``a = b + s c`` on float64 arrays of ``mbytes`` each, single-threaded numpy.
+    Done in 64k-element blocks through a cached temporary so each array is touched once per pass;
+    counted as STREAM does: 3 x 8 B per element (read b, c; write a; write-allocate not counted)."""
+    n = int(mbytes * 1e6 / 8)
+    b = np.full(n, 1.0)
+    c = np.full(n, 2.0)
+    a = np.zeros(n)
+    blk = 1 << 16
+    tmp = np.empty(blk)
+    s = 3.0
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for k in range(0, n, blk):
+            e = min(k + blk, n)
+            np.multiply(c[k:e], s, out=tmp[:e - k])
+            np.add(tmp[:e - k], b[k:e], out=a[k:e])
+        best = min(best, time.perf_counter() - t)
+    assert a[0] == 7.0 and a[-1] == 7.0
+    copy_best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        np.copyto(a, b)
+        copy_best = min(copy_best, time.perf_counter() - t)
+    return {"array_mb": mbytes, "triad_gb_s": 3 * 8 * n / best / 1e9, "copy_gb_s": 2 * 8 * n / copy_best / 1e9}
+
+
+def warp_bandwidth(device, mbytes: float = 200.0, repeats: int = 5) -> dict:
+    """The same triad as a Warp kernel on ``device`` (float32 arrays of ``mbytes`` each, 3 x 4 B
+    per element)."""
+    n = int(mbytes * 1e6 / 4)
+    a = wp.zeros(n, dtype=float, device=device)
+    b = wp.full(n, 1.0, dtype=float, device=device)
+    c = wp.full(n, 2.0, dtype=float, device=device)
+    wp.launch(_triad_kernel, dim=n, inputs=[a, b, c, 3.0], device=device)
+    _sync(device)
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        wp.launch(_triad_kernel, dim=n, inputs=[a, b, c, 3.0], device=device)
+        _sync(device)
+        best = min(best, time.perf_counter() - t)
+    del a, b, c
+    return {"array_mb": mbytes, "triad_gb_s": 3 * 4 * n / best / 1e9}
+
+
+def spring_pass_time(model, target_s: float) -> float:
+    """Seconds per launch of ``eval_spring_forces`` alone, on the rest state."""
+    solver = SolverSemiImplicit(model)
+    s = model.state()
+    m = model
+
+    def launch():
+        wp.launch(K.eval_spring_forces, dim=m.spring_count,
+                  inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_damping, s.q, s.qd],
+                  outputs=[s.f], device=m.device)
+
+    return _best_per_call(launch, m.device, target_s)[0]
+
+
+def kernel_breakdown(model, dt: float, target_s: float) -> dict:
+    """Seconds per launch of each stage of ``SolverSemiImplicit.step`` (the launches of
+    ``_Solver._forces`` and ``step``, one by one) and of the whole step."""
+    m = model
+    solver = SolverSemiImplicit(m)
+    s, s1 = m.state(), m.state()
+    c = m.control()
+    ws, vol = solver.world_status, solver.world_volume
+    solver.bones(c)
+    bx = solver.bone_X
+    stages = {
+        "f.zero_()": lambda: s.f.zero_(),
+        "eval_bone_transforms": lambda: solver.bones(c),
+        "eval_spring_forces": lambda: wp.launch(
+            K.eval_spring_forces, dim=m.spring_count,
+            inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_damping, s.q, s.qd],
+            outputs=[s.f], device=m.device),
+        "eval_anchor_forces": lambda: wp.launch(
+            K.eval_anchor_forces, dim=m.anchor_particle.shape[0],
+            inputs=[m.anchor_particle, m.anchor_bone, m.anchor_local, m.anchor_stiffness, m.particle_world, ws,
+                    bx, s.q], outputs=[s.f], device=m.device),
+        "eval_world_volume": lambda: wp.launch(
+            K.eval_world_volume, dim=m.tri_indices.shape[0], inputs=[m.tri_indices, m.tri_world, s.q],
+            outputs=[vol], device=m.device),
+        "eval_pressure_forces": lambda: wp.launch(
+            K.eval_pressure_forces, dim=m.tri_indices.shape[0],
+            inputs=[m.tri_indices, m.tri_world, m.world_rest_volume, m.world_volume_stiffness, ws, s.q, vol],
+            outputs=[s.f], device=m.device),
+        "integrate_semi_implicit": lambda: wp.launch(
+            K.integrate_semi_implicit, dim=m.particle_count,
+            inputs=[m.particle_inv_mass, m.particle_world, m.particle_bone, m.particle_local, m.world_gravity,
+                    m.world_node_damping, m.world_dt_scale, ws, bx, float(dt),
+                    s.q, s.qd, s.f], outputs=[s1.q, s1.qd], device=m.device),
+        "whole step": lambda: solver.step(s, s1, c, dt),
+    }
+    solver.step(s, s1, c, dt)
+    return {k: _best_per_call(fn, m.device, target_s / (1 if k == "whole step" else 4))[0] for k, fn in stages.items()}
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+def machine() -> dict:
+    import importlib.metadata as md
+
+    info = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
+            "warp": wp.__version__}
+    try:
+        info["pybullet"] = md.version("pybullet")
+    except md.PackageNotFoundError:
+        info["pybullet"] = None
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    info["cpu_model"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return info
+
+
+def _row(label, variant, model, dt, build_s, times, spring_s=None):
+    t_best = min(x for x in (times["uncaptured_s"], times["captured_s"]) if x is not None)
+    return {"case": label, "variant": variant, "worlds": model.world_count, "particles": model.particle_count,
+            "springs": model.spring_count, "triangles": int(model.tri_indices.shape[0]), "dt_s": dt,
+            "build_s": build_s, **times, "best_s": t_best,
+            "spring_steps_per_s": model.spring_count / t_best, "particle_steps_per_s": model.particle_count / t_best,
+            "per_muscle_step_s": t_best / model.world_count}
+
+
+def run(quick: bool = False, device: str = "cpu", log=print, worlds: list | None = None) -> dict:
+    """Everything; ``log`` gets a progress line per measurement (None: silent); ``worlds``
+    overrides the world counts of the sweep."""
+    log = log or (lambda *a, **k: None)
+    wp.init()
+    dev = wp.get_device(device)
+    device = str(dev)
+    t_run = time.perf_counter()
+    target = 0.3 if quick else 1.0  # seconds of timed stepping per measurement and mode
+    np_target = 0.2 if quick else 0.5
+    out = {"quick": quick, "device": device, "machine": machine(), "byte_model": SPRING_BYTES,
+           "capture": dict(zip(("supported", "note"), capture_support(device)))}
+    cases = mesh_cases(quick)
+    muscles = {}
+
+    def muscle(name):
+        if name not in muscles:
+            c = next(c for c in cases if c[0] == name)
+            muscles[name] = Muscle(*c)
+        return muscles[name]
+
+    dts = {}
+
+    def dt_of(name, fibres):
+        key = (name, fibres)
+        if key not in dts:
+            m1, _ = build_model(muscle(name), 1, fibres, device)
+            dts[key] = choose_dt(m1)
+        return dts[key]
+
+    # 1. world count
+    if worlds is None:
+        worlds = (WORLDS_QUICK_CUDA if dev.is_cuda else WORLDS_QUICK) if quick else WORLDS
+    worlds = sorted(set(int(w) for w in worlds))
+    base = "example 1k"
+    rows_w = []
+    keep = {}
+    np_limit = 2_000_000 if quick else 8_000_000  # springs: numpy is timed up to this model size
+    for fibres in (False, True):
+        variant = "fibres" if fibres else "surface"
+        dt = dt_of(base, fibres)
+        for W in worlds:
+            model, build_s = build_model(muscle(base), W, fibres, device)
+            times = warp_step_times(model, dt, target)
+            r = _row(base, variant, model, dt, build_s, times)
+            if model.spring_count <= np_limit and not (fibres and W > 256):
+                r["numpy_s"] = numpy_step_time(model, dt, np_target)
+            rows_w.append(r)
+            log(f"  worlds {W:5d} {variant:8s}: {r['best_s'] * 1e3:9.3f} ms/step "
+                f"({time.perf_counter() - t_run:.0f} s)")
+            if W == worlds[-1] and not fibres:
+                keep["spring_pass_model"] = model
+            if W == BATCH and not fibres:
+                keep["batch_1k"] = r
+            del model
+    out["worlds"] = rows_w
+
+    # 2. mesh size (one world each) + numpy check
+    rows_m = []
+    for name, *_ in cases:
+        for fibres in (False, True):
+            variant = "fibres" if fibres else "surface"
+            dt = dt_of(name, fibres)
+            model, build_s = build_model(muscle(name), 1, fibres, device)
+            times = warp_step_times(model, dt, target)
+            r = _row(name, variant, model, dt, build_s, times)
+            r["vertices"] = int(muscle(name).mesh.vertex_count)
+            r["numpy_s"] = numpy_step_time(model, dt, np_target)
+            r["numpy_addat_s"] = numpy_step_time(model, dt, np_target / 2, accumulate="add.at")
+            r["numpy_check"] = numpy_check(model, dt)
+            rows_m.append(r)
+            log(f"  mesh {name:12s} {variant:8s}: {r['best_s'] * 1e3:9.3f} ms/step, numpy {r['numpy_s'] * 1e3:8.2f} ms "
+                f"({time.perf_counter() - t_run:.0f} s)")
+    # a multi-world check too (per-world offsets, shared parameter rows)
+    model, _ = build_model(muscle(base), 4, True, device)
+    out["numpy_check_4_worlds"] = numpy_check(model, dt_of(base, True))
+    del model
+    out["mesh"] = rows_m
+    out["preprocess_s"] = {n: m.preprocess_s for n, m in muscles.items() if m.preprocess_s is not None}
+
+    # 3. PyBullet
+    ok, why = pybullet_available()
+    pb_rows = []
+    pb_names = ["example 1k"] + ([] if quick else ["example 5k"]) + (["LHDL psoas"] if PSOAS.exists() and not quick else [])
+    pb_steps = 20 if quick else 40
+    out["pybullet_note"] = why if not ok else (
+        "example 20k skipped: PyBullet's loadSoftBody takes ~7 s for 5k vertices and grows ~quadratically "
+        "(minutes at 20k)" + ("; --quick: example 1k only" if quick else ""))
+    if ok:
+        for name in pb_names:
+            dt = dt_of(name, False)
+            model, _ = build_model(muscle(name), 1, False, device)
+            pb = pybullet_time(muscle(name), model, dt, pb_steps)
+            w1 = warp_fixed_steps(model, dt, pb_steps)
+            row1 = next(r for r in rows_m if r["case"] == name and r["variant"] == "surface")
+            del model
+            if name == base and "batch_1k" in keep:
+                batch = keep["batch_1k"]
+            else:
+                model, build_s = build_model(muscle(name), BATCH, False, device)
+                batch = _row(name, "surface", model, dt, build_s, warp_step_times(model, dt, target))
+                del model
+            pb_rows.append({"case": name, "vertices": int(muscle(name).mesh.vertex_count), "dt_s": dt,
+                            "pybullet": pb, "warp_same_steps_s": w1, "warp_1_world_best_s": row1["best_s"],
+                            "warp_batched_worlds": batch["worlds"], "warp_batched_per_muscle_s": batch["per_muscle_step_s"]})
+            log(f"  pybullet {name:12s}: {pb['step_s'] * 1e3:8.2f} ms/step (load {pb['load_s']:.1f} s) "
+                f"({time.perf_counter() - t_run:.0f} s)")
+    out["pybullet"] = pb_rows
+
+    # 4. bandwidth and the spring pass
+    out["bandwidth_numpy"] = numpy_bandwidth(200.0, repeats=3 if quick else 5)
+    out["bandwidth_warp"] = warp_bandwidth(device, 200.0, repeats=3 if quick else 5)
+    sm = keep.pop("spring_pass_model")
+    t_sp = spring_pass_time(sm, target)
+    out["kernels"] = {"worlds": sm.world_count, **kernel_breakdown(sm, dts[(base, False)], target)}
+    step_row = next(r for r in rows_w if r["worlds"] == sm.world_count and r["variant"] == "surface")
+    logical = sm.spring_count * spring_bytes()
+    compulsory = sm.spring_count * 24 + sm.particle_count * 48
+    out["spring_pass"] = {"worlds": sm.world_count, "springs": sm.spring_count, "particles": sm.particle_count,
+                          "time_s": t_sp, "springs_per_s": sm.spring_count / t_sp,
+                          "share_of_step": t_sp / step_row["uncaptured_s"],
+                          "logical_bytes": logical, "logical_gb_s": logical / t_sp / 1e9,
+                          "compulsory_bytes": compulsory, "compulsory_gb_s": compulsory / t_sp / 1e9,
+                          "working_set_mb": (sm.spring_count * 24 + sm.particle_count * 36) / 1e6}
+    del sm
+    out["wall_s"] = time.perf_counter() - t_run
+    return out
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _ms(x):
+    return "      -" if x is None else f"{x * 1e3:7.3f}"
+
+
+def _ratio(a, b):
+    return "     -" if a is None or b is None else f"{a / b:6.1f}"
+
+
+def report(res: dict) -> str:
+    L = []
+    mc = res["machine"]
+    L.append(f"warpmuscle simulator benchmark ({'--quick' if res['quick'] else 'default'}, device {res['device']})")
+    L.append(f"machine: {mc['platform']}, {mc.get('cpu_model', mc['processor'])}, {mc['cpu_count']} CPUs, "
+             f"Python {mc['python']}, numpy {mc['numpy']}, warp {mc['warp']}, pybullet {mc['pybullet']}")
+    L.append("note: Warp CPU kernels run on ONE thread (NVIDIA/warp #1309); numpy and PyBullet here are single-threaded "
+             "too, so every CPU figure is single-core")
+    cap = res["capture"]
+    L.append(f"graph capture on {res['device']}: {'supported' if cap['supported'] else 'NOT supported: ' + cap['note']}")
+    head = (f"{'case':12s} {'variant':8s} {'worlds':>6s} {'particles':>9s} {'springs':>9s} {'dt[s]':>7s} {'build[s]':>8s} "
+            f"{'step[ms]':>8s} {'capt[ms]':>8s} {'unc/cap':>7s} {'Mspr-st/s':>9s} {'Mpart-st/s':>10s} "
+            f"{'us/muscle':>9s} {'numpy[ms]':>9s} {'warp/np':>7s}")
+
+    def line(r):
+        return (f"{r['case']:12s} {r['variant']:8s} {r['worlds']:6d} {r['particles']:9d} {r['springs']:9d} "
+                f"{r['dt_s']:7.1e} {r['build_s']:8.2f} {_ms(r['uncaptured_s']):>8s} {_ms(r['captured_s']):>8s} "
+                f"{_ratio(r['uncaptured_s'], r['captured_s']):>7s} {r['spring_steps_per_s'] / 1e6:9.1f} "
+                f"{r['particle_steps_per_s'] / 1e6:10.2f} {r['per_muscle_step_s'] * 1e6:9.1f} "
+                f"{_ms(r.get('numpy_s')):>9s} {_ratio(r.get('numpy_s'), r['best_s']):>7s}")
+
+    L.append("")
+    L.append("1. SolverSemiImplicit.step against world count (replicated example 1k muscle); "
+             "throughput and warp/np from the faster of uncaptured/captured")
+    L.append(head)
+    L += [line(r) for r in res["worlds"]]
+    L.append("")
+    L.append("   ... against mesh size (one world each)")
+    L.append(head)
+    L += [line(r) for r in res["mesh"]]
+    notes = {r["capture_note"] for r in res["worlds"] + res["mesh"] if r["capture_note"]}
+    exact = all(r["capture_exact"] in (True, None) for r in res["worlds"] + res["mesh"])
+    L.append(f"   captured graph == uncaptured steps bit for bit: {exact}" + (f"; notes: {'; '.join(notes)}" if notes else ""))
+    L.append(f"   first step (module load / compile) {max(r['first_step_s'] for r in res['worlds']):.2f} s at most; "
+             f"preprocessing (fibres) {', '.join(f'{k} {v:.2f} s' for k, v in res['preprocess_s'].items())}")
+    L.append("")
+    L.append("2. numpy step (np.bincount accumulation, float32) vs Warp on the same Model arrays, 10 steps from rest:")
+    L.append(f"   {'case':12s} {'variant':8s} {'max|dq|[m]':>10s} {'tol[m]':>9s} {'moved[m]':>9s} {'max|dv|':>9s} "
+             f"{'max|v|':>9s} {'same':>5s} {'numpy[ms]':>9s} {'add.at[ms]':>10s} {'warp[ms]':>9s} {'warp/np':>7s} "
+             f"{'w/add.at':>8s}")
+    checks = [(r["case"], r["variant"], r["numpy_check"], r) for r in res["mesh"]]
+    checks.append(("example 1k", "fib x4w", res["numpy_check_4_worlds"], None))
+    for case, var, c, r in checks:
+        tail = (f"{_ms(r['numpy_s']):>9s} {_ms(r['numpy_addat_s']):>10s} {_ms(r['best_s']):>9s} "
+                f"{_ratio(r['numpy_s'], r['best_s']):>7s} {_ratio(r['numpy_addat_s'], r['best_s']):>8s}" if r else "")
+        L.append(f"   {case:12s} {var:8s} {c['max_dq_m']:10.2e} {c['tol_m']:9.1e} {c['moved_m']:9.2e} "
+                 f"{c['max_dv_m_s']:9.2e} {c['max_v_m_s']:9.2e} {str(c['ok']):>5s} {tail}")
+    rat = [r["numpy_s"] / r["best_s"] for r in res["worlds"] + res["mesh"] if r.get("numpy_s")]
+    one = [r["numpy_s"] / r["best_s"] for r in res["mesh"] if r.get("numpy_s")]
+    L.append("   numpy = one np.bincount per component over all spring/anchor/triangle contributions (the fast way); "
+             "add.at = the same with np.add.at")
+    if rat:
+        L.append(f"   warp/numpy per muscle-step: one world {min(one):.1f}x .. {max(one):.1f}x, all rows {min(rat):.1f}x .. "
+                 f"{max(rat):.1f}x; target >= 10x: {'met' if min(rat) >= 10 else 'NOT met'} "
+                 f"({sum(x >= 10 for x in rat)}/{len(rat)} rows reach it)")
+    L.append("")
+    L.append("3. PyBullet 3.2.7 mass-spring soft body (useMassSpring=1, useBendingSprings=1, deformable world, DIRECT, "
+             "anchored ends, same dt and step count)")
+    if not res["pybullet"]:
+        L.append(f"   skipped: {res['pybullet_note']}")
+    else:
+        L.append(f"   {'case':12s} {'verts':>6s} {'steps':>5s} {'load[s]':>7s} {'pb[ms]':>8s} {'warp1[ms]':>9s} "
+                 f"{'pb/warp1':>8s} {'warpB[us/mus]':>13s} {'pb/warpB':>8s} {'moved[m]':>9s} {'pb@1/240s[ms]':>13s} "
+                 f"{'moved[m]':>9s}")
+        for r in res["pybullet"]:
+            pb = r["pybullet"]
+            w1 = min(r["warp_same_steps_s"], r["warp_1_world_best_s"])
+            L.append(f"   {r['case']:12s} {r['vertices']:6d} {pb['steps']:5d} {pb['load_s']:7.2f} {pb['step_s'] * 1e3:8.2f} "
+                     f"{w1 * 1e3:9.3f} {pb['step_s'] / w1:8.1f} {r['warp_batched_per_muscle_s'] * 1e6:13.1f} "
+                     f"{pb['step_s'] / r['warp_batched_per_muscle_s']:8.1f} {pb['max_move_m']:9.2e} "
+                     f"{pb['step_s_dt_1_240'] * 1e3:13.2f} {pb['max_move_m_dt_1_240']:9.2e}")
+        best1 = min(r["pybullet"]["step_s"] / min(r["warp_same_steps_s"], r["warp_1_world_best_s"]) for r in res["pybullet"])
+        bestB = min(r["pybullet"]["step_s"] / r["warp_batched_per_muscle_s"] for r in res["pybullet"])
+        L.append("   pb@1/240s: the same body stepped on at PyBullet's default dt (its CG does more work per step; "
+                 "moved >> 1 m means it exploded, bullet3 #4070)")
+        L.append(f"   warp1 = one world (best of uncaptured/captured/{res['pybullet'][0]['pybullet']['steps']}-step run); "
+                 f"warpB = per muscle-step at {res['pybullet'][0]['warp_batched_worlds']} worlds")
+        L.append(f"   target >= 100x per muscle-step: one world {'met' if best1 >= 100 else 'NOT met'} (min {best1:.0f}x), "
+                 f"batched {'met' if bestB >= 100 else 'NOT met'} (min {bestB:.0f}x)")
+        eng = res["pybullet"][0]["pybullet"]["engine"]
+        L.append(f"   PyBullet engine: {', '.join(f'{k}={v}' for k, v in eng.items())} (its deformable world solves the "
+                 f"springs implicitly with CG; Warp's step is explicit)")
+        L.append(f"   note: {res['pybullet_note']}")
+    L.append("")
+    bn, bw, sp = res["bandwidth_numpy"], res["bandwidth_warp"], res["spring_pass"]
+    L.append("4. memory bandwidth and the spring-force pass")
+    L.append(f"   numpy STREAM-like triad a = b + s*c, 3 x {bn['array_mb']:.0f} MB float64, single thread: "
+             f"{bn['triad_gb_s']:.2f} GB/s (copy {bn['copy_gb_s']:.2f} GB/s), counted 24 B/element")
+    L.append(f"   Warp triad kernel on {res['device']}, 3 x {bw['array_mb']:.0f} MB float32: {bw['triad_gb_s']:.2f} GB/s")
+    L.append(f"   spring pass (eval_spring_forces alone) at {sp['worlds']} worlds: {sp['springs']} springs in "
+             f"{sp['time_s'] * 1e3:.2f} ms = {sp['springs_per_s'] / 1e6:.1f} M springs/s, "
+             f"{100 * sp['share_of_step']:.0f}% of the uncaptured step; working set {sp['working_set_mb']:.0f} MB")
+    L.append(f"   byte model per spring ({spring_bytes()} B): " + ", ".join(f"{k} {v}" for k, v in SPRING_BYTES.items()))
+    L.append(f"   -> logical traffic {sp['logical_gb_s']:.2f} GB/s = {sp['logical_gb_s'] / bn['triad_gb_s']:.2f} of the "
+             f"numpy triad, {sp['logical_gb_s'] / bw['triad_gb_s']:.2f} of the Warp triad")
+    L.append(f"   compulsory traffic (spring arrays once, 24 B/spring, + q, qd read, f read+write once, 48 B/particle): "
+             f"{sp['compulsory_gb_s']:.2f} GB/s = {sp['compulsory_gb_s'] / bn['triad_gb_s']:.2f} of the numpy triad, "
+             f"{sp['compulsory_gb_s'] / bw['triad_gb_s']:.2f} of the Warp triad")
+    kb = dict(res["kernels"])
+    kw = kb.pop("worlds")
+    whole = kb.pop("whole step")
+    L.append(f"   stages of one step at {kw} worlds (ms, share of the whole {whole * 1e3:.2f} ms uncaptured step): "
+             + ", ".join(f"{k} {v * 1e3:.2f} ({100 * v / whole:.0f}%)" for k, v in kb.items()))
+    L.append(f"total benchmark time {res['wall_s']:.0f} s")
+    return "\n".join(L)
+
+
+# ----------------------------------------------------------------------------- asv
+
+
+class SimulatorSuite:
+    """asv-style suite: one Warp step of the replicated example 1k muscle, by world count."""
+
+    params = [1, 16, 256]
+    param_names = ["worlds"]
+
+    def setup(self, worlds):
+        self.model, _ = build_model(Muscle(*mesh_cases()[0]), worlds, False, "cpu")
+        self.solver = SolverSemiImplicit(self.model)
+        self.s0, self.s1 = self.model.state(), self.model.state()
+        self.control = self.model.control()
+        self.solver.step(self.s0, self.s1, self.control, DT_MAX)
+
+    def time_step(self, worlds):
+        self.solver.step(self.s0, self.s1, self.control, DT_MAX)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="worlds up to 64, shorter timings, PyBullet on 1k only (< 1 min)")
+    ap.add_argument("--device", default="cpu", help="Warp device of the models (cpu, cuda, cuda:0)")
+    ap.add_argument("--worlds", help="comma-separated world counts of the sweep (default 1,4,...,1024; "
+                                     "--quick: up to 64, on cuda 1,16,256,1024)")
+    ap.add_argument("--json", help="write the figures here")
+    args = ap.parse_args(argv)
+    wp.config.quiet = True
+    worlds = [int(w) for w in args.worlds.split(",")] if args.worlds else None
+    res = run(args.quick, args.device, log=lambda s: print(s, file=sys.stderr, flush=True), worlds=worlds)
+    print(report(res))
+    if args.json:
+        res["command"] = " ".join(sys.argv)
+        Path(args.json).write_text(json.dumps(res, indent=2, default=float))
+
+
+if __name__ == "__main__":
+    main()
