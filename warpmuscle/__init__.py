@@ -43,10 +43,13 @@ def run(scene="lower_limb", output=None, config=None, *, quiet=True, **config_ch
     return run_study(scene, output, cfg, quiet=quiet)
 
 
+from . import sweep  # noqa: E402  (the module is callable: warpmuscle.sweep(...) runs a sweep)
+
 __all__ = [
     "__version__",
     "load_scene",
     "run",
+    "sweep",
     "WarpMuscleError",
     "Mesh",
     "MuscleFibres",

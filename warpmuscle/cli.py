@@ -62,10 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--cache-dir", default=".warpmuscle_cache", help="preprocessing cache folder")
     pr.add_argument("--method", default="fd_poly", help="moment-arm method of the printed table")
     pr.add_argument("--quiet", "-q", action="store_true")
-    pr.set_defaults(func=cmd_run)
+    # its command and the --set/--config/--seed/--fresh flags come from cli_sweep.add_parsers below
 
-    rp = sub.add_parser("report", help="metrics as CSV/Markdown, a heatmap and per-muscle figures of a run file")
-    rp.add_argument("file", help="an HDF5 file written by `warpmuscle run`")
+    rp = sub.add_parser("report", help="metrics as CSV/Markdown, a heatmap and per-muscle figures of a run or "
+                                       "sweep file")
+    rp.add_argument("file", help="an HDF5 file written by `warpmuscle run` or `warpmuscle sweep`")
     rp.add_argument("--out", default="report", help="output folder")
     rp.add_argument("--method", default="fd_poly", help="moment-arm method of the heatmap")
     rp.set_defaults(func=cmd_report)
@@ -94,53 +95,11 @@ def build_parser() -> argparse.ArgumentParser:
     sr.add_argument("--cache-dir", default=".warpmuscle_cache", help="preprocessing cache folder")
     sr.set_defaults(func=cmd_scene_render)
     sc.set_defaults(func=lambda a: (sc.print_help(), 2)[1])
+
+    from . import cli_sweep
+
+    cli_sweep.add_parsers(sub)  # `sweep`, and --set/--config/--seed/--fresh (resumable) for `run`
     return p
-
-
-def cmd_run(args) -> int:
-    import dataclasses
-
-    from .sim.sweep import SweepSettings
-    from .study import StudyConfig, format_table, run_study
-
-    _check_writable(args.output)
-    cfg = StudyConfig(cache_dir=args.cache_dir, device=args.device)
-    changes = {}
-    if args.muscles:
-        changes["muscles"] = tuple(m.strip() for m in args.muscles.split(",") if m.strip())
-    if args.sweeps:
-        changes["sweeps"] = tuple(m.strip() for m in args.sweeps.split(",") if m.strip())
-    if args.thresholds:
-        try:
-            changes["thresholds_deg"] = tuple(float(t) for t in args.thresholds.split(","))
-        except ValueError:
-            raise WarpMuscleError(f"--thresholds must be numbers, got {args.thresholds!r}") from None
-    sweep = {}
-    if args.integrator:
-        sweep["integrator"] = args.integrator
-    if args.dt:
-        sweep["dt"] = args.dt
-    if sweep:
-        changes["sweep"] = dataclasses.replace(SweepSettings(), **sweep)
-    cfg = dataclasses.replace(cfg, **changes)
-    from .scene import load_scene
-
-    scene = load_scene(args.scene)
-    for sw in cfg.sweeps or ():
-        if sw not in scene.sweeps:
-            from .errors import suggest
-
-            raise WarpMuscleError(f"scene '{scene.name}' has no sweep '{sw}'{suggest(sw, scene.sweeps)}")
-    t0 = time.perf_counter()
-    res = run_study(scene, args.output, cfg, quiet=args.quiet, command=["warpmuscle"] + sys.argv[1:])
-    wall = time.perf_counter() - t0
-    if not args.quiet:
-        print(format_table(res.metrics, args.method))
-    frames = sum(len(f.angles) for f in res.frames.values())
-    div = [f"{m}/{s}" for (m, s), f in res.frames.items() if f.status["diverged"]]
-    print(f"wrote {args.output}: {len(res.analyses)} muscle-sweeps, {frames} muscle-frames in {wall:.1f} s "
-          f"({frames / wall:.1f} muscle-frames/s)" + (f"; DIVERGED: {', '.join(div)}" if div else ""))
-    return 1 if div else 0
 
 
 def cmd_report(args) -> int:

@@ -33,6 +33,10 @@ def write_report(path: str, out: str, method: str = "fd_poly") -> list[str]:
 
     if not os.path.isfile(path):
         raise WarpMuscleError(f"{path}: file not found")
+    from .sweep import is_sweep_file, write_sweep_report
+
+    if is_sweep_file(path):
+        return write_sweep_report(path, out, method=method)
     try:
         h5 = h5py.File(path, "r")
     except OSError as exc:

@@ -1,0 +1,370 @@
+"""Parameter sweeps: packing, parallel = sequential, Dask = processes, resume after SIGKILL, failures,
+worker deaths, the lock, `run --set/--config/--seed` and clear errors. Every cell is tiny: the
+default scene's gem_r alone, 9 fibres, the hip sweep in 25 deg steps (6 frames), few substeps."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+import importlib  # noqa: E402
+
+from warpmuscle.cli_sweep import main  # noqa: E402
+
+S = importlib.import_module("warpmuscle.sweep")  # the module (warpmuscle.sweep may name the function)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _base(cache) -> str:
+    return f"""
+[study]
+muscles = ["gem_r"]
+thresholds_deg = [5]
+cache_dir = "{cache}"
+
+[scene.muscles.gem_r]
+n_fibres = 9
+
+[scene.sweeps.hip_flexion]
+step_deg = 25
+
+[sweep]
+min_substeps = 60
+max_substeps = 200
+"""
+
+
+GRID = """
+[grid]
+"sim.stiffness_frequency" = [1000, 1500]
+"sweep.dt" = [1e-4, 8e-5, 6e-5]
+"study.thresholds_deg" = [[5], [5, 10]]
+"""
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    return tmp_path_factory.mktemp("sweep")
+
+
+@pytest.fixture(scope="module")
+def spec(work):
+    """12 cells in 3 simulations (per dt: 2 stiffness variants as worlds, 2 threshold sets shared)."""
+    p = work / "grid.toml"
+    p.write_text(_base(work / "cache") + GRID)
+    return p
+
+
+@pytest.fixture(scope="module")
+def reference(spec, work):
+    """The sweep run cell after cell in this process (workers=1)."""
+    out = work / "sequential.h5"
+    res = S.sweep(spec, out, workers=1)
+    assert res.exit_code == 0, res.summary()
+    return out, res
+
+
+def _cells(path) -> dict:
+    """{cell id: {dataset path: array}} of every completed cell."""
+    out = {}
+    with h5py.File(path, "r") as h5:
+        for cid, g in h5["cell"].items():
+            d = {}
+            g.visititems(lambda n, o: d.__setitem__(n, o[()]) if isinstance(o, h5py.Dataset) else None)
+            out[cid] = d
+    return out
+
+
+def _assert_same(a, b) -> None:
+    A, B = _cells(a), _cells(b)
+    assert A.keys() == B.keys()
+    for cid in A:
+        assert A[cid].keys() == B[cid].keys(), cid
+        for name, x in A[cid].items():
+            y = B[cid][name]
+            if x.dtype.names:
+                assert x.tobytes() == y.tobytes(), (cid, name)
+            else:
+                np.testing.assert_array_equal(x, y, err_msg=f"{cid} {name}")
+
+
+def _run_ids(path) -> dict:
+    with h5py.File(path, "r") as h5:
+        return {cid: g.attrs["run_id"] for cid, g in h5["cell"].items() if g.attrs["status"] in ("ok", "diverged")}
+
+
+def test_packing_and_the_file_layout(reference):
+    """12 cells become 3 simulations of 2 worlds; thresholds share a run; /cells lists every cell
+    with its parameters; each cell group holds the run-file content."""
+    out, res = reference
+    assert res.computed == 12 and res.resumed == 0 and len(res.cells) == 12
+    rows = S.read_cells(out)
+    assert [r["status"] for r in rows] == ["ok"] * 12
+    assert all(r["batch_size"] == 4 and r["wall_time_s"] > 0 and np.isfinite(r["summary_rms_cm"]) for r in rows)
+    with h5py.File(out, "r") as h5:
+        assert S.is_sweep_file(h5) and h5.attrs["format"] == "warpmuscle-sweep"
+        assert "spec" in h5.attrs and "code_version" in h5.attrs
+        by_params = {}
+        for cid, g in h5["cell"].items():
+            p = __import__("json").loads(g.attrs["params"])
+            by_params[(p["sim.stiffness_frequency"], p["sweep.dt"], tuple(p["study.thresholds_deg"]))] = g
+            assert {"metrics", "muscles"} <= set(g) and "config" in g.attrs
+            lines = set(g["muscles/gem_r/hip_flexion/lines"])
+            assert ("adaptive_10deg" in lines) == (len(p["study.thresholds_deg"]) == 2)
+            assert len(g["muscles/gem_r/hip_flexion/angle"]) == 6
+        one, two = by_params[(1000.0, 1e-4, (5.0,))], by_params[(1000.0, 1e-4, (5.0, 10.0))]
+        np.testing.assert_array_equal(one["muscles/gem_r/hip_flexion/lines/adaptive_5deg/moment_arm"][()],
+                                      two["muscles/gem_r/hip_flexion/lines/adaptive_5deg/moment_arm"][()])
+        assert one.attrs["batch"] == two.attrs["batch"]  # one simulation for both
+        assert by_params[(1500.0, 1e-4, (5.0,))].attrs["batch"] == one.attrs["batch"]  # stiffness packed
+        assert by_params[(1000.0, 8e-5, (5.0,))].attrs["batch"] != one.attrs["batch"]  # dt is not
+
+
+def test_two_workers_equal_one(reference, spec, work):
+    """The same cells over 2 spawned worker processes give identical numbers."""
+    out = work / "parallel.h5"
+    res = S.sweep(spec, out, workers=2)
+    assert res.exit_code == 0, res.summary()
+    _assert_same(reference[0], out)
+
+
+def test_dask_local_cluster_equals_processes(reference, spec, work):
+    """The Dask path (an in-process LocalCluster) gives the same numbers."""
+    distributed = pytest.importorskip("distributed")
+    import logging
+
+    out = work / "dask.h5"
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None,
+                                  silence_logs=logging.ERROR) as cluster:
+        res = S.sweep(spec, out, scheduler=cluster)
+    assert res.exit_code == 0, res.summary()
+    _assert_same(reference[0], out)
+
+
+def test_sigkill_then_rerun_resumes(reference, spec, work):
+    """Kill the sweep (SIGKILL) after its first simulation was written: the file is readable, and the
+    rerun keeps those cells (not recomputed), computes the rest, equals an uninterrupted run."""
+    out = work / "killed.h5"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "warpmuscle.cli_sweep", "sweep", str(spec), "-o", str(out), "-q"],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    done = []
+    deadline = time.time() + 60
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if out.exists():
+                try:
+                    done = [r for r in S.read_cells(out) if r["status"] == "ok"]
+                except Exception:  # noqa: BLE001 - polling a file being renamed into place
+                    done = []
+                if done:
+                    break
+            time.sleep(0.02)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert done, f"the sweep wrote no cell in time: {proc.stderr.read().decode()[-2000:]}"
+    assert len(done) < 12, "the sweep finished before it was killed"
+    before = _run_ids(out)  # readable after the kill
+    assert len(before) in (4, 8) and set(before) == {r["id"] for r in done}
+    res = S.sweep(spec, out, workers=1)
+    assert res.exit_code == 0 and res.resumed == len(before) and res.computed == 12 - len(before)
+    assert res.took_over_lock == proc.pid  # the killed run's lock was stale
+    after = _run_ids(out)
+    assert all(after[cid] == rid for cid, rid in before.items())  # not recomputed
+    assert len(set(after.values())) == 2
+    _assert_same(reference[0], out)
+    assert not list(work.glob(".killed.h5.*.tmp")) and not (work / "killed.h5.lock").exists()
+    again = S.sweep(spec, out)  # a third run computes nothing
+    assert again.computed == 0 and again.resumed == 12
+
+
+def test_a_failing_cell_is_recorded_and_the_rest_complete(work, capsys):
+    """A value only the preprocessing rejects fails its cell; the sweep goes on; exit status 1."""
+    p = work / "fail.toml"
+    p.write_text(_base(work / "cache") + '\n[grid]\n"scene.muscles.gem_r.template" = ["parallel", "bogus"]\n')
+    out = work / "fail.h5"
+    assert main(["sweep", str(p), "-o", str(out), "-q"]) == 1
+    text = capsys.readouterr().out
+    assert "1 ok, 1 failed" in text and "FAILED" in text and "bogus" in text
+    rows = {r["params"]["scene.muscles.gem_r.template"]: r for r in S.read_cells(out)}
+    assert rows["parallel"]["status"] == "ok" and rows["bogus"]["status"] == "failed"
+    assert "template" in rows["bogus"]["error"]
+    with h5py.File(out, "r") as h5:
+        assert "muscles" in h5["cell"][rows["parallel"]["id"]]
+        assert "Traceback" in h5["cell"][rows["bogus"]["id"]].attrs["traceback"]
+
+
+def test_a_dying_worker_is_retried_once_then_failed(work, monkeypatch):
+    """A worker process that dies (test hook: os._exit) has its cell retried once, alone, then
+    recorded as failed; the other cell completes."""
+    p = work / "die.toml"
+    p.write_text(_base(work / "cache") + '\n[options]\npack = false\n\n[grid]\n"sim.stiffness_frequency" = [1000, 1500]\n')
+    monkeypatch.setenv(S._TEST_EXIT_ENV, "sim.stiffness_frequency=1000")
+    res = S.sweep(p, work / "die.h5", workers=2)
+    st = {r["params"]["sim.stiffness_frequency"]: r for r in res.cells}
+    assert st[1500.0]["status"] == "ok"
+    assert st[1000.0]["status"] == "failed" and "died 2 times" in st[1000.0]["error"]
+    assert res.exit_code == 1 and "FAILED" in res.summary()
+    with h5py.File(work / "die.h5", "r") as h5:
+        assert h5["cell"][st[1000.0]["id"]].attrs["attempts"] == 2
+
+
+def test_the_lock_refuses_a_second_writer(spec, work):
+    """While one process holds the output, a second is refused (and a dead holder's lock taken over)."""
+    out = work / "locked.h5"
+    with S.OutputLock(out):
+        with pytest.raises(S.SweepLocked, match=f"PID {os.getpid()}"):
+            S.sweep(spec, out)
+        assert main(["sweep", str(spec), "-o", str(out)]) == 2
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    Path(str(out) + ".lock").write_text(f"{dead.pid} somehost\n")
+    with S.OutputLock(out) as lock:
+        assert lock.took_over == dead.pid
+    assert not Path(str(out) + ".lock").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["run", "--set", "sim.stifness_frequency=2000"], "did you mean 'sim.stiffness_frequency'"),
+    (["run", "--set", "swep.dt=1e-4"], "did you mean 'sweep.dt'"),
+    (["run", "--set", "sweep.dt=-1"], "sweep.dt = -1: must be positive"),
+    (["run", "--set", "sweep.integrator=xpdb"], "must be 'semi_implicit' or 'xpbd'"),
+    (["run", "--set", "study.scene=nope"], "unknown scene 'nope'"),
+    (["run", "--set", "scene.muscles.gem_rr.n_fibres=9"], "no muscle 'gem_rr' (did you mean 'gem_r'?)"),
+    (["run", "--set", "scene.muscles.gem_r.n_fibre=9"], "did you mean 'n_fibres'"),
+    (["run", "--set", "sweep.min_substeps=500", "--set", "sweep.max_substeps=100"], "min_substeps"),
+    (["run", "--set", "nokey"], "expected KEY=VALUE"),
+    (["run", "--config", "/nonexistent/c.toml"], "config file not found"),
+    (["run", "--output", "/nonexistent/dir/x.h5"], "does not exist"),
+    (["sweep", "/nonexistent/s.toml", "-o", "x.h5"], "sweep file not found"),
+])
+def test_bad_input_is_one_clear_line(args, message, capsys):
+    """Unknown names get the nearest suggestion; bad values, files and outputs are named."""
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[grd]\n", "unknown table 'grd' (did you mean 'grid'?)"),
+    ('[grid]\n"sweep.dt" = 1e-4\n', "must be a non-empty list"),
+    ('[grid]\n"sim.densty" = [1000.0]\n', "did you mean 'sim.density'"),
+    ('[grid]\n"sim.fibre_pretension" = [0.1, 1.5]\n', "sim.fibre_pretension = 1.5: must be in [0, 1)"),
+    ('[options]\nmax_bach = 2\n', "did you mean 'max_batch'"),
+    ('[grid]\n"study.muscles" = [["gem_r"], ["gemr"]]\n', "no muscle 'gemr'"),
+])
+def test_bad_sweep_files_name_file_key_and_value(work, text, message):
+    p = work / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(S.SweepError) as e:
+        S.load_spec(p)
+    assert message in str(e.value) and str(p) in str(e.value)
+
+
+def test_run_with_set_config_seed_resumes_per_sweep(work, capsys, monkeypatch):
+    """`run --config/--set/--seed` writes the usual run file (same numbers as run_study); a run
+    interrupted after its first sweep resumes from that sweep's partial result."""
+    from warpmuscle.scene import load_scene
+    from warpmuscle.study import run_study
+
+    cfg = work / "run.toml"
+    cfg.write_text(_base(work / "cache").replace('muscles = ["gem_r"]', 'muscles = ["gem_r"]\nsweeps = ["hip_flexion", "knee_flexion"]'))
+    out = work / "run.h5"
+    args = ["run", "--config", str(cfg), "--set", "sim.stiffness_frequency=1200", "--seed", "7", "-o", str(out), "-q"]
+    real = S._simulate_all
+    calls = []
+
+    def interrupted(sc, c, fibres, muscles, sweeps, variants, bars=False):
+        if sweeps == ["knee_flexion"]:
+            raise KeyboardInterrupt
+        return real(sc, c, fibres, muscles, sweeps, variants, bars)
+
+    monkeypatch.setattr(S, "_simulate_all", interrupted)
+    assert main(args) == 130
+    assert (work / ".run.h5.partial" / "hip_flexion.pkl").is_file() and not out.exists()
+
+    def counting(sc, c, fibres, muscles, sweeps, variants, bars=False):
+        calls.append(tuple(sweeps))
+        return real(sc, c, fibres, muscles, sweeps, variants, bars)
+
+    monkeypatch.setattr(S, "_simulate_all", counting)
+    capsys.readouterr()
+    assert main(args) == 0
+    assert calls == [("knee_flexion",)] and "resumed hip_flexion" in capsys.readouterr().out
+    assert not (work / ".run.h5.partial").exists()
+    cell = S.build_cell(S.load_config_file(cfg) | {"sim.stiffness_frequency": 1200.0, "study.seed": 7})
+    ref = run_study(load_scene("lower_limb", cell.scene_overrides), None, cell.config, quiet=True)
+    with h5py.File(out, "r") as h5:
+        assert h5.attrs["format"] == "warpmuscle-run" and h5.attrs["seed"] == 7
+        assert '"stiffness_frequency": 1200.0' in h5.attrs["config"]
+        g = h5["muscles/gem_r/hip_flexion"]
+        np.testing.assert_array_equal(g["fibers/moment_arm_smoothed"][()],
+                                      ref.analyses[("gem_r", "hip_flexion")].moment_arms["fibres"]["fd_poly"])
+        assert len(h5["metrics"]) == len(ref.metrics)
+
+
+def test_speed_accuracy_plot_and_report(reference, work, tmp_path):
+    """plot_speed_accuracy gives a Figure with the Pareto front; report files for a sweep file."""
+    from matplotlib.figure import Figure
+
+    out, _ = reference
+    fig = S.plot_speed_accuracy(out)
+    assert isinstance(fig, Figure)
+    ax, side = fig.axes
+    assert {"Pareto front", "reference"} <= {t.get_text() for t in ax.get_legend().get_texts()}
+    assert "(ref)" in side.texts[0].get_text() and "Pareto front" in side.texts[0].get_text()
+    fig2 = S.plot_speed_accuracy(out, reference="fibres", line="fiber_centroid")
+    assert isinstance(fig2, Figure)
+    files = S.write_sweep_report(out, str(tmp_path / "rep"))
+    assert [os.path.basename(f) for f in files] == ["cells.csv", "cells.md", "speed_accuracy.png"]
+    assert (tmp_path / "rep" / "speed_accuracy.png").stat().st_size > 10_000
+    t = np.array([1.0, 2.0, 3.0, 4.0])
+    assert S.pareto_front(t, np.array([5.0, 6.0, 1.0, 2.0])) == [0, 2]
+    assert not S.is_sweep_file(str(tmp_path / "rep" / "cells.csv"))
+
+
+def test_the_module_is_callable_as_the_function(tmp_path):
+    """``wm.sweep(...)`` runs a sweep whether the package exports the module or the function."""
+    import warpmuscle
+
+    with pytest.raises(S.SweepError, match="sweep file not found"):
+        S(tmp_path / "missing.toml", tmp_path / "x.h5")
+    fn = getattr(warpmuscle, "sweep", S)
+    assert callable(fn)
+
+
+def test_set_values_parse_as_toml_literals():
+    assert S.parse_assignments(["sweep.dt=5e-5", "sweep.integrator=xpbd", "study.thresholds_deg=[3,10]",
+                                "scene.builder.n_around=16", "sim.stiffness_frequency=none",
+                                "study.muscles=gem_r,psoas_r"]) == {
+        "sweep.dt": 5e-5, "sweep.integrator": "xpbd", "study.thresholds_deg": (3.0, 10.0),
+        "scene.builder.n_around": 16, "sim.stiffness_frequency": None, "study.muscles": ("gem_r", "psoas_r")}
+
+
+def test_example_sweep_file_parses():
+    spec = S.load_spec(ROOT / "scenes" / "sweeps" / "example_sweep.toml")
+    assert len(spec.cells) >= 4
+    jobs = S._plan(spec.cells, {c.id for c in spec.cells}, spec.options)
+    assert len(jobs) < len(spec.cells)  # something is packed
+
+
+def test_sweep_refuses_a_foreign_output_and_set_on_a_varied_key(spec, work):
+    foreign = work / "foreign.h5"
+    with h5py.File(foreign, "w") as h5:
+        h5.attrs["format"] = "warpmuscle-run"
+    with pytest.raises(S.SweepError, match="not a warpmuscle sweep file"):
+        S.sweep(spec, foreign, fresh=True)
+    with pytest.raises(S.SweepError, match="would win over --set"):
+        S.load_spec(spec, {"sweep.dt": 1e-4})
