@@ -74,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     bp = sub.add_parser("bench", help="benchmarks: throughput, accuracy against speed, stability, scaling",
                         description="Run benchmarks; writes JSON (with machine, device, versions, command) and "
                                     "PNG charts to --out and prints a summary.")
-    bp.add_argument("what", nargs="?", default="all", choices=["throughput", "accuracy", "stability", "scaling", "all"])
+    bp.add_argument("what", nargs="?", default="all",
+                    choices=["throughput", "accuracy", "stability", "scaling", "endtoend", "all"])
     bp.add_argument("--out", default="bench", help="output folder")
     bp.add_argument("--quick", action="store_true", help="fewer points, for a smoke run")
     bp.add_argument("--device", default="cpu")
@@ -115,7 +116,8 @@ def cmd_bench(args) -> int:
     from .bench import machine_info, save_json
 
     os.makedirs(args.out, exist_ok=True)
-    kinds = ["throughput", "accuracy", "stability", "scaling"] if args.what == "all" else [args.what]
+    kinds = (["throughput", "accuracy", "stability", "scaling", "endtoend"] if args.what == "all"
+             else [args.what])
     log = print
     for kind in kinds:
         t0 = time.perf_counter()
@@ -152,11 +154,16 @@ def cmd_bench(args) -> int:
                       f"{' (BLOWN UP)' if r['blown_up'] else ''}; max jump FD {r['max_jump_fd_cm']:7.2f} cm, "
                       f"fixed topology {r['max_jump_fixed_topology_cm']:6.2f} cm, virtual work "
                       f"{r['max_jump_virtual_work_cm']:6.2f} cm")
-        else:
+        elif kind == "scaling":
             from .bench import scaling as C
 
             res = C.run(quick=args.quick, cache_dir=args.cache_dir, log=log)
             C.figure(res).savefig(os.path.join(args.out, "scaling.png"), dpi=110)
+        else:
+            from .bench import endtoend as E
+
+            res = E.run(quick=args.quick, cache_dir=args.cache_dir, log=log)
+            E.figure(res).savefig(os.path.join(args.out, "endtoend.png"), dpi=110)
         res = {"kind": kind, "machine": machine_info(args.device), "wall_s": time.perf_counter() - t0, **res}
         save_json(res, os.path.join(args.out, f"{kind}.json"))
         print(f"   ({kind}: {res['wall_s']:.0f} s; wrote {args.out}/{kind}.json)")
