@@ -298,11 +298,9 @@ def cmd_preprocess(args) -> int:
 
 
 def _check_writable(path: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path)) or "."
-    if not os.path.isdir(folder):
-        raise WarpMuscleError(f"{path}: output folder {folder} does not exist")
-    if not os.access(folder, os.W_OK):
-        raise WarpMuscleError(f"{path}: output folder {folder} is not writable")
+    from .h5io import check_output_path
+
+    check_output_path(path)
 
 
 def _print_summary(res, args, wall: float) -> None:

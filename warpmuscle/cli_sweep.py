@@ -140,31 +140,11 @@ def cmd_sweep(args) -> int:
     return res.exit_code
 
 
-def _parser() -> argparse.ArgumentParser:
-    from .cli import build_parser
-
-    p = build_parser()
-    sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
-    if "sweep" not in sub.choices:
-        add_parsers(sub)
-    return p
-
-
 def main(argv=None) -> int:
-    """The ``warpmuscle`` command line with the sweep parsers (``python -m warpmuscle.cli_sweep``)."""
-    parser = _parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    try:
-        return int(args.func(args) or 0)
-    except WarpMuscleError as exc:
-        print(f"warpmuscle: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("warpmuscle: interrupted", file=sys.stderr)
-        return 130
+    """The ``warpmuscle`` command line (``python -m warpmuscle.cli_sweep`` runs the same as ``warpmuscle``)."""
+    from .cli import main as _main
+
+    return _main(argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -18,10 +18,26 @@ import tempfile
 
 import numpy as np
 
-__all__ = ["FORMAT_VERSION", "root_attributes", "write_array", "atomic_h5", "package_versions",
+__all__ = ["check_output_path", "FORMAT_VERSION", "root_attributes", "write_array", "atomic_h5", "package_versions",
            "git_revision"]
 
 FORMAT_VERSION = "1"
+
+
+def check_output_path(path, error=None) -> None:
+    """Refuse an output path whose folder is missing or unwritable, or that is a folder, with a
+    clear message (``error``: the exception class, default WarpMuscleError)."""
+    from .errors import WarpMuscleError
+
+    error = error or WarpMuscleError
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path)) or "."
+    if not os.path.isdir(folder):
+        raise error(f"{path}: output folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise error(f"{path}: output folder {folder} is not writable")
+    if os.path.isdir(path):
+        raise error(f"{path}: is a folder, not a file")
 
 
 def package_versions() -> dict:

@@ -808,13 +808,9 @@ class OutputLock:
 
 
 def _check_output(output: str) -> None:
-    folder = os.path.dirname(os.path.abspath(output)) or "."
-    if not os.path.isdir(folder):
-        raise SweepError(f"{output}: output folder {folder} does not exist")
-    if not os.access(folder, os.W_OK):
-        raise SweepError(f"{output}: output folder {folder} is not writable")
-    if os.path.isdir(output):
-        raise SweepError(f"{output}: is a folder, not a file")
+    from .h5io import check_output_path
+
+    check_output_path(output, SweepError)
 
 
 def _clean_temporaries(output: str) -> None:
