@@ -111,6 +111,9 @@ def atomic_h5(path, mode: str = "w"):
     try:
         with h5py.File(tmp, mode) as h5:
             yield h5
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file ordinary permissions
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
