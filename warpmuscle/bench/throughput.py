@@ -903,3 +903,32 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+
+
+def figure(res: dict):
+    """Spring-steps/s against world count (surface and fibres) and per-muscle-step time against mesh
+    size, with numpy's on the same arrays."""
+    from ..plots import _figure
+
+    fig = _figure(figsize=(12, 4.5), layout="constrained")
+    a1, a2 = fig.subplots(1, 2)
+    for variant in ("surface", "fibres"):
+        rows = [r for r in res["worlds"] if r["variant"] == variant]
+        a1.plot([r["worlds"] for r in rows], [r["spring_steps_per_s"] / 1e6 for r in rows], "o-", label=f"Warp, {variant}")
+        rn = [r for r in rows if r.get("numpy_s")]
+        a1.plot([r["worlds"] for r in rn], [r["springs"] / r["numpy_s"] / 1e6 for r in rn], "x--",
+                label=f"numpy, {variant}")
+    a1.set_xscale("log", base=2)
+    a1.set_xlabel("Worlds in one batch")
+    a1.set_ylabel("M spring-steps / s (one CPU thread)")
+    a1.legend(fontsize=8)
+    rows = res["mesh"]
+    labels = [f"{r['case']}\n{r['variant']}" for r in rows]
+    x = np.arange(len(rows))
+    a2.bar(x - 0.2, [r["best_s"] * 1e3 for r in rows], 0.4, label="Warp")
+    a2.bar(x + 0.2, [(r.get("numpy_s") or np.nan) * 1e3 for r in rows], 0.4, label="numpy")
+    a2.set_xticks(x, labels, fontsize=7)
+    a2.set_ylabel("ms per step (one world)")
+    a2.set_yscale("log")
+    a2.legend(fontsize=8)
+    return fig
