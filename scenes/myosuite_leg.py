@@ -34,7 +34,7 @@ def build(options: dict, ctx) -> dict:
     from ..preprocess.pipeline import PreprocessParams
     from ..scene import BodySpec, MuscleSpec
 
-    allowed = {"side", "muscles", "n_around", "n_along", "clearance", "tendon_radius_ratio"}
+    allowed = {"side", "muscles", "n_around", "n_along", "clearance", "tendon_radius_ratio", "hold_via_points"}
     ctx.keys(options, allowed, "[builder]")
     side = options.get("side", "r")
     try:
@@ -67,7 +67,8 @@ def build(options: dict, ctx) -> dict:
         gen = {"kind": "fusiform", "volume": mp.volume(SIGMA[mp.source]),
                "n_around": int(options.get("n_around", 24)), "n_along": int(options.get("n_along", 48)),
                "clearance": float(options.get("clearance", 0.001)),
-               "tendon_radius_ratio": float(options.get("tendon_radius_ratio", 0.25))}
+               "tendon_radius_ratio": float(options.get("tendon_radius_ratio", 0.25)),
+               "hold_via_points": bool(options.get("hold_via_points", True))}
         muscles[name] = MuscleSpec(
             name=name, origin_body=path[0][0], insertion_body=path[-1][0],
             origin={"path_end": "origin", "units": "m"}, insertion={"path_end": "insertion", "units": "m"},

@@ -35,6 +35,7 @@ class WorldSpec:
     extra_rest: np.ndarray | None = None
     extra_stiffness: np.ndarray | None = None
     particle_mass: float | None = None  #: override: every particle this mass [kg] (tests)
+    holds: list = field(default_factory=list)  #: [(vertex ids, bone, (R, t))] soft zero-length anchors to bones
 
 
 def _bending_pairs(faces: np.ndarray) -> np.ndarray:
@@ -228,8 +229,12 @@ class ModelBuilder:
         rest = np.linalg.norm(q0[springs[:, 1]] - q0[springs[:, 0]], axis=1)
         if w.extra_springs is not None and w.extra_rest is not None:
             rest[-len(w.extra_springs):] = w.extra_rest
-        if p.fibre_pretension:
-            rest = np.where(kind == 2, rest * (1.0 - p.fibre_pretension), rest)
+        if p.fibre_pretension and w.fibres is not None:
+            # the network's along-fibre springs only (test springs keep their rest lengths)
+            n_net = len(springs) - (0 if w.extra_springs is None else len(w.extra_springs))
+            fibre = np.zeros(len(springs), bool)
+            fibre[:n_net] = kind[:n_net] == 2
+            rest = np.where(fibre, rest * (1.0 - p.fibre_pretension), rest)
         # stiffness per unit coefficient [N/m]: mass-normalised (Bullet-like) or absolute
         scale = float(mass[0] * p.stiffness_frequency ** 2) if p.stiffness_frequency else float(p.stiffness_scale)
         # damping: a fraction of each spring's critical damping 2 sqrt(k m_eff), m_eff = m/2
@@ -249,6 +254,12 @@ class ModelBuilder:
                 anchor_p.append(nb)
                 anchor_b.append(np.full(len(nb), b))
                 anchor_l.append((q0[nb] - t) @ np.asarray(R))
+        for ids, b, (R, t) in w.holds:
+            ids = np.asarray(ids, np.int64)
+            ids = ids[bone[ids] < 0]
+            anchor_p.append(ids)
+            anchor_b.append(np.full(len(ids), b))
+            anchor_l.append((q0[ids] - t) @ np.asarray(R))
         anchor_p = np.concatenate(anchor_p) if anchor_p else np.zeros(0, np.int64)
         anchor_b = np.concatenate(anchor_b) if anchor_b else np.zeros(0, np.int64)
         anchor_l = np.concatenate(anchor_l) if anchor_l else np.zeros((0, 3))

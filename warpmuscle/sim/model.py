@@ -34,13 +34,13 @@ class SimParams:
     surface_stiffness: float = 1.0  #: edge springs of the surface (Bullet's maximum, thesis 6.1.2)
     bending_stiffness: float = 0.2  #: springs across each pair of adjacent triangles
     anchor_stiffness: float = 5.0  #: one-ring neighbours of attached vertices to their bone targets
-    volume_stiffness: float = 2.0e4  #: pressure per relative volume change [Pa]
+    volume_stiffness: float = 5.0e5  #: pressure per relative volume change [Pa]
     gravity: tuple = (0.0, 0.0, -9.81)  #: [m/s^2]
     global_damping: float = 20.0  #: viscous settling rate of the quasi-static sweep [1/s]
     contact_margin: float = 1.0e-3  #: particles are kept this far outside bones [m]
     contact_band: float = 5.0e-3  #: bone surfaces searched up to margin + band away [m]
     collide_fibres: bool = False  #: resolve contacts of fibre nodes too (they follow the surface otherwise)
-    fibre_pretension: float = 0.0  #: fibre springs rest at (1 - this) x their preprocessed length (resting tension)
+    fibre_pretension: float = 0.3  #: fibre springs rest at (1 - this) x their preprocessed length (resting tension)
     dt_scale: float = 1.0  #: this world steps with dt x dt_scale (semi-implicit; stability studies)
     max_speed: float = 100.0  #: a world faster than this is flagged diverged [m/s]
 

@@ -176,8 +176,17 @@ def build_scene_model(scene, worlds: list, device=None):
             att += [(nv + np.arange(nf), index[spec.origin_body], po),
                     (nv + (ns - 1) * nf + np.arange(nf), index[spec.insertion_body], pi)]
         reach = [index[bn] for bn in scene.reachable_bones(muscle)]
+        holds = []
+        if spec.generator is not None and spec.generator.get("hold_via_points", False):
+            # a generated muscle is held at its model's via points (as tendons are by retinacula and
+            # ligaments): the ring of surface vertices nearest each via point follows its bone
+            k = int(spec.generator.get("n_around", 24))
+            for body, pos in spec.via_points:
+                pw = rest[body].apply(np.asarray(pos)[None])[0, 0]
+                ring = np.argsort(np.linalg.norm(mesh.vertices - pw, axis=1))[:k]
+                holds.append((ring, index[body], (rest[body].R[0], rest[body].t[0])))
         b.add_world(WorldSpec(name=label or muscle, vertices=mesh.vertices, faces=mesh.faces, attachments=att,
-                              params=params or SimParams(), fibres=fibres, contact_bones=reach,
+                              params=params or SimParams(), fibres=fibres, contact_bones=reach, holds=holds,
                               spring_damping_ratio=fibres.network.c_s if fibres is not None else 0.05,
                               node_damping_ratio=fibres.network.c_d if fibres is not None else 3e-5))
     return b.finalize(device), order
