@@ -31,25 +31,21 @@ def _path_line(scene, muscle, sweep):
 def test_via_point_moment_arms_equal_mujoco(leg):
     """For every sites-only MyoSuite muscle, the moment arms of its path by finite differences,
     fixed topology and virtual work equal MuJoCo's tendon moment arms over both sweeps (1e-4 m)."""
+    from tests.scenes.scenes_helpers import sites_only_crossings
     from warpmuscle.myosuite import mujoco_moment_arms
 
     checked = 0
-    for name, spec in leg.muscles.items():
-        if spec.source != "myosuite" or spec.wrapping:
-            continue
-        for sw in leg.sweeps:
-            if not leg.crosses(name, sw):
-                continue
-            kin, line = _path_line(leg, name, sw)
-            ref = mujoco_moment_arms(name, leg.sweeps[sw].joint, leg.sweeps[sw].angles, convention="opensim")
-            vw = L.moment_arm_virtual_work(line, kin)[:, 0]
-            ft = L.moment_arm_fixed_topology(line, kin)[:, 0]
-            fd = L.moment_arm_fd(line.lengths, kin.angles)[:, 0]
-            np.testing.assert_allclose(vw, ref, atol=1e-4, err_msg=f"{name} {sw} virtual work")
-            np.testing.assert_allclose(ft, ref, atol=1e-4, err_msg=f"{name} {sw} fixed topology")
-            # finite differences along a 5 deg sweep: second-order error, looser
-            np.testing.assert_allclose(fd[1:-1], ref[1:-1], atol=1e-3, err_msg=f"{name} {sw} fd")
-            checked += 1
+    for name, sw in sites_only_crossings(leg):
+        kin, line = _path_line(leg, name, sw)
+        ref = mujoco_moment_arms(name, leg.sweeps[sw].joint, leg.sweeps[sw].angles, convention="opensim")
+        vw = L.moment_arm_virtual_work(line, kin)[:, 0]
+        ft = L.moment_arm_fixed_topology(line, kin)[:, 0]
+        fd = L.moment_arm_fd(line.lengths, kin.angles)[:, 0]
+        np.testing.assert_allclose(vw, ref, atol=1e-4, err_msg=f"{name} {sw} virtual work")
+        np.testing.assert_allclose(ft, ref, atol=1e-4, err_msg=f"{name} {sw} fixed topology")
+        # finite differences along a 5 deg sweep: second-order error, looser
+        np.testing.assert_allclose(fd[1:-1], ref[1:-1], atol=1e-3, err_msg=f"{name} {sw} fd")
+        checked += 1
     assert checked >= 5
 
 

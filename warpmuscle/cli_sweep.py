@@ -77,25 +77,16 @@ def run_params(args) -> dict:
     if getattr(args, "config", None):
         params.update(load_config_file(args.config))
     flags = {}
-    if args.scene:
-        flags["study.scene"] = args.scene
-    if args.muscles:
-        flags["study.muscles"] = args.muscles
-    if args.sweeps:
-        flags["study.sweeps"] = args.sweeps
     if args.thresholds:
         try:
             flags["study.thresholds_deg"] = [float(t) for t in args.thresholds.split(",")]
         except ValueError:
             raise WarpMuscleError(f"--thresholds must be numbers, got {args.thresholds!r}") from None
-    if args.integrator:
-        flags["sweep.integrator"] = args.integrator
-    if args.dt:
-        flags["sweep.dt"] = args.dt
-    if args.device:
-        flags["study.device"] = args.device
-    if args.cache_dir:
-        flags["study.cache_dir"] = args.cache_dir
+    for flag, key in (("scene", "study.scene"), ("muscles", "study.muscles"), ("sweeps", "study.sweeps"),
+                      ("integrator", "sweep.integrator"), ("dt", "sweep.dt"), ("device", "study.device"),
+                      ("cache_dir", "study.cache_dir")):
+        if getattr(args, flag, None):
+            flags[key] = getattr(args, flag)
     if getattr(args, "seed", None) is not None:
         flags["study.seed"] = args.seed
     for k, v in flags.items():

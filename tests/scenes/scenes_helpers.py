@@ -16,3 +16,13 @@ def bone_sdf_min(scene, points) -> float:
         d, _ = signed_distance(BoneSurface(bw, scene.bone_mesh(body).faces), points, max_dist=0.5)
         best = min(best, float(d.min()))
     return best
+
+
+def sites_only_crossings(scene):
+    """(muscle, sweep) pairs of MyoSuite muscles whose path has no wrapping and that cross the sweep."""
+    for name, spec in scene.muscles.items():
+        if spec.source != "myosuite" or spec.wrapping:
+            continue
+        for sw in scene.sweeps:
+            if scene.crosses(name, sw):
+                yield name, sw

@@ -74,21 +74,17 @@ def test_generated_muscles_are_closed_outside_the_bones_and_deterministic(lower_
 def test_via_point_lengths_equal_mujoco_tendon_lengths(lower_limb):
     """For muscles whose MuJoCo path has no wrapping, the length through the scene's path points
     equals MuJoCo's tendon length over both sweeps (1e-6 m)."""
+    from tests.scenes.scenes_helpers import sites_only_crossings
     from warpmuscle.myosuite import mujoco_tendon_lengths
 
     s = lower_limb
     checked = 0
-    for name, m in s.muscles.items():
-        if m.source != "myosuite" or m.wrapping:
-            continue
-        for sw in s.sweeps:
-            if not s.crosses(name, sw):
-                continue
-            pts = s.path_world(name, s.sweep_q(sw))
-            ours = np.linalg.norm(np.diff(pts, axis=1), axis=2).sum(axis=1)
-            theirs = mujoco_tendon_lengths(name, s.sweeps[sw].joint, s.sweeps[sw].angles)
-            np.testing.assert_allclose(ours, theirs, atol=1e-6, err_msg=f"{name} {sw}")
-            checked += 1
+    for name, sw in sites_only_crossings(s):
+        pts = s.path_world(name, s.sweep_q(sw))
+        ours = np.linalg.norm(np.diff(pts, axis=1), axis=2).sum(axis=1)
+        theirs = mujoco_tendon_lengths(name, s.sweeps[sw].joint, s.sweeps[sw].angles)
+        np.testing.assert_allclose(ours, theirs, atol=1e-6, err_msg=f"{name} {sw}")
+        checked += 1
     assert checked >= 4
 
 
