@@ -140,3 +140,23 @@ def test_python_api_mirrors_the_command(tmp_path):
     ang, r = res.moment_arms("gem_r", "hip_flexion", "adaptive_5deg", method="virtual_work")
     assert isinstance(r, np.ndarray) and r.shape == ang.shape == (6,)
     assert (tmp_path / "api.h5").exists()
+
+
+def test_real_mesh_scene_runs_end_to_end(tmp_path):
+    """The BodyParts3D knee scene (real meshes, a pelvis body without a mesh) runs through the
+    whole study with healthy worlds; skipped without ../shared/data."""
+    from warpmuscle.scene import SceneUnavailable
+
+    over = {"muscles.rectus_femoris.n_fibres": 16, "muscles.rectus_femoris.n_slices": 8,
+            "sweeps.knee_flexion.step_deg": 30, "sweeps.hip_flexion.step_deg": 40}
+    try:
+        scene = load_scene("bp3d_knee", over)
+    except SceneUnavailable as exc:
+        pytest.skip(str(exc))
+    res = run_study(scene, str(tmp_path / "bp3d.h5"), StudyConfig(thresholds_deg=(5,), cache_dir=str(tmp_path / "c")),
+                    quiet=True)
+    assert set(res.analyses) == {("rectus_femoris", "knee_flexion"), ("rectus_femoris", "hip_flexion")}
+    for fr in res.frames.values():
+        assert not fr.status["diverged"] and np.abs(fr.volume / fr.rest_volume - 1).max() < 0.05
+    _, knee = res.moment_arms("rectus_femoris", "knee_flexion", "fibres")
+    assert (knee.mean(axis=1) < 0).all()  # a knee extensor: negative flexion moment arm (OpenSim sign)
