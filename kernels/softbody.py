@@ -454,7 +454,6 @@ def solve_volume_xpbd(
     tri_world: wp.array(dtype=wp.int32),
     world_rest_volume: wp.array(dtype=float),
     world_volume_gradient: wp.array(dtype=float),
-    world_volume_lambda: wp.array(dtype=float),
     particle_inv_mass: wp.array(dtype=float),
     world_status: wp.array(dtype=wp.int32),
     # State in:
@@ -488,8 +487,6 @@ def solve_volume_xpbd(
 def eval_volume_gradient(
     # Model:
     tri_indices: wp.array(dtype=wp.int32, ndim=2),
-    tri_world: wp.array(dtype=wp.int32),
-    particle_inv_mass: wp.array(dtype=float),
     # State in:
     q: wp.array(dtype=wp.vec3),
     # State out:

@@ -178,7 +178,7 @@ class ModelBuilder:
             world_dt_scale=arr(rows(lambda p: p.dt_scale, np.float32), float),
             world_margin=arr(np.array([w.params.contact_margin for w in self.worlds], np.float32), float),
             world_band=arr(np.array([w.params.contact_band for w in self.worlds], np.float32), float),
-            world_max_speed=arr(np.array([w.params.max_speed for w in self.worlds], np.float32), float),
+            world_speed_limit=arr(np.array([w.params.max_speed for w in self.worlds], np.float32), float),
             world_contact_start=arr(cstart, wp.int32), contact_bone=arr(contact, wp.int32),
             bone_count=len(self.bones), bone_mesh=arr(np.array(ids or [0], np.uint64), wp.uint64),
             bone_watertight=arr(np.array(tight or [0], np.int32), wp.int32),

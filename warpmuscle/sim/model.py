@@ -86,7 +86,7 @@ class Model:
     world_dt_scale: wp.array  #: (1 or world_count,) a world's time step is dt x this (semi-implicit)
     world_margin: wp.array  #: (world_count,) contact margin [m]
     world_band: wp.array  #: (world_count,) contact search band [m]
-    world_max_speed: wp.array  #: (world_count,) divergence speed limit [m/s]
+    world_speed_limit: wp.array  #: (world_count,) divergence speed limit [m/s]
     world_contact_start: wp.array  #: (world_count + 1,) int32
     contact_bone: wp.array  #: bones each world may touch
     bone_count: int

@@ -128,7 +128,7 @@ class _Solver:
     def check_divergence(self, state: State) -> None:
         m = self.model
         wp.launch(K.eval_divergence, dim=m.particle_count,
-                  inputs=[m.particle_world, m.world_max_speed, int(self.steps), state.q, state.qd],
+                  inputs=[m.particle_world, m.world_speed_limit, int(self.steps), state.q, state.qd],
                   outputs=[self.world_status, self.world_status_step, self.world_max_speed], device=m.device)
 
     def damp(self, state: State, dt: float) -> None:
@@ -207,7 +207,6 @@ class SolverXPBD(_Solver):
         self.dq = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
         self.grad = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
         self.vol_den = wp.zeros(m.world_count, dtype=float, device=m.device)
-        self.vol_lam = wp.zeros(m.world_count, dtype=float, device=m.device)
         self.q_prev = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
 
     def step(self, state_in: State, state_out: State, control: Control, dt: float) -> None:
@@ -249,13 +248,13 @@ class SolverXPBD(_Solver):
                   outputs=[self.world_volume], device=m.device)
         self.grad.zero_()
         wp.launch(K.eval_volume_gradient, dim=m.tri_indices.shape[0],
-                  inputs=[m.tri_indices, m.tri_world, m.particle_inv_mass, state.q], outputs=[self.grad],
+                  inputs=[m.tri_indices, state.q], outputs=[self.grad],
                   device=m.device)
         self.vol_den.zero_()
         wp.launch(K.eval_volume_denominator, dim=m.particle_count,
                   inputs=[m.particle_world, m.particle_inv_mass, self.grad], outputs=[self.vol_den], device=m.device)
         wp.launch(K.solve_volume_xpbd, dim=m.tri_indices.shape[0],
-                  inputs=[m.tri_indices, m.tri_world, m.world_rest_volume, self.vol_den, self.vol_lam,
+                  inputs=[m.tri_indices, m.tri_world, m.world_rest_volume, self.vol_den,
                           m.particle_inv_mass, self.world_status, state.q, self.world_volume],
                   outputs=[self.dq], device=m.device)
         wp.launch(K.apply_corrections, dim=m.particle_count, inputs=[m.particle_inv_mass],
