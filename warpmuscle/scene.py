@@ -146,6 +146,7 @@ class Scene:
     repairs: dict = field(default_factory=dict)  #: mesh -> pymeshfix repair report (never silent)
     _bone_cache: dict = field(default_factory=dict, repr=False)
     _muscle_cache: dict = field(default_factory=dict, repr=False)
+    _reach_cache: dict = field(default_factory=dict, repr=False)
 
     # -- meshes
     def bone_mesh(self, body: str) -> Mesh:
@@ -242,6 +243,9 @@ class Scene:
         """Bones the muscle may touch during any sweep it crosses: those whose bounding box meets
         the muscle's swept bounding box (its rest box carried by its origin and its insertion body),
         inflated by ``margin`` [m]. Returns {body: first sweep where they meet}."""
+        key = (muscle, float(margin))
+        if key in self._reach_cache:
+            return dict(self._reach_cache[key])
         spec = self.muscle(muscle)
         mv = self.muscle_mesh(muscle).vertices
         lo, hi = mv.min(axis=0) - margin, mv.max(axis=0) + margin
@@ -264,7 +268,8 @@ class Scene:
                 blo, bhi = bw.min(axis=1), bw.max(axis=1)
                 if ((blo <= mhi) & (bhi >= mlo)).all(axis=1).any():
                     out[body] = sw
-        return out
+        self._reach_cache[key] = out
+        return dict(out)
 
 
 # ----------------------------------------------------------------------------- loading
