@@ -16,6 +16,10 @@ __all__ = [
     "ContourError",
     "ParameterError",
     "CacheError",
+    "ConfigError",
+    "GridError",
+    "OutputLocked",
+    "FileKindError",
     "suggest",
 ]
 
@@ -46,6 +50,22 @@ class ParameterError(WarpMuscleError, ValueError):
 
 class CacheError(WarpMuscleError):
     """A preprocessing cache file is unreadable or does not match what was asked for."""
+
+
+class ConfigError(WarpMuscleError):
+    """A parameter name, a value, a ``--config`` file or a ``--set`` assignment is invalid."""
+
+
+class GridError(ConfigError):
+    """A parameter grid (``warpmuscle sweep`` file), one of its cells or its output file is invalid."""
+
+
+class OutputLocked(WarpMuscleError):
+    """Another process is writing the same output file."""
+
+
+class FileKindError(WarpMuscleError):
+    """A file is not the kind of warpmuscle file asked for (checked by its ``format`` marker)."""
 
 
 def suggest(name: str, choices) -> str:

@@ -1,4 +1,4 @@
-"""HDF5 conventions shared by every file warpmuscle writes (see docs/hdf5.md).
+"""HDF5 conventions shared by every file kind warpmuscle writes (see docs/hdf5.md).
 
 Root attributes carry the format version, package versions, git revision, UTC time and command
 line; every dataset carries a ``unit`` attribute (``"1"`` for dimensionless, ``"index"`` for ids) and
@@ -19,15 +19,27 @@ import tempfile
 import numpy as np
 
 __all__ = ["check_output_path", "FORMAT_VERSION", "root_attributes", "write_array", "atomic_h5", "package_versions",
-           "git_revision"]
+           "git_revision", "code_version", "file_format", "text"]
 
-FORMAT_VERSION = "1"
+#: version of every file kind's layout; 2: group ``fibres`` (was ``fibers``), British line names
+#: (contour_centre, fibre_centroid, template_centre)
+FORMAT_VERSION = "2"
+
+
+def text(v) -> str:
+    """An HDF5 string attribute or field as ``str`` (h5py gives ``bytes`` for fixed-length strings)."""
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def file_format(h5) -> str:
+    """The ``format`` root attribute of an open file (``""`` when absent)."""
+    return text(h5.attrs.get("format", ""))
 
 
 def check_output_path(path, error=None) -> None:
     """Refuse an output path whose folder is missing or unwritable, or that is a folder, with a
     clear message (``error``: the exception class, default WarpMuscleError)."""
-    from .errors import WarpMuscleError
+    from ..errors import WarpMuscleError
 
     error = error or WarpMuscleError
     path = os.fspath(path)
@@ -64,6 +76,14 @@ def git_revision() -> str:
     except (OSError, subprocess.SubprocessError):
         pass
     return "unknown"
+
+
+def code_version() -> str:
+    """``warpmuscle.__version__ + "+" + git revision``: checkpoints and sweep cells are reused only
+    under the same."""
+    from .. import __version__
+
+    return f"{__version__}+{git_revision()}"
 
 
 def root_attributes(h5, *, kind: str, seed=None, device: str = "cpu", command=None) -> None:

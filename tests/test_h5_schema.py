@@ -1,0 +1,81 @@
+"""The HDF5 schema is data: docs/hdf5.md holds exactly its tables, and written files follow it."""
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from warpmuscle.h5 import FORMAT_VERSION, schema
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "hdf5.md"
+
+
+def _doc_tables() -> list[str]:
+    """Every Markdown table of the document, as text."""
+    tables, cur = [], []
+    for line in DOC.read_text().splitlines() + [""]:
+        if line.startswith("|"):
+            cur.append(line)
+        elif cur:
+            tables.append("\n".join(cur))
+            cur = []
+    return tables
+
+
+def test_docs_hold_exactly_the_schema_tables():
+    """Each file kind's table in docs/hdf5.md is the one the schema renders, and there is no other."""
+    tables = _doc_tables()
+    rendered = [schema.markdown(kind) for kind in schema.SCHEMA]
+    for kind, table in zip(schema.SCHEMA, rendered):
+        assert table in tables, f"docs/hdf5.md: the {kind} table differs from warpmuscle.h5.schema (regenerate it)"
+    assert len(tables) == len(rendered), "docs/hdf5.md has a table the schema does not define"
+    assert f'format_version = "{FORMAT_VERSION}"` (current)' in DOC.read_text()
+
+
+def test_docs_table_check_catches_a_drift(monkeypatch):
+    """The check above fails when the schema changes and the document does not."""
+    e = schema.SCHEMA["run"][1]
+    changed = schema.Dataset(e.path, e.dims, "deg", e.meaning)
+    monkeypatch.setitem(schema.SCHEMA, "run", (schema.SCHEMA["run"][0], changed) + schema.SCHEMA["run"][2:])
+    assert schema.markdown("run") not in _doc_tables()
+
+
+def _pattern(path: str, kind: str):
+    """The schema dataset entry a concrete dataset path matches (names stand for the placeholders)."""
+    parts = path.split("/")
+    for e in schema.SCHEMA[kind]:
+        if isinstance(e, schema.Dataset):
+            pat = e.path.split("/")
+            if len(pat) == len(parts) and all(p.startswith("<") or p == q for p, q in zip(pat, parts)):
+                return e
+    return None
+
+
+def test_a_preprocessing_file_follows_the_schema(tmp_path):
+    """Every dataset of a written preprocessing file is in the schema with its unit and dims, and
+    every schema dataset is in the file."""
+    import importlib
+
+    P = importlib.import_module("warpmuscle.preprocess")  # (warpmuscle.preprocess is also the function)
+    from warpmuscle.examples import EXAMPLE_ATTACHMENTS, example_muscle
+
+    res = P.preprocess(example_muscle(), EXAMPLE_ATTACHMENTS["origin"], EXAMPLE_ATTACHMENTS["insertion"],
+                       P.PreprocessParams(n_fibres=9, n_slices=5))
+    path = tmp_path / "p.h5"
+    P.save_preprocessed(res, path)
+    seen = set()
+    with h5py.File(path, "r") as h5:
+        assert h5.attrs["format"] == schema.FORMATS["preprocess"] and h5.attrs["format_version"] == FORMAT_VERSION
+
+        def check(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                e = _pattern(name, "preprocess")
+                assert e is not None, name
+                assert obj.attrs["unit"] == e.unit and tuple(obj.attrs["dims"]) == e.dims, name
+                seen.add(e.path)
+
+        h5.visititems(check)
+    assert seen == {e.path for e in schema.SCHEMA["preprocess"] if isinstance(e, schema.Dataset)}
+    back = P.load_preprocessed(path)
+    np.testing.assert_array_equal(back.fibre_nodes, res.fibre_nodes)
+    np.testing.assert_array_equal(back.network.springs, res.network.springs)

@@ -1,0 +1,175 @@
+"""The data types of preprocessing: its parameters and its result, one muscle's fibres (what the
+pipeline produces and the cache stores). Kept apart so that the pipeline, the cache and the HDF5
+layer all import them without importing each other."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import ParameterError, suggest
+from .contours import loop_points
+from .field import HarmonicField
+from .mesh import Mesh
+from .network import Network
+
+__all__ = ["PreprocessParams", "MuscleFibres"]
+
+
+@dataclass(frozen=True)
+class PreprocessParams:
+    """Every preprocessing parameter; defaults are the thesis's values (Sections 3 and 6.1.2)."""
+
+    n_fibres: int = 100
+    n_slices: int = 20
+    template: str = "parallel"
+    k_min: float = 1.0
+    k_max: float = 2.0
+    weights: str = "clamped_cotan"  #: harmonic weights: clamped_cotan | cotan | uniform
+    end_offset: float = 0.01  #: first/last slice offset from the attachment values (fraction)
+    all_loops: bool = False  #: keep every loop of branching level sets (the template maps to the largest)
+    c_d: float = 0.00003  #: node damping coefficient (eq. 9)
+    c_s: float = 0.05  #: spring damping coefficient (eq. 10)
+    c_min: float = 1.0  #: stiffness of the outermost in-slice springs
+    c_max: float = 1.1  #: stiffness of the innermost in-slice springs
+    k_mesh: float = 0.75  #: stiffness of node-to-mesh springs
+    mesh_connections: int = 3  #: mesh vertices tied to each outermost node
+
+    def __post_init__(self):
+        if int(self.n_fibres) != self.n_fibres or self.n_fibres < 1:
+            raise ParameterError(f"n_fibres must be a positive integer, got {self.n_fibres!r}")
+        if int(self.n_slices) != self.n_slices or self.n_slices < 2:
+            raise ParameterError(f"n_slices must be an integer >= 2, got {self.n_slices!r}")
+        if self.weights not in ("clamped_cotan", "cotan", "uniform"):
+            raise ParameterError(f"weights must be clamped_cotan, cotan or uniform, got {self.weights!r}")
+        if int(self.mesh_connections) != self.mesh_connections or self.mesh_connections < 1:
+            raise ParameterError(f"mesh_connections must be a positive integer, got {self.mesh_connections!r}")
+
+    @classmethod
+    def from_dict(cls, values: dict, where: str = "parameters") -> "PreprocessParams":
+        """Build from a mapping, refusing unknown names with the nearest known one."""
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        out = {}
+        for k, v in values.items():
+            if k not in names:
+                raise ParameterError(f"{where}: unknown preprocessing parameter '{k}'{suggest(k, names)}")
+            typ = type(names[k].default)
+            try:
+                out[k] = typ(v) if typ is not bool or isinstance(v, bool) else _parse_bool(v)
+            except (TypeError, ValueError):
+                raise ParameterError(f"{where}: '{k}' must be {typ.__name__}, got {v!r}") from None
+        return cls(**out)
+
+    def replace(self, **changes) -> "PreprocessParams":
+        return self.from_dict({**dataclasses.asdict(self), **changes})
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+
+def _parse_bool(v):
+    if isinstance(v, str) and v.lower() in ("1", "true", "yes", "on", "0", "false", "no", "off"):
+        return v.lower() in ("1", "true", "yes", "on")
+    raise ValueError(v)
+
+
+@dataclass
+class MuscleFibres:
+    """Everything preprocessing produces for one muscle (and what the cache stores).
+
+    Attributes
+    ----------
+    contour_offsets : (n_slices + 1,) int64
+        Slice ``k``'s contour points are rows ``contour_offsets[k]:contour_offsets[k+1]`` of the
+        concatenated contour arrays.
+    contour_vertex_ids, contour_vertex_weights : (m, 4)
+        Contour points as combinations of mesh vertices (re-evaluable on a deformed mesh).
+    contour_points : (m, 3) float64
+        Rest positions [m].
+    contour_template_points : (m, 2) float64
+        Each contour point's partner on the template slice polygon (eq. 5).
+    contour_corners : (n_slices, 4) int64
+        Index (within its slice) of the contour point matched to each template corner.
+    centre_weights : (m,) float64
+        Mean value coordinates of the template centre per slice (the *template_center* line).
+    fibre_nodes : (n_slices, n_fibres, 3) float64
+        Morphed fibre points [m].
+    outside : (n_slices, n_fibres) bool
+        Fibre points that landed outside their contour (projected on its best-fit plane).
+    """
+
+    name: str
+    params: PreprocessParams
+    mesh: Mesh
+    origin: np.ndarray
+    insertion: np.ndarray
+    field: HarmonicField
+    slice_values: np.ndarray
+    slice_normals: np.ndarray
+    slice_loop_perimeters: list
+    slice_subdivided: np.ndarray
+    contour_offsets: np.ndarray
+    contour_vertex_ids: np.ndarray
+    contour_vertex_weights: np.ndarray
+    contour_points: np.ndarray
+    contour_template_points: np.ndarray
+    contour_corners: np.ndarray
+    centre_weights: np.ndarray
+    template_positions: np.ndarray  #: (n_slices, n_fibres, 2) fibre points in the template slice
+    fibre_nodes: np.ndarray
+    outside: np.ndarray
+    network: Network
+    key: str = ""
+    timings: dict = field(default_factory=dict)
+    from_cache: bool = False
+
+    @property
+    def n_slices(self) -> int:
+        return len(self.slice_values)
+
+    @property
+    def n_fibres(self) -> int:
+        return self.fibre_nodes.shape[1]
+
+    def contour(self, k: int, vertices=None) -> np.ndarray:
+        """Contour ``k``'s points, on the rest mesh or on given (deformed) ``vertices``."""
+        a, b = self.contour_offsets[k], self.contour_offsets[k + 1]
+        if vertices is None:
+            return self.contour_points[a:b]
+        return loop_points(vertices, self.contour_vertex_ids[a:b], self.contour_vertex_weights[a:b])
+
+    def template_centre(self, vertices=None) -> np.ndarray:
+        """(n_slices, 3) the morphed template centre on every slice (rest or deformed mesh)."""
+        out = np.empty((self.n_slices, 3))
+        for k in range(self.n_slices):
+            a, b = self.contour_offsets[k], self.contour_offsets[k + 1]
+            w = self.centre_weights[a:b]
+            out[k] = w @ self.contour(k, vertices) / w.sum()
+        return out
+
+    def loop_counts(self) -> np.ndarray:
+        return np.array([len(p) for p in self.slice_loop_perimeters])
+
+    def summary(self) -> dict:
+        net = self.network
+        return {
+            "muscle": self.name,
+            "vertices": self.mesh.vertex_count,
+            "faces": len(self.mesh.faces),
+            "origin_vertices": int(len(self.origin)),
+            "insertion_vertices": int(len(self.insertion)),
+            "interior_extrema": int(len(self.field.interior_extrema)),
+            "clamped_angles": int(self.field.clamped_angles),
+            "slices": self.n_slices,
+            "fibres": self.n_fibres,
+            "contour_points": int(len(self.contour_points)),
+            "branching_slices": int((self.loop_counts() > 1).sum()),
+            "subdivided_points": int(self.slice_subdivided.sum()),
+            "fibre_points_outside": int(self.outside.sum()),
+            "nodes": net.node_count,
+            "springs": int(len(net.springs)),
+            "mesh_springs": int(len(net.mesh_springs)),
+        }
