@@ -31,19 +31,30 @@ def load_scene(name_or_path, overrides=None):
 def run(scene="lower_limb", output=None, config=None, *, quiet=True, **config_changes):
     """Run the whole study on a scene; returns a :class:`warpmuscle.study.StudyResult`.
 
-    ``config`` is a :class:`warpmuscle.study.StudyConfig`; keyword arguments change its fields
-    (``muscles=("psoas_r",)``, ``thresholds_deg=(3, 10)``...). ``result.moment_arms(muscle, joint,
-    line)`` gives angles [rad] and moment arms [m] (OpenSim sign r = -dL/dq).
+    ``config`` is a :class:`warpmuscle.config.StudyConfig`; keyword arguments change its fields
+    (``muscles=("psoas_r",)``, ``thresholds_deg=(3, 10)``...). With ``output`` the result is written
+    there as ``warpmuscle run`` writes it (the same function: locked, resumable per sweep).
+    ``result.moment_arms(muscle, sweep, line)`` gives angles [rad] and moment arms [m] (OpenSim sign
+    r = -dL/dq).
     """
     import dataclasses
 
-    from .study import StudyConfig, run_study
+    from .config import StudyConfig
+    from .study import run_study, run_to_file
 
     cfg = dataclasses.replace(config or StudyConfig(), **config_changes)
-    return run_study(scene, output, cfg, quiet=quiet)
+    if output is None:
+        return run_study(scene, cfg, progress=not quiet)
+    return run_to_file(scene, cfg, output, progress=not quiet)
 
 
-from . import sweep  # noqa: E402  (the module is callable: warpmuscle.sweep(...) runs a sweep)
+def sweep(spec_or_path, output, workers: int = 1, scheduler=None, quiet: bool = True, *, overrides=None,
+          fresh: bool = False, command=None):
+    """Run a parameter sweep into ``output``; see :func:`warpmuscle.grid.sweep` (docs/sweeps.md)."""
+    from .grid import sweep as _sweep
+
+    return _sweep(spec_or_path, output, workers, scheduler, quiet, overrides=overrides, fresh=fresh, command=command)
+
 
 __all__ = [
     "__version__",

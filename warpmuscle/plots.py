@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["plot_preprocessed"]
+__all__ = ["plot_preprocessed", "plot_scene", "plot_metrics_heatmap", "plot_muscle_sweep", "plot_speed_accuracy"]
 
 
 def _figure(**kw):
@@ -148,13 +148,13 @@ def plot_scene(scene, preprocessed: dict | None = None, *, max_bone_faces: int =
 
 
 def plot_metrics_heatmap(rows, method: str = "fd_poly"):
-    """RMS error [cm] per (muscle, joint) x line as a heatmap (thesis Figures 18 and 20)."""
+    """RMS error [cm] per (muscle, sweep) x line as a heatmap (thesis Figures 18 and 20)."""
     sel = [r for r in rows if r["method"] == method]
-    keys = sorted({(r["muscle"], r["joint"]) for r in sel})
+    keys = sorted({(r["muscle"], r["sweep"]) for r in sel})
     lines = list(dict.fromkeys(r["line"] for r in sel))
     M = np.full((len(keys), len(lines)), np.nan)
     for r in sel:
-        M[keys.index((r["muscle"], r["joint"])), lines.index(r["line"])] = r["rms_cm"]
+        M[keys.index((r["muscle"], r["sweep"])), lines.index(r["line"])] = r["rms_cm"]
     fig = _figure(figsize=(1.2 + 0.55 * len(lines), 1.5 + 0.4 * len(keys)), layout="constrained")
     ax = fig.add_subplot(1, 1, 1)
     from matplotlib.colors import LogNorm
@@ -174,42 +174,133 @@ def plot_metrics_heatmap(rows, method: str = "fd_poly"):
     return fig
 
 
-def plot_muscle_joint(h5group, muscle: str, joint: str):
+def plot_muscle_sweep(data: dict, muscle: str, sweep: str):
     """Thesis Appendix A style: the fibres' moment arms with the common lines, the via-point count
-    per threshold, and the adaptive moment arms per threshold (all methods' smoothed curves)."""
-    ang = np.rad2deg(h5group["angle"][()])
-    joint_label = joint.replace("_", " ").capitalize()
+    per threshold, and the adaptive moment arms per threshold (all methods' smoothed curves).
+    ``data``: :func:`warpmuscle.h5.run.read_muscle_sweep` (angles [rad], moment arms [m])."""
+    from . import lines as L
+
+    ang = np.rad2deg(data["angle"])
+    label = sweep.replace("_", " ").capitalize()
     fig = _figure(figsize=(14, 9), layout="constrained")
     axs = fig.subplots(2, 2)
-    fib = h5group["fibers/moment_arm_smoothed"][()] * 100
-    common = ["straight", "via_points", "quadratic", "cubic", "contour_center", "fiber_centroid", "template_center"]
-    lines = h5group["lines"]
+    fibres = data["fibres"]
+    common = [t for t in L.LINE_TYPES if t != "fibres"]
+    lines = data["lines"]
     adaptive = sorted([n for n in lines if n.startswith("adaptive_")], key=lambda n: float(n[9:-3]))
     for ax, title, names, ds in [
         (axs[0, 0], "Common and built lines (thesis method, smoothed)", common, "moment_arm_smoothed"),
         (axs[0, 1], "Common and built lines (virtual work)", common, "moment_arm_virtual_work"),
         (axs[1, 1], "Adaptive lines per threshold (thesis method, smoothed)", adaptive, "moment_arm_smoothed"),
     ]:
-        f = fib if "smoothed" in ds else h5group["fibers/" + ds][()] * 100
+        f = fibres[ds] * 100
         ax.fill_between(ang, f.min(axis=1), f.max(axis=1), color="0.85", label="fibres (range)")
         ax.plot(ang, f.mean(axis=1), "k--", lw=1.5, label="fibres (mean)")
         cmap = __import__("matplotlib").colormaps["viridis" if names is adaptive else "tab10"]
         for k, n in enumerate(names):
             if n in lines:
                 col = cmap(k / max(len(names) - 1, 1)) if names is adaptive else cmap(k)
-                ax.plot(ang, lines[n][ds][()] * 100, color=col, lw=1, label=n)
+                ax.plot(ang, lines[n][ds] * 100, color=col, lw=1, label=n)
         ax.set_title(title, fontsize=10)
-        ax.set_xlabel(f"{joint_label} (deg)")
+        ax.set_xlabel(f"{label} (deg)")
         ax.set_ylabel("Moment arm (cm)")
         ax.legend(fontsize=6, ncol=2)
     ax = axs[1, 0]
     cmap = __import__("matplotlib").colormaps["viridis"]
     for k, n in enumerate(adaptive):
-        ax.plot(ang, lines[n]["via_point_count"][()], color=cmap(k / max(len(adaptive) - 1, 1)), label=n)
+        ax.plot(ang, lines[n]["via_point_count"], color=cmap(k / max(len(adaptive) - 1, 1)), label=n)
     ax.set_yscale("symlog")
     ax.set_title("Via points of the adaptive line per threshold", fontsize=10)
-    ax.set_xlabel(f"{joint_label} (deg)")
+    ax.set_xlabel(f"{label} (deg)")
     ax.set_ylabel("Via points")
     ax.legend(fontsize=6, ncol=2)
-    fig.suptitle(f"{muscle}, {joint_label}: moment arms (OpenSim sign r = -dL/dq)")
+    fig.suptitle(f"{muscle}, {label}: moment arms (OpenSim sign r = -dL/dq)")
+    return fig
+
+
+def pareto_front(times, errors) -> list[int]:
+    """Indices of the points no other point beats in both time and error (sorted by time)."""
+    idx = [i for i in np.argsort(times, kind="stable") if np.isfinite(errors[i]) and np.isfinite(times[i])]
+    front, best = [], np.inf
+    for i in idx:
+        if errors[i] < best:
+            front.append(int(i))
+            best = errors[i]
+    return front
+
+
+def _fmt_value(v):
+    import json
+
+    if isinstance(v, tuple):
+        v = list(v)
+    return json.dumps(v) if not isinstance(v, str) else v
+
+
+def plot_speed_accuracy(rows, err: dict, ref, varied, *, reference: str = "finest", line: str = "fibres",
+                        method: str = "fd_poly"):
+    """Wall time per cell against its moment-arm error, the Pareto front marked, and the cells'
+    varied parameters beside it (``warpmuscle.report.speed_accuracy`` computes the inputs).
+
+    ``rows``: the sweep file's /cells rows; ``err``: {cell id: error [cm]}; ``ref``: the reference
+    cell's id (or None); ``varied``: the parameter keys the cells vary.
+    """
+    pts = [r for r in rows if r["id"] in err]
+    fig = _figure(figsize=(10.0, 5.2), layout="constrained")
+    ax, side = fig.subplots(1, 2, width_ratios=[3, 2])
+    side.axis("off")
+    t = np.array([r["wall_time_s"] for r in pts], float)
+    e = np.array([err[r["id"]] for r in pts], float)
+    ax.scatter(t, e, s=28, color="tab:blue", zorder=3, label="cell (number = cell #)")
+    front = pareto_front(t, e) if len(pts) else []
+    if front:
+        ax.step(t[front], e[front], where="post", color="tab:red", lw=1.2, zorder=2)
+        ax.scatter(t[front], e[front], s=80, facecolors="none", edgecolors="tab:red", lw=1.5, zorder=4,
+                   label="Pareto front")
+    if ref is not None and ref in [r["id"] for r in pts]:
+        k = [r["id"] for r in pts].index(ref)
+        ax.scatter([t[k]], [e[k]], marker="*", s=160, color="gold", edgecolors="k", zorder=5, label="reference")
+    # cells on the same spot (e.g. differing only in thresholds) share one label: "1,2"
+    spots = []  # groups of points at the same error and within 3 % of the time axis
+    span = float(np.nanmax(t) - np.nanmin(t)) if len(t) else 0.0
+    for k in range(len(pts)):
+        for g in spots:
+            if e[g[0]] == e[k] and abs(t[g[0]] - t[k]) <= 0.03 * span + 1e-12:
+                g.append(k)
+                break
+        else:
+            spots.append([k])
+    for ks in spots:
+        ax.annotate(",".join(str(pts[k]["index"] + 1) for k in ks), (t[ks[0]], e[ks[0]]), textcoords="offset points",
+                    xytext=(4, 4), fontsize=7)
+    if len(t) and np.nanmin(t) > 0 and np.nanmax(t) / np.nanmin(t) > 10:
+        ax.set_xscale("log")
+    ax.set_xlabel("wall time per cell [s]")
+    what = "fibres' mean moment arm" if line == "fibres" else f"{line} moment arm"
+    ax.set_ylabel(f"RMS error of the {what} [cm]" if reference != "fibres" else f"RMS of {line} vs fibres [cm]")
+    failed = sum(r["status"] in ("failed", "diverged") for r in rows)
+    pend = sum(r["status"] == "pending" for r in rows)
+    ref_txt = "the fibres" if reference == "fibres" else f"cell {ref}"
+    ax.set_title(f"speed vs accuracy ({method}; reference {ref_txt})"
+                 + (f"; {failed} failed/diverged" if failed else "") + (f"; {pend} pending" if pend else ""),
+                 fontsize=9)
+    ax.grid(True, alpha=0.3)
+    if pts:
+        ax.legend(fontsize=8)
+    # the Pareto cells' parameters (what is worth running), then the rest up to what fits
+    lines = ["Pareto front (fastest first):"]
+    order = list(front) + [k for k in range(len(pts)) if k not in front]
+    for n, k in enumerate(order):
+        if n == len(front):
+            lines.append("other cells:")
+        r = pts[k]
+        desc = ", ".join(f"{key.split('.')[-1]}={_fmt_value(r['params'].get(key))}" for key in varied) or r["id"]
+        text = f"#{r['index'] + 1}{' (ref)' if r['id'] == ref else ''}: {desc}"
+        lines.append(text if len(text) <= 64 else text[:61] + "...")
+        if len(lines) >= 30 and n + 1 < len(order):
+            lines.append(f"... ({len(order) - n - 1} more in cells.csv)")
+            break
+    txt = side.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", fontsize=6.5, family="monospace",
+                    transform=side.transAxes, clip_on=False)
+    txt.set_in_layout(False)
     return fig

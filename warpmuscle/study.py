@@ -1,51 +1,35 @@
-"""The whole study on a scene: preprocess (cached) -> simulate every sweep in one batch per sweep ->
-every action line, threshold and moment-arm method -> metrics -> HDF5 (schema: docs/hdf5.md)."""
+"""The study on a scene, once: preprocess (cached) -> simulate every sweep in one batch per sweep ->
+every action line, threshold and moment-arm method -> metrics. :func:`run_study` is the one place
+this happens: ``warpmuscle run``, :func:`warpmuscle.run` and every cell of ``warpmuscle sweep`` call
+it; writing the result is :func:`warpmuscle.h5.run.write_run` (schema: docs/hdf5.md)."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import sys
+import os
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import lines as L
-from .h5io import atomic_h5, root_attributes, write_array
+from . import progress as P
+from .config import StudyConfig, digest, identity
+from .errors import ConfigError, suggest
+from .h5.common import check_output_path, code_version
+from .h5.lock import OutputLock, clean_temporaries
+from .h5.partial import Checkpoint, partial_folder
+from .h5.run import METRIC_COLUMNS, write_run
 from .scene import Scene, load_scene
-from .sim import SimParams
-from .sim.sweep import SweepSettings
 from .simulate import SweepFrames, preprocess_scene, simulate_sweep
 
-__all__ = ["StudyConfig", "StudyResult", "run_study", "muscle_frames", "kinematics_for", "METRIC_COLUMNS"]
-
-METRIC_COLUMNS = ("muscle", "joint", "line", "method", "rms_cm", "std_cm", "in_range", "max_jump_cm",
-                  "rms_sum_cm", "n_frames", "max_via_points", "blown_up")
-
-
-@dataclass(frozen=True)
-class StudyConfig:
-    """Everything a run depends on besides the scene (stored in the output as JSON)."""
-
-    thresholds_deg: tuple = L.DEFAULT_THRESHOLDS_DEG
-    sim: SimParams = SimParams()
-    sweep: SweepSettings = SweepSettings()
-    muscles: tuple | None = None  #: restrict to these muscles
-    sweeps: tuple | None = None  #: restrict to these sweeps
-    fd_step: float = 1e-4  #: [rad] bone displacement of the fixed-topology derivative
-    poly_degree: int = 4  #: thesis smoothing
-    cache_dir: str = ".warpmuscle_cache"
-    device: str = "cpu"
-    seed: int = 0
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True, default=str)
+__all__ = ["StudyConfig", "StudyResult", "run_study", "muscle_frames", "kinematics_for", "format_table",
+           "metric_rows", "run_to_file", "METRIC_COLUMNS"]
 
 
 @dataclass
 class StudyResult:
-    """What a run produced (also written to HDF5)."""
+    """What a run produced (what :func:`warpmuscle.h5.run.write_run` writes)."""
 
     scene: str
     analyses: dict  #: {(muscle, sweep): LineAnalysis}
@@ -53,21 +37,51 @@ class StudyResult:
     metrics: list  #: rows (see METRIC_COLUMNS)
     timings: dict = field(default_factory=dict)
     output: str | None = None
+    resumed: tuple = ()  #: sweeps read from a checkpoint instead of simulated
 
-    def moment_arms(self, muscle: str, joint: str, line: str, method: str = "fd_poly"):
+    def moment_arms(self, muscle: str, sweep: str, line: str, method: str = "fd_poly"):
         """(angles [rad], moment arm [m]) of a line; ``line="fibres"`` gives (frames, n_fibres)."""
-        a = self.analyses[(muscle, joint)]
+        a = self.analyses[(muscle, sweep)]
         ma = a.moment_arms[line][method]
         return a.angles, (ma[:, 0] if ma.shape[1] == 1 else ma)
 
+    @property
+    def diverged(self) -> list:
+        """``muscle/sweep`` of every world that diverged (its lines are not computed)."""
+        return [f"{m}/{s}" for (m, s), f in self.frames.items() if f.status["diverged"]]
+
+    def with_thresholds(self, thresholds_deg) -> "StudyResult":
+        """This result restricted to the adaptive lines of ``thresholds_deg`` (a subset of the run's):
+        the same numbers as a run with only those thresholds."""
+        analyses, rows = {}, []
+        for (m, sw), a in self.analyses.items():
+            a = _subset(a, thresholds_deg)
+            analyses[(m, sw)] = a
+            rows += metric_rows(a, sw)
+        return dataclasses.replace(self, analyses=analyses, metrics=rows)
+
+
+def metric_rows(a: L.LineAnalysis, sweep: str) -> list:
+    """The metrics rows of one muscle and sweep (``lines.metrics_table`` with the sweep's name)."""
+    return [{"muscle": r["muscle"], "sweep": sweep, **r} for r in a.table()]
+
+
+def _subset(a, thresholds):
+    keep = {float(t) for t in thresholds}
+    names = [n for n, line in a.lines.items()
+             if "threshold_deg" not in line.info or float(line.info["threshold_deg"]) in keep]
+    return dataclasses.replace(a, lines={n: a.lines[n] for n in names}, moment_arms={n: a.moment_arms[n] for n in names})
+
 
 def kinematics_for(scene: Scene, sweep: str) -> L.Kinematics:
+    """The kinematics of sweep ``sweep``: its joint's angles and the skeleton's poses."""
     sw = scene.sweeps[sweep]
-    return L.Kinematics(angles=sw.angles, poses=lambda a, j=sw.joint: scene.skeleton.poses({j: a}), joint=sweep,
+    return L.Kinematics(angles=sw.angles, poses=lambda a, j=sw.joint: scene.skeleton.poses({j: a}), joint=sw.joint,
                         rest_angle=0.0)
 
 
 def muscle_frames(scene: Scene, fibres, fr: SweepFrames) -> L.MuscleFrames:
+    """What the action lines need of one simulated muscle through one sweep."""
     spec = scene.muscle(fr.muscle)
     rest_v = fibres.mesh.vertices
     return L.MuscleFrames(
@@ -78,133 +92,106 @@ def muscle_frames(scene: Scene, fibres, fr: SweepFrames) -> L.MuscleFrames:
         via_points=[(b, np.asarray(p)) for b, p in spec.via_points] or None, name=fr.muscle)
 
 
-def _log(msg, quiet):
-    if not quiet:
-        print(msg, file=sys.stderr, flush=True)
+def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | None = None, checkpoint=None,
+              progress: bool = False):
+    """Run the study on ``scene`` (a Scene, or a bundled name / TOML path).
 
-
-def run_study(scene, output: str | None = None, config: StudyConfig = StudyConfig(), *, quiet: bool = False,
-              command=None) -> StudyResult:
-    """Run the study on ``scene`` (a Scene or a name/path) and write ``output`` (HDF5) if given."""
+    ``variants`` ({label: SimParams}) simulates each muscle once per variant, all in one batch per
+    sweep (a world each), and returns {label: StudyResult}; without it the one variant is
+    ``config.sim`` and the return value one :class:`StudyResult`. ``checkpoint`` (e.g.
+    :class:`warpmuscle.h5.partial.Checkpoint`: ``load(sweep)`` -> (frames, timings) or None,
+    ``save(sweep, frames, timings)``) keeps each simulated sweep so that an interrupted run resumes
+    where it stopped. ``progress`` draws progress bars on a terminal.
+    """
     t0 = time.perf_counter()
     sc = scene if isinstance(scene, Scene) else load_scene(scene)
     muscles = list(config.muscles or sc.muscles)
     for m in muscles:
         sc.muscle(m)  # clear error for unknown names
-    timings = {}
-    t = time.perf_counter()
-    fibres = preprocess_scene(sc, muscles, cache_dir=config.cache_dir,
-                              progress=None if quiet else lambda k, n, m: _log(f"preprocess {k}/{n} {m}", quiet))
-    timings["preprocess_s"] = time.perf_counter() - t
-    frames, analyses, rows = {}, {}, []
     sweeps = list(config.sweeps or sc.sweeps)
+    for s in sweeps:
+        if s not in sc.sweeps:
+            raise ConfigError(f"scene '{sc.name}' has no sweep '{s}'{suggest(s, sc.sweeps)}")
+    single = variants is None
+    variants = {"default": config.sim} if single else dict(variants)
+    cb, bar = P.callback("preprocess", "muscle", quiet=not progress)
+    try:
+        t = time.perf_counter()
+        fibres = preprocess_scene(sc, muscles, cache_dir=config.cache_dir, progress=cb)
+        shared = {"preprocess_s": time.perf_counter() - t}
+    finally:
+        bar.close()
+    out = {label: StudyResult(scene=sc.name, analyses={}, frames={}, metrics=[], timings=dict(shared))
+           for label in variants}
+    resumed = []
     for sw in sweeps:
-        t = time.perf_counter()
-        n = len(sc.sweeps[sw].angles)
-        prog = None if quiet else (lambda k, tot, sw=sw: _log(f"simulate {sw}: frame {k}/{tot}", quiet)
-                                   if k in (1, tot) or k % 10 == 0 else None)
-        out = simulate_sweep(sc, sw, {m: fibres[m] for m in muscles}, {"default": config.sim}, config.sweep,
-                             device=config.device, progress=prog)
-        timings[f"simulate_{sw}_s"] = time.perf_counter() - t
-        _log(f"simulate {sw}: {len(out)} muscles x {n} frames in {timings[f'simulate_{sw}_s']:.1f} s", quiet)
-        t = time.perf_counter()
+        got = checkpoint.load(sw) if checkpoint is not None else None
+        if got is None:
+            t = time.perf_counter()
+            cb, bar = P.callback(f"simulate {sw}", "frame", quiet=not progress)
+            try:
+                frames = simulate_sweep(sc, sw, {m: fibres[m] for m in muscles}, variants, config.sweep,
+                                        device=config.device, progress=cb)
+            finally:
+                bar.close()
+            sim_t = {f"simulate_{sw}_s": time.perf_counter() - t}
+            if checkpoint is not None:
+                checkpoint.save(sw, frames, sim_t)
+        else:
+            frames, sim_t = got
+            resumed.append(sw)
         kin = kinematics_for(sc, sw)
-        for fr in out:
-            frames[(fr.muscle, sw)] = fr
-            if fr.status["diverged"]:
-                _log(f"  {fr.muscle}: diverged ({fr.status['status']} at step {fr.status['step']}); lines skipped", quiet)
-                continue
-            a = L.analyse_muscle(kin, muscle_frames(sc, fibres[fr.muscle], fr), thresholds_deg=config.thresholds_deg,
-                                 h=config.fd_step, degree=config.poly_degree)
-            analyses[(fr.muscle, sw)] = a
-            rows += a.table()
-        timings[f"lines_{sw}_s"] = time.perf_counter() - t
-    timings["total_s"] = time.perf_counter() - t0
-    res = StudyResult(scene=sc.name, analyses=analyses, frames=frames, metrics=rows, timings=timings, output=output)
-    if output:
-        write_study(res, sc, config, output, command=command)
-    return res
-
-
-def write_study(res: StudyResult, scene: Scene, config: StudyConfig, path: str, command=None) -> None:
-    """Write a study to HDF5 (docs/hdf5.md, format ``warpmuscle-run``)."""
-    import h5py
-
-    with atomic_h5(path) as h5:
-        root_attributes(h5, kind="run", seed=config.seed, device=config.device, command=command)
-        h5.attrs["scene"] = scene.name
-        h5.attrs["scene_text"] = scene.text
-        h5.attrs["config"] = config.to_json()
-        h5.attrs["sign_convention"] = L.SIGN_CONVENTION + "; the thesis reported +dl/dtheta in cm"
-        h5.attrs["timings"] = json.dumps(res.timings)
-        h5.attrs["moment_arm_methods"] = json.dumps({
-            "moment_arm": "thesis: finite differences dl/dq along the sweep (raw)",
-            "moment_arm_smoothed": f"thesis 'Poly': moment_arm fitted by a degree-{config.poly_degree} polynomial",
-            "moment_arm_fixed_topology": "dl/dq with the frame's points fixed in their bones, bones moved by +-h",
-            "moment_arm_virtual_work": "sum over points of unit tension . point velocity (OpenSim's approach)"})
-        g_m = h5.create_group("muscles")
-        for (muscle, sweep), a in res.analyses.items():
-            g = g_m.require_group(muscle).create_group(sweep)
-            fr = res.frames[(muscle, sweep)]
-            write_array(g, "angle", a.angles, "rad", ["frame"])
-            g.attrs["joint"] = fr.joint
-            gl = g.create_group("lines")
-            for name, line in a.lines.items():
-                ma = a.moment_arms[name]
-                if name == "fibres":
-                    gf = g.create_group("fibers")
-                    write_array(gf, "length", line.lengths, "m", ["frame", "fibre"])
-                    write_array(gf, "moment_arm", ma["fd"], "m", ["frame", "fibre"])
-                    write_array(gf, "moment_arm_smoothed", ma["fd_poly"], "m", ["frame", "fibre"])
-                    write_array(gf, "moment_arm_fixed_topology", ma["fixed_topology"], "m", ["frame", "fibre"])
-                    write_array(gf, "moment_arm_virtual_work", ma["virtual_work"], "m", ["frame", "fibre"])
+        for label, res in out.items():
+            t = time.perf_counter()
+            for fr in frames:
+                if fr.variant != label:
                     continue
-                gg = gl.create_group(name)
-                write_array(gg, "length", line.lengths[:, 0], "m", ["frame"])
-                write_array(gg, "moment_arm", ma["fd"][:, 0], "m", ["frame"])
-                write_array(gg, "moment_arm_smoothed", ma["fd_poly"][:, 0], "m", ["frame"])
-                write_array(gg, "moment_arm_fixed_topology", ma["fixed_topology"][:, 0], "m", ["frame"])
-                write_array(gg, "moment_arm_virtual_work", ma["virtual_work"][:, 0], "m", ["frame"])
-                if "via_point_count" in line.info:
-                    write_array(gg, "via_point_count", np.asarray(line.info["via_point_count"]), "1", ["frame"])
-                    gg.attrs["blown_up"] = bool(line.info.get("blown_up", False))
-            gs = g.create_group("simulation")
-            write_array(gs, "steps", fr.steps, "1", ["frame"])
-            write_array(gs, "settled", fr.settled.astype(np.int8), "1", ["frame"])
-            write_array(gs, "volume", fr.volume, "m^3", ["frame"])
-            gs.attrs["rest_volume_m3"] = fr.rest_volume
-            gs.attrs["status"] = json.dumps(fr.status)
-            gs.attrs["contact_bones"] = json.dumps(fr.contact_bones)
-            gs.attrs["stats"] = json.dumps(fr.stats)
-        diverged = {f"{m}/{s}": fr.status for (m, s), fr in res.frames.items() if fr.status["diverged"]}
-        h5.attrs["diverged"] = json.dumps(diverged)
-        write_metrics(h5, res.metrics)
+                res.frames[(fr.muscle, sw)] = fr
+                if fr.status["diverged"]:
+                    continue
+                a = L.analyse_muscle(kin, muscle_frames(sc, fibres[fr.muscle], fr), thresholds_deg=config.thresholds_deg,
+                                     h=config.fd_step, degree=config.poly_degree)
+                res.analyses[(fr.muscle, sw)] = a
+                res.metrics += metric_rows(a, sw)
+            res.timings.update(sim_t)
+            res.timings[f"lines_{sw}_s"] = time.perf_counter() - t
+    for res in out.values():
+        res.timings["total_s"] = time.perf_counter() - t0
+        res.resumed = tuple(resumed)
+    return out["default"] if single else out
 
 
-def write_metrics(h5, rows) -> None:
-    """The metrics table as a compound dataset ``/metrics`` (one row per muscle, joint, line, method)."""
-    dt = np.dtype([("muscle", "S32"), ("joint", "S32"), ("line", "S32"), ("method", "S24"), ("rms_cm", "f8"),
-                   ("std_cm", "f8"), ("in_range", "f8"), ("max_jump_cm", "f8"), ("rms_sum_cm", "f8"),
-                   ("n_frames", "i4"), ("max_via_points", "i4"), ("blown_up", "i1")])
-    arr = np.zeros(len(rows), dt)
-    for k, r in enumerate(rows):
-        for c in METRIC_COLUMNS:
-            v = r.get(c, -1 if c in ("max_via_points", "blown_up") else np.nan)
-            arr[k][c] = v.encode() if isinstance(v, str) else v
-    ds = h5.create_dataset("metrics", data=arr)
-    ds.attrs["unit"] = "cm (rms_cm, std_cm, max_jump_cm, rms_sum_cm); fraction (in_range)"
-    ds.attrs["dims"] = ["row"]
-    ds.attrs["reference"] = ("the fibres: each line's moment arm against the mean of the fibres' moment arms by the "
-                             "same method; in_range: fraction of frames within the fibres' [min, max]; rms_sum_cm: "
-                             "the thesis's root of the summed squares")
+def run_to_file(scene, config: StudyConfig, output, *, scene_name=None, scene_overrides=None, fresh: bool = False,
+                command=None, progress: bool = False) -> StudyResult:
+    """:func:`run_study` written to ``output`` (a run file), resumable: the output is locked against a
+    second writer, each simulated sweep is checkpointed in ``.<output>.partial/`` and a rerun with
+    the same scene, configuration and code version reuses those sweeps (``fresh`` ignores them); the
+    checkpoints are removed once ``output`` is written. What ``warpmuscle run`` and
+    :func:`warpmuscle.run` do. ``scene_name``/``scene_overrides``: how ``scene`` was loaded (part of
+    the run's identity; default the scene's own name)."""
+    output = os.fspath(output)
+    check_output_path(output)
+    sc = scene if isinstance(scene, Scene) else load_scene(scene, scene_overrides or None)
+    ident = identity(scene_name or (scene if isinstance(scene, str) else sc.name), dict(scene_overrides or {}), config)
+    key = digest([ident, sc.text, code_version()])
+    with OutputLock(output):
+        clean_temporaries(output)
+        checkpoint = Checkpoint(partial_folder(output), key)
+        if fresh:
+            checkpoint.clear()
+        res = run_study(sc, config, checkpoint=checkpoint, progress=progress)
+        res.output = output
+        write_run(output, res, sc, config, command=command)
+        checkpoint.clear()
+    return res
 
 
 def format_table(rows, method: str = "fd_poly") -> str:
     """The metrics as a text table (one method), like the thesis's Figures 18 and 20."""
     sel = [r for r in rows if r["method"] == method]
-    head = f"{'muscle':12s} {'joint':13s} {'line':18s} {'rms cm':>8s} {'std cm':>8s} {'in range':>9s} {'max jump':>9s}"
+    head = f"{'muscle':12s} {'sweep':13s} {'line':18s} {'rms cm':>8s} {'std cm':>8s} {'in range':>9s} {'max jump':>9s}"
     out = [f"moment-arm errors against the fibres' mean ({method}; OpenSim sign r = -dL/dq)", head, "-" * len(head)]
     for r in sel:
-        out.append(f"{r['muscle']:12s} {r['joint']:13s} {r['line']:18s} {r['rms_cm']:8.2f} {r['std_cm']:8.2f} "
+        out.append(f"{r['muscle']:12s} {r['sweep']:13s} {r['line']:18s} {r['rms_cm']:8.2f} {r['std_cm']:8.2f} "
                    f"{r['in_range']:9.2f} {r['max_jump_cm']:9.2f}")
     return "\n".join(out)

@@ -14,7 +14,7 @@ __all__ = ["machine_info", "save_json"]
 
 def machine_info(device: str = "cpu") -> dict:
     """Machine, device and package versions, and the command line, for every figure."""
-    from ..h5io import git_revision, package_versions
+    from ..h5.common import git_revision, package_versions
 
     return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(), "device": device, "versions": package_versions(),

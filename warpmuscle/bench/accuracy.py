@@ -68,7 +68,7 @@ def _run_setting(setting: dict, muscle: str, sweep: str, step_deg: float, cache_
                                                 min_substeps=setting["min_substeps"],
                                                 max_substeps=max(1500, setting["min_substeps"])))
     t = time.perf_counter()
-    res = run_study(scene, None, cfg, quiet=True)
+    res = run_study(scene, cfg)
     wall = time.perf_counter() - t
     a = res.analyses.get((muscle, sweep))
     fr = res.frames[(muscle, sweep)]

@@ -14,7 +14,7 @@ __all__ = ["run", "figure"]
 def run(quick: bool = False, cache_dir: str = ".warpmuscle_cache", log=print) -> dict:
     from ..scene import load_scene
     from ..study import StudyConfig, run_study
-    from ..sweep import sweep
+    from ..grid import sweep
 
     scene = load_scene("lower_limb")
     muscles = list(scene.muscles)[:4] if quick else list(scene.muscles)
@@ -24,9 +24,9 @@ def run(quick: bool = False, cache_dir: str = ".warpmuscle_cache", log=print) ->
     cfg = StudyConfig(cache_dir=cache_dir, muscles=tuple(muscles))
     scene_q = load_scene("lower_limb", {"sweeps.hip_flexion.step_deg": 25, "sweeps.knee_flexion.step_deg": 30}) \
         if quick else scene
-    run_study(scene_q, None, cfg, quiet=True)  # warm the preprocessing cache
+    run_study(scene_q, cfg)  # warm the preprocessing cache
     t = time.perf_counter()
-    res = run_study(scene_q, None, cfg, quiet=True)
+    res = run_study(scene_q, cfg)
     t_run = time.perf_counter() - t
     frames = sum(len(f.angles) for f in res.frames.values())
     log(f"  warpmuscle run (1 process): {t_run:.1f} s, {frames} muscle-frames")
