@@ -33,8 +33,17 @@ def test_bench_command_writes_json_with_machine_facts(tmp_path):
 
     from warpmuscle.cli import main
 
-    assert main(["bench", "scaling", "--quick", "--out", str(tmp_path), "--cache-dir", str(tmp_path / "c")]) == 0
+    from warpmuscle.bench.scaling import figure
+
+    assert main(["bench", "scaling", "--quick", "--output", str(tmp_path), "--cache-dir", str(tmp_path / "c")]) == 0
     data = json.loads((tmp_path / "scaling.json").read_text())
     assert data["machine"]["versions"]["warp-lang"] and data["machine"]["cpu_count"]
     assert [r["muscles"] for r in data["muscles"]] == [1, 2, 4]
-    assert (tmp_path / "scaling.png").stat().st_size > 5000
+    assert (tmp_path / "scaling.png").is_file()
+    # the chart shows what the JSON holds: one point per batch size, one bar pair per threshold count
+    a1, a2 = figure(data).axes
+    assert a1.get_xlabel() == "Muscles in one batch" and a1.get_ylabel() == "Simulation time per muscle (s)"
+    (curve,) = a1.get_lines()
+    np.testing.assert_allclose(curve.get_xdata(), [1, 2, 4])
+    np.testing.assert_allclose(curve.get_ydata(), [r["per_muscle_s"] for r in data["muscles"]])
+    assert len(a2.patches) == 2 * len(data["thresholds"])

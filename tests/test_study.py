@@ -8,6 +8,7 @@ pytest.importorskip("mujoco")
 
 from warpmuscle import lines as L  # noqa: E402
 from warpmuscle.scene import load_scene  # noqa: E402
+from warpmuscle.h5.run import write_run  # noqa: E402
 from warpmuscle.study import StudyConfig, kinematics_for, run_study  # noqa: E402
 
 
@@ -58,7 +59,8 @@ def small_run(tmp_path_factory):
     scene = load_scene("lower_limb", over)
     cfg = StudyConfig(muscles=("gem_r", "bfsh_r"), thresholds_deg=(2, 10), cache_dir=str(tmp / "cache"))
     out = tmp / "run.h5"
-    res = run_study(scene, str(out), cfg, quiet=True)
+    res = run_study(scene, cfg)
+    write_run(out, res, scene, cfg)
     return res, out, tmp
 
 
@@ -75,18 +77,20 @@ def test_run_writes_the_documented_schema(small_run):
         g = h5["muscles/bfsh_r/knee_flexion"]
         F = len(g["angle"])
         assert F == 7 and g["angle"].attrs["unit"] == "rad"
-        for line in ("straight", "via_points", "quadratic", "cubic", "contour_center", "fiber_centroid",
-                     "template_center", "adaptive_2deg", "adaptive_10deg"):
+        for line in [t for t in L.LINE_TYPES if t != "fibres"] + ["adaptive_2deg", "adaptive_10deg"]:
             for ds in ("length", "moment_arm", "moment_arm_smoothed", "moment_arm_fixed_topology",
                        "moment_arm_virtual_work"):
                 assert g[f"lines/{line}/{ds}"].shape == (F,), (line, ds)
                 assert g[f"lines/{line}/{ds}"].attrs["unit"] == "m"
         assert g["lines/adaptive_2deg/via_point_count"].shape == (F,)
-        assert g["fibers/length"].shape == (F, 16) and g["fibers/moment_arm"].shape == (F, 16)
+        assert g["fibres/length"].shape == (F, 16) and g["fibres/moment_arm"].shape == (F, 16)
+        assert g.attrs["joint"] == "knee_angle_r" and h5.attrs["format_version"] == "2"
         assert g["simulation/volume"].attrs["unit"] == "m^3"
         m = h5["metrics"][()]
-        for c in ("muscle", "joint", "line", "rms_cm", "std_cm", "in_range", "max_jump_cm"):
+        for c in ("muscle", "sweep", "joint", "line", "rms_cm", "std_cm", "in_range", "max_jump_cm"):
             assert c in m.dtype.names
+        assert {(r["sweep"], r["joint"]) for r in m} == {(b"hip_flexion", b"hip_flexion_r"),
+                                                         (b"knee_flexion", b"knee_angle_r")}
         assert len(m) == 2 * 9 * 4  # 2 muscle-sweeps x 9 lines x 4 methods
         visit = []
         h5.visititems(lambda n, o: visit.append((n, o)) if isinstance(o, h5py.Dataset) else None)
@@ -112,12 +116,12 @@ def test_report_writes_tables_and_figures(small_run):
 
     _, out, tmp = small_run
     rep = tmp / "report"
-    assert main(["report", str(out), "--out", str(rep)]) == 0
+    assert main(["report", str(out), "--output", str(rep)]) == 0
     names = {p.name for p in rep.iterdir()}
     assert {"metrics.csv", "metrics.md", "rms_heatmap_fd_poly.png", "gem_r_hip_flexion.png",
             "bfsh_r_knee_flexion.png"} <= names
     assert len((rep / "metrics.csv").read_text().splitlines()) == 1 + 72
-    assert main(["report", str(tmp / "nope.h5"), "--out", str(rep)]) == 2
+    assert main(["report", str(tmp / "nope.h5"), "--output", str(rep)]) == 2
 
 
 def test_run_refuses_unknown_muscles_and_sweeps(capsys):
@@ -142,6 +146,32 @@ def test_python_api_mirrors_the_command(tmp_path):
     assert (tmp_path / "api.h5").exists()
 
 
+def _datasets(path) -> dict:
+    out = {}
+    with h5py.File(path, "r") as h5:
+        h5.visititems(lambda n, o: out.__setitem__(n, o[()]) if isinstance(o, h5py.Dataset) else None)
+    return out
+
+
+def test_cli_run_and_api_run_write_the_same_datasets(tmp_path):
+    """`warpmuscle run` and `wm.run` with the same inputs write datasets equal bit for bit (one
+    study function behind both)."""
+    import warpmuscle as wm
+    from warpmuscle.cli import main
+
+    over = {"muscles.gem_r.n_fibres": 9, "sweeps.hip_flexion.step_deg": 25}
+    cache = str(tmp_path / "c")
+    cli_out, api_out = tmp_path / "cli.h5", tmp_path / "api.h5"
+    args = ["run", "--muscles", "gem_r", "--thresholds", "3,5", "--cache-dir", cache, "-o", str(cli_out), "-q"]
+    assert main(args + [f"--set=scene.{k}={v}" for k, v in over.items()]) == 0
+    wm.run(wm.load_scene("lower_limb", over), output=str(api_out), muscles=("gem_r",), thresholds_deg=(3.0, 5.0),
+           cache_dir=cache)
+    a, b = _datasets(cli_out), _datasets(api_out)
+    assert a.keys() == b.keys() and "muscles/gem_r/hip_flexion/fibres/moment_arm" in a
+    for name in a:
+        assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
+
+
 def test_real_mesh_scene_runs_end_to_end(tmp_path):
     """The BodyParts3D knee scene (real meshes, a pelvis body without a mesh) runs through the
     whole study with healthy worlds; skipped without ../shared/data."""
@@ -153,8 +183,7 @@ def test_real_mesh_scene_runs_end_to_end(tmp_path):
         scene = load_scene("bp3d_knee", over)
     except SceneUnavailable as exc:
         pytest.skip(str(exc))
-    res = run_study(scene, str(tmp_path / "bp3d.h5"), StudyConfig(thresholds_deg=(5,), cache_dir=str(tmp_path / "c")),
-                    quiet=True)
+    res = run_study(scene, StudyConfig(thresholds_deg=(5,), cache_dir=str(tmp_path / "c")))
     assert set(res.analyses) == {("rectus_femoris", "knee_flexion"), ("rectus_femoris", "hip_flexion")}
     for fr in res.frames.values():
         assert not fr.status["diverged"] and np.abs(fr.volume / fr.rest_volume - 1).max() < 0.05

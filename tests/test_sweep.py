@@ -17,11 +17,11 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-import importlib  # noqa: E402
-
-from warpmuscle.cli_sweep import main  # noqa: E402
-
-S = importlib.import_module("warpmuscle.sweep")  # the module (warpmuscle.sweep may name the function)
+from warpmuscle import config as C  # noqa: E402
+from warpmuscle import grid as G  # noqa: E402
+from warpmuscle import report as R  # noqa: E402
+from warpmuscle.cli import main  # noqa: E402
+from warpmuscle.errors import ConfigError, GridError, OutputLocked, WarpMuscleError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -70,7 +70,7 @@ def spec(work):
 def reference(spec, work):
     """The sweep run cell after cell in this process (workers=1)."""
     out = work / "sequential.h5"
-    res = S.sweep(spec, out, workers=1)
+    res = G.sweep(spec, out, workers=1)
     assert res.exit_code == 0, res.summary()
     return out, res
 
@@ -109,11 +109,11 @@ def test_packing_and_the_file_layout(reference):
     with its parameters; each cell group holds the run-file content."""
     out, res = reference
     assert res.computed == 12 and res.resumed == 0 and len(res.cells) == 12
-    rows = S.read_cells(out)
+    rows = G.read_cells(out)
     assert [r["status"] for r in rows] == ["ok"] * 12
     assert all(r["batch_size"] == 4 and r["wall_time_s"] > 0 and np.isfinite(r["summary_rms_cm"]) for r in rows)
     with h5py.File(out, "r") as h5:
-        assert S.is_sweep_file(h5) and h5.attrs["format"] == "warpmuscle-sweep"
+        assert G.is_grid_file(h5) and h5.attrs["format"] == "warpmuscle-sweep"
         assert "spec" in h5.attrs and "code_version" in h5.attrs
         by_params = {}
         for cid, g in h5["cell"].items():
@@ -134,7 +134,7 @@ def test_packing_and_the_file_layout(reference):
 def test_two_workers_equal_one(reference, spec, work):
     """The same cells over 2 spawned worker processes give identical numbers."""
     out = work / "parallel.h5"
-    res = S.sweep(spec, out, workers=2)
+    res = G.sweep(spec, out, workers=2)
     assert res.exit_code == 0, res.summary()
     _assert_same(reference[0], out)
 
@@ -147,7 +147,7 @@ def test_dask_local_cluster_equals_processes(reference, spec, work):
     out = work / "dask.h5"
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None,
                                   silence_logs=logging.ERROR) as cluster:
-        res = S.sweep(spec, out, scheduler=cluster)
+        res = G.sweep(spec, out, scheduler=cluster)
     assert res.exit_code == 0, res.summary()
     _assert_same(reference[0], out)
 
@@ -157,7 +157,7 @@ def test_sigkill_then_rerun_resumes(reference, spec, work):
     rerun keeps those cells (not recomputed), computes the rest, equals an uninterrupted run."""
     out = work / "killed.h5"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "warpmuscle.cli_sweep", "sweep", str(spec), "-o", str(out), "-q"],
+    proc = subprocess.Popen([sys.executable, "-m", "warpmuscle.cli", "sweep", str(spec), "-o", str(out), "-q"],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     done = []
     deadline = time.time() + 60
@@ -165,7 +165,7 @@ def test_sigkill_then_rerun_resumes(reference, spec, work):
         while time.time() < deadline and proc.poll() is None:
             if out.exists():
                 try:
-                    done = [r for r in S.read_cells(out) if r["status"] == "ok"]
+                    done = [r for r in G.read_cells(out) if r["status"] == "ok"]
                 except Exception:  # noqa: BLE001 - polling a file being renamed into place
                     done = []
                 if done:
@@ -178,7 +178,7 @@ def test_sigkill_then_rerun_resumes(reference, spec, work):
     assert len(done) < 12, "the sweep finished before it was killed"
     before = _run_ids(out)  # readable after the kill
     assert len(before) in (4, 8) and set(before) == {r["id"] for r in done}
-    res = S.sweep(spec, out, workers=1)
+    res = G.sweep(spec, out, workers=1)
     assert res.exit_code == 0 and res.resumed == len(before) and res.computed == 12 - len(before)
     assert res.took_over_lock == proc.pid  # the killed run's lock was stale
     after = _run_ids(out)
@@ -186,7 +186,7 @@ def test_sigkill_then_rerun_resumes(reference, spec, work):
     assert len(set(after.values())) == 2
     _assert_same(reference[0], out)
     assert not list(work.glob(".killed.h5.*.tmp")) and not (work / "killed.h5.lock").exists()
-    again = S.sweep(spec, out)  # a third run computes nothing
+    again = G.sweep(spec, out)  # a third run computes nothing
     assert again.computed == 0 and again.resumed == 12
 
 
@@ -198,7 +198,7 @@ def test_a_failing_cell_is_recorded_and_the_rest_complete(work, capsys):
     assert main(["sweep", str(p), "-o", str(out), "-q"]) == 1
     text = capsys.readouterr().out
     assert "1 ok, 1 failed" in text and "FAILED" in text and "bogus" in text
-    rows = {r["params"]["scene.muscles.gem_r.template"]: r for r in S.read_cells(out)}
+    rows = {r["params"]["scene.muscles.gem_r.template"]: r for r in G.read_cells(out)}
     assert rows["parallel"]["status"] == "ok" and rows["bogus"]["status"] == "failed"
     assert "template" in rows["bogus"]["error"]
     with h5py.File(out, "r") as h5:
@@ -207,12 +207,16 @@ def test_a_failing_cell_is_recorded_and_the_rest_complete(work, capsys):
 
 
 def test_a_dying_worker_is_retried_once_then_failed(work, monkeypatch):
-    """A worker process that dies (test hook: os._exit) has its cell retried once, alone, then
-    recorded as failed; the other cell completes."""
+    """A worker process that dies (the job function is replaced by one that calls os._exit in a
+    worker for one cell) has its cell retried once, alone, then recorded as failed; the other cell
+    completes."""
+    from tests import grid_faults
+    from warpmuscle.grid import execute
+
     p = work / "die.toml"
     p.write_text(_base(work / "cache") + '\n[options]\npack = false\n\n[grid]\n"sim.stiffness_frequency" = [1000, 1500]\n')
-    monkeypatch.setenv(S._TEST_EXIT_ENV, "sim.stiffness_frequency=1000")
-    res = S.sweep(p, work / "die.h5", workers=2)
+    monkeypatch.setattr(execute, "run_job", grid_faults.run_job_dying_at_stiffness_1000)
+    res = G.sweep(p, work / "die.h5", workers=2)
     st = {r["params"]["sim.stiffness_frequency"]: r for r in res.cells}
     assert st[1500.0]["status"] == "ok"
     assert st[1000.0]["status"] == "failed" and "died 2 times" in st[1000.0]["error"]
@@ -224,14 +228,14 @@ def test_a_dying_worker_is_retried_once_then_failed(work, monkeypatch):
 def test_the_lock_refuses_a_second_writer(spec, work):
     """While one process holds the output, a second is refused (and a dead holder's lock taken over)."""
     out = work / "locked.h5"
-    with S.OutputLock(out):
-        with pytest.raises(S.SweepLocked, match=f"PID {os.getpid()}"):
-            S.sweep(spec, out)
+    with G.OutputLock(out):
+        with pytest.raises(OutputLocked, match=f"PID {os.getpid()}"):
+            G.sweep(spec, out)
         assert main(["sweep", str(spec), "-o", str(out)]) == 2
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     Path(str(out) + ".lock").write_text(f"{dead.pid} somehost\n")
-    with S.OutputLock(out) as lock:
+    with G.OutputLock(out) as lock:
         assert lock.took_over == dead.pid
     assert not Path(str(out) + ".lock").exists()
 
@@ -268,85 +272,96 @@ def test_bad_input_is_one_clear_line(args, message, capsys):
 def test_bad_sweep_files_name_file_key_and_value(work, text, message):
     p = work / "bad.toml"
     p.write_text(text)
-    with pytest.raises(S.SweepError) as e:
-        S.load_spec(p)
+    with pytest.raises(ConfigError) as e:
+        G.load_spec(p)
     assert message in str(e.value) and str(p) in str(e.value)
 
 
 def test_run_with_set_config_seed_resumes_per_sweep(work, capsys, monkeypatch):
     """`run --config/--set/--seed` writes the usual run file (same numbers as run_study); a run
-    interrupted after its first sweep resumes from that sweep's partial result."""
+    interrupted after its first sweep resumes from that sweep's checkpoint (an HDF5 file, no pickle)."""
+    from warpmuscle import study
     from warpmuscle.scene import load_scene
-    from warpmuscle.study import run_study
 
     cfg = work / "run.toml"
     cfg.write_text(_base(work / "cache").replace('muscles = ["gem_r"]', 'muscles = ["gem_r"]\nsweeps = ["hip_flexion", "knee_flexion"]'))
     out = work / "run.h5"
     args = ["run", "--config", str(cfg), "--set", "sim.stiffness_frequency=1200", "--seed", "7", "-o", str(out), "-q"]
-    real = S._simulate_all
+    real = study.simulate_sweep
     calls = []
 
-    def interrupted(sc, c, fibres, muscles, sweeps, variants, bars=False):
-        if sweeps == ["knee_flexion"]:
+    def interrupted(scene, sweep, *a, **k):
+        if sweep == "knee_flexion":
             raise KeyboardInterrupt
-        return real(sc, c, fibres, muscles, sweeps, variants, bars)
+        return real(scene, sweep, *a, **k)
 
-    monkeypatch.setattr(S, "_simulate_all", interrupted)
+    monkeypatch.setattr(study, "simulate_sweep", interrupted)
     assert main(args) == 130
-    assert (work / ".run.h5.partial" / "hip_flexion.pkl").is_file() and not out.exists()
+    parts = list((work / ".run.h5.partial").iterdir())
+    assert len(parts) == 1 and parts[0].suffix == ".h5" and not out.exists()
+    with h5py.File(parts[0], "r") as h5:
+        assert h5.attrs["format"] == "warpmuscle-partial" and h5.attrs["sweep"] == "hip_flexion"
 
-    def counting(sc, c, fibres, muscles, sweeps, variants, bars=False):
-        calls.append(tuple(sweeps))
-        return real(sc, c, fibres, muscles, sweeps, variants, bars)
+    def counting(scene, sweep, *a, **k):
+        calls.append(sweep)
+        return real(scene, sweep, *a, **k)
 
-    monkeypatch.setattr(S, "_simulate_all", counting)
+    monkeypatch.setattr(study, "simulate_sweep", counting)
     capsys.readouterr()
     assert main(args) == 0
-    assert calls == [("knee_flexion",)] and "resumed hip_flexion" in capsys.readouterr().out
+    assert calls == ["knee_flexion"] and "resumed hip_flexion" in capsys.readouterr().out
     assert not (work / ".run.h5.partial").exists()
-    cell = S.build_cell(S.load_config_file(cfg) | {"sim.stiffness_frequency": 1200.0, "study.seed": 7})
-    ref = run_study(load_scene("lower_limb", cell.scene_overrides), None, cell.config, quiet=True)
+    cell = G.build_cell(C.load_config_file(cfg) | {"sim.stiffness_frequency": 1200.0, "study.seed": 7})
+    ref = study.run_study(load_scene("lower_limb", cell.scene_overrides), cell.config)
     with h5py.File(out, "r") as h5:
         assert h5.attrs["format"] == "warpmuscle-run" and h5.attrs["seed"] == 7
         assert '"stiffness_frequency": 1200.0' in h5.attrs["config"]
-        g = h5["muscles/gem_r/hip_flexion"]
-        np.testing.assert_array_equal(g["fibers/moment_arm_smoothed"][()],
+        assert set(h5["muscles/gem_r"]) == {"hip_flexion"}  # gem_r does not cross the knee
+        g = h5["muscles/gem_r/hip_flexion"]  # the sweep read back from its checkpoint: the same numbers
+        np.testing.assert_array_equal(g["fibres/moment_arm_smoothed"][()],
                                       ref.analyses[("gem_r", "hip_flexion")].moment_arms["fibres"]["fd_poly"])
+        np.testing.assert_array_equal(g["lines/adaptive_5deg/moment_arm"][()],
+                                      ref.analyses[("gem_r", "hip_flexion")].moment_arms["adaptive_5deg"]["fd"][:, 0])
         assert len(h5["metrics"]) == len(ref.metrics)
 
 
 def test_speed_accuracy_plot_and_report(reference, work, tmp_path):
-    """plot_speed_accuracy gives a Figure with the Pareto front; report files for a sweep file."""
-    from matplotlib.figure import Figure
-
+    """The speed-accuracy figure plots one point per cell at (wall time, error against the finest
+    cell), marks the Pareto front and the reference; the sweep report writes its files."""
     out, _ = reference
-    fig = S.plot_speed_accuracy(out)
-    assert isinstance(fig, Figure)
+    rows = G.read_cells(out)
+    fig = R.speed_accuracy(out)
     ax, side = fig.axes
     assert {"Pareto front", "reference"} <= {t.get_text() for t in ax.get_legend().get_texts()}
     assert "(ref)" in side.texts[0].get_text() and "Pareto front" in side.texts[0].get_text()
-    fig2 = S.plot_speed_accuracy(out, reference="fibres", line="fiber_centroid")
-    assert isinstance(fig2, Figure)
-    files = S.write_sweep_report(out, str(tmp_path / "rep"))
+    assert ax.get_xlabel() == "wall time per cell [s]"
+    cells = ax.collections[0].get_offsets()  # the first scatter: every completed cell
+    assert len(cells) == 12
+    np.testing.assert_allclose(np.sort(cells[:, 0]), np.sort([r["wall_time_s"] for r in rows]))
+    (star,) = [c for c in ax.collections if c.get_label() == "reference"]
+    assert star.get_offsets()[0][1] == 0.0  # the reference's error against itself
+    line = G.OPTION_DEFAULTS["summary_line"]
+    fig2 = R.speed_accuracy(out, reference="fibres", line=line)
+    err = np.sort(fig2.axes[0].collections[0].get_offsets()[:, 1])
+    np.testing.assert_allclose(err, np.sort([r["summary_rms_cm"] for r in rows]))  # the /cells summary column
+    files = R.write_sweep_report(out, str(tmp_path / "rep"))
     assert [os.path.basename(f) for f in files] == ["cells.csv", "cells.md", "speed_accuracy.png"]
-    assert (tmp_path / "rep" / "speed_accuracy.png").stat().st_size > 10_000
+    assert len((tmp_path / "rep" / "cells.csv").read_text().splitlines()) == 13
     t = np.array([1.0, 2.0, 3.0, 4.0])
-    assert S.pareto_front(t, np.array([5.0, 6.0, 1.0, 2.0])) == [0, 2]
-    assert not S.is_sweep_file(str(tmp_path / "rep" / "cells.csv"))
+    assert R.pareto_front(t, np.array([5.0, 6.0, 1.0, 2.0])) == [0, 2]
+    assert not G.is_grid_file(str(tmp_path / "rep" / "cells.csv"))
 
 
-def test_the_module_is_callable_as_the_function(tmp_path):
-    """``wm.sweep(...)`` runs a sweep whether the package exports the module or the function."""
+def test_the_package_sweep_function_runs_the_grid(tmp_path):
+    """``wm.sweep(...)`` is the grid runner: a missing sweep file is a clear error."""
     import warpmuscle
 
-    with pytest.raises(S.SweepError, match="sweep file not found"):
-        S(tmp_path / "missing.toml", tmp_path / "x.h5")
-    fn = getattr(warpmuscle, "sweep", S)
-    assert callable(fn)
+    with pytest.raises(ConfigError, match="sweep file not found"):
+        warpmuscle.sweep(tmp_path / "missing.toml", tmp_path / "x.h5")
 
 
 def test_set_values_parse_as_toml_literals():
-    assert S.parse_assignments(["sweep.dt=5e-5", "sweep.integrator=xpbd", "study.thresholds_deg=[3,10]",
+    assert C.parse_assignments(["sweep.dt=5e-5", "sweep.integrator=xpbd", "study.thresholds_deg=[3,10]",
                                 "scene.builder.n_around=16", "sim.stiffness_frequency=none",
                                 "study.muscles=gem_r,psoas_r"]) == {
         "sweep.dt": 5e-5, "sweep.integrator": "xpbd", "study.thresholds_deg": (3.0, 10.0),
@@ -354,9 +369,9 @@ def test_set_values_parse_as_toml_literals():
 
 
 def test_example_sweep_file_parses():
-    spec = S.load_spec(ROOT / "scenes" / "sweeps" / "example_sweep.toml")
+    spec = G.load_spec(ROOT / "scenes" / "sweeps" / "example_sweep.toml")
     assert len(spec.cells) >= 4
-    jobs = S._plan(spec.cells, {c.id for c in spec.cells}, spec.options)
+    jobs = G.plan(spec.cells, {c.id for c in spec.cells}, spec.options)
     assert len(jobs) < len(spec.cells)  # something is packed
 
 
@@ -364,7 +379,7 @@ def test_sweep_refuses_a_foreign_output_and_set_on_a_varied_key(spec, work):
     foreign = work / "foreign.h5"
     with h5py.File(foreign, "w") as h5:
         h5.attrs["format"] = "warpmuscle-run"
-    with pytest.raises(S.SweepError, match="not a warpmuscle sweep file"):
-        S.sweep(spec, foreign, fresh=True)
-    with pytest.raises(S.SweepError, match="would win over --set"):
-        S.load_spec(spec, {"sweep.dt": 1e-4})
+    with pytest.raises(WarpMuscleError, match="not a warpmuscle sweep file"):
+        G.sweep(spec, foreign, fresh=True)
+    with pytest.raises(GridError, match="would win over --set"):
+        G.load_spec(spec, {"sweep.dt": 1e-4})

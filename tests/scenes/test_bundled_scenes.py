@@ -36,9 +36,21 @@ def test_every_bundled_scene_loads_and_renders(name, tmp_path):
         o, i = attachment_ids(s, m)
         assert len(o) > 0 and len(i) > 0
         assert any(s.crosses(m, sw) for sw in s.sweeps), f"{m} crosses no sweep"
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
     fig = plot_scene(s)
+    views = [ax for ax in fig.axes if ax.name == "3d"]
+    assert len(views) == 2
+    n_bones = sum(b.mesh is not None for b in s.bodies.values())
+    for ax in views:  # every bone and every muscle drawn as a surface, axes labelled in cm
+        assert sum(isinstance(c, Poly3DCollection) for c in ax.collections) == n_bones + len(s.muscles)
+        assert (ax.get_xlabel(), ax.get_ylabel(), ax.get_zlabel()) == ("x (cm)", "y (cm)", "z (cm)")
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == list(s.muscles)
     fig.savefig(tmp_path / "scene.png", dpi=40)
-    assert (tmp_path / "scene.png").stat().st_size > 5000
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(tmp_path / "scene.png")[..., :3]
+    assert (img.min(axis=2) < 0.9).mean() > 0.02  # not a blank canvas: some of it is drawn
 
 
 def test_lower_limb_has_the_thesis_muscles_and_sweeps(lower_limb):
