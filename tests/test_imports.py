@@ -28,7 +28,7 @@ def _modules() -> list[str]:
         for info in pkgutil.iter_modules(mod.__path__, pkg + "."):
             if not info.name.endswith("__main__"):
                 names.add(info.name)
-    return sorted(names)
+    return sorted(n for n in names if not n.endswith(".__main__"))  # __main__ runs the command line
 
 
 def test_the_walk_finds_the_package():
