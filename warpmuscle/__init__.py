@@ -28,12 +28,13 @@ def load_scene(name_or_path, overrides=None):
     return _load(name_or_path, overrides)
 
 
-def run(scene="lower_limb", output=None, config=None, *, quiet=True, **config_changes):
+def run(scene="lower_limb", output=None, config=None, *, quiet=True, fresh=False, **config_changes):
     """Run the whole study on a scene; returns a :class:`warpmuscle.study.StudyResult`.
 
     ``config`` is a :class:`warpmuscle.config.StudyConfig`; keyword arguments change its fields
     (``muscles=("psoas_r",)``, ``thresholds_deg=(3, 10)``...). With ``output`` the result is written
-    there as ``warpmuscle run`` writes it (the same function: locked, resumable per sweep).
+    there as ``warpmuscle run`` writes it (the same function: locked, resumable per sweep; an
+    existing run file of another run is replaced only with ``fresh=True``).
     ``result.moment_arms(muscle, sweep, line)`` gives angles [rad] and moment arms [m] (OpenSim sign
     r = -dL/dq).
     """
@@ -45,7 +46,7 @@ def run(scene="lower_limb", output=None, config=None, *, quiet=True, **config_ch
     cfg = dataclasses.replace(config or StudyConfig(), **config_changes)
     if output is None:
         return run_study(scene, cfg, progress=not quiet)
-    return run_to_file(scene, cfg, output, progress=not quiet)
+    return run_to_file(scene, cfg, output, fresh=fresh, progress=not quiet)
 
 
 def sweep(spec_or_path, output, workers: int = 1, scheduler=None, quiet: bool = True, *, overrides=None,

@@ -20,6 +20,7 @@ __all__ = [
     "GridError",
     "OutputLocked",
     "FileKindError",
+    "OutputError",
     "suggest",
 ]
 
@@ -66,6 +67,11 @@ class OutputLocked(WarpMuscleError):
 
 class FileKindError(WarpMuscleError):
     """A file is not the kind of warpmuscle file asked for (checked by its ``format`` marker)."""
+
+
+class OutputError(WarpMuscleError):
+    """An output cannot be written (disk full, read-only folder, name too long); nothing completed
+    was replaced or lost."""
 
 
 def suggest(name: str, choices) -> str:

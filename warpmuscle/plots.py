@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["plot_preprocessed", "plot_scene", "plot_metrics_heatmap", "plot_muscle_sweep", "plot_speed_accuracy"]
+__all__ = ["save_figure", "plot_preprocessed", "plot_scene", "plot_metrics_heatmap", "plot_muscle_sweep", "plot_speed_accuracy"]
 
 
 def _figure(**kw):
@@ -14,6 +14,23 @@ def _figure(**kw):
     from matplotlib.figure import Figure
 
     return Figure(**kw)
+
+
+def save_figure(fig, path, **kw) -> str:
+    """``fig.savefig(path)``, a failed write (disk full, read-only folder) as one clear error."""
+    from .errors import OutputError
+    from .paths import describe_write_error
+
+    try:
+        fig.savefig(path, **kw)
+    except OSError as exc:
+        import contextlib
+        import os
+
+        with contextlib.suppress(OSError):
+            os.unlink(path)  # no half-written figure left behind
+        raise OutputError(describe_write_error(path, exc)) from None
+    return str(path)
 
 
 def _equal_3d(ax, pts):

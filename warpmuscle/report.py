@@ -10,48 +10,135 @@ import os
 
 import numpy as np
 
-from .errors import GridError
+from .errors import GridError, OutputError, WarpMuscleError, suggest
 from .h5.common import text
+from .paths import check_output_folder, describe_write_error, safe_filename
 from .h5.grid import cell_moment_arms, is_grid_file, open_grid, read_cells
 from .h5.run import muscle_sweeps, open_run, read_metrics, read_muscle_sweep
-from .plots import _fmt_value, pareto_front, plot_metrics_heatmap, plot_muscle_sweep, plot_speed_accuracy
+from .plots import _fmt_value, pareto_front, plot_metrics_heatmap, plot_muscle_sweep, plot_speed_accuracy, save_figure
 
-__all__ = ["write_report", "write_sweep_report", "speed_accuracy", "pareto_front"]
+__all__ = ["write_report", "write_sweep_report", "speed_accuracy", "pareto_front", "run_status", "status_lines",
+           "write_text_file"]
+
+
+def write_text_file(path, write) -> str:
+    """``write(path)`` (a function that writes the file), a failed write as one clear error and no
+    half-written file left."""
+    import contextlib
+
+    try:
+        write(path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+        raise OutputError(describe_write_error(path, exc)) from None
+    return str(path)
+
+
+def run_status(h5) -> dict:
+    """What went wrong in a run (file or cell group): ``{"diverged": {"muscle/sweep": status},
+    "unsettled": {"muscle/sweep": [frame indices]}, "frames": {"muscle/sweep": frame count}}``."""
+    diverged = json.loads(text(h5.attrs.get("diverged", "{}")) or "{}")
+    unsettled, frames = {}, {}
+    for m, sw in muscle_sweeps(h5):
+        g = h5["muscles"][m][sw]
+        if "simulation" in g and "settled" in g["simulation"]:
+            settled = np.asarray(g["simulation/settled"][()]).astype(bool)
+            frames[f"{m}/{sw}"] = int(settled.size)
+            if not settled.all():
+                unsettled[f"{m}/{sw}"] = [int(k) for k in np.flatnonzero(~settled)]
+    return {"diverged": diverged, "unsettled": unsettled, "frames": frames}
+
+
+def status_lines(status: dict) -> list[str]:
+    """One line per diverged world and per muscle-sweep with unsettled frames (empty when all is well)."""
+    out = []
+    for k, st in status["diverged"].items():
+        out.append(f"DIVERGED  {k}: {st.get('status', '?')} at step {st.get('step', '?')} (no lines computed)")
+    for k, idx in status["unsettled"].items():
+        shown = ", ".join(str(i) for i in idx[:12]) + (" ..." if len(idx) > 12 else "")
+        out.append(f"UNSETTLED {k}: {len(idx)} of {status['frames'].get(k, '?')} frames did not settle "
+                   f"within the substep budget (frames {shown})")
+    return out
+
+
+def _read_run(path, method):
+    """Everything the report draws, read first, so that a damaged file fails before any output."""
+    with open_run(path) as h5:
+        try:
+            rows = read_metrics(h5)
+            per = {(m, sw): read_muscle_sweep(h5, m, sw) for m, sw in muscle_sweeps(h5)}
+            meta = {"scene": text(h5.attrs.get("scene", "")), "sign": text(h5.attrs.get("sign_convention", ""))}
+            status = run_status(h5)
+        except (KeyError, OSError, RuntimeError, ValueError, TypeError) as exc:
+            raise WarpMuscleError(f"{path}: damaged or incomplete run file ({type(exc).__name__}: {exc}); "
+                                  "rerun `warpmuscle run` to write it again") from None
+    for (m, sw), d in per.items():
+        for ds in ("moment_arm_smoothed", "moment_arm_virtual_work"):
+            if ds not in d["fibres"]:
+                raise WarpMuscleError(f"{path}: damaged or incomplete run file (muscles/{m}/{sw}/fibres/{ds} missing)")
+    return rows, per, meta, status
 
 
 def write_report(path: str, out: str, method: str = "fd_poly") -> list[str]:
-    """Write the report files of a run or sweep file into folder ``out``; returns their paths."""
+    """Write the report files of a run or sweep file into folder ``out``; returns their paths. The
+    input is read and checked first; a folder this call created is removed again if writing fails."""
+    import shutil
+
+    from . import lines as L
+
+    if method not in L.MOMENT_ARM_METHODS:
+        raise WarpMuscleError(f"--method {method!r}: must be one of {', '.join(L.MOMENT_ARM_METHODS)}"
+                              f"{suggest(str(method), L.MOMENT_ARM_METHODS)}")
+    check_output_folder(out)
     if os.path.isfile(path) and is_grid_file(path):
         return write_sweep_report(path, out, method=method)
-    files = []
-    with open_run(path) as h5:
-        rows = read_metrics(h5)
+    rows, per, meta, status = _read_run(path, method)
+    created = not os.path.isdir(out)
+    try:
         os.makedirs(out, exist_ok=True)
-        cols = list(rows[0]) if rows else []
-        p = os.path.join(out, "metrics.csv")
+    except OSError as exc:
+        raise OutputError(describe_write_error(out, exc)) from None
+    try:
+        return _write_run_report(rows, per, meta, status, out, method)
+    except BaseException:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def _write_run_report(rows, per, meta, status, out, method) -> list[str]:
+    files = []
+    cols = list(rows[0]) if rows else []
+
+    def csv_file(p):
         with open(p, "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=cols)
             w.writeheader()
             w.writerows(rows)
-        files.append(p)
-        p = os.path.join(out, "metrics.md")
+
+    files.append(write_text_file(os.path.join(out, "metrics.csv"), csv_file))
+
+    def md_file(p):
         with open(p, "w") as fh:
-            fh.write(f"# Moment-arm metrics: {text(h5.attrs.get('scene', ''))}\n\n")
-            fh.write(f"{text(h5.attrs.get('sign_convention', ''))}. Errors against the fibres' mean moment arm by the "
-                     "same method; `in_range`: fraction of frames inside the fibres' range.\n\n")
+            fh.write(f"# Moment-arm metrics: {meta['scene']}\n\n")
+            problems = status_lines(status)
+            if problems:
+                fh.write("**The run is not clean:**\n\n" + "".join(f"- {line}\n" for line in problems) + "\n")
+            fh.write(f"{meta['sign']}. Errors against the fibres' mean moment arm by the same method; `in_range`: "
+                     "fraction of frames inside the fibres' range.\n\n")
             show = ["muscle", "sweep", "line", "method", "rms_cm", "std_cm", "in_range", "max_jump_cm"]
             fh.write("| " + " | ".join(show) + " |\n|" + "---|" * len(show) + "\n")
             for r in rows:
                 fh.write("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in show) + " |\n")
-        files.append(p)
-        if rows:
-            p = os.path.join(out, f"rms_heatmap_{method}.png")
-            plot_metrics_heatmap(rows, method).savefig(p, dpi=110)
-            files.append(p)
-        for muscle, sweep in muscle_sweeps(h5):
-            p = os.path.join(out, f"{muscle}_{sweep}.png")
-            plot_muscle_sweep(read_muscle_sweep(h5, muscle, sweep), muscle, sweep).savefig(p, dpi=90)
-            files.append(p)
+
+    files.append(write_text_file(os.path.join(out, "metrics.md"), md_file))
+    if any(r["method"] == method for r in rows):
+        files.append(save_figure(plot_metrics_heatmap(rows, method), os.path.join(out, f"rms_heatmap_{method}.png"),
+                                 dpi=110))
+    for (muscle, sweep), data in per.items():
+        p = os.path.join(out, f"{safe_filename(muscle)}_{safe_filename(sweep)}.png")
+        files.append(save_figure(plot_muscle_sweep(data, muscle, sweep), p, dpi=90))
     return files
 
 
@@ -145,32 +232,53 @@ def _varied_keys(params_list) -> list:
 
 def write_sweep_report(sweep_file, out: str, method: str = "fd_poly") -> list[str]:
     """``warpmuscle report`` on a sweep file: ``cells.csv``, ``cells.md`` and ``speed_accuracy.png``
-    in folder ``out``; returns their paths."""
-    import csv
+    in folder ``out``; returns their paths. The file is read (and the figure drawn) before any output."""
+    import shutil
 
-    rows = read_cells(sweep_file)
-    os.makedirs(out, exist_ok=True)
+    check_output_folder(out)
+    try:
+        rows = read_cells(sweep_file)
+        fig = speed_accuracy(sweep_file, method=method)
+    except (KeyError, OSError, RuntimeError, ValueError, TypeError) as exc:
+        raise WarpMuscleError(f"{sweep_file}: damaged or incomplete sweep file ({type(exc).__name__}: {exc})") from None
     varied = _varied_keys([r["params"] for r in rows])
+    created = not os.path.isdir(out)
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(describe_write_error(out, exc)) from None
+    try:
+        return _write_sweep_files(rows, varied, fig, sweep_file, out)
+    except BaseException:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def _write_sweep_files(rows, varied, fig, sweep_file, out) -> list[str]:
     files = []
-    p = os.path.join(out, "cells.csv")
     cols = ["index", "id", "status", "wall_time_s", "summary_rms_cm", "batch_size"] + varied + ["error"]
-    with open(p, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(cols)
-        for r in rows:
-            w.writerow([r["index"], r["id"], r["status"], r["wall_time_s"], r["summary_rms_cm"], r["batch_size"]]
-                       + [_fmt_value(r["params"].get(k)) for k in varied] + [r["error"].splitlines()[0] if r["error"] else ""])
-    files.append(p)
-    p = os.path.join(out, "cells.md")
-    with open(p, "w") as fh:
-        fh.write(f"# Sweep {os.path.basename(os.fspath(sweep_file))}\n\n")
-        show = ["#", "id", "status", "wall s", "summary rms cm"] + [k for k in varied]
-        fh.write("| " + " | ".join(show) + " |\n|" + "---|" * len(show) + "\n")
-        for r in rows:
-            fh.write("| " + " | ".join([str(r["index"] + 1), r["id"], r["status"], f"{r['wall_time_s']:.2f}",
-                                        f"{r['summary_rms_cm']:.3f}"] + [_fmt_value(r["params"].get(k)) for k in varied]) + " |\n")
-    files.append(p)
-    p = os.path.join(out, "speed_accuracy.png")
-    speed_accuracy(sweep_file, method=method).savefig(p, dpi=110)
-    files.append(p)
+
+    def csv_file(p):
+        with open(p, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(cols)
+            for r in rows:
+                w.writerow([r["index"], r["id"], r["status"], r["wall_time_s"], r["summary_rms_cm"], r["batch_size"]]
+                           + [_fmt_value(r["params"].get(k)) for k in varied]
+                           + [r["error"].splitlines()[0] if r["error"] else ""])
+
+    def md_file(p):
+        with open(p, "w") as fh:
+            fh.write(f"# Sweep {os.path.basename(os.fspath(sweep_file))}\n\n")
+            show = ["#", "id", "status", "wall s", "summary rms cm"] + [k for k in varied]
+            fh.write("| " + " | ".join(show) + " |\n|" + "---|" * len(show) + "\n")
+            for r in rows:
+                fh.write("| " + " | ".join([str(r["index"] + 1), r["id"], r["status"], f"{r['wall_time_s']:.2f}",
+                                            f"{r['summary_rms_cm']:.3f}"]
+                                           + [_fmt_value(r["params"].get(k)) for k in varied]) + " |\n")
+
+    files.append(write_text_file(os.path.join(out, "cells.csv"), csv_file))
+    files.append(write_text_file(os.path.join(out, "cells.md"), md_file))
+    files.append(save_figure(fig, os.path.join(out, "speed_accuracy.png"), dpi=110))
     return files

@@ -15,11 +15,12 @@ import numpy as np
 from . import lines as L
 from . import progress as P
 from .config import StudyConfig, digest, identity
-from .errors import ConfigError, suggest
+from .errors import ConfigError, FileKindError, OutputError, suggest
 from .h5.common import check_output_path, code_version
 from .h5.lock import OutputLock, clean_temporaries
 from .h5.partial import Checkpoint, partial_folder
-from .h5.run import METRIC_COLUMNS, write_run
+from .h5.run import METRIC_COLUMNS, read_run_key, write_run
+from .paths import check_cache_dir
 from .scene import Scene, load_scene
 from .simulate import SweepFrames, preprocess_scene, simulate_sweep
 
@@ -44,6 +45,15 @@ class StudyResult:
         a = self.analyses[(muscle, sweep)]
         ma = a.moment_arms[line][method]
         return a.angles, (ma[:, 0] if ma.shape[1] == 1 else ma)
+
+    def status(self) -> dict:
+        """What went wrong (:func:`warpmuscle.report.run_status` of the written file): diverged worlds,
+        unsettled frames per muscle and sweep, frame counts."""
+        diverged = {f"{m}/{s}": f.status for (m, s), f in self.frames.items() if f.status["diverged"]}
+        unsettled = {f"{m}/{s}": [int(k) for k in np.flatnonzero(~np.asarray(f.settled, bool))]
+                     for (m, s), f in self.frames.items() if not np.asarray(f.settled, bool).all()}
+        return {"diverged": diverged, "unsettled": unsettled,
+                "frames": {f"{m}/{s}": len(f.angles) for (m, s), f in self.frames.items()}}
 
     @property
     def diverged(self) -> list:
@@ -170,20 +180,33 @@ def run_to_file(scene, config: StudyConfig, output, *, scene_name=None, scene_ov
     :func:`warpmuscle.run` do. ``scene_name``/``scene_overrides``: how ``scene`` was loaded (part of
     the run's identity; default the scene's own name)."""
     output = os.fspath(output)
-    check_output_path(output)
+    check_output_path(output, kind="run")  # refuses to replace anything but a run file
     sc = scene if isinstance(scene, Scene) else load_scene(scene, scene_overrides or None)
+    check_cache_dir(config.cache_dir)
     ident = identity(scene_name or (scene if isinstance(scene, str) else sc.name), dict(scene_overrides or {}), config)
     key = digest([ident, sc.text, code_version()])
     with OutputLock(output):
         clean_temporaries(output)
+        if not fresh and os.path.exists(output) and read_run_key(output) != key:
+            raise FileKindError(f"{output}: holds the results of another run (another scene, parameters or code "
+                                "version); rerun with --fresh (fresh=True) to replace it, or choose another --output")
         checkpoint = Checkpoint(partial_folder(output), key)
         if fresh:
             checkpoint.clear()
         res = run_study(sc, config, checkpoint=checkpoint, progress=progress)
         res.output = output
-        write_run(output, res, sc, config, command=command)
+        try:
+            write_run(output, res, sc, config, command=command, run_key=key)
+        except OutputError as exc:
+            kept = f"; the {len(sweeps_of(res))} simulated sweeps are kept in {checkpoint.folder}: rerun the same " \
+                   "command to write the file without simulating again"
+            raise OutputError(str(exc) + kept) from None
         checkpoint.clear()
     return res
+
+
+def sweeps_of(res: StudyResult) -> list:
+    return list(dict.fromkeys(s for _, s in res.frames))
 
 
 def format_table(rows, method: str = "fd_poly") -> str:

@@ -7,6 +7,10 @@ from __future__ import annotations
 import os
 import time
 
+from ..paths import check_output_folder
+from ..plots import save_figure
+from ..report import write_text_file
+
 __all__ = ["add_parser", "handle", "BENCHMARKS"]
 
 
@@ -16,7 +20,7 @@ def _throughput(args, log):
     res = T.run(quick=args.quick, device=args.device, log=lambda *a, **k: None)
     print(T.report(res))
     if hasattr(T, "figure"):
-        T.figure(res).savefig(os.path.join(args.output, "throughput.png"), dpi=110)
+        save_figure(T.figure(res), os.path.join(args.output, "throughput.png"), dpi=110)
     return res
 
 
@@ -29,7 +33,7 @@ def _accuracy(args, log):
               f"{r.get('fibres_vs_finest_cm', float('nan')):7.3f} cm  line vs own fibres "
               f"{r.get('line_vs_own_fibres_cm', float('nan')):7.3f} cm")
     print(f"  cheapest setting within 0.1 cm of the finest: {res['cheapest_within_0.1cm']}")
-    A.figure(res).savefig(os.path.join(args.output, "accuracy_pareto.png"), dpi=110)
+    save_figure(A.figure(res), os.path.join(args.output, "accuracy_pareto.png"), dpi=110)
     return res
 
 
@@ -38,11 +42,11 @@ def _stability(args, log):
     from ..study import StudyConfig, run_study
 
     res = S.integrator_map(quick=args.quick, log=log)
-    S.figure_map(res).savefig(os.path.join(args.output, "stability_map.png"), dpi=110)
+    save_figure(S.figure_map(res), os.path.join(args.output, "stability_map.png"), dpi=110)
     study = run_study("lower_limb", StudyConfig(muscles=("psoas_r", "pect_r"), sweeps=("hip_flexion",),
                                                 cache_dir=args.cache_dir))
     res["adaptive"] = S.adaptive_blowup(study)
-    S.figure_adaptive(res["adaptive"]).savefig(os.path.join(args.output, "adaptive_blowup.png"), dpi=110)
+    save_figure(S.figure_adaptive(res["adaptive"]), os.path.join(args.output, "adaptive_blowup.png"), dpi=110)
     for r in res["adaptive"]["rows"]:
         print(f"  {r['muscle']:10s} T={r['threshold_deg']:4g} deg: up to {r['max_via_points']:4d} via points"
               f"{' (BLOWN UP)' if r['blown_up'] else ''}; max jump FD {r['max_jump_fd_cm']:7.2f} cm, "
@@ -55,7 +59,7 @@ def _scaling(args, log):
     from ..bench import scaling as C
 
     res = C.run(quick=args.quick, cache_dir=args.cache_dir, log=log)
-    C.figure(res).savefig(os.path.join(args.output, "scaling.png"), dpi=110)
+    save_figure(C.figure(res), os.path.join(args.output, "scaling.png"), dpi=110)
     return res
 
 
@@ -63,7 +67,7 @@ def _endtoend(args, log):
     from ..bench import endtoend as E
 
     res = E.run(quick=args.quick, cache_dir=args.cache_dir, log=log)
-    E.figure(res).savefig(os.path.join(args.output, "endtoend.png"), dpi=110)
+    save_figure(E.figure(res), os.path.join(args.output, "endtoend.png"), dpi=110)
     return res
 
 
@@ -87,6 +91,7 @@ def add_parser(sub) -> None:
 def handle(args) -> int:
     from ..bench import machine_info, save_json
 
+    check_output_folder(args.output)
     os.makedirs(args.output, exist_ok=True)
     kinds = list(BENCHMARKS) if args.what == "all" else [args.what]
     for kind in kinds:
@@ -94,6 +99,6 @@ def handle(args) -> int:
         print(f"== {kind}")
         res = BENCHMARKS[kind](args, print)
         res = {"kind": kind, "machine": machine_info(args.device), "wall_s": time.perf_counter() - t0, **res}
-        save_json(res, os.path.join(args.output, f"{kind}.json"))
+        write_text_file(os.path.join(args.output, f"{kind}.json"), lambda p: save_json(res, p))
         print(f"   ({kind}: {res['wall_s']:.0f} s; wrote {args.output}/{kind}.json)")
     return 0

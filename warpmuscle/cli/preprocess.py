@@ -5,7 +5,8 @@ from __future__ import annotations
 import time
 
 from ..errors import WarpMuscleError
-from .common import check_writable, key_value
+from ..paths import check_cache_dir
+from .common import check_figure_path, check_writable, key_value
 
 __all__ = ["add_parser", "handle"]
 
@@ -60,13 +61,17 @@ def handle(args) -> int:
         if getattr(args, name) is not None:
             values[name] = getattr(args, name)
     params = PreprocessParams.from_dict(values, where="--set")
-    check_writable(args.output)
+    check_writable(args.output, kind="preprocess")
+    if args.plot:
+        check_figure_path(args.plot)
+    if args.cache_dir:
+        check_cache_dir(args.cache_dir)
     res = preprocess(mesh, origin, insertion, params, cache_dir=args.cache_dir)
     save_preprocessed(res, args.output)
     if args.plot:
-        from ..plots import plot_preprocessed
+        from ..plots import plot_preprocessed, save_figure
 
-        plot_preprocessed(res).savefig(args.plot, dpi=110)
+        save_figure(plot_preprocessed(res), args.plot, dpi=110)
     if not args.quiet:
         _print_summary(res, args, time.perf_counter() - t0)
     return 0

@@ -9,7 +9,9 @@ __all__ = ["add_parser", "handle"]
 
 def add_parser(sub) -> None:
     rp = sub.add_parser("report", help="metrics as CSV/Markdown, a heatmap and per-muscle figures of a run or "
-                                       "sweep file")
+                                       "sweep file",
+                        description="Tables and figures of a run or sweep file. Exit status 1 when the run "
+                                    "diverged or has frames that did not settle (named on stdout).")
     rp.add_argument("file", help="an HDF5 file written by `warpmuscle run` or `warpmuscle sweep`")
     rp.add_argument("--output", "-o", default="report", help="output folder")
     rp.add_argument("--method", default="fd_poly", help="moment-arm method of the heatmap")
@@ -17,9 +19,18 @@ def add_parser(sub) -> None:
 
 
 def handle(args) -> int:
-    from ..report import write_report
+    """Exit status 0; 1 when the run it reports diverged or has unsettled frames (said on stdout)."""
+    from ..h5.grid import is_grid_file
+    from ..h5.run import open_run
+    from ..report import run_status, status_lines, write_report
 
     files = write_report(args.file, args.output, method=args.method)
     print(f"wrote {len(files)} files to {args.output}/: " + ", ".join(os.path.basename(f) for f in files[:6])
           + (" ..." if len(files) > 6 else ""))
-    return 0
+    if is_grid_file(args.file):
+        return 0
+    with open_run(args.file) as h5:
+        problems = status_lines(run_status(h5))
+    for line in problems:
+        print(line)
+    return 1 if problems else 0

@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 from ..errors import WarpMuscleError
-from .common import command_line
+from .common import check_method, command_line
 
 __all__ = ["add_parser", "handle", "run_params"]
 
@@ -14,7 +14,9 @@ __all__ = ["add_parser", "handle", "run_params"]
 def add_parser(sub) -> None:
     pr = sub.add_parser("run", help="the whole study on a scene: preprocess, simulate, action lines, metrics",
                         description="Run the study on a scene and write an HDF5 file (schema: docs/hdf5.md); "
-                                    "prints the metrics table. An interrupted run resumes per sweep when rerun.")
+                                    "prints the metrics table. An interrupted run resumes per sweep when rerun. "
+                                    "Exit status 0; 1 when a world diverged or a frame did not settle (each named); "
+                                    "2 for bad input (docs/errors.md).")
     # defaults None tell "not given" from "given", so --config values are not overridden by them
     pr.add_argument("--scene", help="bundled scene name or .toml path (default lower_limb)")
     pr.add_argument("--output", "-o", default="warpmuscle_results.h5", help="output HDF5 file")
@@ -36,7 +38,8 @@ def add_parser(sub) -> None:
                          "--set and the other flags override it)")
     pr.add_argument("--seed", type=int, help="random seed stored with the results (study.seed)")
     pr.add_argument("--fresh", action="store_true",
-                    help="ignore the partial results of an interrupted run of the same command")
+                    help="start over: ignore the checkpoints of an interrupted run, and replace an existing run "
+                         "file of another run")
     pr.add_argument("--quiet", "-q", action="store_true")
     pr.set_defaults(func=handle)
 
@@ -71,11 +74,13 @@ def handle(args) -> int:
     import json
 
     from ..config import check_scenes, resolve
-    from ..h5.common import check_output_path
+    from ..report import status_lines
+    from ..paths import check_output_path
     from ..study import format_table, run_to_file
 
     params = run_params(args)
-    check_output_path(args.output)
+    check_output_path(args.output, kind="run")
+    check_method(args.method)
     run = resolve(params, "warpmuscle run")
     scenes = check_scenes([run], ["warpmuscle run"])
     scene = scenes[(run.scene, json.dumps(run.scene_overrides, sort_keys=True, default=str))]
@@ -86,9 +91,10 @@ def handle(args) -> int:
     if not args.quiet:
         print(format_table(res.metrics, args.method))
     frames = sum(len(f.angles) for f in res.frames.values())
-    div = res.diverged
     print(f"wrote {args.output}: {len(res.analyses)} muscle-sweeps, {frames} muscle-frames in {wall:.1f} s "
           f"({frames / max(wall, 1e-9):.1f} muscle-frames/s)"
-          + (f"; resumed {', '.join(res.resumed)} from an interrupted run" if res.resumed else "")
-          + (f"; DIVERGED: {', '.join(div)}" if div else ""))
-    return 1 if div else 0
+          + (f"; resumed {', '.join(res.resumed)} from an interrupted run" if res.resumed else ""))
+    problems = status_lines(res.status())
+    for line in problems:
+        print(line)
+    return 1 if problems else 0

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .common import check_writable
+from ..paths import check_cache_dir
+from ..plots import save_figure
+from .common import check_figure_path
 
 __all__ = ["add_parser", "handle_list", "handle_info", "handle_render"]
 
@@ -101,14 +103,15 @@ def handle_render(args) -> int:
     from ..preprocess import preprocess
     from ..scene import attachment_ids, load_scene
 
+    check_figure_path(args.output)
     s = load_scene(args.scene)
     pre = None
     if args.preprocess:
+        check_cache_dir(args.cache_dir)
         pre = {}
         for name, m in s.muscles.items():
             o, i = attachment_ids(s, name)
             pre[name] = preprocess(s.muscle_mesh(name), {"ids": o}, {"ids": i}, m.params, cache_dir=args.cache_dir)
-    check_writable(args.output)
-    plot_scene(s, pre).savefig(args.output, dpi=110)
+    save_figure(plot_scene(s, pre), args.output, dpi=110)
     print(f"wrote {args.output}")
     return 0

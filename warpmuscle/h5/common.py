@@ -18,6 +18,9 @@ import tempfile
 
 import numpy as np
 
+from ..errors import OutputError
+from ..paths import check_output_path, describe_write_error, is_disk_full
+
 __all__ = ["check_output_path", "FORMAT_VERSION", "root_attributes", "write_array", "atomic_h5", "package_versions",
            "git_revision", "code_version", "file_format", "text"]
 
@@ -34,22 +37,6 @@ def text(v) -> str:
 def file_format(h5) -> str:
     """The ``format`` root attribute of an open file (``""`` when absent)."""
     return text(h5.attrs.get("format", ""))
-
-
-def check_output_path(path, error=None) -> None:
-    """Refuse an output path whose folder is missing or unwritable, or that is a folder, with a
-    clear message (``error``: the exception class, default WarpMuscleError)."""
-    from ..errors import WarpMuscleError
-
-    error = error or WarpMuscleError
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path)) or "."
-    if not os.path.isdir(folder):
-        raise error(f"{path}: output folder {folder} does not exist")
-    if not os.access(folder, os.W_OK):
-        raise error(f"{path}: output folder {folder} is not writable")
-    if os.path.isdir(path):
-        raise error(f"{path}: is a folder, not a file")
 
 
 def package_versions() -> dict:
@@ -125,8 +112,11 @@ def atomic_h5(path, mode: str = "w"):
 
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise OutputError(describe_write_error(path, exc) + " (nothing was replaced)") from None
     os.close(fd)
     try:
         with h5py.File(tmp, mode) as h5:
@@ -135,7 +125,12 @@ def atomic_h5(path, mode: str = "w"):
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file ordinary permissions
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
+        written = None
+        with contextlib.suppress(OSError):
+            written = os.path.getsize(tmp)
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(exc, OSError) or (isinstance(exc, RuntimeError) and is_disk_full(exc)):
+            raise OutputError(describe_write_error(path, exc, written) + " (nothing was replaced)") from exc
         raise

@@ -14,7 +14,7 @@ from ..errors import FileKindError, WarpMuscleError
 from .common import atomic_h5, file_format, root_attributes, text
 from .schema import FORMATS, METHOD_DATASETS, put
 
-__all__ = ["METRIC_COLUMNS", "write_run", "write_run_group", "open_run", "read_metrics", "muscle_sweeps",
+__all__ = ["METRIC_COLUMNS", "write_run", "read_run_key", "write_run_group", "open_run", "read_metrics", "muscle_sweeps",
            "read_muscle_sweep", "read_moment_arms"]
 
 KIND = "run"
@@ -27,11 +27,24 @@ _METRIC_DTYPE = np.dtype([("muscle", "S32"), ("sweep", "S32"), ("joint", "S64"),
                           ("n_frames", "i4"), ("max_via_points", "i4"), ("blown_up", "i1")])
 
 
-def write_run(path, result, scene, config, command=None) -> None:
+def write_run(path, result, scene, config, command=None, *, run_key: str = "") -> None:
     """Write a :class:`~warpmuscle.study.StudyResult` of ``scene`` under ``config`` to ``path``
-    (atomically: a temporary file in the same folder renamed into place)."""
+    (atomically: a temporary file in the same folder renamed into place); ``run_key`` identifies the
+    run (scene, parameters, code version) for a later rerun into the same file."""
     with atomic_h5(path) as h5:
         write_run_group(h5, result, scene, config, command)
+        h5.attrs["run_key"] = run_key
+
+
+def read_run_key(path) -> str:
+    """The ``run_key`` of an existing run file (``""`` when absent or unreadable)."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as h5:
+            return text(h5.attrs.get("run_key", ""))
+    except Exception:  # noqa: BLE001 - unreadable: no key
+        return ""
 
 
 def write_run_group(h5, result, scene, config, command=None) -> None:

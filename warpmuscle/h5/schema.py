@@ -66,10 +66,12 @@ _METHOD_MEANING = {
 
 def _run_entries():
     out = [
-        Attrs("", ("scene", "scene_text", "config", "sign_convention", "moment_arm_methods", "timings", "diverged"),
+        Attrs("", ("scene", "scene_text", "config", "sign_convention", "moment_arm_methods", "timings", "diverged",
+                   "run_key"),
               "scene name; the scene TOML as read; JSON of StudyConfig; OpenSim's r = -dL/dq [m] (the thesis "
               "reported +dl/dtheta in cm, -100 r); JSON: what each moment-arm dataset means; JSON: seconds per "
-              "stage; JSON: worlds that diverged, with reason and step"),
+              "stage; JSON: worlds that diverged, with reason and step; hash of scene, parameters and code version "
+              "(a rerun into the same file must match it or pass --fresh)"),
         Dataset(f"{_MJ}/angle", ("frame",), "rad", "the swept joint's angles (`<sweep>`: the sweep's name, "
                                                    "e.g. `hip_flexion`)"),
         Attrs(_MJ, ("joint",), "the joint the sweep turns"),

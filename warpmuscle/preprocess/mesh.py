@@ -21,6 +21,10 @@ from ..errors import MeshError
 
 __all__ = ["Mesh", "IntakeReport", "load_mesh", "clean_mesh", "UNITS", "edge_topology"]
 
+#: Largest coordinate accepted [m]: a body is a few metres across; beyond this the units are wrong or
+#: the float precision of positions (and of the vertex merge) is gone.
+MAX_COORDINATE_M = 100.0
+
 #: Scale factors to metres of the unit names accepted by :func:`load_mesh`.
 UNITS = {"m": 1.0, "mm": 1.0e-3}
 
@@ -149,15 +153,55 @@ def _read(path: str):
         raise MeshError(f"{path}: unsupported mesh format '{ext}' (use one of {', '.join(_FORMATS)})")
     if not os.path.isfile(path):
         raise MeshError(f"{path}: mesh file not found")
+    if ext == ".stl":
+        return _read_stl(path)
     try:
         loaded = trimesh.load(path, process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types for malformed files
-        raise MeshError(f"{path}: cannot read mesh: {exc}") from exc
+        raise MeshError(f"{path}: cannot read mesh: {type(exc).__name__}: {exc}") from None
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
     if len(faces) == 0 or len(vertices) == 0:
         raise MeshError(f"{path}: the file holds no triangles")
     return vertices, faces
+
+
+def _read_stl(path: str):
+    """Binary or ASCII STL, read here (no text-encoding detection), with what is wrong said plainly."""
+    import re
+
+    with open(path, "rb") as fh:
+        data = fh.read()
+    size = len(data)
+    if size >= 84:
+        n = int.from_bytes(data[80:84], "little")
+        if size == 84 + 50 * n and n > 0:
+            rec = np.frombuffer(data, dtype=np.dtype([("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")]),
+                                count=n, offset=84)
+            vertices = rec["v"].reshape(-1, 3).astype(np.float64)
+            return vertices, np.arange(3 * n, dtype=np.int64).reshape(n, 3)
+    head = data[:1024].lstrip()
+    if head[:5].lower() == b"solid":
+        try:
+            text = data.decode("ascii")
+        except UnicodeDecodeError:
+            text = None
+        if text is not None:
+            nums = re.findall(r"^\s*vertex\s+(\S+)\s+(\S+)\s+(\S+)", text, flags=re.MULTILINE | re.IGNORECASE)
+            if nums and len(nums) % 3 == 0:
+                try:
+                    vertices = np.array(nums, dtype=np.float64)
+                except ValueError as exc:
+                    raise MeshError(f"{path}: ASCII STL with a coordinate that is not a number ({exc})") from None
+                n = len(vertices) // 3
+                return vertices, np.arange(3 * n, dtype=np.int64).reshape(n, 3)
+            raise MeshError(f"{path}: ASCII STL with {len(nums)} vertex lines (not a multiple of 3, or none): "
+                            "truncated or not an STL file")
+    if size < 84:
+        raise MeshError(f"{path}: not an STL file ({size} bytes; a binary STL has an 84-byte header)")
+    n = int.from_bytes(data[80:84], "little")
+    raise MeshError(f"{path}: not a valid STL file: its header announces {n} triangles, which need "
+                    f"{84 + 50 * n} bytes, but the file has {size} (truncated or corrupt), and it is not ASCII STL")
 
 
 def load_mesh(path, *, units: str, keep_largest: bool = False, require_closed: bool = True,
@@ -214,6 +258,14 @@ def clean_mesh(vertices, faces, *, units: str, keep_largest: bool = False, requi
                         f"(first: vertex {idx[0]} = {v[idx[0]].tolist()})")
     rep = IntakeReport(source=src, units=units, input_vertices=len(v), input_faces=len(f))
     v = v * UNITS[units]
+    if len(v):
+        far = np.abs(v).max(axis=1)
+        if far.max() > MAX_COORDINATE_M:
+            k = int(np.argmax(far))
+            raise MeshError(f"{src}: vertex {k} lies at {np.asarray(vertices, float)[k].tolist()} {units}, "
+                            f"{far[k]:.3g} m from the origin (more than {MAX_COORDINATE_M:g} m): the units look "
+                            "wrong, the file is corrupt, or the mesh lies far from its scene's origin (move it "
+                            "near the origin)")
 
     # merge by position: quantise to the tolerance and group equal rows
     tol = 1e-9 if merge_tolerance is None else float(merge_tolerance)
@@ -263,6 +315,10 @@ def clean_mesh(vertices, faces, *, units: str, keep_largest: bool = False, requi
             raise MeshError(
                 f"{src}: mesh '{name}' has {len(real)} connected components (faces: {shown}); "
                 "pass keep_largest=True (--keep-largest, or keep_largest = true in a scene) to keep the largest")
+        if require_closed and len(sizes) > 1 and sizes[0] == sizes[1]:
+            raise MeshError(f"{src}: mesh '{name}' has {len(real)} connected components and the two largest are "
+                            f"the same size ({sizes[0]} faces each): keep_largest cannot choose one; split the mesh "
+                            "or repair it")
         big = real[np.argmax(comp_faces[real])]
         sel = face_label == big
         rep.component_faces_dropped = int((~sel).sum())
@@ -291,6 +347,8 @@ def clean_mesh(vertices, faces, *, units: str, keep_largest: bool = False, requi
             what.append(f"{rep.non_manifold_edges} non-manifold edges")
         raise MeshError(f"{src}: mesh '{name}' is not a closed manifold surface: {' and '.join(what)}; "
                         "a muscle needs a closed surface (repair the mesh first)")
+    if require_closed:
+        _check_orientation(v, f, src, name)
     extent = float(np.ptp(v, axis=0).max())
     if extent > 3.0:
         raise MeshError(f"{src}: mesh '{name}' is {extent:.3g} m across after conversion from '{units}': "
@@ -299,3 +357,20 @@ def clean_mesh(vertices, faces, *, units: str, keep_largest: bool = False, requi
         raise MeshError(f"{src}: mesh '{name}' is only {extent * 1e3:.3g} mm across after conversion from "
                         f"'{units}': the units look wrong")
     return Mesh(vertices=v, faces=f, name=name, report=rep)
+
+
+def _check_orientation(v, f, src, name) -> None:
+    """A closed surface must be wound consistently (every edge used once in each direction) and
+    outwards (positive enclosed volume)."""
+    half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    _, counts = np.unique(half, axis=0, return_counts=True)
+    twice = int((counts > 1).sum())
+    if twice:
+        raise MeshError(f"{src}: mesh '{name}' is not consistently oriented: {twice} edges are used twice in the same "
+                        "direction (some faces are wound against their neighbours); re-orient the faces (e.g. "
+                        "trimesh.repair.fix_winding)")
+    tri = v[f]
+    vol = float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
+    if vol < 0:
+        raise MeshError(f"{src}: mesh '{name}' is inside out: its faces point inwards (enclosed volume "
+                        f"{vol * 1e6:.3g} cm^3); flip the face winding (e.g. trimesh.repair.fix_inversion)")
