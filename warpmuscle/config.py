@@ -34,7 +34,7 @@ from .sim.sweep import SweepSettings
 
 __all__ = ["StudyConfig", "RunSpec", "NAMESPACES", "param_keys", "parse_value", "parse_assignments",
            "normalize_param", "load_config_file", "read_toml", "flatten", "resolve", "identity", "digest",
-           "check_scenes", "short"]
+           "check_scenes", "check_device", "short"]
 
 NAMESPACES = ("study", "sim", "sweep", "scene")
 
@@ -116,7 +116,9 @@ _CHECKS = {
     "study.sweeps": (lambda v: len(v) > 0, "must name at least one sweep"),
     "study.fd_step": (_pos, "must be positive"),
     "study.poly_degree": (_nonneg, "must be >= 0"),
-    "study.device": (lambda v: v == "cpu" or v.startswith("cuda"), "must be 'cpu' or 'cuda[:N]'"),
+    "study.device": (lambda v: v == "cpu" or v == "cuda" or (v.startswith("cuda:") and v[5:].isdigit()),
+                     "must be 'cpu', 'cuda' or 'cuda:N'"),
+    "study.seed": (lambda v: 0 <= v < 2 ** 63, "must be an integer in [0, 2^63)"),
     "study.scene": (lambda v: bool(v), "must name a scene"),
 }
 
@@ -244,11 +246,22 @@ def read_toml(path, what: str) -> tuple[dict, str]:
     p = Path(os.fspath(path))
     if not p.is_file():
         raise ConfigError(f"{p}: {what} not found")
-    text = p.read_text()
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read the {what}: {exc.strerror}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}, line {line}: {raw[exc.start:exc.start + 1]!r}); "
+                          f"a {what} is TOML, which is UTF-8") from None
     try:
         return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: not valid TOML for warpmuscle: tables or arrays nested too deeply") from None
 
 
 def load_config_file(path) -> dict:
@@ -339,6 +352,8 @@ def check_scenes(runs, labels=None) -> dict:
     with ``labels[k]`` (where the run came from) in the message. Returns {(scene, overrides JSON): Scene}."""
     from .scene import SceneError, load_scene
 
+    for n, run in enumerate(runs):
+        check_device(run.config.device, labels[n] if labels else "parameters")
     bases, done = {}, {}
     for n, run in enumerate(runs):
         where = labels[n] if labels else "parameters"
@@ -375,3 +390,21 @@ def check_scenes(runs, labels=None) -> dict:
             if s not in sc.sweeps:
                 raise ConfigError(f"{where}: study.sweeps: scene '{sc.name}' has no sweep '{s}'{suggest(s, sc.sweeps)}")
     return done
+
+
+def check_device(device: str, where: str = "parameters") -> None:
+    """A CUDA device must exist before any work is done on it."""
+    if not device.startswith("cuda"):
+        return
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    count = wp.get_cuda_device_count()
+    want = int(device[5:]) if device.startswith("cuda:") else 0
+    if count == 0:
+        raise ConfigError(f"{where}: study.device = {device!r}: this machine has no CUDA device Warp can use; "
+                          "use --device cpu")
+    if want >= count:
+        raise ConfigError(f"{where}: study.device = {device!r}: this machine has {count} CUDA device(s) "
+                          f"(cuda:0..cuda:{count - 1})")

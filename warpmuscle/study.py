@@ -102,6 +102,34 @@ def muscle_frames(scene: Scene, fibres, fr: SweepFrames) -> L.MuscleFrames:
         via_points=[(b, np.asarray(p)) for b, p in spec.via_points] or None, name=fr.muscle)
 
 
+#: fewest frames a sweep needs for moment arms (finite differences of lengths along the sweep)
+MIN_FRAMES = 3
+
+
+def check_study(sc: Scene, muscles: list, sweeps: list) -> None:
+    """Refuse, before any work, a study that would give an empty or meaningless result: no sweep, no
+    muscle that crosses a sweep, a sweep with too few frames, or frames outside the sweep's range."""
+    if not sweeps:
+        raise ConfigError(f"scene '{sc.name}' has no sweeps: nothing to simulate (add a [sweeps.<name>] table)")
+    pairs = [(m, s) for s in sweeps for m in muscles if sc.crosses(m, s)]
+    if not pairs:
+        raise ConfigError(f"scene '{sc.name}': no muscle of {', '.join(muscles)} crosses a sweep of "
+                          f"{', '.join(sweeps)} (a muscle crosses a sweep when the sweep moves its origin body "
+                          "relative to its insertion body): nothing to simulate")
+    for s in dict.fromkeys(s for _, s in pairs):
+        sw = sc.sweeps[s]
+        lo, hi = sw.range_deg
+        ang = np.rad2deg(np.asarray(sw.angles, float))
+        if len(ang) < MIN_FRAMES:
+            raise ConfigError(f"scene '{sc.name}': sweep '{s}' has {len(ang)} frame(s) over [{lo:g}, {hi:g}] deg; "
+                              f"moment arms need at least {MIN_FRAMES}: use a smaller step_deg")
+        jlo, jhi = (float(x) for x in np.rad2deg(sc.skeleton.joints[sw.joint].range))
+        if not np.isfinite(ang).all() or ang.min() < jlo - 1e-6 or ang.max() > jhi + 1e-6:
+            raise ConfigError(f"scene '{sc.name}': sweep '{s}' would simulate {ang.min():g}..{ang.max():g} deg, "
+                              f"outside joint '{sw.joint}' range [{jlo:g}, {jhi:g}] deg: choose a step_deg that "
+                              "divides the sweep's range_deg")
+
+
 def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | None = None, checkpoint=None,
               progress: bool = False):
     """Run the study on ``scene`` (a Scene, or a bundled name / TOML path).
@@ -122,6 +150,7 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
     for s in sweeps:
         if s not in sc.sweeps:
             raise ConfigError(f"scene '{sc.name}' has no sweep '{s}'{suggest(s, sc.sweeps)}")
+    check_study(sc, muscles, sweeps)
     single = variants is None
     variants = {"default": config.sim} if single else dict(variants)
     cb, bar = P.callback("preprocess", "muscle", quiet=not progress)

@@ -126,5 +126,14 @@ def test_unknown_and_invalid_parameters():
         PreprocessParams.from_dict({"n_fibers": 10})
     with pytest.raises(ParameterError, match="n_slices"):
         PreprocessParams(n_slices=1)
-    with pytest.raises(ParameterError, match="must be int"):
+    with pytest.raises(ParameterError, match="must be an integer"):
         PreprocessParams.from_dict({"n_fibres": "many"})
+    for loose in (16.5, True, "16.5"):  # no silent rounding, no bool read as a number
+        with pytest.raises(ParameterError, match="'n_fibres' must be an integer"):
+            PreprocessParams.from_dict({"n_fibres": loose})
+    with pytest.raises(ParameterError, match="'all_loops' must be true or false"):
+        PreprocessParams.from_dict({"all_loops": 1})
+    assert PreprocessParams.from_dict({"n_fibres": "25", "k_mesh": "0.5", "all_loops": "no"}) == \
+        PreprocessParams(n_fibres=25, k_mesh=0.5, all_loops=False)
+    with pytest.raises(ParameterError, match="GiB to preprocess"):
+        PreprocessParams(n_fibres=100_000_000).check_memory()

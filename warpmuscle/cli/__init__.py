@@ -38,6 +38,10 @@ def main(argv=None) -> int:
     except WarpMuscleError as exc:
         print(f"warpmuscle: error: {exc}", file=sys.stderr)
         return 2
+    except MemoryError:
+        print("warpmuscle: error: out of memory: the scene or the parameters ask for more than this machine has "
+              "(fewer frames, fibres, slices or muscles)", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("warpmuscle: interrupted", file=sys.stderr)
         return 130

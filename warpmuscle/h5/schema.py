@@ -218,3 +218,35 @@ def markdown(kind: str) -> str:
             where = f"`{e.path}` attrs" if e.path else "root attrs"
             rows.append(f"| {where} | | | {', '.join(f'`{n}`' for n in e.names)}: {e.meaning} |")
     return "\n".join(rows)
+
+
+def update_doc(text: str) -> str:
+    """``text`` (docs/hdf5.md) with each kind's table replaced by :func:`markdown`: the table that
+    follows the section heading naming the kind's format marker. ``python -m warpmuscle.h5.schema
+    docs/hdf5.md`` rewrites the file."""
+    lines = text.splitlines()
+    out, k = [], 0
+    current = None
+    while k < len(lines):
+        line = lines[k]
+        if line.startswith("## "):
+            current = next((kind for kind, fmt in FORMATS.items() if f"format = {fmt}" in line), None)
+        if line.startswith("|") and current is not None:
+            while k < len(lines) and lines[k].startswith("|"):
+                k += 1
+            out += markdown(current).splitlines()
+            current = None
+            continue
+        out.append(line)
+        k += 1
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import sys
+
+    for doc in sys.argv[1:]:
+        with open(doc) as fh:
+            new = update_doc(fh.read())
+        with open(doc, "w") as fh:
+            fh.write(new)

@@ -14,6 +14,7 @@ import os
 import numpy as np
 
 from ..errors import CacheError
+from ..paths import safe_filename
 from ..h5.preprocess import CACHE_FORMAT, read_preprocess, write_preprocess
 from .field import HarmonicField
 from .mesh import IntakeReport, Mesh
@@ -35,8 +36,7 @@ def cache_key(mesh: Mesh, origin, insertion, params) -> str:
 
 
 def cache_path(cache_dir, name: str, key: str) -> str:
-    safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)
-    return os.path.join(os.fspath(cache_dir), f"{safe}-{key[:16]}.h5")
+    return os.path.join(os.fspath(cache_dir), f"{safe_filename(name, 64)}-{key[:16]}.h5")
 
 
 def lookup(cache_dir, name: str, key: str):

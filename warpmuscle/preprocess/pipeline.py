@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from ..errors import AttachmentError
 from . import cache
 from .attachments import attachment_areas
 from .contours import Slice, extract_contours, slice_values
@@ -24,6 +25,7 @@ def preprocess(mesh: Mesh, origin: dict, insertion: dict, params: PreprocessPara
                *, cache_dir=None) -> MuscleFibres:
     """Preprocess a muscle whose attachment areas are given as selections (see
     :mod:`warpmuscle.preprocess.attachments`); with ``cache_dir``, reuse a matching cache file."""
+    (params or PreprocessParams()).check_memory(mesh.name)
     t0 = time.perf_counter()
     o, i = attachment_areas(mesh, origin, insertion)
     t_att = time.perf_counter() - t0
@@ -36,8 +38,10 @@ def preprocess_ids(mesh: Mesh, origin: np.ndarray, insertion: np.ndarray,
                    params: PreprocessParams | None = None, *, cache_dir=None) -> MuscleFibres:
     """Preprocess a muscle whose origin and insertion vertex ids are known."""
     params = params or PreprocessParams()
+    params.check_memory(mesh.name)
     origin = np.unique(np.asarray(origin, np.int64))
     insertion = np.unique(np.asarray(insertion, np.int64))
+    _check_attachments_apart(mesh, origin, insertion)
     key = cache.cache_key(mesh, origin, insertion, params)
     if cache_dir is not None:
         hit = cache.lookup(cache_dir, mesh.name, key)
@@ -76,6 +80,27 @@ def preprocess_ids(mesh: Mesh, origin: np.ndarray, insertion: np.ndarray,
         cache.store(cache_dir, out)
         timings["cache_write"] = time.perf_counter() - t
     return out
+
+
+#: origin and insertion areas closer than this fraction of the muscle's size are refused
+MIN_ATTACHMENT_SEPARATION = 0.1
+
+
+def _check_attachments_apart(mesh: Mesh, origin, insertion) -> None:
+    """The fibres run from origin to insertion: two areas next to each other would give fibres a few
+    millimetres long on a long muscle. Refuse areas whose centroids are closer than
+    ``MIN_ATTACHMENT_SEPARATION`` of the mesh's largest extent (a fanned area may come close to the
+    other end at one edge: the LHDL iliacus's areas have vertices 3.6 mm apart)."""
+    if len(origin) == 0 or len(insertion) == 0:
+        return  # attachment_areas / the field report empty areas
+    v = mesh.vertices
+    size = float(np.ptp(v, axis=0).max())
+    gap = float(np.linalg.norm(v[origin].mean(axis=0) - v[insertion].mean(axis=0)))
+    if gap < MIN_ATTACHMENT_SEPARATION * size:
+        raise AttachmentError(f"{mesh.name}: the centres of the origin and insertion areas are only {gap * 1e3:.1f} mm apart on a "
+                              f"muscle {size * 1e3:.0f} mm across (less than {MIN_ATTACHMENT_SEPARATION:.0%} of it): "
+                              "the fibres would run between two neighbouring patches; put the areas at the "
+                              "muscle's two ends")
 
 
 def _match_and_morph(mesh: Mesh, slices: list[Slice], template) -> dict:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,16 +59,67 @@ class PreprocessParams:
                 raise ParameterError(f"{where}: unknown preprocessing parameter '{k}'{suggest(k, names)}")
             typ = type(names[k].default)
             try:
-                out[k] = typ(v) if typ is not bool or isinstance(v, bool) else _parse_bool(v)
-            except (TypeError, ValueError):
-                raise ParameterError(f"{where}: '{k}' must be {typ.__name__}, got {v!r}") from None
+                out[k] = _coerce(typ, v)
+            except (TypeError, ValueError, OverflowError):
+                kind = {"int": "an integer", "float": "a finite number", "bool": "true or false",
+                        "str": "a string"}[typ.__name__]
+                raise ParameterError(f"{where}: '{k}' must be {kind}, got {v!r}") from None
         return cls(**out)
+
+    def memory_estimate(self) -> int:
+        """Rough peak memory of preprocessing one muscle [bytes]: about 1 KiB per fibre node (measured:
+        0.6-0.8 KiB at 200-800 fibres x 20 slices) plus 64 MiB for the mesh and the field."""
+        return int(self.n_fibres) * int(self.n_slices) * 1024 + (64 << 20)
+
+    def check_memory(self, where: str = "parameters") -> None:
+        """Refuse, before any work, parameters whose preprocessing needs more than half this machine's memory."""
+        need = self.memory_estimate()
+        try:
+            have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        except (ValueError, OSError, AttributeError):  # pragma: no cover - not POSIX
+            return
+        if need > have // 2:
+            raise ParameterError(f"{where}: n_fibres = {self.n_fibres} x n_slices = {self.n_slices} would need about "
+                                 f"{need / 2**30:.1f} GiB to preprocess (this machine has {have / 2**30:.1f} GiB); "
+                                 "use fewer fibres or slices")
 
     def replace(self, **changes) -> "PreprocessParams":
         return self.from_dict({**dataclasses.asdict(self), **changes})
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+
+def _coerce(typ, v):
+    """``v`` as ``typ``, strictly: no bool for a number, no fraction for an integer, no number for a
+    bool (``true``/``false``, or those words as text from ``--set``), text parsed only from text."""
+    import math
+
+    if typ is bool:
+        return v if isinstance(v, bool) else _parse_bool(v)
+    if isinstance(v, bool):
+        raise TypeError(v)
+    if typ is int:
+        if isinstance(v, str):
+            v = float(v) if any(c in v for c in ".eE") else int(v)
+        if isinstance(v, float):
+            if not v.is_integer():
+                raise ValueError(v)
+            v = int(v)
+        if not isinstance(v, int):
+            raise TypeError(v)
+        return v
+    if typ is float:
+        if isinstance(v, str):
+            v = float(v)
+        if not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(v)
+        return float(v)
+    if typ is str:
+        if not isinstance(v, str):
+            raise TypeError(v)
+        return v
+    return typ(v)
 
 
 def _parse_bool(v):
