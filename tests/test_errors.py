@@ -1,0 +1,319 @@
+"""What happens when things go wrong (docs/errors.md): nothing lost, nothing run from files, every bad
+input one clear `warpmuscle: error:` line with exit status 2, never a traceback."""
+
+from __future__ import annotations
+
+import errno
+import os
+
+import h5py
+import numpy as np
+import pytest
+import trimesh
+
+from warpmuscle.cli import main
+from warpmuscle.errors import MeshError, OutputError
+from warpmuscle.geometry import capsule
+from warpmuscle.paths import safe_filename
+
+pytest.importorskip("mujoco")
+
+SMALL = ["--muscles", "gem_r", "--thresholds", "5", "--set", "scene.muscles.gem_r.n_fibres=9",
+         "--set", "scene.sweeps.hip_flexion.step_deg=25"]
+
+
+def _one_error(capsys, *needles) -> str:
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("warpmuscle: error:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("cache"))
+
+
+# ------------------------------------------------------------------------------------------ data loss
+
+def test_writers_refuse_to_replace_files_of_another_kind(tmp_path, capsys, cache):
+    """`run` and `preprocess` leave an STL, a text file and the other's output untouched."""
+    stl = tmp_path / "good.stl"
+    v, f = capsule(length=100.0, radius=10.0)
+    trimesh.Trimesh(v, f).export(stl)
+    text = tmp_path / "notes.txt"
+    text.write_text("my notes\n")
+    before = {p: p.read_bytes() for p in (stl, text)}
+    for target in (stl, text):
+        assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(target), "-q"]) == 2
+        _one_error(capsys, "is not a warpmuscle run file", "refusing to replace")
+        assert main(["preprocess", "--example", "--n-fibres", "9", "--n-slices", "5", "-o", str(target), "-q"]) == 2
+        _one_error(capsys, "is not a warpmuscle preprocessing file")
+    assert {p: p.read_bytes() for p in before} == before
+    run = tmp_path / "run.h5"
+    assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(run), "-q"]) == 0
+    capsys.readouterr()
+    stamp = run.read_bytes()
+    assert main(["preprocess", "--example", "--n-fibres", "9", "--n-slices", "5", "-o", str(run), "-q"]) == 2
+    _one_error(capsys, "is not a warpmuscle preprocessing file (warpmuscle-run)")
+    # the same run again may replace its own file; another run needs --fresh
+    assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(run), "-q"]) == 0
+    capsys.readouterr()
+    other = [a if a != "5" else "7" for a in SMALL]
+    assert main(["run", *other, "--cache-dir", cache, "-o", str(run), "-q"]) == 2
+    _one_error(capsys, "holds the results of another run", "--fresh")
+    with h5py.File(run) as h5:
+        assert "adaptive_5deg" in h5["muscles/gem_r/hip_flexion/lines"]
+    assert main(["run", *other, "--cache-dir", cache, "-o", str(run), "-q", "--fresh"]) == 0
+    with h5py.File(run) as h5:
+        assert "adaptive_7deg" in h5["muscles/gem_r/hip_flexion/lines"]
+    assert stamp  # (the first file was complete)
+
+
+def test_a_pickle_in_the_checkpoint_folder_is_never_loaded(tmp_path, capsys, cache):
+    """A crafted pickle (and a crafted HDF5 checkpoint) in the partial folder is not executed or
+    trusted: the run simulates, and the output is the same as a clean run's."""
+    out = tmp_path / "pwn.h5"
+    part = tmp_path / ".pwn.h5.partial"
+    part.mkdir()
+    marker = tmp_path / "executed"
+    payload = (b"cos\nsystem\n(S'touch " + str(marker).encode() + b"'\ntR.")
+    (part / "hip_flexion.pkl").write_bytes(payload)
+    from warpmuscle.h5.partial import Checkpoint
+
+    with h5py.File(Checkpoint(part, "x").path("hip_flexion"), "w") as h5:  # right name, wrong key and content
+        h5.attrs["format"] = "warpmuscle-partial"
+        h5.attrs["key"] = "forged"
+    assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(out), "-q"]) == 0
+    assert not marker.exists() and not part.exists()
+    ref = tmp_path / "ref.h5"
+    assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(ref), "-q"]) == 0
+    with h5py.File(out) as a, h5py.File(ref) as b:
+        np.testing.assert_array_equal(a["muscles/gem_r/hip_flexion/fibres/moment_arm"][()],
+                                      b["muscles/gem_r/hip_flexion/fibres/moment_arm"][()])
+
+
+def test_names_never_become_paths():
+    """Names are encoded before they touch a path: no separator, no '..', no leading dot."""
+    for name in ("../../escaped", "/etc/passwd", ".hidden", "a b", "é", "x" * 5000, ""):
+        s = safe_filename(name)
+        assert "/" not in s and ".." not in s and not s.startswith(".") and 0 < len(s) <= 80, s
+    assert safe_filename("psoas_r") == "psoas_r"
+    assert safe_filename("a/b") != safe_filename("a_b")
+
+
+def test_a_sweep_named_like_a_path_stays_in_its_checkpoint_folder(tmp_path):
+    """The checkpoint of a sweep named '../../escaped' is a hashed file inside the partial folder."""
+    from warpmuscle.h5.partial import Checkpoint
+
+    ck = Checkpoint(tmp_path / ".x.h5.partial", "k")
+    p = ck.path("../../escaped")
+    assert p.parent == tmp_path / ".x.h5.partial" and p.name.startswith("sweep-")
+
+
+def test_disk_full_is_one_clear_error_and_loses_nothing(tmp_path, capsys, cache, monkeypatch):
+    """The disk filling while the run file is written: one error naming the file and the free space,
+    no temporary left, the simulated sweeps kept; the rerun finishes without simulating again."""
+    from warpmuscle import study
+    from warpmuscle.h5 import run as h5run
+
+    out = tmp_path / "full.h5"
+    real = h5run.write_run_group
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(h5run, "write_run_group", full)
+    assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(out), "-q"]) == 2
+    line = _one_error(capsys, str(out), "the disk is full", "free", "kept in")
+    assert "Errno" not in line
+    assert not out.exists() and not list(tmp_path.glob(".full.h5.*.tmp"))
+    assert len(list((tmp_path / ".full.h5.partial").iterdir())) == 2  # both sweeps (knee: no gem_r world)
+    monkeypatch.setattr(h5run, "write_run_group", real)
+    calls = []
+    sim = study.simulate_sweep
+    monkeypatch.setattr(study, "simulate_sweep", lambda *a, **k: calls.append(a[1]) or sim(*a, **k))
+    assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(out), "-q"]) == 0
+    assert calls == [] and out.exists() and not (tmp_path / ".full.h5.partial").exists()
+
+
+def test_a_failed_write_of_any_hdf5_file_removes_its_temporary(tmp_path):
+    """atomic_h5: an error while writing leaves neither a temporary nor a changed file."""
+    from warpmuscle.h5.common import atomic_h5
+
+    target = tmp_path / "t.h5"
+    target.write_bytes(b"old")
+    with pytest.raises(OutputError, match="the disk is full"):
+        with atomic_h5(target) as h5:
+            h5["x"] = np.arange(10)
+            raise OSError(errno.ENOSPC, "No space left on device")
+    assert target.read_bytes() == b"old" and not list(tmp_path.glob(".t.h5.*"))
+
+
+# ------------------------------------------------------------------------------------------ tracebacks
+
+@pytest.mark.parametrize("args, needles", [
+    (["run", "--seed", "999999999999999999999999"], ["study.seed", "[0, 2^63)"]),
+    (["run", "--method", "nope"], ["--method 'nope'"]),
+    (["report", "x.h5", "--method", "nope"], ["--method 'nope'"]),
+    (["scene", "render", "lower_limb", "-o", "x.xyz"], ["'.xyz'", ".png"]),
+    (["run", "-o", "d/" + "x" * 5000 + ".h5"], ["too long"]),
+])
+def test_bad_arguments_are_one_line(args, needles, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "d").mkdir()
+    assert main(args) == 2
+    _one_error(capsys, *needles)
+
+
+def test_cuda_without_a_gpu_is_refused_before_work(capsys, tmp_path):
+    import warp as wp
+
+    wp.init()
+    if wp.get_cuda_device_count() > 0:
+        pytest.skip("this machine has a CUDA device")
+    assert main(["run", "--device", "cuda", "-o", str(tmp_path / "x.h5")]) == 2
+    _one_error(capsys, "no CUDA device")
+
+
+def test_bad_config_files(tmp_path, capsys):
+    """Non-UTF-8 bytes and a TOML nested 100k deep are one line each."""
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b"[study]\nseed = 1\n\xff\xfe\n")
+    assert main(["run", "--config", str(bad), "-o", str(tmp_path / "x.h5")]) == 2
+    _one_error(capsys, "not UTF-8", "line 3")
+    deep = tmp_path / "deep.toml"
+    deep.write_text("a = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    assert main(["run", "--config", str(deep), "-o", str(tmp_path / "x.h5")]) == 2
+    _one_error(capsys, "nested too deeply")
+
+
+def test_outputs_in_read_only_folders_or_naming_files(tmp_path, capsys, cache):
+    """report/bench/--cache-dir/--plot pointing at a file or a read-only folder: refused before work."""
+    if os.geteuid() == 0:
+        ro = None  # root writes anywhere: only the 'is a file' cases apply
+    else:
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    run = tmp_path / "r.h5"
+    assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(run), "-q"]) == 0
+    capsys.readouterr()
+    assert main(["report", str(run), "-o", str(afile)]) == 2
+    _one_error(capsys, "is a file, not a folder")
+    assert main(["bench", "scaling", "-o", str(afile)]) == 2
+    _one_error(capsys, "is a file, not a folder")
+    assert main(["run", *SMALL, "--cache-dir", str(afile), "-o", str(tmp_path / "y.h5"), "-q"]) == 2
+    _one_error(capsys, "--cache-dir", "is a file")
+    assert main(["preprocess", "--example", "--n-fibres", "9", "--n-slices", "5", "-o", str(tmp_path / "p.h5"),
+                 "--plot", str(afile / "x.png")]) == 2
+    _one_error(capsys, "does not exist")
+    assert not (tmp_path / "p.h5").exists()  # refused before the .h5 was written
+    if ro is not None:
+        assert main(["report", str(run), "-o", str(ro / "rep")]) == 2
+        _one_error(capsys, "not writable")
+
+
+def test_report_on_a_damaged_file_writes_nothing(tmp_path, capsys, cache):
+    """Flipped bytes or a missing group: one error, and no report folder left behind."""
+    run = tmp_path / "r.h5"
+    assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(run), "-q"]) == 0
+    data = bytearray(run.read_bytes())
+    flipped = tmp_path / "flipped.h5"
+    data[100:4000] = bytes(b ^ 0xFF for b in data[100:4000])
+    flipped.write_bytes(bytes(data))
+    missing = tmp_path / "missing.h5"
+    missing.write_bytes(run.read_bytes())
+    with h5py.File(missing, "a") as h5:
+        del h5["muscles/gem_r/hip_flexion/fibres"]
+    capsys.readouterr()
+    for bad in (flipped, missing):
+        rep = tmp_path / f"rep_{bad.stem}"
+        assert main(["report", str(bad), "-o", str(rep)]) == 2
+        _one_error(capsys, str(bad))
+        assert not rep.exists()
+
+
+# ------------------------------------------------------------------------------------------ silent results
+
+def test_unsettled_frames_are_named_and_set_the_exit_status(tmp_path, capsys, cache):
+    """--set sweep.max_substeps=2: every frame unsettled, named by `run` and `report`, exit 1."""
+    out = tmp_path / "u.h5"
+    assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(out), "-q", "--set", "sweep.min_substeps=1",
+                 "--set", "sweep.max_substeps=2"]) == 1
+    text = capsys.readouterr().out
+    assert "UNSETTLED gem_r/hip_flexion: 6 of 6 frames" in text
+    assert main(["report", str(out), "-o", str(tmp_path / "rep")]) == 1
+    assert "UNSETTLED gem_r/hip_flexion" in capsys.readouterr().out
+    assert "not clean" in (tmp_path / "rep" / "metrics.md").read_text()
+
+
+def test_studies_that_would_be_empty_are_refused(tmp_path, capsys, cache):
+    """One frame (step_deg larger than the range) or no muscle crossing the sweeps: refused."""
+    assert main(["run", "--muscles", "gem_r", "--set", "scene.sweeps.hip_flexion.step_deg=200",
+                 "--cache-dir", cache, "-o", str(tmp_path / "a.h5")]) == 2
+    _one_error(capsys, "hip_flexion", "at least 3")
+    assert main(["run", "--muscles", "gem_r", "--sweeps", "knee_flexion", "--cache-dir", cache,
+                 "-o", str(tmp_path / "b.h5")]) == 2
+    _one_error(capsys, "nothing to simulate")
+
+
+def _tube(tmp_path, name, transform=None, faces=None):
+    v, f = capsule(length=100.0, radius=10.0, n_around=16, n_along=20)
+    if transform is not None:
+        v = transform(v)
+    p = tmp_path / name
+    trimesh.Trimesh(v, f if faces is None else faces(f), process=False).export(p)
+    return p
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda t: _tube(t, "inv.stl", faces=lambda f: f[:, ::-1]), "inside out"),
+    (lambda t: _tube(t, "half.stl", faces=lambda f: np.vstack([f[: len(f) // 2], f[len(f) // 2:, ::-1]])),
+     "not consistently oriented"),
+    (lambda t: _tube(t, "far.stl", transform=lambda v: v + 1e10), "units look wrong"),
+    (lambda t: _tube(t, "huge.stl", transform=lambda v: np.vstack([v[:1] * 0 + 1e30, v[1:]])), "from the origin"),
+])
+def test_bad_meshes_are_refused_at_intake(tmp_path, make, message):
+    from warpmuscle.preprocess import load_mesh
+
+    with pytest.raises(MeshError, match=message):
+        load_mesh(make(tmp_path), units="mm")
+
+
+def test_a_truncated_or_random_stl_says_what_is_wrong(tmp_path, capsys):
+    good = _tube(tmp_path, "good.stl")
+    data = good.read_bytes()
+    (tmp_path / "cut.stl").write_bytes(data[: len(data) // 2])
+    (tmp_path / "rand.stl").write_bytes(np.random.default_rng(0).integers(0, 256, 3000, dtype=np.uint8).tobytes())
+    for name, needle in (("cut.stl", "truncated"), ("rand.stl", "not a valid STL")):
+        assert main(["preprocess", str(tmp_path / name), "--units", "mm", "--origin", "end:min:8",
+                     "--insertion", "end:max:8", "-o", str(tmp_path / "o.h5")]) == 2
+        line = _one_error(capsys, needle)
+        assert "charset" not in line
+
+
+def test_two_equal_components_are_not_halved(tmp_path):
+    from warpmuscle.preprocess import clean_mesh
+
+    v, f = capsule(length=100.0, radius=10.0, n_around=16, n_along=20)
+    v2 = np.vstack([v, v + [50.0, 0, 0]])
+    f2 = np.vstack([f, f + len(v)])
+    with pytest.raises(MeshError, match="the same size"):
+        clean_mesh(v2, f2, units="mm", keep_largest=True)
+
+
+def test_attachments_next_to_each_other_are_refused():
+    from warpmuscle.errors import AttachmentError
+    from warpmuscle.examples import example_muscle
+    from warpmuscle.preprocess import preprocess_ids
+
+    m = example_muscle()
+    k = int(np.argmax(m.vertices[:, 2]))
+    near = np.argsort(np.linalg.norm(m.vertices - m.vertices[k], axis=1))[1]
+    with pytest.raises(AttachmentError, match="apart"):
+        preprocess_ids(m, [k], [near])
