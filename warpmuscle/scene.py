@@ -32,6 +32,7 @@ from .errors import WarpMuscleError, suggest
 from .kinematics import Body, Joint, Pose, Skeleton
 from .preprocess.mesh import UNITS, Mesh, clean_mesh, load_mesh
 from .preprocess.pipeline import PreprocessParams
+from .scene_types import check_scene_types
 
 __all__ = ["SceneError", "SceneUnavailable", "Scene", "BodySpec", "MuscleSpec", "Sweep", "load_scene",
            "list_scenes", "scene_dir", "shared_data_dir"]
@@ -323,8 +324,11 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"{ctx.file}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise SceneError(f"{ctx.file}: not valid TOML for a scene: tables or arrays nested too deeply") from None
     for key, val in (overrides or {}).items():
         _set_dotted(data, key, val, ctx)
+    check_scene_types(data, ctx.err)  # wrong value types: one clear error before anything is read
     ctx.keys(data, _TOP_KEYS, "top level")
     sc = data.get("scene", {})
     ctx.keys(sc, _SCENE_KEYS, "[scene]")
@@ -474,12 +478,21 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
                  sweeps=sweeps, muscles=muscles, text=text, credits=built.get("credits", ""), fits=ctx.fits)
 
 
+def _text(p: Path) -> str:
+    raw = p.read_bytes()
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise SceneError(f"{p}: not UTF-8 text (byte {exc.start}, line {line}); a scene is TOML, which is UTF-8") from None
+
+
 def _read(name_or_path):
     p = Path(os.fspath(name_or_path))
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
             raise SceneError(f"{p}: scene file not found")
-        return p.read_text(), p.resolve()
+        return _text(p), p.resolve()
     cand = scene_dir() / f"{name_or_path}.toml"
     if not cand.is_file():
         raise SceneError(f"unknown scene '{name_or_path}'{suggest(str(name_or_path), list_scenes())}; "
