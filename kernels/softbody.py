@@ -1,18 +1,32 @@
-"""Warp kernels of the batched mass-spring soft body (thesis eq. 7-11) and its constraints.
+"""Warp kernels of the batched mass-spring soft body (thesis eq. 7-11) and its constraints, each with
+its host launcher (``launch_<kernel>``, as Newton's ``kernels_particle.py`` pairs them).
 
 All kernels run over the flat arrays of every world ("muscle x variant") at once; the world of an
 element comes from ``*_world`` arrays, and a world whose ``world_status`` is non-zero (diverged) is
-skipped, so it stops while the others go on. Per-world parameters are read as
-``param[world % param.shape[0]]``: one row serves all worlds, one row per world varies it.
+skipped, so it stops while the others go on.
+
+Indexing rule (one for every per-world *parameter* array ``world_*`` of the Model): it is read as
+``arr[w % arr.shape[0]]``, so one row serves all worlds and one row per world varies it. Offsets
+(``world_contact_start``) and the solver's per-world state (``world_status``, ``world_volume``, ...)
+always have one row per world and are read ``arr[w]``.
+
+Parameter groups: ``# Model:`` topology and parameters (fields of the Model, same names);
+``# State in:`` particle state (``particle_q`` [m], ``particle_qd`` [m/s], ``particle_f`` [N]) and
+the solver's per-world state; ``# Control:`` what changes per step (bone poses, ``alpha``, ``dt``,
+the step index); ``# Solver:`` the solver's own settings; ``# Out:`` what the kernel writes, named
+``*_out`` (arrays also read are said to be "read and written"). Launchers pass every argument by
+name (:func:`warpmuscle.kernels.launch.launch`).
 
 Bone poses are ``wp.transform`` (position, quaternion); inside a frame change the bones move
-smoothly from ``pose_prev`` to ``pose_next`` (linear position, slerp rotation) by ``alpha``; :func:`eval_bone_transforms` evaluates
-that once per bone and step, and the other kernels read ``bone_X``.
+smoothly from ``pose_prev`` to ``pose_next`` (linear position, slerp rotation) by ``alpha``;
+:func:`eval_bone_transforms` evaluates that once per bone and step, and the other kernels read ``bone_X``.
 """
 
 from __future__ import annotations
 
 import warp as wp
+
+from .launch import launch
 
 wp.set_module_options({"enable_backward": False})
 
@@ -28,21 +42,54 @@ def interp_pose(prev: wp.transform, nxt: wp.transform, alpha: float):
     return wp.transform(p, q)
 
 
+@wp.func
+def tri_signed_volume(x0: wp.vec3, x1: wp.vec3, x2: wp.vec3):
+    """x0 . (x1 x x2) / 6 [m^3]: the triangle's share of the enclosed volume (divergence theorem)."""
+    return wp.dot(x0, wp.cross(x1, x2)) / 6.0
+
+
+@wp.func
+def tri_volume_gradient(x0: wp.vec3, x1: wp.vec3, x2: wp.vec3):
+    """6 x the gradient of :func:`tri_signed_volume` with respect to x0, x1, x2 [m^2]:
+    (x1 x x2, x2 x x0, x0 x x1)."""
+    return wp.cross(x1, x2), wp.cross(x2, x0), wp.cross(x0, x1)
+
+
+@wp.func
+def tri_area_normal(x0: wp.vec3, x1: wp.vec3, x2: wp.vec3):
+    """(x1 - x0) x (x2 - x0) [m^2]: twice the area along the outward normal; the sum of the three
+    rows of :func:`tri_volume_gradient`."""
+    return wp.cross(x1 - x0, x2 - x0)
+
+
+# ----------------------------------------------------------------------------- bones
+
+
 @wp.kernel
 def eval_bone_transforms(
     # Control:
-    pose_prev: wp.array(dtype=wp.transform),
-    pose_next: wp.array(dtype=wp.transform),
+    bone_pose_prev: wp.array(dtype=wp.transform),
+    bone_pose_next: wp.array(dtype=wp.transform),
     alpha: float,
-    # State out:
-    bone_X: wp.array(dtype=wp.transform),
-    bone_X_inv: wp.array(dtype=wp.transform),
+    # Out:
+    bone_X_out: wp.array(dtype=wp.transform),
+    bone_X_inv_out: wp.array(dtype=wp.transform),
 ):
     """Each bone's pose for this step, interp(prev, next, alpha), and its inverse (once per bone)."""
     b = wp.tid()
-    X = interp_pose(pose_prev[b], pose_next[b], alpha)
-    bone_X[b] = X
-    bone_X_inv[b] = wp.transform_inverse(X)
+    X = interp_pose(bone_pose_prev[b], bone_pose_next[b], alpha)
+    bone_X_out[b] = X
+    bone_X_inv_out[b] = wp.transform_inverse(X)
+
+
+def launch_eval_bone_transforms(model, control, bone_X_out, bone_X_inv_out):
+    """Bone poses of this step from ``control`` (pose_prev, pose_next, alpha) into ``bone_X_out``."""
+    launch(eval_bone_transforms, model.bone_count, model.device,
+           bone_pose_prev=control.pose_prev, bone_pose_next=control.pose_next, alpha=float(control.alpha),
+           bone_X_out=bone_X_out, bone_X_inv_out=bone_X_inv_out)
+
+
+# ----------------------------------------------------------------------------- forces
 
 
 @wp.kernel
@@ -53,24 +100,33 @@ def eval_spring_forces(
     spring_stiffness: wp.array(dtype=float),
     spring_damping: wp.array(dtype=float),
     # State in:
-    q: wp.array(dtype=wp.vec3),
-    qd: wp.array(dtype=wp.vec3),
-    # State out:
-    f: wp.array(dtype=wp.vec3),
+    particle_q: wp.array(dtype=wp.vec3),
+    particle_qd: wp.array(dtype=wp.vec3),
+    # Out:
+    particle_f_out: wp.array(dtype=wp.vec3),
 ):
     """F = k (|l| - l0) l/|l| + c (v_j - v_i) on i, the opposite on j (eq. 7 and 10) [N]; ``k`` [N/m]
     per spring (a diverged world's NaNs stay in its own particles, which are frozen)."""
     s = wp.tid()
     i = spring_indices[s, 0]
     j = spring_indices[s, 1]
-    d = q[j] - q[i]
+    d = particle_q[j] - particle_q[i]
     l = wp.length(d)
     if l < 1.0e-12:
         return
     k = spring_stiffness[s]
-    fs = d * (k * (l - spring_rest[s]) / l) + (qd[j] - qd[i]) * spring_damping[s]
-    wp.atomic_add(f, i, fs)
-    wp.atomic_sub(f, j, fs)
+    fs = d * (k * (l - spring_rest[s]) / l) + (particle_qd[j] - particle_qd[i]) * spring_damping[s]
+    wp.atomic_add(particle_f_out, i, fs)
+    wp.atomic_sub(particle_f_out, j, fs)
+
+
+def launch_eval_spring_forces(model, state, particle_f_out):
+    """Add every spring's force to ``particle_f_out`` [N]."""
+    m = model
+    launch(eval_spring_forces, m.spring_count, m.device,
+           spring_indices=m.spring_indices, spring_rest=m.spring_rest, spring_stiffness=m.spring_stiffness,
+           spring_damping=m.spring_damping, particle_q=state.particle_q, particle_qd=state.particle_qd,
+           particle_f_out=particle_f_out)
 
 
 @wp.kernel
@@ -81,13 +137,13 @@ def eval_anchor_forces(
     anchor_local: wp.array(dtype=wp.vec3),
     anchor_stiffness: wp.array(dtype=float),
     particle_world: wp.array(dtype=wp.int32),
+    # State in:
+    particle_q: wp.array(dtype=wp.vec3),
     world_status: wp.array(dtype=wp.int32),
     # Control:
     bone_X: wp.array(dtype=wp.transform),
-    # State in:
-    q: wp.array(dtype=wp.vec3),
-    # State out:
-    f: wp.array(dtype=wp.vec3),
+    # Out:
+    particle_f_out: wp.array(dtype=wp.vec3),
 ):
     """Zero-length spring from a particle to its bone-fixed target: F = k (target - x) [N]."""
     a = wp.tid()
@@ -97,7 +153,18 @@ def eval_anchor_forces(
     b = anchor_bone[a]
     X = bone_X[b]
     target = wp.transform_point(X, anchor_local[a])
-    wp.atomic_add(f, i, (target - q[i]) * anchor_stiffness[a])
+    wp.atomic_add(particle_f_out, i, (target - particle_q[i]) * anchor_stiffness[a])
+
+
+def launch_eval_anchor_forces(model, state, world_status, bone_X, particle_f_out):
+    """Add every anchor's force (towards its bone target at poses ``bone_X``) to ``particle_f_out``."""
+    m = model
+    if m.anchor_particle.shape[0] == 0:
+        return
+    launch(eval_anchor_forces, m.anchor_particle.shape[0], m.device,
+           anchor_particle=m.anchor_particle, anchor_bone=m.anchor_bone, anchor_local=m.anchor_local,
+           anchor_stiffness=m.anchor_stiffness, particle_world=m.particle_world, particle_q=state.particle_q,
+           world_status=world_status, bone_X=bone_X, particle_f_out=particle_f_out)
 
 
 @wp.kernel
@@ -106,16 +173,27 @@ def eval_world_volume(
     tri_indices: wp.array(dtype=wp.int32, ndim=2),
     tri_world: wp.array(dtype=wp.int32),
     # State in:
-    q: wp.array(dtype=wp.vec3),
-    # State out:
-    volume: wp.array(dtype=float),
+    particle_q: wp.array(dtype=wp.vec3),
+    # Out:
+    world_volume_out: wp.array(dtype=float),
 ):
-    """V_w = sum over the world's surface triangles of x0 . (x1 x x2) / 6 [m^3]."""
+    """V_w = sum over the world's surface triangles of x0 . (x1 x x2) / 6 [m^3] (accumulated: zero
+    ``world_volume_out`` first)."""
     t = wp.tid()
-    x0 = q[tri_indices[t, 0]]
-    x1 = q[tri_indices[t, 1]]
-    x2 = q[tri_indices[t, 2]]
-    wp.atomic_add(volume, tri_world[t], wp.dot(x0, wp.cross(x1, x2)) / 6.0)
+    x0 = particle_q[tri_indices[t, 0]]
+    x1 = particle_q[tri_indices[t, 1]]
+    x2 = particle_q[tri_indices[t, 2]]
+    wp.atomic_add(world_volume_out, tri_world[t], tri_signed_volume(x0, x1, x2))
+
+
+def launch_eval_world_volume(model, particle_q, world_volume_out):
+    """(world_count,) enclosed volume of each world's surface into ``world_volume_out`` (zeroed here)."""
+    m = model
+    world_volume_out.zero_()
+    if m.tri_indices.shape[0] == 0:
+        return
+    launch(eval_world_volume, m.tri_indices.shape[0], m.device, tri_indices=m.tri_indices, tri_world=m.tri_world,
+           particle_q=particle_q, world_volume_out=world_volume_out)
 
 
 @wp.kernel
@@ -125,28 +203,43 @@ def eval_pressure_forces(
     tri_world: wp.array(dtype=wp.int32),
     world_rest_volume: wp.array(dtype=float),
     world_volume_stiffness: wp.array(dtype=float),
-    world_status: wp.array(dtype=wp.int32),
     # State in:
-    q: wp.array(dtype=wp.vec3),
-    volume: wp.array(dtype=float),
-    # State out:
-    f: wp.array(dtype=wp.vec3),
+    particle_q: wp.array(dtype=wp.vec3),
+    world_volume: wp.array(dtype=float),
+    world_status: wp.array(dtype=wp.int32),
+    # Out:
+    particle_f_out: wp.array(dtype=wp.vec3),
 ):
     """Pressure p = K (V0 - V) / V0 [Pa] pushing each triangle along its area normal, a third per
-    vertex: f = p (x1 - x0) x (x2 - x0) / 6 [N] (the gradient of the volume energy)."""
+    vertex: f = p (x1 - x0) x (x2 - x0) / 6 [N] (the triangle's volume gradient, shared equally by
+    its vertices; summed over the surface it is the gradient of the volume energy)."""
     t = wp.tid()
     w = tri_world[t]
     if world_status[w] != 0:
         return
-    v0 = world_rest_volume[w]
-    p = world_volume_stiffness[w % world_volume_stiffness.shape[0]] * (v0 - volume[w]) / v0
+    v0 = world_rest_volume[w % world_rest_volume.shape[0]]
+    p = world_volume_stiffness[w % world_volume_stiffness.shape[0]] * (v0 - world_volume[w]) / v0
     i0 = tri_indices[t, 0]
     i1 = tri_indices[t, 1]
     i2 = tri_indices[t, 2]
-    n = wp.cross(q[i1] - q[i0], q[i2] - q[i0]) * (p / 6.0)
-    wp.atomic_add(f, i0, n)
-    wp.atomic_add(f, i1, n)
-    wp.atomic_add(f, i2, n)
+    n = tri_area_normal(particle_q[i0], particle_q[i1], particle_q[i2]) * (p / 6.0)
+    wp.atomic_add(particle_f_out, i0, n)
+    wp.atomic_add(particle_f_out, i1, n)
+    wp.atomic_add(particle_f_out, i2, n)
+
+
+def launch_eval_pressure_forces(model, state, world_volume, world_status, particle_f_out):
+    """Add the volume pressure force (from the volumes ``world_volume``) to ``particle_f_out``."""
+    m = model
+    if m.tri_indices.shape[0] == 0:
+        return
+    launch(eval_pressure_forces, m.tri_indices.shape[0], m.device,
+           tri_indices=m.tri_indices, tri_world=m.tri_world, world_rest_volume=m.world_rest_volume,
+           world_volume_stiffness=m.world_volume_stiffness, particle_q=state.particle_q, world_volume=world_volume,
+           world_status=world_status, particle_f_out=particle_f_out)
+
+
+# ----------------------------------------------------------------------------- semi-implicit Euler
 
 
 @wp.kernel
@@ -159,38 +252,53 @@ def integrate_semi_implicit(
     world_gravity: wp.array(dtype=wp.vec3),
     world_node_damping: wp.array(dtype=float),
     world_dt_scale: wp.array(dtype=float),
+    # State in:
+    particle_q: wp.array(dtype=wp.vec3),
+    particle_qd: wp.array(dtype=wp.vec3),
+    particle_f: wp.array(dtype=wp.vec3),
     world_status: wp.array(dtype=wp.int32),
     # Control:
     bone_X: wp.array(dtype=wp.transform),
-    dt0: float,
-    # State in:
-    q: wp.array(dtype=wp.vec3),
-    qd: wp.array(dtype=wp.vec3),
-    f: wp.array(dtype=wp.vec3),
-    # State out:
-    q_out: wp.array(dtype=wp.vec3),
-    qd_out: wp.array(dtype=wp.vec3),
+    dt: float,
+    # Out:
+    particle_q_out: wp.array(dtype=wp.vec3),
+    particle_qd_out: wp.array(dtype=wp.vec3),
 ):
     """Symplectic Euler: v' = v + dt (f/m + g - c_d v / m) (eq. 8, 9, 11), x' = x + dt v'; bone-attached
-    particles follow their bone rigidly, their velocity the finite difference. dt = dt0 x world_dt_scale."""
+    particles follow their bone rigidly, their velocity the finite difference. A world's step is
+    dt x world_dt_scale [s]."""
     i = wp.tid()
     w = particle_world[i]
     if world_status[w] != 0:
-        q_out[i] = q[i]
-        qd_out[i] = qd[i]
+        particle_q_out[i] = particle_q[i]
+        particle_qd_out[i] = particle_qd[i]
         return
-    dt = dt0 * world_dt_scale[w % world_dt_scale.shape[0]]
+    h = dt * world_dt_scale[w % world_dt_scale.shape[0]]
     b = particle_bone[i]
     if b >= 0:
         x = wp.transform_point(bone_X[b], particle_local[i])
-        qd_out[i] = (x - q[i]) / dt
-        q_out[i] = x
+        particle_qd_out[i] = (x - particle_q[i]) / h
+        particle_q_out[i] = x
         return
     im = particle_inv_mass[i]
     c = world_node_damping[w % world_node_damping.shape[0]]
-    v = qd[i] + dt * (f[i] * im + world_gravity[w % world_gravity.shape[0]] - qd[i] * (c * im))
-    qd_out[i] = v
-    q_out[i] = q[i] + dt * v
+    v = particle_qd[i] + h * (particle_f[i] * im + world_gravity[w % world_gravity.shape[0]] - particle_qd[i] * (c * im))
+    particle_qd_out[i] = v
+    particle_q_out[i] = particle_q[i] + h * v
+
+
+def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bone_X, dt):
+    """One symplectic Euler step from ``state_in`` (forces in ``state_in.particle_f``) to ``state_out``."""
+    m = model
+    launch(integrate_semi_implicit, m.particle_count, m.device,
+           particle_inv_mass=m.particle_inv_mass, particle_world=m.particle_world, particle_bone=m.particle_bone,
+           particle_local=m.particle_local, world_gravity=m.world_gravity, world_node_damping=m.world_node_damping,
+           world_dt_scale=m.world_dt_scale, particle_q=state_in.particle_q, particle_qd=state_in.particle_qd,
+           particle_f=state_in.particle_f, world_status=world_status, bone_X=bone_X, dt=float(dt),
+           particle_q_out=state_out.particle_q, particle_qd_out=state_out.particle_qd)
+
+
+# ----------------------------------------------------------------------------- contacts, damping, divergence
 
 
 @wp.kernel
@@ -205,14 +313,15 @@ def solve_bone_contacts(
     bone_watertight: wp.array(dtype=wp.int32),
     world_margin: wp.array(dtype=float),
     world_band: wp.array(dtype=float),
+    # State in:
     world_status: wp.array(dtype=wp.int32),
     # Control:
     bone_X: wp.array(dtype=wp.transform),
     bone_X_inv: wp.array(dtype=wp.transform),
-    # State in/out:
-    q: wp.array(dtype=wp.vec3),
-    qd: wp.array(dtype=wp.vec3),
-    contact_count: wp.array(dtype=wp.int32),
+    # Out (read and written):
+    particle_q_out: wp.array(dtype=wp.vec3),
+    particle_qd_out: wp.array(dtype=wp.vec3),
+    world_contact_count_out: wp.array(dtype=wp.int32),
 ):
     """Push a free particle that is inside, or closer than ``margin`` to, a bone its world may touch
     onto the bone surface plus margin (signed distance from ``wp.Mesh`` queries in the bone frame:
@@ -223,9 +332,9 @@ def solve_bone_contacts(
     w = particle_world[i]
     if world_status[w] != 0 or particle_bone[i] >= 0 or particle_collide[i] == 0:
         return
-    x = q[i]
-    margin = world_margin[w]
-    band = world_band[w]
+    x = particle_q_out[i]
+    margin = world_margin[w % world_margin.shape[0]]
+    band = world_band[w % world_band.shape[0]]
     for c in range(world_contact_start[w], world_contact_start[w + 1]):
         b = contact_bone[c]
         X = bone_X[b]
@@ -264,62 +373,94 @@ def solve_bone_contacts(
                 xl_new = cp + n * margin
                 x = wp.transform_point(X, xl_new)
                 nw = wp.transform_vector(X, n)
-                vn = wp.dot(qd[i], nw)
+                vn = wp.dot(particle_qd_out[i], nw)
                 if vn < 0.0:
-                    qd[i] = qd[i] - nw * vn
-                wp.atomic_add(contact_count, w, 1)
-    q[i] = x
+                    particle_qd_out[i] = particle_qd_out[i] - nw * vn
+                wp.atomic_add(world_contact_count_out, w, 1)
+    particle_q_out[i] = x
+
+
+def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, world_contact_count_out):
+    """Resolve bone contacts of ``state`` in place (bone poses ``bone_X``), counting them per world."""
+    m = model
+    launch(solve_bone_contacts, m.particle_count, m.device,
+           particle_world=m.particle_world, particle_bone=m.particle_bone, particle_collide=m.particle_collide,
+           world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
+           bone_watertight=m.bone_watertight, world_margin=m.world_margin, world_band=m.world_band,
+           world_status=world_status, bone_X=bone_X, bone_X_inv=bone_X_inv, particle_q_out=state.particle_q,
+           particle_qd_out=state.particle_qd, world_contact_count_out=world_contact_count_out)
 
 
 @wp.kernel
 def eval_divergence(
     # Model:
     particle_world: wp.array(dtype=wp.int32),
-    world_max_speed_limit: wp.array(dtype=float),
-    step: int,
-    # State in:
-    q: wp.array(dtype=wp.vec3),
-    qd: wp.array(dtype=wp.vec3),
-    # State out:
-    world_status: wp.array(dtype=wp.int32),
-    world_status_step: wp.array(dtype=wp.int32),
     world_max_speed: wp.array(dtype=float),
+    # State in:
+    particle_q: wp.array(dtype=wp.vec3),
+    particle_qd: wp.array(dtype=wp.vec3),
+    # Control:
+    step: int,
+    # Out (read and written):
+    world_status_out: wp.array(dtype=wp.int32),
+    world_status_step_out: wp.array(dtype=wp.int32),
+    world_peak_speed_out: wp.array(dtype=float),
 ):
-    """Flag a world diverged (1: NaN/inf, 2: speed over ``max_speed`` [m/s]) at ``step``."""
+    """Flag a world diverged (1: NaN/inf, 2: a particle faster than ``world_max_speed`` [m/s]) at
+    ``step``; otherwise raise its measured peak speed ``world_peak_speed_out`` [m/s]."""
     i = wp.tid()
     w = particle_world[i]
-    if world_status[w] != 0:
+    if world_status_out[w] != 0:
         return
-    x = q[i]
-    v = qd[i]
+    x = particle_q[i]
+    v = particle_qd[i]
     sp = wp.length(v)
     bad = int(0)
     if not (wp.isfinite(x) and wp.isfinite(v)):
         bad = 1
-    elif sp > world_max_speed_limit[w]:
+    elif sp > world_max_speed[w % world_max_speed.shape[0]]:
         bad = 2
     if bad != 0:
-        old = wp.atomic_max(world_status, w, bad)
+        old = wp.atomic_max(world_status_out, w, bad)
         if old == 0:
-            world_status_step[w] = step
+            world_status_step_out[w] = step
     else:
-        wp.atomic_max(world_max_speed, w, sp)
+        wp.atomic_max(world_peak_speed_out, w, sp)
+
+
+def launch_eval_divergence(model, state, step, world_status_out, world_status_step_out, world_peak_speed_out):
+    """Flag diverged worlds of ``state`` (at substep ``step``) and raise the peak speeds."""
+    m = model
+    launch(eval_divergence, m.particle_count, m.device,
+           particle_world=m.particle_world, world_max_speed=m.world_max_speed, particle_q=state.particle_q,
+           particle_qd=state.particle_qd, step=int(step), world_status_out=world_status_out,
+           world_status_step_out=world_status_step_out, world_peak_speed_out=world_peak_speed_out)
 
 
 @wp.kernel
 def apply_global_damping(
     # Model:
     particle_world: wp.array(dtype=wp.int32),
-    world_damping_factor: wp.array(dtype=float),
+    # State in:
     world_status: wp.array(dtype=wp.int32),
-    # State in/out:
-    qd: wp.array(dtype=wp.vec3),
+    # Control:
+    world_damping_factor: wp.array(dtype=float),
+    # Out (read and written):
+    particle_qd_out: wp.array(dtype=wp.vec3),
 ):
-    """v <- v * factor_w (viscous settling of the quasi-static sweep; factor = exp(-rate dt))."""
+    """v <- v * factor_w (viscous settling of the quasi-static sweep; factor = exp(-rate dt), one
+    value per row of ``world_global_damping`` and this dt)."""
     i = wp.tid()
     w = particle_world[i]
     if world_status[w] == 0:
-        qd[i] = qd[i] * world_damping_factor[w]
+        particle_qd_out[i] = particle_qd_out[i] * world_damping_factor[w % world_damping_factor.shape[0]]
+
+
+def launch_apply_global_damping(model, state, world_status, world_damping_factor):
+    """Scale every live particle's velocity by its world's damping factor (in place)."""
+    m = model
+    launch(apply_global_damping, m.particle_count, m.device, particle_world=m.particle_world,
+           world_status=world_status, world_damping_factor=world_damping_factor, particle_qd_out=state.particle_qd)
 
 
 # ----------------------------------------------------------------------------- XPBD
@@ -333,29 +474,39 @@ def integrate_predict(
     particle_bone: wp.array(dtype=wp.int32),
     particle_local: wp.array(dtype=wp.vec3),
     world_gravity: wp.array(dtype=wp.vec3),
+    # State in:
+    particle_q: wp.array(dtype=wp.vec3),
+    particle_qd: wp.array(dtype=wp.vec3),
+    particle_f: wp.array(dtype=wp.vec3),
     world_status: wp.array(dtype=wp.int32),
     # Control:
     bone_X: wp.array(dtype=wp.transform),
     dt: float,
-    # State in:
-    q: wp.array(dtype=wp.vec3),
-    qd: wp.array(dtype=wp.vec3),
-    f: wp.array(dtype=wp.vec3),
-    # State out:
-    q_pred: wp.array(dtype=wp.vec3),
+    # Out:
+    particle_q_out: wp.array(dtype=wp.vec3),
 ):
     """XPBD prediction x* = x + dt v + dt^2 (f/m + g); attached particles go to their bone target."""
     i = wp.tid()
     w = particle_world[i]
     if world_status[w] != 0:
-        q_pred[i] = q[i]
+        particle_q_out[i] = particle_q[i]
         return
     b = particle_bone[i]
     if b >= 0:
-        q_pred[i] = wp.transform_point(bone_X[b], particle_local[i])
+        particle_q_out[i] = wp.transform_point(bone_X[b], particle_local[i])
         return
-    a = f[i] * particle_inv_mass[i] + world_gravity[w % world_gravity.shape[0]]
-    q_pred[i] = q[i] + dt * qd[i] + (dt * dt) * a
+    a = particle_f[i] * particle_inv_mass[i] + world_gravity[w % world_gravity.shape[0]]
+    particle_q_out[i] = particle_q[i] + dt * particle_qd[i] + (dt * dt) * a
+
+
+def launch_integrate_predict(model, state_in, world_status, bone_X, dt, particle_q_out):
+    """The XPBD prediction of ``state_in`` into ``particle_q_out``."""
+    m = model
+    launch(integrate_predict, m.particle_count, m.device,
+           particle_inv_mass=m.particle_inv_mass, particle_world=m.particle_world, particle_bone=m.particle_bone,
+           particle_local=m.particle_local, world_gravity=m.world_gravity, particle_q=state_in.particle_q,
+           particle_qd=state_in.particle_qd, particle_f=state_in.particle_f, world_status=world_status,
+           bone_X=bone_X, dt=float(dt), particle_q_out=particle_q_out)
 
 
 @wp.kernel
@@ -367,19 +518,21 @@ def solve_springs_xpbd(
     spring_world: wp.array(dtype=wp.int32),
     particle_inv_mass: wp.array(dtype=float),
     particle_constraint_count: wp.array(dtype=float),
-    relaxation: float,
-    world_status: wp.array(dtype=wp.int32),
-    dt: float,
     # State in:
-    q: wp.array(dtype=wp.vec3),
-    # State in/out:
-    lam: wp.array(dtype=float),
-    dq: wp.array(dtype=wp.vec3),
+    particle_q: wp.array(dtype=wp.vec3),
+    world_status: wp.array(dtype=wp.int32),
+    # Control:
+    dt: float,
+    # Solver:
+    relaxation: float,
+    # Out (read and written):
+    spring_lambda_out: wp.array(dtype=float),
+    particle_dq_out: wp.array(dtype=wp.vec3),
 ):
     """XPBD distance constraint C = |x_j - x_i| - l0 with compliance 1/k (Macklin et al. 2016),
     Jacobi: each constraint's update is scaled by relaxation / (most constraints on either end) and
     the same scaled update enters lambda, so the fixed point is the true equilibrium; corrections
-    are accumulated in ``dq`` and added by :func:`apply_corrections`."""
+    are accumulated in ``particle_dq_out`` and added by :func:`apply_corrections`."""
     s = wp.tid()
     w = spring_world[s]
     if world_status[w] != 0:
@@ -390,7 +543,7 @@ def solve_springs_xpbd(
     wj = particle_inv_mass[j]
     if wi + wj == 0.0:
         return
-    d = q[j] - q[i]
+    d = particle_q[j] - particle_q[i]
     l = wp.length(d)
     if l < 1.0e-12:
         return
@@ -399,10 +552,21 @@ def solve_springs_xpbd(
     at = 1.0 / (k * dt * dt)
     C = l - spring_rest[s]
     sc = relaxation / wp.max(wp.max(particle_constraint_count[i], particle_constraint_count[j]), 1.0)
-    dl = sc * (-C - at * lam[s]) / (wi + wj + at)
-    lam[s] = lam[s] + dl
-    wp.atomic_sub(dq, i, n * (wi * dl))
-    wp.atomic_add(dq, j, n * (wj * dl))
+    dl = sc * (-C - at * spring_lambda_out[s]) / (wi + wj + at)
+    spring_lambda_out[s] = spring_lambda_out[s] + dl
+    wp.atomic_sub(particle_dq_out, i, n * (wi * dl))
+    wp.atomic_add(particle_dq_out, j, n * (wj * dl))
+
+
+def launch_solve_springs_xpbd(model, particle_q, world_status, dt, relaxation, spring_lambda_out, particle_dq_out):
+    """One Jacobi pass over every spring constraint (corrections into ``particle_dq_out``)."""
+    m = model
+    launch(solve_springs_xpbd, m.spring_count, m.device,
+           spring_indices=m.spring_indices, spring_rest=m.spring_rest, spring_stiffness=m.spring_stiffness,
+           spring_world=m.spring_world, particle_inv_mass=m.particle_inv_mass,
+           particle_constraint_count=m.particle_constraint_count, particle_q=particle_q, world_status=world_status,
+           dt=float(dt), relaxation=float(relaxation), spring_lambda_out=spring_lambda_out,
+           particle_dq_out=particle_dq_out)
 
 
 @wp.kernel
@@ -414,17 +578,18 @@ def solve_anchors_xpbd(
     anchor_stiffness: wp.array(dtype=float),
     particle_inv_mass: wp.array(dtype=float),
     particle_constraint_count: wp.array(dtype=float),
-    relaxation: float,
     particle_world: wp.array(dtype=wp.int32),
+    # State in:
+    particle_q: wp.array(dtype=wp.vec3),
     world_status: wp.array(dtype=wp.int32),
-    dt: float,
     # Control:
     bone_X: wp.array(dtype=wp.transform),
-    # State in:
-    q: wp.array(dtype=wp.vec3),
-    # State in/out:
-    lam: wp.array(dtype=float),
-    dq: wp.array(dtype=wp.vec3),
+    dt: float,
+    # Solver:
+    relaxation: float,
+    # Out (read and written):
+    anchor_lambda_out: wp.array(dtype=float),
+    particle_dq_out: wp.array(dtype=wp.vec3),
 ):
     """XPBD zero-length constraint from a particle to its bone-fixed target, compliance 1/k."""
     a = wp.tid()
@@ -436,15 +601,29 @@ def solve_anchors_xpbd(
         return
     b = anchor_bone[a]
     target = wp.transform_point(bone_X[b], anchor_local[a])
-    d = target - q[i]
+    d = target - particle_q[i]
     l = wp.length(d)
     if l < 1.0e-12:
         return
     at = 1.0 / (anchor_stiffness[a] * dt * dt)
     sc = relaxation / wp.max(particle_constraint_count[i], 1.0)
-    dl = sc * (l - at * lam[a]) / (wi + at)
-    lam[a] = lam[a] + dl
-    wp.atomic_add(dq, i, d * (wi * dl / l))
+    dl = sc * (l - at * anchor_lambda_out[a]) / (wi + at)
+    anchor_lambda_out[a] = anchor_lambda_out[a] + dl
+    wp.atomic_add(particle_dq_out, i, d * (wi * dl / l))
+
+
+def launch_solve_anchors_xpbd(model, particle_q, world_status, bone_X, dt, relaxation, anchor_lambda_out,
+                              particle_dq_out):
+    """One Jacobi pass over every anchor constraint (corrections into ``particle_dq_out``)."""
+    m = model
+    if m.anchor_particle.shape[0] == 0:
+        return
+    launch(solve_anchors_xpbd, m.anchor_particle.shape[0], m.device,
+           anchor_particle=m.anchor_particle, anchor_bone=m.anchor_bone, anchor_local=m.anchor_local,
+           anchor_stiffness=m.anchor_stiffness, particle_inv_mass=m.particle_inv_mass,
+           particle_constraint_count=m.particle_constraint_count, particle_world=m.particle_world,
+           particle_q=particle_q, world_status=world_status, bone_X=bone_X, dt=float(dt),
+           relaxation=float(relaxation), anchor_lambda_out=anchor_lambda_out, particle_dq_out=particle_dq_out)
 
 
 @wp.kernel
@@ -453,34 +632,43 @@ def solve_volume_xpbd(
     tri_indices: wp.array(dtype=wp.int32, ndim=2),
     tri_world: wp.array(dtype=wp.int32),
     world_rest_volume: wp.array(dtype=float),
-    world_volume_gradient: wp.array(dtype=float),
     particle_inv_mass: wp.array(dtype=float),
-    world_status: wp.array(dtype=wp.int32),
     # State in:
-    q: wp.array(dtype=wp.vec3),
-    volume: wp.array(dtype=float),
-    # State in/out:
-    dq: wp.array(dtype=wp.vec3),
+    particle_q: wp.array(dtype=wp.vec3),
+    world_volume: wp.array(dtype=float),
+    world_volume_denominator: wp.array(dtype=float),
+    world_status: wp.array(dtype=wp.int32),
+    # Out (read and written):
+    particle_dq_out: wp.array(dtype=wp.vec3),
 ):
     """Volume constraint C = V - V0 (hard, one per world): each triangle adds its part of
-    -w grad C * C / sum(w |grad C|^2) (``world_volume_gradient`` holds that denominator)."""
+    -w grad C * C / sum(w |grad C|^2) (``world_volume_denominator`` holds that denominator)."""
     t = wp.tid()
     w = tri_world[t]
     if world_status[w] != 0:
         return
-    den = world_volume_gradient[w]
+    den = world_volume_denominator[w]
     if den <= 0.0:
         return
-    s = -(volume[w] - world_rest_volume[w]) / den
+    s = -(world_volume[w] - world_rest_volume[w % world_rest_volume.shape[0]]) / den
     i0 = tri_indices[t, 0]
     i1 = tri_indices[t, 1]
     i2 = tri_indices[t, 2]
-    x0 = q[i0]
-    x1 = q[i1]
-    x2 = q[i2]
-    wp.atomic_add(dq, i0, wp.cross(x1, x2) * (s * particle_inv_mass[i0] / 6.0))
-    wp.atomic_add(dq, i1, wp.cross(x2, x0) * (s * particle_inv_mass[i1] / 6.0))
-    wp.atomic_add(dq, i2, wp.cross(x0, x1) * (s * particle_inv_mass[i2] / 6.0))
+    g0, g1, g2 = tri_volume_gradient(particle_q[i0], particle_q[i1], particle_q[i2])
+    wp.atomic_add(particle_dq_out, i0, g0 * (s * particle_inv_mass[i0] / 6.0))
+    wp.atomic_add(particle_dq_out, i1, g1 * (s * particle_inv_mass[i1] / 6.0))
+    wp.atomic_add(particle_dq_out, i2, g2 * (s * particle_inv_mass[i2] / 6.0))
+
+
+def launch_solve_volume_xpbd(model, particle_q, world_volume, world_volume_denominator, world_status,
+                             particle_dq_out):
+    """The volume constraint's corrections into ``particle_dq_out``."""
+    m = model
+    launch(solve_volume_xpbd, m.tri_indices.shape[0], m.device,
+           tri_indices=m.tri_indices, tri_world=m.tri_world, world_rest_volume=m.world_rest_volume,
+           particle_inv_mass=m.particle_inv_mass, particle_q=particle_q, world_volume=world_volume,
+           world_volume_denominator=world_volume_denominator, world_status=world_status,
+           particle_dq_out=particle_dq_out)
 
 
 @wp.kernel
@@ -488,21 +676,27 @@ def eval_volume_gradient(
     # Model:
     tri_indices: wp.array(dtype=wp.int32, ndim=2),
     # State in:
-    q: wp.array(dtype=wp.vec3),
-    # State out:
-    grad: wp.array(dtype=wp.vec3),
+    particle_q: wp.array(dtype=wp.vec3),
+    # Out:
+    particle_grad_out: wp.array(dtype=wp.vec3),
 ):
-    """Accumulate dV/dx per particle (sum of (x_j x x_k) / 6 over its triangles)."""
+    """Accumulate dV/dx per particle (sum of (x_j x x_k) / 6 over its triangles) [m^2]."""
     t = wp.tid()
     i0 = tri_indices[t, 0]
     i1 = tri_indices[t, 1]
     i2 = tri_indices[t, 2]
-    x0 = q[i0]
-    x1 = q[i1]
-    x2 = q[i2]
-    wp.atomic_add(grad, i0, wp.cross(x1, x2) / 6.0)
-    wp.atomic_add(grad, i1, wp.cross(x2, x0) / 6.0)
-    wp.atomic_add(grad, i2, wp.cross(x0, x1) / 6.0)
+    g0, g1, g2 = tri_volume_gradient(particle_q[i0], particle_q[i1], particle_q[i2])
+    wp.atomic_add(particle_grad_out, i0, g0 / 6.0)
+    wp.atomic_add(particle_grad_out, i1, g1 / 6.0)
+    wp.atomic_add(particle_grad_out, i2, g2 / 6.0)
+
+
+def launch_eval_volume_gradient(model, particle_q, particle_grad_out):
+    """dV/dx of every particle into ``particle_grad_out`` (zeroed here)."""
+    m = model
+    particle_grad_out.zero_()
+    launch(eval_volume_gradient, m.tri_indices.shape[0], m.device, tri_indices=m.tri_indices,
+           particle_q=particle_q, particle_grad_out=particle_grad_out)
 
 
 @wp.kernel
@@ -511,29 +705,45 @@ def eval_volume_denominator(
     particle_world: wp.array(dtype=wp.int32),
     particle_inv_mass: wp.array(dtype=float),
     # State in:
-    grad: wp.array(dtype=wp.vec3),
-    # State out:
-    den: wp.array(dtype=float),
+    particle_grad: wp.array(dtype=wp.vec3),
+    # Out:
+    world_volume_denominator_out: wp.array(dtype=float),
 ):
-    """sum over particles of w |dV/dx|^2 per world."""
+    """sum over particles of w |dV/dx|^2 per world [m^4/kg]."""
     i = wp.tid()
-    g = grad[i]
-    wp.atomic_add(den, particle_world[i], particle_inv_mass[i] * wp.dot(g, g))
+    g = particle_grad[i]
+    wp.atomic_add(world_volume_denominator_out, particle_world[i], particle_inv_mass[i] * wp.dot(g, g))
+
+
+def launch_eval_volume_denominator(model, particle_grad, world_volume_denominator_out):
+    """Per-world sum of w |dV/dx|^2 into ``world_volume_denominator_out`` (zeroed here)."""
+    m = model
+    world_volume_denominator_out.zero_()
+    launch(eval_volume_denominator, m.particle_count, m.device, particle_world=m.particle_world,
+           particle_inv_mass=m.particle_inv_mass, particle_grad=particle_grad,
+           world_volume_denominator_out=world_volume_denominator_out)
 
 
 @wp.kernel
 def apply_corrections(
     # Model:
     particle_inv_mass: wp.array(dtype=float),
-    # State in/out:
-    q: wp.array(dtype=wp.vec3),
-    dq: wp.array(dtype=wp.vec3),
+    # Out (read and written):
+    particle_q_out: wp.array(dtype=wp.vec3),
+    particle_dq_out: wp.array(dtype=wp.vec3),
 ):
     """x += dx (the accumulated, already relaxed Jacobi corrections), then clear dx."""
     i = wp.tid()
     if particle_inv_mass[i] > 0.0:
-        q[i] = q[i] + dq[i]
-    dq[i] = wp.vec3(0.0, 0.0, 0.0)
+        particle_q_out[i] = particle_q_out[i] + particle_dq_out[i]
+    particle_dq_out[i] = wp.vec3(0.0, 0.0, 0.0)
+
+
+def launch_apply_corrections(model, particle_q_out, particle_dq_out):
+    """Add the accumulated corrections to ``particle_q_out`` and clear them."""
+    m = model
+    launch(apply_corrections, m.particle_count, m.device, particle_inv_mass=m.particle_inv_mass,
+           particle_q_out=particle_q_out, particle_dq_out=particle_dq_out)
 
 
 @wp.kernel
@@ -542,19 +752,30 @@ def update_velocity_xpbd(
     particle_world: wp.array(dtype=wp.int32),
     particle_inv_mass: wp.array(dtype=float),
     world_node_damping: wp.array(dtype=float),
-    world_status: wp.array(dtype=wp.int32),
-    dt: float,
     # State in:
-    q_prev: wp.array(dtype=wp.vec3),
-    q: wp.array(dtype=wp.vec3),
-    # State out:
-    qd: wp.array(dtype=wp.vec3),
+    particle_q_prev: wp.array(dtype=wp.vec3),
+    particle_q: wp.array(dtype=wp.vec3),
+    world_status: wp.array(dtype=wp.int32),
+    # Control:
+    dt: float,
+    # Out:
+    particle_qd_out: wp.array(dtype=wp.vec3),
 ):
     """v = (x - x_prev) / dt, with node damping c_d applied as v / (1 + dt c_d / m) (implicit)."""
     i = wp.tid()
     w = particle_world[i]
     if world_status[w] != 0:
         return
-    v = (q[i] - q_prev[i]) / dt
+    v = (particle_q[i] - particle_q_prev[i]) / dt
     c = world_node_damping[w % world_node_damping.shape[0]]
-    qd[i] = v / (1.0 + dt * c * particle_inv_mass[i])
+    particle_qd_out[i] = v / (1.0 + dt * c * particle_inv_mass[i])
+
+
+def launch_update_velocity_xpbd(model, particle_q_prev, state_out, world_status, dt):
+    """Velocities of ``state_out`` from its positions and ``particle_q_prev``."""
+    m = model
+    launch(update_velocity_xpbd, m.particle_count, m.device,
+           particle_world=m.particle_world, particle_inv_mass=m.particle_inv_mass,
+           world_node_damping=m.world_node_damping, particle_q_prev=particle_q_prev,
+           particle_q=state_out.particle_q, world_status=world_status, dt=float(dt),
+           particle_qd_out=state_out.particle_qd)

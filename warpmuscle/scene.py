@@ -130,8 +130,12 @@ class MuscleSpec:
     wrapping: list = field(default_factory=list)  #: wrapping geometry of the source model (not simulated)
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class Scene:
+    """A loaded scene; immutable after loading (fields cannot be reassigned; meshes are loaded lazily
+    and memoised, derived data that never changes once computed). Hashed by identity, so plain
+    data resolved from it (:mod:`warpmuscle.setup`) can be memoised per scene."""
+
     name: str
     description: str
     path: Path | None

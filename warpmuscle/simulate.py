@@ -10,9 +10,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .preprocess import preprocess
-from .scene import Scene, attachment_ids
+from .scene import Scene
+from .setup import build_scene_model, resolve_bones, resolve_muscle
 from .sim import SimParams
-from .sim.sweep import SweepSettings, build_scene_model, poses_array, run_sweep
+from .sim.sweep import SweepSettings, poses_array, run_sweep
 
 __all__ = ["SweepFrames", "preprocess_scene", "simulate_sweep", "approach_angles"]
 
@@ -47,9 +48,8 @@ def preprocess_scene(scene: Scene, muscles=None, cache_dir=".warpmuscle_cache", 
     out = {}
     names = list(muscles or scene.muscles)
     for k, name in enumerate(names):
-        spec = scene.muscle(name)
-        o, i = attachment_ids(scene, name)
-        out[name] = preprocess(scene.muscle_mesh(name), {"ids": o}, {"ids": i}, spec.params, cache_dir=cache_dir)
+        m = resolve_muscle(scene, name)
+        out[name] = preprocess(m.mesh, {"ids": m.origin_ids}, {"ids": m.insertion_ids}, m.params, cache_dir=cache_dir)
         if progress:
             progress(k + 1, len(names), name)
     return out
@@ -72,16 +72,18 @@ def simulate_sweep(scene: Scene, sweep: str, fibres: dict, variants: dict | None
     muscles = [m for m in fibres if scene.crosses(m, sweep)]
     if not muscles:
         return []
-    worlds = [(m, fibres[m], p, f"{m}/{v}") for m in muscles for v, p in variants.items()]
+    setups = {m: resolve_muscle(scene, m) for m in muscles}
+    worlds = [(setups[m], fibres[m], p, f"{m}/{v}") for m in muscles for v, p in variants.items()]
     t0 = time.perf_counter()
-    model, order = build_scene_model(scene, worlds, device=device)
+    model, order = build_scene_model(resolve_bones(scene), worlds, device=device)
     sw = scene.sweeps[sweep]
     frames = poses_array(scene.skeleton.poses({sw.joint: sw.angles}), order)
     app = approach_angles(float(sw.angles[0]), settings.approach_step_deg)
     approach = poses_array(scene.skeleton.poses({sw.joint: app}), order)
     res = run_sweep(model, frames, settings, approach_poses=approach, angles=sw.angles, progress=progress)
     out = []
-    for w, (m, fib, _, label) in enumerate(worlds):
+    for w, (setup, fib, _, label) in enumerate(worlds):
+        m = setup.name
         q = res.world(model, w)
         nv = int(model.surface_count[w])
         surf = q[:, :nv].astype(np.float64)
@@ -100,7 +102,7 @@ def simulate_sweep(scene: Scene, sweep: str, fibres: dict, variants: dict | None
             fibre_nodes=nodes, contour_points=contours, template_centre=centre,
             origin_centroid=surf[:, fib.origin].mean(axis=1), insertion_centroid=surf[:, fib.insertion].mean(axis=1),
             surface=surf, volume=res.volume[:, w], rest_volume=float(res.rest_volume[w]), steps=res.steps,
-            settled=res.settled, status=res.status[w], contact_bones=list(scene.reachable_bones(m)),
+            settled=res.settled, status=res.status[w], contact_bones=list(setup.reachable_bones),
             wall_time=time.perf_counter() - t0,
             stats={"particles": int(model.particle_world_start[w + 1] - model.particle_world_start[w]),
                    "springs": int(model.spring_world_start[w + 1] - model.spring_world_start[w]),

@@ -6,17 +6,18 @@ import pytest
 pytest.importorskip("mujoco")
 
 from warpmuscle.preprocess import preprocess  # noqa: E402
-from warpmuscle.scene import attachment_ids, load_scene  # noqa: E402
+from warpmuscle.scene import load_scene  # noqa: E402
+from warpmuscle.setup import build_scene_model, resolve_bones, resolve_muscle  # noqa: E402
 from warpmuscle.sim import SimParams  # noqa: E402
-from warpmuscle.sim.sweep import SweepSettings, build_scene_model, poses_array, run_sweep  # noqa: E402
+from warpmuscle.sim.sweep import SweepSettings, poses_array, run_sweep  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def psoas_sweep():
     s = load_scene("lower_limb")
-    o, i = attachment_ids(s, "psoas_r")
-    res = preprocess(s.muscle_mesh("psoas_r"), {"ids": o}, {"ids": i}, s.muscle("psoas_r").params.replace(n_fibres=25))
-    model, order = build_scene_model(s, [("psoas_r", res, SimParams(), "psoas_r")])
+    m = resolve_muscle(s, "psoas_r")
+    res = preprocess(m.mesh, {"ids": m.origin_ids}, {"ids": m.insertion_ids}, m.params.replace(n_fibres=25))
+    model, order = build_scene_model(resolve_bones(s), [(m, res, SimParams(), "psoas_r")])
     sw = s.sweeps["hip_flexion"]
     frames = poses_array(s.skeleton.poses({sw.joint: sw.angles}), order)
     n = int(np.ceil(abs(sw.angles[0]) / np.deg2rad(10)))
@@ -47,9 +48,15 @@ def test_surface_stays_outside_the_bones(psoas_sweep):
     sw = s.sweeps["hip_flexion"]
     poses = s.skeleton.poses({sw.joint: sw.angles})
     nv = int(model.surface_count[0])
-    for body in s.reachable_bones("psoas_r"):
+    reach = resolve_muscle(s, "psoas_r").reachable_bones
+    # the psoas runs over the pelvic brim to the femur: both must be in reach, else nothing is checked
+    assert {"pelvis", "femur_r"} <= set(reach), reach
+    checked = 0
+    for body in reach:
         bm = s.bone_mesh(body)
         bw = poses[body].apply(bm.vertices)
         for f in range(0, len(sw.angles), 5):
-            d, _ = signed_distance(BoneSurface(bw[f], bm.faces), r.q[f, :nv], max_dist=0.5)
+            d, _ = signed_distance(BoneSurface(bw[f], bm.faces), r.particle_q[f, :nv], max_dist=0.5)
             assert d.min() > -5e-4, f"{body} frame {f}: {d.min()}"
+            checked += 1
+    assert checked >= 2 * len(range(0, len(sw.angles), 5))

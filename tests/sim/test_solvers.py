@@ -37,7 +37,7 @@ def _run(model, solver, steps, dt, every=1, control=None):
         solver.step(s0, s1, c, dt)
         s0, s1 = s1, s0
         if n % every == 0:
-            out.append((s0.q.numpy().copy(), s0.qd.numpy().copy()))
+            out.append((s0.particle_q.numpy().copy(), s0.particle_qd.numpy().copy()))
     return s0, out
 
 
@@ -94,7 +94,7 @@ def test_hanging_chain_reaches_the_analytic_equilibrium(solver_cls, rtol):
     model = _chain(n, k, m, L)
     solver = solver_cls(model) if solver_cls is SolverSemiImplicit else solver_cls(model, iterations=50)
     s = _settle(model, solver, 2e-4 if solver_cls is SolverSemiImplicit else 2e-3, 20000 if solver_cls is SolverSemiImplicit else 3000)
-    z = s.q.numpy()[:, 2]
+    z = s.particle_q.numpy()[:, 2]
     ext = -np.diff(z) - L
     expected = (n - np.arange(n)) * m * 9.81 / k
     np.testing.assert_allclose(ext, expected, rtol=rtol)
@@ -129,12 +129,12 @@ def test_falling_particle_rests_on_the_bone_surface(shape):
         s0, s1 = s1, s0
         solver.collide(s0, c)
         if n % 20 == 0:
-            d, _ = signed_distance(surf, s0.q.numpy(), max_dist=1.0)
+            d, _ = signed_distance(surf, s0.particle_q.numpy(), max_dist=1.0)
             worst = min(worst, float(d[0]))
-    d, _ = signed_distance(surf, s0.q.numpy(), max_dist=1.0)
+    d, _ = signed_distance(surf, s0.particle_q.numpy(), max_dist=1.0)
     assert worst > 0.0, f"particle went {worst} m inside the {shape}"
     np.testing.assert_allclose(d[0], margin, atol=2e-4)
-    assert np.linalg.norm(s0.qd.numpy()[0]) < 0.05
+    assert np.linalg.norm(s0.particle_qd.numpy()[0]) < 0.05
 
 
 def _example_worlds(variants):
@@ -185,7 +185,7 @@ def _steps(model, steps=300):
         solver.step(s0, s1, c, 1e-4)
         s0, s1 = s1, s0
         solver.damp(s0, 1e-4)
-    return s0.q.numpy(), solver
+    return s0.particle_q.numpy(), solver
 
 
 def test_batched_equals_looped_bit_for_bit():
@@ -220,7 +220,7 @@ def test_a_world_with_too_large_a_step_diverges_alone():
     st = solver.status()
     assert [w["diverged"] for w in st] == [False, True, False]
     assert st[1]["status"] in ("NaN or inf", "runaway velocity") and st[1]["step"] is not None
-    q = s0.q.numpy()
+    q = s0.particle_q.numpy()
     for k, p in ((0, VARIANTS[0]), (2, VARIANTS[1])):
         qs, _ = _steps(_build([p]))
         a, b = model.particle_world_start[k], model.particle_world_start[k + 1]

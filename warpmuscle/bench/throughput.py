@@ -31,17 +31,19 @@ The targets: Warp at least 10x numpy and at least 100x PyBullet per muscle-step.
 run on one thread (NVIDIA/warp #1309), so every CPU figure here is single-core.
 Also importable: :func:`run` returns everything as a dict, and :class:`SimulatorSuite` is an
 asv-style suite (params, setup, time_*).
+
+This module times the Warp step and runs the whole benchmark; the contenders live beside it:
+:mod:`.numpy_ref` (the numpy step), :mod:`.pybullet_ref` (PyBullet), :mod:`.bandwidth` (triad and
+spring-pass byte model; the triad kernel is ``warpmuscle.kernels.bench``), :mod:`.timing`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -51,9 +53,14 @@ import warp as wp
 import warpmuscle as wm
 from warpmuscle.examples import EXAMPLE_ATTACHMENTS
 from warpmuscle.geometry import capsule
-from warpmuscle.kernels import softbody as K
 from warpmuscle.preprocess import PreprocessParams, attachment_areas, load_mesh, preprocess
 from warpmuscle.sim import ModelBuilder, SimParams, SolverSemiImplicit, WorldSpec, stability_bound
+
+from .bandwidth import SPRING_BYTES, kernel_breakdown, numpy_bandwidth, spring_bytes, spring_pass_time, warp_bandwidth
+from .numpy_ref import NumpySemiImplicit, numpy_check, numpy_step_time  # noqa: F401  (re-exported)
+from .pybullet_ref import pybullet_available, pybullet_time
+from .timing import best_interleaved, sync
+
 
 def _shared():
     from ..scene import shared_data_dir
@@ -69,20 +76,6 @@ WORLDS_QUICK = [1, 4, 16, 64]
 WORLDS_QUICK_CUDA = [1, 16, 256, 1024]  #: a GPU only fills up with many worlds
 BATCH = 64  #: world count of the "batched" per-muscle figures
 DT_MAX = 1.0e-4  #: [s] the sweeps' default step; lowered to half the stability bound where needed
-
-#: byte model of one spring in the force pass (float32 / int32; see spring_bytes())
-SPRING_BYTES = {
-    "indices i, j (2 x int32)": 8, "rest length": 4, "stiffness": 4, "damping": 4, "world id": 4,
-    "q[i], q[j] read (2 x vec3)": 24, "qd[i], qd[j] read (2 x vec3)": 24,
-    "f[i], f[j] atomic add, read + write (2 x 2 x vec3)": 48,
-}
-
-
-def spring_bytes() -> int:
-    """Logical bytes one spring moves in ``eval_spring_forces`` (120 B): every operand counted
-    once per spring, the per-world rows (status, stiffness scale) not (they stay in L1)."""
-    return int(sum(SPRING_BYTES.values()))
-
 
 # ----------------------------------------------------------------------------- cases
 
@@ -143,50 +136,7 @@ def choose_dt(model) -> float:
     return float(min(DT_MAX, 0.5 * bound))
 
 
-# ----------------------------------------------------------------------------- timing helpers
-
-
-def _sync(device):
-    wp.synchronize_device(device)
-
-
-def _best_per_call(fn, device, target_s: float, repeats: int = 5, min_calls: int = 1) -> tuple[float, int]:
-    """Seconds per call of ``fn`` (best of ``repeats`` blocks, each about ``target_s / repeats``),
-    and the number of calls made."""
-    t = time.perf_counter()
-    fn()
-    _sync(device)
-    one = max(time.perf_counter() - t, 1e-7)
-    n = max(min_calls, int(math.ceil(target_s / repeats / one)))
-    best, calls = math.inf, 1
-    for _ in range(repeats):
-        t = time.perf_counter()
-        for _ in range(n):
-            fn()
-        _sync(device)
-        best = min(best, (time.perf_counter() - t) / n)
-        calls += n
-    return best, calls
-
-
-def _best_interleaved(fns: dict, device, target_s: float, repeats: int = 5) -> dict:
-    """Like :func:`_best_per_call` for several functions, their timed blocks interleaved, so that
-    a slow spell of this (shared, noisy) machine hits all of them alike."""
-    n = {}
-    for k, fn in fns.items():
-        t = time.perf_counter()
-        fn()
-        _sync(device)
-        n[k] = max(1, int(math.ceil(target_s / repeats / max(time.perf_counter() - t, 1e-7))))
-    best = dict.fromkeys(fns, math.inf)
-    for _ in range(repeats):
-        for k, fn in fns.items():
-            t = time.perf_counter()
-            for _ in range(n[k]):
-                fn()
-            _sync(device)
-            best[k] = min(best[k], (time.perf_counter() - t) / n[k])
-    return best
+# ----------------------------------------------------------------------------- Warp step
 
 
 def capture_support(device) -> tuple[bool, str]:
@@ -215,7 +165,7 @@ def warp_step_times(model, dt: float, target_s: float, capture: bool = True) -> 
 
     t = time.perf_counter()
     solver.step(s0, s1, control, dt)  # first launch: module load (compiles if not cached)
-    _sync(dev)
+    sync(dev)
     first = time.perf_counter() - t
     out = {"first_step_s": first}
     fns = {"uncaptured_s": pair}
@@ -224,17 +174,17 @@ def warp_step_times(model, dt: float, target_s: float, capture: bool = True) -> 
     if ok:
         try:
             # reference: two uncaptured steps from a copy of the current state
-            q_ref, qd_ref = wp.clone(s0.q), wp.clone(s0.qd)
+            q_ref, qd_ref = wp.clone(s0.particle_q), wp.clone(s0.particle_qd)
             pair()
-            want = s0.q.numpy().copy(), s0.qd.numpy().copy()
-            wp.copy(s0.q, q_ref)
-            wp.copy(s0.qd, qd_ref)
+            want = s0.particle_q.numpy().copy(), s0.particle_qd.numpy().copy()
+            wp.copy(s0.particle_q, q_ref)
+            wp.copy(s0.particle_qd, qd_ref)
             with wp.ScopedCapture(device=dev) as cap:
                 pair()
             graph = cap.graph
             wp.capture_launch(graph)
-            _sync(dev)
-            got = s0.q.numpy(), s0.qd.numpy()
+            sync(dev)
+            got = s0.particle_q.numpy(), s0.particle_qd.numpy()
             out["capture_exact"] = bool(np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]))
             if not out["capture_exact"]:
                 err = float(np.abs(got[0] - want[0]).max())
@@ -244,220 +194,10 @@ def warp_step_times(model, dt: float, target_s: float, capture: bool = True) -> 
             out["capture_note"] = f"capture failed: {type(e).__name__}: {e}"
     else:
         out["capture_note"] = why
-    for k, v in _best_interleaved(fns, dev, target_s).items():
+    for k, v in best_interleaved(fns, dev, target_s).items():
         out[k] = v / 2  # a call is two steps
-    out["final_finite"] = bool(np.isfinite(s0.q.numpy()).all())
+    out["final_finite"] = bool(np.isfinite(s0.particle_q.numpy()).all())
     return out
-
-
-# ----------------------------------------------------------------------------- numpy step
-
-
-def _quat_slerp(a, b, t):
-    d = float(np.dot(a, b))
-    if d < 0:
-        b, d = -b, -d
-    if d > 0.9995:
-        q = a + t * (b - a)
-        return q / np.linalg.norm(q)
-    th = math.acos(min(d, 1.0))
-    return (math.sin((1 - t) * th) * a + math.sin(t * th) * b) / math.sin(th)
-
-
-def _quat_matrix(q):
-    x, y, z, w = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-class NumpySemiImplicit:
-    """The semi-implicit step of :class:`SolverSemiImplicit` in plain numpy (float32 like Warp),
-    on the arrays of a Model (read once with ``.numpy()``): spring forces with damping (eq. 7, 10),
-    anchor springs, volume pressure, symplectic Euler with node damping (eq. 8, 9, 11), bone-attached
-    particles following their bone. Forces accumulate with one ``np.bincount`` per component over
-    the concatenated spring, anchor and triangle contributions (``accumulate="add.at"``: one
-    ``np.add.at`` instead). Worlds are all live (no divergence flags), as in the benchmark."""
-
-    def __init__(self, model, accumulate: str = "bincount"):
-        m = model
-        self.accumulate = accumulate
-        f32 = np.float32
-        idx = m.spring_indices.numpy()
-        self.N = m.particle_count
-        self.si, self.sj = idx[:, 0].astype(np.intp), idx[:, 1].astype(np.intp)
-        self.k = m.spring_stiffness.numpy().astype(f32)  # [N/m] per spring
-        self.rest = m.spring_rest.numpy().astype(f32)
-        self.damp = m.spring_damping.numpy().astype(f32)[:, None]
-        self.ap = m.anchor_particle.numpy().astype(np.intp)
-        self.ab = m.anchor_bone.numpy().astype(np.intp)
-        self.al = m.anchor_local.numpy().astype(f32)
-        self.ak = m.anchor_stiffness.numpy().astype(f32)[:, None]
-        tri = m.tri_indices.numpy().astype(np.intp)
-        self.t0, self.t1, self.t2 = tri[:, 0], tri[:, 1], tri[:, 2]
-        self.tw = m.tri_world.numpy().astype(np.intp)
-        self.W = m.world_count
-        self.V0 = m.world_rest_volume.numpy().astype(f32)
-        kv = m.world_volume_stiffness.numpy()
-        self.Kv = kv[np.arange(self.W) % len(kv)].astype(f32)
-        pw = m.particle_world.numpy()
-        self.im = m.particle_inv_mass.numpy().astype(f32)[:, None]
-        self.bone = m.particle_bone.numpy()
-        self.attached = np.flatnonzero(self.bone >= 0)
-        self.local = m.particle_local.numpy().astype(f32)
-        g = m.world_gravity.numpy()
-        self.g = g[pw % len(g)].astype(f32)
-        c = m.world_node_damping.numpy()
-        self.cim = (c[pw % len(c)][:, None] * self.im).astype(f32)
-        ds = m.world_dt_scale.numpy()
-        self.dts = ds[pw % len(ds)].astype(f32)[:, None]
-        self.acc = np.concatenate([self.si, self.sj, self.ap, self.t0, self.t1, self.t2])
-
-    @staticmethod
-    def bone_frames(pose_prev, pose_next, alpha):
-        """(B, 3, 3) rotations and (B, 3) translations of interp(prev, next, alpha)."""
-        R, T = [], []
-        for a, b in zip(np.asarray(pose_prev, float), np.asarray(pose_next, float)):
-            T.append(a[:3] + alpha * (b[:3] - a[:3]))
-            R.append(_quat_matrix(_quat_slerp(a[3:], b[3:], alpha)))
-        return np.asarray(R, np.float32), np.asarray(T, np.float32)
-
-    def step(self, q, qd, R, T, dt):
-        """One step from (q, qd) with bone frames (R, T); returns (q', qd')."""
-        d = q[self.sj] - q[self.si]
-        l = np.sqrt(np.einsum("ij,ij->i", d, d))
-        good = l >= np.float32(1e-12)
-        s = np.where(good, self.k * (l - self.rest) / np.where(good, l, np.float32(1)), np.float32(0))
-        fs = d * s[:, None] + (qd[self.sj] - qd[self.si]) * (self.damp * good[:, None])
-        target = np.einsum("aij,aj->ai", R[self.ab], self.al) + T[self.ab]
-        fa = (target - q[self.ap]) * self.ak
-        x0, x1, x2 = q[self.t0], q[self.t1], q[self.t2]
-        vol = np.bincount(self.tw, weights=np.einsum("ij,ij->i", x0, np.cross(x1, x2)), minlength=self.W) / 6.0
-        p = (self.Kv * (self.V0 - vol.astype(np.float32)) / self.V0)[self.tw]
-        n = np.cross(x1 - x0, x2 - x0) * (p / np.float32(6))[:, None]
-        w = np.concatenate([fs, -fs, fa, n, n, n])
-        if self.accumulate == "add.at":
-            f = np.zeros_like(q)
-            np.add.at(f, self.acc, w)
-        else:
-            f = np.empty_like(q)
-            for c in range(3):
-                f[:, c] = np.bincount(self.acc, weights=w[:, c], minlength=self.N)
-        h = np.float32(dt) * self.dts
-        v = qd + h * (f * self.im + self.g - qd * self.cim)
-        q_new = q + h * v
-        if len(self.attached):
-            a = self.attached
-            x = np.einsum("aij,aj->ai", R[self.bone[a]], self.local[a]) + T[self.bone[a]]
-            v[a] = (x - q[a]) / h[a]
-            q_new[a] = x
-        return q_new, v
-
-
-def numpy_check(model, dt: float, steps: int = 10) -> dict:
-    """Run ``steps`` Warp and numpy steps from rest with a slightly moved bone (so the bone
-    transform is exercised); the largest position and velocity differences."""
-    rot = np.array([0.0, 0.0, math.sin(0.5e-4), math.cos(0.5e-4)])  # 1e-4 rad about z
-    pose = np.concatenate([[1e-5, 0.0, 0.0], rot])[None].repeat(model.bone_count, 0)
-    solver = SolverSemiImplicit(model)
-    s0, s1 = model.state(), model.state()
-    control = model.control()
-    control.set_poses(pose, pose)
-    ref = NumpySemiImplicit(model)
-    R, T = ref.bone_frames(pose, pose, 1.0)
-    q, qd = model.particle_q0.numpy().copy(), np.zeros((model.particle_count, 3), np.float32)
-    for _ in range(steps):
-        solver.step(s0, s1, control, dt)
-        s0, s1 = s1, s0
-        q, qd = ref.step(q, qd, R, T, dt)
-    qw, vw = s0.q.numpy(), s0.qd.numpy()
-    dq = float(np.abs(qw - q).max())
-    dv = float(np.abs(vw - qd).max())
-    moved = float(np.abs(qw - model.particle_q0.numpy()).max())
-    tol = 1e-8 + 32 * float(np.finfo(np.float32).eps) * float(np.abs(qw).max())  # 32 float32 ulp of the coordinates
-    return {"steps": steps, "max_dq_m": dq, "max_dv_m_s": dv, "max_v_m_s": float(np.abs(vw).max()),
-            "moved_m": moved, "tol_m": tol, "ok": bool(dq <= tol and np.isfinite(qw).all())}
-
-
-def numpy_step_time(model, dt: float, target_s: float, accumulate: str = "bincount") -> float:
-    ref = NumpySemiImplicit(model, accumulate)
-    R, T = ref.bone_frames(model.control().pose_prev.numpy(), model.control().pose_next.numpy(), 1.0)
-    st = {"q": model.particle_q0.numpy().copy(), "qd": np.zeros((model.particle_count, 3), np.float32)}
-
-    def one():
-        st["q"], st["qd"] = ref.step(st["q"], st["qd"], R, T, dt)
-
-    return _best_per_call(one, "cpu", target_s, repeats=3)[0]
-
-
-# ----------------------------------------------------------------------------- PyBullet
-
-
-def pybullet_available() -> tuple[bool, str]:
-    try:
-        import pybullet  # noqa: F401
-    except Exception as e:  # noqa: BLE001
-        return False, f"pybullet not importable ({type(e).__name__}: {e}); pip install pybullet==3.2.7"
-    return True, ""
-
-
-def pybullet_time(muscle: Muscle, model, dt: float, steps: int, ref_steps: int = 10) -> dict:
-    """PyBullet's mass-spring soft body on the muscle's surface (the thesis's setup: surface and
-    bending springs, the end vertices anchored to the world), ``steps`` steps of ``dt`` timed."""
-    import pybullet as p
-    from scipy.spatial import cKDTree
-
-    V, F = np.asarray(muscle.mesh.vertices, float), np.asarray(muscle.mesh.faces, np.int64)
-    prm = model.params[0]
-    kind = model.spring_kind
-    damping = model.spring_damping.numpy()
-    with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "muscle.obj")
-        with open(path, "w") as fh:
-            fh.write("".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in V))
-            fh.write("".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in F))
-        cid = p.connect(p.DIRECT)
-        try:
-            p.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD, physicsClientId=cid)
-            p.setGravity(*prm.gravity, physicsClientId=cid)
-            p.setPhysicsEngineParameter(fixedTimeStep=dt, physicsClientId=cid)
-            t = time.perf_counter()
-            sb = p.loadSoftBody(path, basePosition=[0, 0, 0], scale=1.0,
-                                mass=float(model.particle_mass.numpy()[:model.surface_count[0]].sum()),
-                                useNeoHookean=0, useMassSpring=1, useBendingSprings=1,
-                                springElasticStiffness=prm.surface_stiffness * prm.stiffness_scale,
-                                springDampingStiffness=float(damping[kind == 0][0]),
-                                springBendingStiffness=prm.bending_stiffness * prm.stiffness_scale,
-                                useSelfCollision=0, useFaceContact=0, frictionCoeff=0.5,
-                                collisionMargin=prm.contact_margin, physicsClientId=cid)
-            load = time.perf_counter() - t
-            eng = p.getPhysicsEngineParameters(physicsClientId=cid)
-            nodes = np.asarray(p.getMeshData(sb, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
-            _, near = cKDTree(nodes).query(V[muscle.ends])
-            for k in np.unique(near):
-                p.createSoftBodyAnchor(sb, int(k), -1, -1, physicsClientId=cid)
-            for _ in range(3):
-                p.stepSimulation(physicsClientId=cid)
-            t = time.perf_counter()
-            for _ in range(steps):
-                p.stepSimulation(physicsClientId=cid)
-            per = (time.perf_counter() - t) / steps
-            after = np.asarray(p.getMeshData(sb, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
-            # for reference: the same body at PyBullet's default step 1/240 s (more CG work per step)
-            p.setPhysicsEngineParameter(fixedTimeStep=1.0 / 240.0, physicsClientId=cid)
-            p.stepSimulation(physicsClientId=cid)
-            t = time.perf_counter()
-            for _ in range(ref_steps):
-                p.stepSimulation(physicsClientId=cid)
-            per_ref = (time.perf_counter() - t) / ref_steps
-            after_ref = np.asarray(p.getMeshData(sb, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
-        finally:
-            p.disconnect(physicsClientId=cid)
-    return {"load_s": load, "step_s": per, "steps": steps, "nodes": len(nodes), "anchors": int(len(np.unique(near))),
-            "finite": bool(np.isfinite(after).all()), "max_move_m": float(np.abs(after - nodes).max()),
-            "step_s_dt_1_240": per_ref, "max_move_m_dt_1_240": float(np.abs(after_ref - nodes).max()),
-            "engine": {k: eng.get(k) for k in ("fixedTimeStep", "numSubSteps", "numSolverIterations",
-                                               "numNonContactInnerIterations")}}
 
 
 def warp_fixed_steps(model, dt: float, steps: int) -> float:
@@ -466,122 +206,13 @@ def warp_fixed_steps(model, dt: float, steps: int) -> float:
     s0, s1 = model.state(), model.state()
     control = model.control()
     solver.step(s0, s1, control, dt)
-    _sync(model.device)
+    sync(model.device)
     t = time.perf_counter()
     for _ in range(steps):
         solver.step(s0, s1, control, dt)
         s0, s1 = s1, s0
-    _sync(model.device)
+    sync(model.device)
     return (time.perf_counter() - t) / steps
-
-
-# ----------------------------------------------------------------------------- bandwidth
-
-
-@wp.kernel
-def _triad_kernel(a: wp.array(dtype=float), b: wp.array(dtype=float), c: wp.array(dtype=float), s: float):
-    i = wp.tid()
-    a[i] = b[i] + s * c[i]
-
-
-def numpy_bandwidth(mbytes: float = 200.0, repeats: int = 5) -> dict:
-    """STREAM-like triad ``a = b + s c`` on float64 arrays of ``mbytes`` each, single-threaded numpy.
-    Done in 64k-element blocks through a cached temporary so each array is touched once per pass;
-    counted as STREAM does: 3 x 8 B per element (read b, c; write a; write-allocate not counted)."""
-    n = int(mbytes * 1e6 / 8)
-    b = np.full(n, 1.0)
-    c = np.full(n, 2.0)
-    a = np.zeros(n)
-    blk = 1 << 16
-    tmp = np.empty(blk)
-    s = 3.0
-    best = math.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        for k in range(0, n, blk):
-            e = min(k + blk, n)
-            np.multiply(c[k:e], s, out=tmp[:e - k])
-            np.add(tmp[:e - k], b[k:e], out=a[k:e])
-        best = min(best, time.perf_counter() - t)
-    assert a[0] == 7.0 and a[-1] == 7.0
-    copy_best = math.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        np.copyto(a, b)
-        copy_best = min(copy_best, time.perf_counter() - t)
-    return {"array_mb": mbytes, "triad_gb_s": 3 * 8 * n / best / 1e9, "copy_gb_s": 2 * 8 * n / copy_best / 1e9}
-
-
-def warp_bandwidth(device, mbytes: float = 200.0, repeats: int = 5) -> dict:
-    """The same triad as a Warp kernel on ``device`` (float32 arrays of ``mbytes`` each, 3 x 4 B
-    per element)."""
-    n = int(mbytes * 1e6 / 4)
-    a = wp.zeros(n, dtype=float, device=device)
-    b = wp.full(n, 1.0, dtype=float, device=device)
-    c = wp.full(n, 2.0, dtype=float, device=device)
-    wp.launch(_triad_kernel, dim=n, inputs=[a, b, c, 3.0], device=device)
-    _sync(device)
-    best = math.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        wp.launch(_triad_kernel, dim=n, inputs=[a, b, c, 3.0], device=device)
-        _sync(device)
-        best = min(best, time.perf_counter() - t)
-    del a, b, c
-    return {"array_mb": mbytes, "triad_gb_s": 3 * 4 * n / best / 1e9}
-
-
-def spring_pass_time(model, target_s: float) -> float:
-    """Seconds per launch of ``eval_spring_forces`` alone, on the rest state."""
-    solver = SolverSemiImplicit(model)
-    s = model.state()
-    m = model
-
-    def launch():
-        wp.launch(K.eval_spring_forces, dim=m.spring_count,
-                  inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_damping, s.q, s.qd],
-                  outputs=[s.f], device=m.device)
-
-    return _best_per_call(launch, m.device, target_s)[0]
-
-
-def kernel_breakdown(model, dt: float, target_s: float) -> dict:
-    """Seconds per launch of each stage of ``SolverSemiImplicit.step`` (the launches of
-    ``_Solver._forces`` and ``step``, one by one) and of the whole step."""
-    m = model
-    solver = SolverSemiImplicit(m)
-    s, s1 = m.state(), m.state()
-    c = m.control()
-    ws, vol = solver.world_status, solver.world_volume
-    solver.bones(c)
-    bx = solver.bone_X
-    stages = {
-        "f.zero_()": lambda: s.f.zero_(),
-        "eval_bone_transforms": lambda: solver.bones(c),
-        "eval_spring_forces": lambda: wp.launch(
-            K.eval_spring_forces, dim=m.spring_count,
-            inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_damping, s.q, s.qd],
-            outputs=[s.f], device=m.device),
-        "eval_anchor_forces": lambda: wp.launch(
-            K.eval_anchor_forces, dim=m.anchor_particle.shape[0],
-            inputs=[m.anchor_particle, m.anchor_bone, m.anchor_local, m.anchor_stiffness, m.particle_world, ws,
-                    bx, s.q], outputs=[s.f], device=m.device),
-        "eval_world_volume": lambda: wp.launch(
-            K.eval_world_volume, dim=m.tri_indices.shape[0], inputs=[m.tri_indices, m.tri_world, s.q],
-            outputs=[vol], device=m.device),
-        "eval_pressure_forces": lambda: wp.launch(
-            K.eval_pressure_forces, dim=m.tri_indices.shape[0],
-            inputs=[m.tri_indices, m.tri_world, m.world_rest_volume, m.world_volume_stiffness, ws, s.q, vol],
-            outputs=[s.f], device=m.device),
-        "integrate_semi_implicit": lambda: wp.launch(
-            K.integrate_semi_implicit, dim=m.particle_count,
-            inputs=[m.particle_inv_mass, m.particle_world, m.particle_bone, m.particle_local, m.world_gravity,
-                    m.world_node_damping, m.world_dt_scale, ws, bx, float(dt),
-                    s.q, s.qd, s.f], outputs=[s1.q, s1.qd], device=m.device),
-        "whole step": lambda: solver.step(s, s1, c, dt),
-    }
-    solver.step(s, s1, c, dt)
-    return {k: _best_per_call(fn, m.device, target_s / (1 if k == "whole step" else 4))[0] for k, fn in stages.items()}
 
 
 # ----------------------------------------------------------------------------- the run
@@ -932,3 +563,4 @@ def figure(res: dict):
     a2.set_yscale("log")
     a2.legend(fontsize=8)
     return fig
+

@@ -1,8 +1,12 @@
 """Model, State and Control of the batched soft-body simulator (the Newton / MuJoCo Warp split).
 
 Every world (a muscle, or one variant of it) lives in the same flat arrays; ``*_world_start``
-arrays give each world's slice, ``*_world`` arrays each element's world. Parameters that a sweep
-varies have one row per world, the others one shared row (read as ``arr[world % len(arr)]``).
+arrays give each world's slice, ``*_world`` arrays each element's world.
+
+Indexing rule for every per-world parameter array ``world_*`` of the :class:`Model` (one rule, used by
+every kernel): it holds either one shared row or one row per world, and world ``w`` reads
+``arr[w % arr.shape[0]]``. The builder keeps one row where all worlds agree, so a sweep widens only
+what it varies. ``world_contact_start`` is an offset array (world_count + 1 entries, read ``[w]``).
 """
 
 from __future__ import annotations
@@ -78,22 +82,23 @@ class Model:
     anchor_stiffness: wp.array  #: [N/m]
     tri_indices: wp.array  #: (tri_count, 3) int32, surface triangles of every world
     tri_world: wp.array
-    world_rest_volume: wp.array  #: (world_count,) [m^3]
+    world_rest_volume: wp.array  #: (world_count,) [m^3] (one row per world, read by the same rule)
     world_stiffness_scale: wp.array  #: (1 or world_count,) [N/m] per unit coefficient (already in spring_stiffness)
     world_volume_stiffness: wp.array  #: (1 or world_count,) [Pa]
     world_gravity: wp.array  #: (1 or world_count,) vec3 [m/s^2]
     world_node_damping: wp.array  #: (1 or world_count,) [N s/m]
     world_dt_scale: wp.array  #: (1 or world_count,) a world's time step is dt x this (semi-implicit)
-    world_margin: wp.array  #: (world_count,) contact margin [m]
-    world_band: wp.array  #: (world_count,) contact search band [m]
-    world_speed_limit: wp.array  #: (world_count,) divergence speed limit [m/s]
+    world_margin: wp.array  #: (1 or world_count,) contact margin [m]
+    world_band: wp.array  #: (1 or world_count,) contact search band [m]
+    world_max_speed: wp.array  #: (1 or world_count,) divergence limit SimParams.max_speed [m/s]
+    world_global_damping: wp.array  #: (1 or world_count,) viscous settling rate SimParams.global_damping [1/s]
     world_contact_start: wp.array  #: (world_count + 1,) int32
     contact_bone: wp.array  #: bones each world may touch
     bone_count: int
     bone_mesh: wp.array  #: (bone_count,) uint64 wp.Mesh ids
     bone_watertight: wp.array  #: (bone_count,) int32
     bone_names: list
-    params: list  #: SimParams per world (host)
+    params: list  #: SimParams per world (host record only; kernels read the world_* arrays)
     world_names: list  #: host labels
     surface_count: np.ndarray  #: (world_count,) host: particles [start, start + n) are the surface
     meshes: list = field(default_factory=list, repr=False)  #: keeps wp.Mesh objects alive
@@ -105,8 +110,8 @@ class Model:
 
     def state(self) -> "State":
         """A state at rest: positions ``particle_q0``, zero velocities."""
-        return State(q=wp.clone(self.particle_q0), qd=wp.zeros_like(self.particle_q0),
-                     f=wp.zeros_like(self.particle_q0))
+        return State(particle_q=wp.clone(self.particle_q0), particle_qd=wp.zeros_like(self.particle_q0),
+                     particle_f=wp.zeros_like(self.particle_q0))
 
     def control(self) -> "Control":
         """Bone poses at rest (identity), with nothing moving."""
@@ -119,9 +124,9 @@ class Model:
 class State:
     """Positions, velocities and the force buffer of every particle."""
 
-    q: wp.array  #: (particle_count,) vec3 [m]
-    qd: wp.array  #: (particle_count,) vec3 [m/s]
-    f: wp.array  #: (particle_count,) vec3 [N], scratch
+    particle_q: wp.array  #: [m], shape (particle_count,) vec3
+    particle_qd: wp.array  #: [m/s], shape (particle_count,) vec3
+    particle_f: wp.array  #: [N], shape (particle_count,) vec3, scratch force buffer
 
 
 @dataclass

@@ -78,6 +78,11 @@ def stability_bound(model: Model, dt: float, world: int | None = None) -> Stabil
 
 
 class _Solver:
+    """Shared parts of the solvers: per-world status (divergence), peak speed, volume, contacts.
+
+    The sweep and the benchmarks talk to a solver through its methods (:meth:`alive`,
+    :meth:`reset_peak_speed`, :meth:`peak_speed`, :meth:`status`), never through its arrays."""
+
     name = "base"
 
     def __init__(self, model: Model):
@@ -85,12 +90,14 @@ class _Solver:
         m = model
         self.world_status = wp.zeros(m.world_count, dtype=wp.int32, device=m.device)
         self.world_status_step = wp.full(m.world_count, -1, dtype=wp.int32, device=m.device)
-        self.world_max_speed = wp.zeros(m.world_count, dtype=float, device=m.device)
+        self.world_peak_speed = wp.zeros(m.world_count, dtype=float, device=m.device)
         self.world_volume = wp.zeros(m.world_count, dtype=float, device=m.device)
-        self.contact_count = wp.zeros(m.world_count, dtype=wp.int32, device=m.device)
+        self.world_contact_count = wp.zeros(m.world_count, dtype=wp.int32, device=m.device)
         self.steps = 0
         self.bone_X = wp.zeros(max(m.bone_count, 1), dtype=wp.transform, device=m.device)
         self.bone_X_inv = wp.zeros(max(m.bone_count, 1), dtype=wp.transform, device=m.device)
+        self._damp_dt = None
+        self._damp = None
 
     def check_stability(self, dt: float, warn: bool = True) -> StabilityReport:
         rep = stability_bound(self.model, dt)
@@ -98,69 +105,66 @@ class _Solver:
             warnings.warn(rep.message(), RuntimeWarning, stacklevel=2)
         return rep
 
+    # -- what the sweep asks
+    def alive(self) -> np.ndarray:
+        """(world_count,) bool: worlds not flagged diverged."""
+        return self.world_status.numpy() == 0
+
+    def reset_peak_speed(self) -> None:
+        """Start a new window of :meth:`peak_speed` (raised by :meth:`check_divergence`)."""
+        self.world_peak_speed.zero_()
+
+    def peak_speed(self) -> np.ndarray:
+        """(world_count,) the fastest live particle's speed seen since :meth:`reset_peak_speed` [m/s]."""
+        return self.world_peak_speed.numpy().astype(float)
+
+    def contact_counts(self) -> np.ndarray:
+        """(world_count,) contact resolutions so far."""
+        return self.world_contact_count.numpy()
+
     def volume(self, state: State) -> np.ndarray:
         """(world_count,) enclosed volume of each world's surface [m^3]."""
-        m = self.model
-        self.world_volume.zero_()
-        wp.launch(K.eval_world_volume, dim=m.tri_indices.shape[0], inputs=[m.tri_indices, m.tri_world, state.q],
-                  outputs=[self.world_volume], device=m.device)
+        K.launch_eval_world_volume(self.model, state.particle_q, self.world_volume)
         return self.world_volume.numpy().astype(float)
 
     def bones(self, control: Control) -> None:
         """Evaluate every bone's pose for this step (once per bone) into ``bone_X``."""
-        m = self.model
-        if m.bone_count:
-            wp.launch(K.eval_bone_transforms, dim=m.bone_count,
-                      inputs=[control.pose_prev, control.pose_next, float(control.alpha)],
-                      outputs=[self.bone_X, self.bone_X_inv], device=m.device)
+        if self.model.bone_count:
+            K.launch_eval_bone_transforms(self.model, control, self.bone_X, self.bone_X_inv)
 
     def collide(self, state: State, control: Control) -> None:
-        m = self.model
-        if m.bone_count == 0:
+        if self.model.bone_count == 0:
             return
         self.bones(control)
-        wp.launch(K.solve_bone_contacts, dim=m.particle_count,
-                  inputs=[m.particle_world, m.particle_bone, m.particle_collide, m.world_contact_start, m.contact_bone,
-                          m.bone_mesh, m.bone_watertight, m.world_margin, m.world_band, self.world_status,
-                          self.bone_X, self.bone_X_inv],
-                  outputs=[state.q, state.qd, self.contact_count], device=m.device)
+        K.launch_solve_bone_contacts(self.model, state, self.world_status, self.bone_X, self.bone_X_inv,
+                                     self.world_contact_count)
 
     def check_divergence(self, state: State) -> None:
-        m = self.model
-        wp.launch(K.eval_divergence, dim=m.particle_count,
-                  inputs=[m.particle_world, m.world_speed_limit, int(self.steps), state.q, state.qd],
-                  outputs=[self.world_status, self.world_status_step, self.world_max_speed], device=m.device)
+        K.launch_eval_divergence(self.model, state, self.steps, self.world_status, self.world_status_step,
+                                 self.world_peak_speed)
+
+    def damping_factor(self, dt: float) -> wp.array:
+        """(1 or world_count,) exp(-rate dt) per row of ``Model.world_global_damping`` (made once per dt)."""
+        key = float(dt)
+        if self._damp_dt != key:
+            rates = self.model.world_global_damping.numpy().astype(np.float64)
+            self._damp = wp.array(np.exp(-rates * key).astype(np.float32), dtype=float, device=self.model.device)
+            self._damp_dt = key
+        return self._damp
 
     def damp(self, state: State, dt: float) -> None:
         """Global viscous damping over ``dt``: v <- v exp(-rate_w dt) with each world's rate."""
-        m = self.model
-        key = float(dt)
-        if getattr(self, "_damp_dt", None) != key:
-            rates = np.array([p.global_damping for p in m.params])
-            self._damp = wp.array(np.exp(-rates * key).astype(np.float32), dtype=float, device=m.device)
-            self._damp_dt = key
-        wp.launch(K.apply_global_damping, dim=m.particle_count,
-                  inputs=[m.particle_world, self._damp, self.world_status], outputs=[state.qd], device=m.device)
+        K.launch_apply_global_damping(self.model, state, self.world_status, self.damping_factor(dt))
 
     def _forces(self, state: State, control: Control) -> None:
-        """Accumulate spring, anchor and pressure forces into ``state.f``."""
+        """Accumulate spring, anchor and pressure forces into ``state.particle_f``."""
         m = self.model
-        state.f.zero_()
-        wp.launch(K.eval_spring_forces, dim=m.spring_count,
-                  inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_damping, state.q, state.qd],
-                  outputs=[state.f], device=m.device)
-        if m.anchor_particle.shape[0]:
-            wp.launch(K.eval_anchor_forces, dim=m.anchor_particle.shape[0],
-                      inputs=[m.anchor_particle, m.anchor_bone, m.anchor_local, m.anchor_stiffness, m.particle_world,
-                              self.world_status, self.bone_X, state.q],
-                      outputs=[state.f], device=m.device)
+        state.particle_f.zero_()
+        K.launch_eval_spring_forces(m, state, state.particle_f)
+        K.launch_eval_anchor_forces(m, state, self.world_status, self.bone_X, state.particle_f)
         if m.tri_indices.shape[0]:
-            self.world_volume.zero_()
-            wp.launch(K.eval_world_volume, dim=m.tri_indices.shape[0], inputs=[m.tri_indices, m.tri_world, state.q],
-                      outputs=[self.world_volume], device=m.device)
-            wp.launch(K.eval_pressure_forces, dim=m.tri_indices.shape[0],
-                      inputs=[m.tri_indices, m.tri_world, m.world_rest_volume, m.world_volume_stiffness,
-                              self.world_status, state.q, self.world_volume], outputs=[state.f], device=m.device)
+            K.launch_eval_world_volume(m, state.particle_q, self.world_volume)
+            K.launch_eval_pressure_forces(m, state, self.world_volume, self.world_status, state.particle_f)
 
     def status(self) -> list[dict]:
         st = self.world_status.numpy()
@@ -178,14 +182,9 @@ class SolverSemiImplicit(_Solver):
     explicit = True
 
     def step(self, state_in: State, state_out: State, control: Control, dt: float) -> None:
-        m = self.model
         self.bones(control)
         self._forces(state_in, control)
-        wp.launch(K.integrate_semi_implicit, dim=m.particle_count,
-                  inputs=[m.particle_inv_mass, m.particle_world, m.particle_bone, m.particle_local, m.world_gravity,
-                          m.world_node_damping, m.world_dt_scale, self.world_status, self.bone_X,
-                          float(dt), state_in.q, state_in.qd, state_in.f],
-                  outputs=[state_out.q, state_out.qd], device=m.device)
+        K.launch_integrate_semi_implicit(self.model, state_in, state_out, self.world_status, self.bone_X, dt)
         self.steps += 1
 
 
@@ -202,63 +201,40 @@ class SolverXPBD(_Solver):
         self.iterations = int(iterations)
         self.relaxation = float(relaxation)
         m = model
-        self.lam = wp.zeros(m.spring_count, dtype=float, device=m.device)
-        self.lam_anchor = wp.zeros(max(m.anchor_particle.shape[0], 1), dtype=float, device=m.device)
-        self.dq = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
-        self.grad = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
-        self.vol_den = wp.zeros(m.world_count, dtype=float, device=m.device)
-        self.q_prev = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
+        self.spring_lambda = wp.zeros(m.spring_count, dtype=float, device=m.device)
+        self.anchor_lambda = wp.zeros(max(m.anchor_particle.shape[0], 1), dtype=float, device=m.device)
+        self.particle_dq = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
+        self.particle_grad = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
+        self.world_volume_denominator = wp.zeros(m.world_count, dtype=float, device=m.device)
+        self.particle_q_prev = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
 
     def step(self, state_in: State, state_out: State, control: Control, dt: float) -> None:
         m = self.model
         self.bones(control)
-        wp.copy(self.q_prev, state_in.q)
-        state_in.f.zero_()
-        wp.launch(K.integrate_predict, dim=m.particle_count,
-                  inputs=[m.particle_inv_mass, m.particle_world, m.particle_bone, m.particle_local, m.world_gravity,
-                          self.world_status, self.bone_X, float(dt),
-                          state_in.q, state_in.qd, state_in.f], outputs=[state_out.q], device=m.device)
-        self.lam.zero_()
-        self.lam_anchor.zero_()
+        wp.copy(self.particle_q_prev, state_in.particle_q)
+        state_in.particle_f.zero_()
+        K.launch_integrate_predict(m, state_in, self.world_status, self.bone_X, dt, state_out.particle_q)
+        self.spring_lambda.zero_()
+        self.anchor_lambda.zero_()
         for _ in range(self.iterations):
-            wp.launch(K.solve_springs_xpbd, dim=m.spring_count,
-                      inputs=[m.spring_indices, m.spring_rest, m.spring_stiffness, m.spring_world,
-                              m.particle_inv_mass, m.particle_constraint_count,
-                              self.relaxation, self.world_status, float(dt), state_out.q],
-                      outputs=[self.lam, self.dq], device=m.device)
-            if m.anchor_particle.shape[0]:
-                wp.launch(K.solve_anchors_xpbd, dim=m.anchor_particle.shape[0],
-                          inputs=[m.anchor_particle, m.anchor_bone, m.anchor_local, m.anchor_stiffness,
-                                  m.particle_inv_mass, m.particle_constraint_count, self.relaxation,
-                                  m.particle_world, self.world_status, float(dt), self.bone_X, state_out.q],
-                          outputs=[self.lam_anchor, self.dq], device=m.device)
-            wp.launch(K.apply_corrections, dim=m.particle_count, inputs=[m.particle_inv_mass],
-                      outputs=[state_out.q, self.dq], device=m.device)
+            K.launch_solve_springs_xpbd(m, state_out.particle_q, self.world_status, dt, self.relaxation,
+                                        self.spring_lambda, self.particle_dq)
+            K.launch_solve_anchors_xpbd(m, state_out.particle_q, self.world_status, self.bone_X, dt, self.relaxation,
+                                        self.anchor_lambda, self.particle_dq)
+            K.launch_apply_corrections(m, state_out.particle_q, self.particle_dq)
             if m.tri_indices.shape[0]:
                 self._volume_projection(state_out)
-        wp.launch(K.update_velocity_xpbd, dim=m.particle_count,
-                  inputs=[m.particle_world, m.particle_inv_mass, m.world_node_damping, self.world_status, float(dt),
-                          self.q_prev, state_out.q], outputs=[state_out.qd], device=m.device)
+        K.launch_update_velocity_xpbd(m, self.particle_q_prev, state_out, self.world_status, dt)
         self.steps += 1
 
     def _volume_projection(self, state: State) -> None:
         m = self.model
-        self.world_volume.zero_()
-        wp.launch(K.eval_world_volume, dim=m.tri_indices.shape[0], inputs=[m.tri_indices, m.tri_world, state.q],
-                  outputs=[self.world_volume], device=m.device)
-        self.grad.zero_()
-        wp.launch(K.eval_volume_gradient, dim=m.tri_indices.shape[0],
-                  inputs=[m.tri_indices, state.q], outputs=[self.grad],
-                  device=m.device)
-        self.vol_den.zero_()
-        wp.launch(K.eval_volume_denominator, dim=m.particle_count,
-                  inputs=[m.particle_world, m.particle_inv_mass, self.grad], outputs=[self.vol_den], device=m.device)
-        wp.launch(K.solve_volume_xpbd, dim=m.tri_indices.shape[0],
-                  inputs=[m.tri_indices, m.tri_world, m.world_rest_volume, self.vol_den,
-                          m.particle_inv_mass, self.world_status, state.q, self.world_volume],
-                  outputs=[self.dq], device=m.device)
-        wp.launch(K.apply_corrections, dim=m.particle_count, inputs=[m.particle_inv_mass],
-                  outputs=[state.q, self.dq], device=m.device)
+        K.launch_eval_world_volume(m, state.particle_q, self.world_volume)
+        K.launch_eval_volume_gradient(m, state.particle_q, self.particle_grad)
+        K.launch_eval_volume_denominator(m, self.particle_grad, self.world_volume_denominator)
+        K.launch_solve_volume_xpbd(m, state.particle_q, self.world_volume, self.world_volume_denominator,
+                                   self.world_status, self.particle_dq)
+        K.launch_apply_corrections(m, state.particle_q, self.particle_dq)
 
 
 def make_solver(model: Model, integrator: str, **kw):

@@ -15,11 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ParameterError
-from .builder import ModelBuilder, WorldSpec
-from .model import Model, SimParams
+from .model import Model
 from .solvers import make_solver
 
-__all__ = ["SweepSettings", "SweepResult", "run_sweep", "poses_array", "build_scene_model"]
+__all__ = ["SweepSettings", "SweepResult", "run_sweep", "poses_array"]
 
 
 @dataclass(frozen=True)
@@ -47,7 +46,7 @@ class SweepResult:
     """Positions of every particle of every world at every frame, and how the run went."""
 
     angles: np.ndarray  #: (frames,) [rad]
-    q: np.ndarray  #: (frames, particle_count, 3) float32 [m]
+    particle_q: np.ndarray  #: (frames, particle_count, 3) float32 [m]
     steps: np.ndarray  #: (frames,) substeps each frame took
     settled: np.ndarray  #: (frames,) bool, settled under the speed tolerance
     status: list  #: per world: {"world", "status", "diverged", "step"}
@@ -59,7 +58,7 @@ class SweepResult:
 
     def world(self, model: Model, w: int) -> np.ndarray:
         a, b = model.particle_world_start[w], model.particle_world_start[w + 1]
-        return self.q[:, a:b]
+        return self.particle_q[:, a:b]
 
 
 def poses_array(poses: dict, bodies: list) -> np.ndarray:
@@ -103,7 +102,7 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
         control.set_poses(prev, pose)
         n = 0
         ok = False
-        q_ref = s0.q.numpy()
+        q_ref = s0.particle_q.numpy()
         while n < settings.max_substeps:
             control.alpha = min(1.0, (n + 1) / ramp)
             solver.step(s0, s1, control, dt)
@@ -113,80 +112,34 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
             if n % settings.contact_interval == 0:
                 solver.collide(s0, control)
             if n % settings.check_interval == 0:
-                solver.world_max_speed.zero_()
+                solver.reset_peak_speed()
                 solver.check_divergence(s0)
                 if n >= settings.min_substeps:
                     # settled: the mean speed over the last check window (displacement / time) of
                     # every live world's fastest particle is under the tolerance; this averages out
                     # the jitter of particles resting on bones
-                    q_now = s0.q.numpy()
+                    q_now = s0.particle_q.numpy()
                     disp = np.linalg.norm(q_now - q_ref, axis=1) / (settings.check_interval * dt)
                     speed = np.maximum.reduceat(disp, model.particle_world_start[:-1])
-                    alive = solver.world_status.numpy() == 0
+                    alive = solver.alive()
                     if not alive.any() or (speed[alive] < settings.settle_speed).all():
                         ok = True
                         break
                     q_ref = q_now
                 else:
-                    q_ref = s0.q.numpy()
+                    q_ref = s0.particle_q.numpy()
         solver.collide(s0, control)
         prev = pose
         f = k - n_approach
         if f >= 0:
-            q_out[f] = s0.q.numpy()
+            q_out[f] = s0.particle_q.numpy()
             steps[f] = n
             settled[f] = ok
             vols[f] = solver.volume(s0)
             if progress is not None:
                 progress(f + 1, frames)
     wp.synchronize_device(model.device)
-    return SweepResult(angles=np.asarray(angles if angles is not None else np.arange(frames), float), q=q_out,
+    return SweepResult(angles=np.asarray(angles if angles is not None else np.arange(frames), float), particle_q=q_out,
                        steps=steps, settled=settled, status=solver.status(), volume=vols,
                        rest_volume=model.world_rest_volume.numpy().astype(float),
-                       wall_time=time.perf_counter() - t0, contacts=solver.contact_count.numpy(), stability=stab)
-
-
-def build_scene_model(scene, worlds: list, device=None):
-    """A Model for a scene: every body becomes a bone (with its mesh, if any), then one world per
-    ``(muscle, MuscleFibres, SimParams, name)`` in ``worlds``. Returns (model, body order)."""
-    from ..scene import attachment_ids
-
-    b = ModelBuilder()
-    order = list(scene.skeleton.order)
-    index = {}
-    for name in order:
-        spec = scene.bodies[name]
-        if spec.mesh is not None:
-            m = scene.bone_mesh(name)
-            index[name] = b.add_bone(name, m.vertices, m.faces, watertight=m.report.watertight)
-        else:
-            index[name] = b.add_bone(name, None, None)
-    rest = scene.skeleton.poses()
-    for muscle, fibres, params, label in worlds:
-        spec = scene.muscle(muscle)
-        mesh = scene.muscle_mesh(muscle)
-        o, i = attachment_ids(scene, muscle)
-        po = (rest[spec.origin_body].R[0], rest[spec.origin_body].t[0])
-        pi = (rest[spec.insertion_body].R[0], rest[spec.insertion_body].t[0])
-        att = [(o, index[spec.origin_body], po), (i, index[spec.insertion_body], pi)]
-        if fibres is not None:
-            # fibres begin on the origin area and end on the insertion area: the first and last
-            # slices' nodes (on those areas' outlines) follow the bones like the areas themselves
-            nv, nf, ns = len(mesh.vertices), fibres.n_fibres, fibres.n_slices
-            att += [(nv + np.arange(nf), index[spec.origin_body], po),
-                    (nv + (ns - 1) * nf + np.arange(nf), index[spec.insertion_body], pi)]
-        reach = [index[bn] for bn in scene.reachable_bones(muscle)]
-        holds = []
-        if spec.generator is not None and spec.generator.get("hold_via_points", False):
-            # a generated muscle is held at its model's via points (as tendons are by retinacula and
-            # ligaments): the ring of surface vertices nearest each via point follows its bone
-            k = int(spec.generator.get("n_around", 24))
-            for body, pos in spec.via_points:
-                pw = rest[body].apply(np.asarray(pos)[None])[0, 0]
-                ring = np.argsort(np.linalg.norm(mesh.vertices - pw, axis=1))[:k]
-                holds.append((ring, index[body], (rest[body].R[0], rest[body].t[0])))
-        b.add_world(WorldSpec(name=label or muscle, vertices=mesh.vertices, faces=mesh.faces, attachments=att,
-                              params=params or SimParams(), fibres=fibres, contact_bones=reach, holds=holds,
-                              spring_damping_ratio=fibres.network.c_s if fibres is not None else 0.05,
-                              node_damping_ratio=fibres.network.c_d if fibres is not None else 3e-5))
-    return b.finalize(device), order
+                       wall_time=time.perf_counter() - t0, contacts=solver.contact_counts(), stability=stab)

@@ -1,0 +1,138 @@
+"""A scene resolved once into plain data for the simulator: bones and per-muscle setups.
+
+Data flows down: ``scene -> setup -> sim``. :func:`resolve_muscle` evaluates a scene's rules for one
+muscle (attachment areas, holds at via points, the bones it can reach) exactly once per scene
+object; :func:`resolve_bones` loads every body's bone mesh once. :func:`build_scene_model` packs
+these plain setups into a :class:`~warpmuscle.sim.Model`; ``warpmuscle.sim`` itself knows arrays,
+never scenes.
+
+A :class:`~warpmuscle.scene.Scene` is immutable after loading, so the memo is keyed by the scene
+object (weakly: it goes when the scene goes).
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["BoneSetup", "MuscleSetup", "resolve_bones", "resolve_muscle", "resolve_muscles",
+           "build_scene_model"]
+
+
+@dataclass(frozen=True)
+class BoneSetup:
+    """One body of the scene as the simulator sees it: its bone mesh in the body frame, if any."""
+
+    name: str
+    vertices: np.ndarray | None  #: (v, 3) in the body frame [m], or None for a body without a mesh
+    faces: np.ndarray | None  #: (f, 3) int
+    watertight: bool = False
+
+
+@dataclass(frozen=True)
+class MuscleSetup:
+    """One muscle, resolved: surface, attachment vertex ids, holds and reachable bones (plain data)."""
+
+    name: str
+    mesh: object  #: :class:`~warpmuscle.preprocess.Mesh`, the surface in the rest frame [m]
+    origin_body: str
+    insertion_body: str
+    origin_ids: np.ndarray  #: (n_o,) surface vertex ids fixed to the origin body
+    insertion_ids: np.ndarray  #: (n_i,) surface vertex ids fixed to the insertion body
+    params: object  #: :class:`~warpmuscle.preprocess.PreprocessParams`
+    rest_poses: dict  #: {body: (R (3, 3), t (3,))} rest poses of the bodies named here
+    holds: tuple = ()  #: ((vertex ids, body), ...) soft zero-length anchors to bones (via points)
+    reachable_bones: tuple = ()  #: bodies (with meshes) the muscle may touch, in scene order
+    reach_sweeps: dict = field(default_factory=dict)  #: {body: first sweep where it is in reach}
+
+
+_MUSCLES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_BONES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _rest(pose) -> tuple:
+    return (np.asarray(pose.R[0]), np.asarray(pose.t[0]))
+
+
+def resolve_muscle(scene, name: str) -> MuscleSetup:
+    """The plain setup of scene muscle ``name``, evaluated once per scene (then memoised)."""
+    from .scene import attachment_ids
+
+    memo = _MUSCLES.setdefault(scene, {})
+    if name in memo:
+        return memo[name]
+    spec = scene.muscle(name)
+    mesh = scene.muscle_mesh(name)
+    o, i = attachment_ids(scene, name)
+    rest = scene.skeleton.poses()
+    reach = scene.reachable_bones(name)
+    holds = []
+    if spec.generator is not None and spec.generator.get("hold_via_points", False):
+        # a generated muscle is held at its model's via points (as tendons are by retinacula and
+        # ligaments): the ring of surface vertices nearest each via point follows its bone
+        k = int(spec.generator.get("n_around", 24))
+        for body, pos in spec.via_points:
+            pw = rest[body].apply(np.asarray(pos)[None])[0, 0]
+            ring = np.argsort(np.linalg.norm(mesh.vertices - pw, axis=1))[:k]
+            holds.append((ring, body))
+    bodies = {spec.origin_body, spec.insertion_body} | {b for _, b in holds}
+    setup = MuscleSetup(name=name, mesh=mesh, origin_body=spec.origin_body, insertion_body=spec.insertion_body,
+                        origin_ids=np.asarray(o), insertion_ids=np.asarray(i), params=spec.params,
+                        rest_poses={b: _rest(rest[b]) for b in bodies}, holds=tuple(holds),
+                        reachable_bones=tuple(reach), reach_sweeps=dict(reach))
+    memo[name] = setup
+    return setup
+
+
+def resolve_muscles(scene, names=None) -> dict:
+    """{name: MuscleSetup} for ``names`` (default: every muscle of the scene)."""
+    return {n: resolve_muscle(scene, n) for n in (names or scene.muscles)}
+
+
+def resolve_bones(scene) -> tuple:
+    """Every body of the scene in skeleton order as a :class:`BoneSetup` (meshes loaded once)."""
+    if scene in _BONES:
+        return _BONES[scene]
+    out = []
+    for name in scene.skeleton.order:
+        if scene.bodies[name].mesh is None:
+            out.append(BoneSetup(name, None, None, False))
+        else:
+            m = scene.bone_mesh(name)
+            out.append(BoneSetup(name, m.vertices, m.faces, bool(m.report.watertight)))
+    _BONES[scene] = tuple(out)
+    return _BONES[scene]
+
+
+def build_scene_model(bones, worlds: list, device=None):
+    """A Model of ``bones`` (a sequence of :class:`BoneSetup`, every one a rigid bone) and one world
+    per ``(MuscleSetup, MuscleFibres or None, SimParams or None, label)`` in ``worlds``.
+
+    Returns (model, body order). The first and last fibre slices' nodes (on the attachment areas'
+    outlines) follow the bones like the areas themselves.
+    """
+    from .sim import ModelBuilder, SimParams, WorldSpec
+
+    b = ModelBuilder()
+    index = {}
+    for bone in bones:
+        index[bone.name] = b.add_bone(bone.name, bone.vertices, bone.faces,
+                                      watertight=bone.watertight if bone.vertices is not None else None)
+    for setup, fibres, params, label in worlds:
+        mesh = setup.mesh
+        po = setup.rest_poses[setup.origin_body]
+        pi = setup.rest_poses[setup.insertion_body]
+        att = [(setup.origin_ids, index[setup.origin_body], po), (setup.insertion_ids, index[setup.insertion_body], pi)]
+        if fibres is not None:
+            nv, nf, ns = len(mesh.vertices), fibres.n_fibres, fibres.n_slices
+            att += [(nv + np.arange(nf), index[setup.origin_body], po),
+                    (nv + (ns - 1) * nf + np.arange(nf), index[setup.insertion_body], pi)]
+        holds = [(ids, index[body], setup.rest_poses[body]) for ids, body in setup.holds]
+        b.add_world(WorldSpec(name=label or setup.name, vertices=mesh.vertices, faces=mesh.faces, attachments=att,
+                              params=params or SimParams(), fibres=fibres,
+                              contact_bones=[index[n] for n in setup.reachable_bones], holds=holds,
+                              spring_damping_ratio=fibres.network.c_s if fibres is not None else 0.05,
+                              node_damping_ratio=fibres.network.c_d if fibres is not None else 3e-5))
+    return b.finalize(device), [bone.name for bone in bones]
