@@ -100,11 +100,12 @@ def test_hanging_chain_reaches_the_analytic_equilibrium(solver_cls, rtol):
     np.testing.assert_allclose(ext, expected, rtol=rtol)
 
 
+@pytest.mark.parametrize("solver_cls", [SolverSemiImplicit, SolverXPBD])
 @pytest.mark.parametrize("shape", ["sphere", "box"])
-def test_falling_particle_rests_on_the_bone_surface(shape):
+def test_falling_particle_rests_on_the_bone_surface(shape, solver_cls):
     """A particle dropped on a sphere- or box-shaped bone comes to rest on its surface, within the
     contact margin, and is never found inside the bone (contacts are frictionless, so it is dropped
-    on the top, where it can stay)."""
+    on the top, where it can stay); with either solver."""
     from warpmuscle.kernels.sdf import BoneSurface, signed_distance
 
     if shape == "sphere":
@@ -118,7 +119,7 @@ def test_falling_particle_rests_on_the_bone_surface(shape):
     b.add_world(WorldSpec("drop", NO_VERTS, NO_FACES, attachments=[], params=p, contact_bones=[bone],
                           extra_particles=np.array([[0.0, 0.0, 0.09]]), particle_mass=1e-3))
     model = b.finalize("cpu")
-    solver = SolverSemiImplicit(model)
+    solver = solver_cls(model)
     surf = BoneSurface(tm.vertices, tm.faces)
     s0, s1 = model.state(), model.state()
     c = model.control()
@@ -249,3 +250,67 @@ def test_cuda_matches_cpu():
     qc, _ = _steps(cpu, 100)
     qg, _ = _steps(gpu, 100)
     np.testing.assert_allclose(qg, qc, atol=1e-5)
+
+
+def _closed_world(params, scale=1.0):
+    """A closed icosphere surface (radius 2 cm) whose particles all move freely, rest volume at
+    radius 2 cm; the start scaled by ``scale`` (no bones, no gravity, no springs)."""
+    tm = trimesh.creation.icosphere(subdivisions=2, radius=0.02)
+    b = ModelBuilder()
+    b.add_world(WorldSpec("ball", tm.vertices, tm.faces, attachments=[], params=params))
+    model = b.finalize("cpu")
+    start = (model.particle_q0.numpy() * scale).astype(np.float32)
+    return model, start, float(tm.volume)
+
+
+def test_xpbd_volume_constraint_restores_the_rest_volume():
+    """A closed surface squeezed to 0.8 of its radius (about half its volume) returns to its rest
+    volume within 0.1% after a few XPBD steps with springs switched off: the hard volume constraint
+    alone does it, and the corrections move the particles outwards (radially)."""
+    p = SimParams(gravity=(0, 0, 0), surface_stiffness=1e-6, bending_stiffness=1e-6, global_damping=0.0)
+    model, start, v0 = _closed_world(p, 0.8)
+    solver = SolverXPBD(model, iterations=10)
+    s0, s1 = model.state(), model.state()
+    s0.particle_q.assign(start)
+    c = model.control()
+    np.testing.assert_allclose(solver.volume(s0)[0], 0.8 ** 3 * model.world_rest_volume.numpy()[0], rtol=1e-4)
+    for _ in range(5):
+        solver.step(s0, s1, c, 1e-3)
+        s0, s1 = s1, s0
+    vol = solver.volume(s0)[0]
+    np.testing.assert_allclose(vol, model.world_rest_volume.numpy()[0], rtol=1e-3)
+    np.testing.assert_allclose(model.world_rest_volume.numpy()[0], v0, rtol=1e-5)
+    r = np.linalg.norm(s0.particle_q.numpy(), axis=1)
+    assert (r > 0.8 * 0.02 * 1.05).all(), r.min()
+
+
+def test_xpbd_world_over_its_speed_limit_is_flagged_alone():
+    """With XPBD, a world whose divergence limit (max_speed) is below the speed its sweep needs is
+    flagged 'runaway velocity' with its step and then frozen, while its neighbours finish exactly as
+    their own separate runs."""
+    slow = SimParams(max_speed=1e-4)
+    variants = [VARIANTS[0], slow, VARIANTS[1]]
+
+    def run(model):
+        solver = SolverXPBD(model, iterations=4)
+        c = _moving_control(model, 0.3)
+        s0, s1 = model.state(), model.state()
+        for n in range(60):
+            c.alpha = min(1.0, (n + 1) / 40)
+            solver.step(s0, s1, c, 1e-4)
+            s0, s1 = s1, s0
+            solver.damp(s0, 1e-4)
+            if n % 10 == 9:
+                solver.check_divergence(s0)
+        return s0.particle_q.numpy(), solver
+
+    q, solver = run(_build(variants))
+    st = solver.status()
+    assert [w["diverged"] for w in st] == [False, True, False]
+    assert st[1]["status"] == "runaway velocity" and st[1]["step"] is not None
+    assert list(solver.alive()) == [True, False, True]
+    model = _build(variants)
+    for k in (0, 2):
+        qs, _ = run(_build([variants[k]]))
+        a, b = model.particle_world_start[k], model.particle_world_start[k + 1]
+        np.testing.assert_array_equal(q[a:b], qs)

@@ -1,0 +1,87 @@
+"""kernels/sdf.py against analytic signed distances: a sphere and a box, inside and outside."""
+
+import numpy as np
+import pytest
+import trimesh
+
+import warpmuscle.kernels  # noqa: F401  (quiet Warp)
+from warpmuscle.kernels.sdf import BoneSurface, BoneVolume, signed_distance, volume_distance
+
+R = 0.05  #: sphere radius [m]
+H = 0.04  #: box half extent [m]
+
+
+def _box_sdf(p, h):
+    """Exact signed distance of an axis-aligned box of half extent h (negative inside)."""
+    q = np.abs(p) - h
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    inside = np.minimum(q.max(axis=1), 0.0)
+    return outside + inside
+
+
+def _points(n, lo, hi, seed):
+    return np.random.default_rng(seed).uniform(lo, hi, size=(n, 3))
+
+
+def test_sphere_distance_and_sign():
+    """Points inside and outside an icosphere: d = |p| - R to the facets' sagitta (< 0.1 mm at
+    subdivision 4), negative exactly inside, and the closest point lies on the sphere."""
+    tm = trimesh.creation.icosphere(subdivisions=4, radius=R)
+    edge = float(tm.edges_unique_length.max())
+    sagitta = edge ** 2 / (8 * R) * 1.5
+    p = _points(400, -2 * R, 2 * R, 0)
+    r = np.linalg.norm(p, axis=1)
+    p = p[np.abs(r - R) > 2 * sagitta]  # leave out the facets' own thickness
+    d, c = signed_distance(BoneSurface(tm.vertices, tm.faces), p, max_dist=1.0)
+    np.testing.assert_allclose(d, np.linalg.norm(p, axis=1) - R, atol=sagitta)
+    np.testing.assert_array_equal(d < 0, np.linalg.norm(p, axis=1) < R)
+    np.testing.assert_allclose(np.linalg.norm(c, axis=1), R, atol=sagitta)
+
+
+def test_box_distance_and_sign_including_edges_and_corners():
+    """Points around a box (faces, edges and corners nearest): d equals the exact box SDF to float32
+    round-off, inside negative, outside positive."""
+    tm = trimesh.creation.box(extents=(2 * H, 2 * H, 2 * H))
+    p = _points(400, -2 * H, 2 * H, 1)
+    want = _box_sdf(p, H)
+    p, want = p[np.abs(want) > 1e-5], want[np.abs(want) > 1e-5]
+    d, _ = signed_distance(BoneSurface(tm.vertices, tm.faces), p, max_dist=1.0)
+    np.testing.assert_allclose(d, want, atol=1e-6)
+    assert (d < 0).sum() > 20 and (d > 0).sum() > 20
+
+
+def test_points_beyond_max_dist_report_max_dist():
+    """A point farther than ``max_dist`` from the surface gets ``max_dist`` (the search gave up)."""
+    tm = trimesh.creation.box(extents=(2 * H, 2 * H, 2 * H))
+    d, c = signed_distance(BoneSurface(tm.vertices, tm.faces), np.array([[1.0, 0, 0], [H + 0.001, 0, 0]]),
+                           max_dist=0.01)
+    np.testing.assert_allclose(d, [0.01, 0.001], atol=1e-6)
+    np.testing.assert_allclose(c[0], [1.0, 0, 0])
+
+
+@pytest.mark.parametrize("shape", ["sphere", "box"])
+def test_sampled_volume_matches_the_analytic_distance(shape):
+    """The sampled SDF grid (1 mm voxels) matches the analytic distance within 0.5 mm near the surface
+    (trilinear between exact samples), with the right sign away from it and a unit gradient along
+    the outward normal."""
+    if shape == "sphere":
+        tm = trimesh.creation.icosphere(subdivisions=4, radius=R)
+        p = _points(300, -1.2 * R, 1.2 * R, 2)
+        want = np.linalg.norm(p, axis=1) - R
+        normal = p / np.linalg.norm(p, axis=1, keepdims=True)
+    else:
+        tm = trimesh.creation.box(extents=(2 * H, 2 * H, 2 * H))
+        p = _points(300, -1.2 * H, 1.2 * H, 3)
+        want = _box_sdf(p, H)
+        normal = None
+    vol = BoneVolume(tm.vertices, tm.faces, voxel=1e-3, pad=0.01)
+    d, n = volume_distance(vol, p)
+    near = np.abs(want) < 0.005
+    assert near.sum() > 20
+    np.testing.assert_allclose(d[near], want[near], atol=5e-4)
+    away = np.abs(want) > 1e-3
+    np.testing.assert_array_equal(d[away] < 0, want[away] < 0)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-4)
+    if normal is not None:
+        ok = near & (np.linalg.norm(p, axis=1) > 0.2 * R)
+        assert (np.einsum("ij,ij->i", n[ok], normal[ok]) > 0.95).all()
