@@ -75,8 +75,8 @@ def test_run_writes_the_documented_schema(small_run):
         g = h5["muscles/bfsh_r/knee_flexion"]
         F = len(g["angle"])
         assert F == 7 and g["angle"].attrs["unit"] == "rad"
-        for line in ("straight", "via_points", "quadratic", "cubic", "contour_center", "fiber_centroid",
-                     "template_center", "adaptive_2deg", "adaptive_10deg"):
+        for line in ("straight", "via_points", "quadratic", "cubic", "contour_centre", "fibre_centroid",
+                     "template_centre", "adaptive_2deg", "adaptive_10deg"):
             for ds in ("length", "moment_arm", "moment_arm_smoothed", "moment_arm_fixed_topology",
                        "moment_arm_virtual_work"):
                 assert g[f"lines/{line}/{ds}"].shape == (F,), (line, ds)

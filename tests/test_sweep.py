@@ -325,7 +325,7 @@ def test_speed_accuracy_plot_and_report(reference, work, tmp_path):
     ax, side = fig.axes
     assert {"Pareto front", "reference"} <= {t.get_text() for t in ax.get_legend().get_texts()}
     assert "(ref)" in side.texts[0].get_text() and "Pareto front" in side.texts[0].get_text()
-    fig2 = S.plot_speed_accuracy(out, reference="fibres", line="fiber_centroid")
+    fig2 = S.plot_speed_accuracy(out, reference="fibres", line="fibre_centroid")
     assert isinstance(fig2, Figure)
     files = S.write_sweep_report(out, str(tmp_path / "rep"))
     assert [os.path.basename(f) for f in files] == ["cells.csv", "cells.md", "speed_accuracy.png"]

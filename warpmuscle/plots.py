@@ -182,7 +182,7 @@ def plot_muscle_joint(h5group, muscle: str, joint: str):
     fig = _figure(figsize=(14, 9), layout="constrained")
     axs = fig.subplots(2, 2)
     fib = h5group["fibers/moment_arm_smoothed"][()] * 100
-    common = ["straight", "via_points", "quadratic", "cubic", "contour_center", "fiber_centroid", "template_center"]
+    common = ["straight", "via_points", "quadratic", "cubic", "contour_centre", "fibre_centroid", "template_centre"]
     lines = h5group["lines"]
     adaptive = sorted([n for n in lines if n.startswith("adaptive_")], key=lambda n: float(n[9:-3]))
     for ax, title, names, ds in [

@@ -54,7 +54,7 @@ __all__ = ["SweepSpec", "Cell", "SweepResult", "SweepError", "SweepLocked", "Out
 FORMAT = "warpmuscle-sweep"
 NAMESPACES = ("study", "sim", "sweep", "scene")
 SPEC_TABLES = NAMESPACES + ("grid", "cells", "options")
-OPTION_DEFAULTS = {"pack": True, "max_batch": 8, "summary_line": "fiber_centroid", "summary_method": "fd_poly",
+OPTION_DEFAULTS = {"pack": True, "max_batch": 8, "summary_line": "fibre_centroid", "summary_method": "fd_poly",
                    "name": ""}
 DONE = ("ok", "diverged")  #: statuses a rerun keeps
 _METHOD_DATASETS = {"fd": "moment_arm", "fd_poly": "moment_arm_smoothed", "fixed_topology": "moment_arm_fixed_topology",

@@ -3,7 +3,7 @@ integrator, n_fibres, n_slices and surface-mesh resolution, each against the fin
 
 Every setting is a full study of that muscle and sweep (preprocess, simulate, lines) timed end to
 end. Errors (cm): ``fibres_vs_finest`` is the RMS over frames of the fibres' mean moment arm
-against the finest setting's; ``line_vs_own_fibres`` is the RMS error of the fiber_centroid line
+against the finest setting's; ``line_vs_own_fibres`` is the RMS error of the fibre_centroid line
 against the setting's own fibres (the study's metric); ``line_vs_finest`` the same line against the
 finest fibres. Moment arms by the virtual-work method (smooth, no finite-difference noise) and by
 the thesis's finite differences + polynomial (``*_fd`` keys).
@@ -77,8 +77,8 @@ def _run_setting(setting: dict, muscle: str, sweep: str, step_deg: float, cache_
     return {"wall_s": wall, "diverged": False, "angles": a.angles,
             "fibres_vw": a.moment_arms["fibres"]["virtual_work"].mean(axis=1),
             "fibres_fd": a.moment_arms["fibres"]["fd_poly"].mean(axis=1),
-            "line_vw": a.moment_arms["fiber_centroid"]["virtual_work"][:, 0],
-            "line_fd": a.moment_arms["fiber_centroid"]["fd_poly"][:, 0],
+            "line_vw": a.moment_arms["fibre_centroid"]["virtual_work"][:, 0],
+            "line_fd": a.moment_arms["fibre_centroid"]["fd_poly"][:, 0],
             "volume_error": float(np.abs(fr.volume / fr.rest_volume - 1).max()),
             "steps": int(fr.steps.sum())}
 

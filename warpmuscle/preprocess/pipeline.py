@@ -97,7 +97,7 @@ class MuscleFibres:
     contour_corners : (n_slices, 4) int64
         Index (within its slice) of the contour point matched to each template corner.
     centre_weights : (m,) float64
-        Mean value coordinates of the template centre per slice (the *template_center* line).
+        Mean value coordinates of the template centre per slice (the *template_centre* line).
     fibre_nodes : (n_slices, n_fibres, 3) float64
         Morphed fibre points [m].
     outside : (n_slices, n_fibres) bool

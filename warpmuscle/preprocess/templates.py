@@ -82,7 +82,7 @@ class FibreTemplate:
     layout : (n, 2) float
         Coordinates that define in-slice connectivity and depth (the fibres' origin positions).
     centre : (k, 3) float
-        The template's centre fibre (the *template_center* action line).
+        The template's centre fibre (the *template_centre* action line).
     """
 
     name: str

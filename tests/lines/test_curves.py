@@ -1,0 +1,81 @@
+"""Bezier curves and via-point lines (warpmuscle.lines.bezier, warpmuscle.lines.curves)."""
+
+import numpy as np
+
+from warpmuscle import lines as L
+from warpmuscle.kinematics import axis_angle_matrix
+from warpmuscle.lines.bezier import _bezier_curve_lengths
+
+from .helpers import DEG, hinge_kin, path_muscle, planar_rotation
+
+
+def test_bezier_sampling_length_error_is_under_a_micrometre():
+    """The chosen uniform sampling's length is within 1e-6 m of a 2^18-segment sampling, for curvy cubics and quadratics."""
+    rng = np.random.default_rng(3)
+    for d in (2, 3):
+        ctrl = rng.normal(scale=0.08, size=(20, d + 1, 3))  # 20 strongly curved curves, ~10-30 cm long
+        n = L.bezier_segments(ctrl, tol=1e-6)
+        fine = _bezier_curve_lengths(ctrl, 1 << 18)
+        err = np.abs(_bezier_curve_lengths(ctrl, n) - fine)
+        assert err.max() < 1e-6, (d, n, err.max())
+        assert n < (1 << 16)
+
+
+def test_bezier_line_in_the_pipeline_meets_the_length_tolerance():
+    """The quadratic and cubic lines of a sweep have lengths within 1e-6 m of a much finer sampling at every frame."""
+    ang = np.linspace(0, 90, 31) * DEG
+    kin = hinge_kin(ang)
+    s = np.linspace(0, 1, 9)
+    path = np.stack([-0.12 + 0.24 * s, 0.04 * np.sin(np.pi * s), 0 * s], -1)
+    m = path_muscle(kin, path)
+    lines, _ = L.compute_action_lines(kin, m, lines=["quadratic", "cubic"])
+    for ln in lines.values():
+        fine = _bezier_curve_lengths(ln.carriers[:, 0], 1 << 17)
+        assert np.abs(ln.lengths[:, 0] - fine).max() < 1e-6
+
+
+def test_bezier_fit_recovers_the_control_points_of_a_sampled_bezier():
+    """Points sampled at uneven parameters of a known quadratic / cubic are fitted back to its control points (1e-7 m)."""
+    rng = np.random.default_rng(1)
+    u = np.sort(np.concatenate([[0.0, 1.0], rng.uniform(0.02, 0.98, 15)]))
+    for P in (np.array([[0, 0, 0], [0.05, 0.06, 0.01], [0.15, 0.0, 0.02]]),
+              np.array([[0, 0, 0], [0.04, 0.05, 0.0], [0.10, -0.03, 0.01], [0.16, 0.01, 0.0]])):
+        X = L.bernstein_matrix(len(P) - 1, u) @ P
+        np.testing.assert_allclose(L.fit_bezier_controls(X, len(P) - 1), P, atol=1e-7)
+
+
+def test_bezier_control_points_are_fixed_in_the_nearer_bone():
+    """Cubic control points: the first projects on the origin half of the rest path (ground), the second on the arm."""
+    ang = np.linspace(0, 30, 7) * DEG
+    kin = hinge_kin(ang)
+    s = np.linspace(0, 1, 11)
+    m = path_muscle(kin, np.stack([-0.1 + 0.2 * s, 0.03 * np.sin(np.pi * s), 0 * s], -1))
+    lines, _ = L.compute_action_lines(kin, m, lines=["cubic", "quadratic"])
+    np.testing.assert_array_equal(lines["cubic"].carrier_body[0, 0], [0, 0, 1, 1])
+    # the arm's control point turns with the arm
+    R = axis_angle_matrix([0, 0, 1.0], ang)
+    np.testing.assert_allclose(lines["cubic"].carriers[:, 0, 2], R @ lines["cubic"].carriers[0, 0, 2], atol=1e-12)
+
+
+def test_scene_via_points_are_fixed_in_their_bones_and_automatic_ones_at_thirds():
+    """Scene via points move with their named bodies; automatic ones sit at 1/3 and 2/3 of the rest path."""
+    ang = np.linspace(0, 40, 5) * DEG
+    kin = hinge_kin(ang)
+    s = np.linspace(0, 1, 7)
+    path = np.stack([-0.1 + 0.2 * s, 0.03 * np.sin(np.pi * s), 0 * s], -1)
+    m = path_muscle(kin, path)
+    auto = L.compute_action_lines(kin, m, lines=["via_points"])[0]["via_points"]
+    L0 = L.polyline_lengths(path)
+    for j, frac in ((1, 1 / 3), (2, 2 / 3)):
+        v = auto.carriers[0, 0, j]
+        along = L.polyline_lengths(np.vstack([path[path[:, 0] < v[0]], v]))
+        np.testing.assert_allclose(along / L0, frac, atol=1e-12)
+    np.testing.assert_array_equal(auto.carrier_body[0, 0], [0, 0, 1, 1])
+    m.via_points = [("ground", [-0.02, 0.03, 0.0]), ("arm", [0.03, 0.03, 0.0])]
+    given = L.compute_action_lines(kin, m, lines=["via_points"])[0]["via_points"]
+    np.testing.assert_allclose(given.carriers[:, 0, 1], np.broadcast_to([-0.02, 0.03, 0.0], (5, 3)), atol=1e-15)
+    np.testing.assert_allclose(given.carriers[:, 0, 2], planar_rotation(np.array([0.03, 0.03, 0.0]), ang), atol=1e-15)
+
+
+# ------------------------------------------------------------------------------------------
+# adaptive line

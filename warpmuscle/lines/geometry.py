@@ -1,0 +1,75 @@
+"""Polyline geometry and per-body rigid maps (numpy, batched over frames)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .constants import _EPS
+
+__all__ = ["polyline_lengths", "arc_fractions"]
+
+
+def polyline_lengths(points) -> np.ndarray:
+    """Lengths [m] of polylines ``points`` (..., P, 3) [m]; shape (...)."""
+    p = np.asarray(points, float)
+    return np.linalg.norm(np.diff(p, axis=-2), axis=-1).sum(axis=-1)
+
+
+def arc_fractions(points) -> np.ndarray:
+    """Normalised arc length (0 at the first point, 1 at the last) of polylines (..., P, 3); (..., P)."""
+    seg = np.linalg.norm(np.diff(points, axis=-2), axis=-1)
+    s = np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)
+    tot = s[..., -1:]
+    safe = np.where(tot > _EPS, tot, 1.0)
+    lin = np.broadcast_to(np.linspace(0.0, 1.0, s.shape[-1]), s.shape)
+    return np.where(tot > _EPS, s / safe, lin)
+
+
+def _point_at_fraction(path, frac: float) -> np.ndarray:
+    """Point (3,) at arc-length fraction ``frac`` of polyline ``path`` (P, 3)."""
+    s = arc_fractions(path)
+    return np.array([np.interp(frac, s, path[:, i]) for i in range(3)])
+
+
+def _closest_fraction(path, q) -> np.ndarray:
+    """Arc-length fraction (k,) of the point of polyline ``path`` (P, 3) closest to each ``q`` (k, 3)."""
+    a, b = path[:-1], path[1:]
+    d = b - a
+    dd = np.maximum((d * d).sum(-1), _EPS)
+    w = np.clip(((q[:, None, :] - a) * d).sum(-1) / dd, 0.0, 1.0)  # (k, P-1)
+    x = a + w[..., None] * d
+    dist = np.linalg.norm(q[:, None, :] - x, axis=-1)
+    j = dist.argmin(axis=1)
+    seg = np.sqrt(dd)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    return (s[j] + w[np.arange(len(q)), j] * seg[j]) / max(s[-1], _EPS)
+
+
+def _unit(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(n > 1e-14, v / np.where(n > 1e-14, n, 1.0), 0.0)
+
+
+def _apply_per_body(points, body, A, c):
+    """Apply per-body affine maps to points.
+
+    Parameters
+    ----------
+    points : (F, ..., 3)
+    body : (F, ...) int
+        Index of each point's body.
+    A : (nb, F, 3, 3), c : (nb, F, 3)
+        ``x -> A[b, f] @ x + c[b, f]``.
+    """
+    out = np.empty_like(points)
+    extra = points.ndim - 2
+    for k in np.unique(body):
+        m = body == k
+        y = np.einsum("fij,f...j->f...i", A[k], points) + c[k].reshape((c.shape[1],) + (1,) * extra + (3,))
+        out[m] = y[m]
+    return out
+
+
+def _to_local(R, t, p):
+    """Body-frame coordinates of world points p (..., 3) for a pose R (3, 3), t (3,)."""
+    return (p - t) @ R
