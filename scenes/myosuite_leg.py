@@ -19,7 +19,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import register
+from ..errors import WarpMuscleError, suggest
+from ..myosuite import load_leg
+from ..preprocess.pipeline import PreprocessParams
+from ..scene import BodySpec, MuscleSpec
 
 SIGMA = {"myosuite": 0.60e6, "gait2392": 0.25e6}  #: specific tension [Pa] by source model
 
@@ -27,13 +30,9 @@ THESIS_MUSCLES = ["bflh_r", "bfsh_r", "grac_r", "psoas_r", "iliacus_r", "gem_r",
                   "quad_fem_r", "recfem_r", "sart_r"]
 
 
-@register("myosuite_leg")
 def build(options: dict, ctx) -> dict:
-    from ..errors import WarpMuscleError, suggest
-    from ..myosuite import load_leg
-    from ..preprocess.pipeline import PreprocessParams
-    from ..scene import BodySpec, MuscleSpec
-
+    """The scene parts of the MyoSuite leg (see the module docstring); ``options`` is the scene's
+    ``[builder]`` table, ``ctx`` the loader's context (``ctx.keys``, ``ctx.err``)."""
     allowed = {"side", "muscles", "n_around", "n_along", "clearance", "tendon_radius_ratio", "hold_via_points"}
     ctx.keys(options, allowed, "[builder]")
     side = options.get("side", "r")

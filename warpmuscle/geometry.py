@@ -1,7 +1,11 @@
-"""Generated surfaces: closed tubes swept along a path (capsules, bent tubes, fusiform muscles).
+"""Generated surfaces: closed tubes swept along a path (capsules, bent tubes, fusiform muscles),
+and their clearance from bones.
 
 All generators are deterministic (same input, same mesh) and return closed, consistently wound
 (outward normals) 2-manifold triangle meshes as ``(vertices, faces)`` in metres.
+:func:`clear_centre_line` and :func:`clear_bones` keep a generated surface outside a set of bone
+surfaces (signed distance fields of :mod:`warpmuscle.kernels.sdf`); :func:`bone_surfaces` builds
+those from ``(vertices, faces)`` pairs.
 """
 
 from __future__ import annotations
@@ -17,6 +21,9 @@ __all__ = [
     "fusiform_profile",
     "fusiform_surface",
     "polygon_area_normal",
+    "bone_surfaces",
+    "clear_centre_line",
+    "clear_bones",
 ]
 
 
@@ -207,3 +214,94 @@ def fusiform_muscle(path, volume: float | None = None, max_radius: float | None 
     """
     c, r = fusiform_profile(path, volume, max_radius, tendon_radius_ratio, n_along)
     return fusiform_surface(c, r, n_around, n_cap)
+
+
+# ----------------------------------------------------------------------------- clearance from bones
+
+
+def bone_surfaces(bones, lo=None, hi=None) -> list:
+    """Signed-distance surfaces (:class:`warpmuscle.kernels.sdf.BoneSurface`) of the bones
+    ``[(vertices (n, 3) [m], faces (m, 3)), ...]`` whose bounding boxes meet the box ``lo..hi``
+    (every bone when the box is not given)."""
+    from .kernels.sdf import BoneSurface
+
+    out = []
+    for v, f in bones:
+        v = np.asarray(v, float)
+        if lo is not None and ((v.max(axis=0) < lo).any() or (v.min(axis=0) > hi).any()):
+            continue
+        out.append(BoneSurface(v, f))
+    return out
+
+
+def clear_centre_line(surfaces, centres, radii, clearance: float, iterations: int = 30,
+                      end_sections: int = 3):
+    """Move the sections of a generated muscle (in place) so that every section's disc clears the
+    bones ``surfaces`` (see :func:`bone_surfaces`): a section whose centre is closer to a bone than
+    its radius + ``clearance`` [m] moves away from the nearest bone point; where bones on both sides
+    leave no room, the section is thinned to fit. The ``end_sections`` at each end stay on their
+    attachment points (their vertices are pushed out afterwards by :func:`clear_bones`). Returns
+    (largest centre move [m], sections thinned)."""
+    from .kernels.sdf import signed_distance
+
+    start = centres.copy()
+    inner = np.arange(end_sections, len(centres) - end_sections)
+    if not surfaces or len(inner) == 0:
+        return 0.0, 0
+    for _ in range(iterations):
+        worst = 0.0
+        for s in surfaces:
+            d, c = signed_distance(s, centres[inner], max_dist=1.0)
+            need = radii[inner] + clearance - d
+            bad = need > 1e-6
+            if not bad.any():
+                continue
+            worst = max(worst, float(need[bad].max()))
+            idx = inner[bad]
+            direction = centres[idx] - c[bad]
+            norm = np.linalg.norm(direction, axis=1, keepdims=True)
+            direction = direction / np.maximum(norm, 1e-12)
+            direction[d[bad] < 0] *= -1
+            centres[idx] += 0.5 * need[bad, None] * direction
+        # keep the centre line smooth
+        centres[inner] = 0.5 * centres[inner] + 0.25 * (centres[inner - 1] + centres[inner + 1])
+        if worst < 1e-5:
+            break
+    # what still does not fit is thinned
+    shrunk = 0
+    for s in surfaces:
+        d, _ = signed_distance(s, centres[inner], max_dist=1.0)
+        room = d - clearance
+        tight = room < radii[inner]
+        if tight.any():
+            radii[inner[tight]] = np.maximum(room[tight], 0.25 * radii[inner[tight]])
+            shrunk += int(tight.sum())
+    return float(np.linalg.norm(centres - start, axis=1).max()), shrunk
+
+
+def clear_bones(surfaces, vertices, clearance: float, iterations: int = 4):
+    """Move vertices (in place) that lie inside one of the bone ``surfaces``, or closer than
+    ``clearance`` [m] to it, onto the bone surface plus ``clearance`` along the surface's outward
+    direction. Returns (number of vertices moved, largest displacement [m])."""
+    from .kernels.sdf import signed_distance
+
+    start = vertices.copy()
+    moved = np.zeros(len(vertices), bool)
+    for _ in range(iterations):
+        changed = False
+        for s in surfaces:
+            d, c = signed_distance(s, vertices, max_dist=0.05)
+            bad = d < clearance - 1e-7
+            if not bad.any():
+                continue
+            direction = vertices[bad] - c[bad]
+            norm = np.linalg.norm(direction, axis=1, keepdims=True)
+            direction = np.where(norm > 1e-12, direction / np.maximum(norm, 1e-300), 0.0)
+            direction[d[bad] < 0] *= -1  # inside: the outward direction points from p to the surface
+            vertices[bad] = c[bad] + clearance * direction
+            moved |= bad
+            changed = True
+        if not changed:
+            break
+    disp = np.linalg.norm(vertices - start, axis=1)
+    return int(moved.sum()), float(disp.max()) if len(disp) else 0.0

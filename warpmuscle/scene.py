@@ -4,7 +4,7 @@ A scene is a TOML file (in the package's ``scenes/`` folder, loaded by name, or 
 bodies (bone meshes and frames), joints (hinges and slides, some coupled to others by polynomials),
 sweeps (a joint driven through a range) and muscles (a mesh file or a generator, origin and
 insertion bodies with attachment selections, and preprocessing overrides). A ``[scene] builder``
-names a Python builder in ``warpmuscle.scenes`` that fills in generated parts (the default
+names a Python builder module in ``warpmuscle.scenes`` that fills in generated parts (the default
 ``lower_limb`` scene reads the MyoSuite leg).
 
 Mesh paths may be absolute, relative to the scene file, ``shared:<path>`` (the project's shared data
@@ -21,6 +21,8 @@ one scanner frame). Muscle meshes are always in the rest frame.
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import importlib.util
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -34,7 +36,8 @@ from .preprocess.mesh import UNITS, Mesh, clean_mesh, load_mesh
 from .preprocess.pipeline import PreprocessParams
 
 __all__ = ["SceneError", "SceneUnavailable", "Scene", "BodySpec", "MuscleSpec", "Sweep", "load_scene",
-           "list_scenes", "scene_dir", "shared_data_dir"]
+           "list_scenes", "list_builders", "scene_dir", "shared_data_dir", "attachment_ids",
+           "generate_muscle_mesh"]
 
 
 class SceneError(WarpMuscleError):
@@ -48,15 +51,21 @@ class SceneUnavailable(SceneError):
 # ----------------------------------------------------------------------------- locations
 
 def scene_dir() -> Path:
-    """The folder of the bundled scenes (the ``warpmuscle.scenes`` package)."""
-    from . import scenes
-
-    return Path(scenes.__file__).resolve().parent
+    """The folder of the bundled scenes (the ``warpmuscle.scenes`` package), found without
+    importing it: scene definitions depend on this module, never the other way round."""
+    spec = importlib.util.find_spec(f"{__package__}.scenes")
+    return Path(list(spec.submodule_search_locations)[0]).resolve()
 
 
 def list_scenes() -> list[str]:
     """Names of the bundled scenes."""
     return sorted(p.stem for p in scene_dir().glob("*.toml"))
+
+
+def list_builders() -> list[str]:
+    """Names of the scene builders: the Python modules of the bundled scenes folder, each with a
+    ``build(options, ctx) -> dict`` (see ``warpmuscle.scenes``), named by ``[scene] builder``."""
+    return sorted(p.stem for p in scene_dir().glob("*.py") if not p.stem.startswith("_"))
 
 
 def shared_data_dir() -> Path | None:
@@ -192,8 +201,6 @@ class Scene:
         spec = self.muscle(muscle)
         if muscle not in self._muscle_cache:
             if spec.generator is not None:
-                from .scenes import generate_muscle_mesh
-
                 self._muscle_cache[muscle] = generate_muscle_mesh(self, spec)
             else:
                 m = load_mesh(spec.mesh, units=spec.units, keep_largest=spec.keep_largest,
@@ -335,12 +342,12 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
     base = path.parent if path else Path.cwd()
     built = {"bodies": {}, "joints": [], "muscles": {}, "credits": sc.get("credits", "")}
     if "builder" in sc:
-        from . import scenes
-
-        builders = scenes.BUILDERS
+        builders = list_builders()
         if sc["builder"] not in builders:
-            raise ctx.err("[scene] builder", f"unknown builder '{sc['builder']}'{suggest(sc['builder'], builders)}")
-        built = builders[sc["builder"]](data.get("builder", {}), ctx)
+            raise ctx.err("[scene] builder", f"unknown builder {sc['builder']!r}{suggest(str(sc['builder']), builders)}"
+                          f"; builders: {', '.join(builders)}")
+        module = importlib.import_module(f"{__package__}.scenes.{sc['builder']}")
+        built = module.build(data.get("builder", {}), ctx)
     elif "builder" in data:
         raise ctx.err("[builder]", "given without a [scene] builder")
     scale = UNITS[units]
@@ -578,6 +585,49 @@ def _point(val, bodies, ctx, where, scale):
     if val.get("body") not in bodies:
         raise ctx.err(where + ".body", f"body {val.get('body')!r} does not exist{suggest(str(val.get('body')), bodies)}")
     return val["body"], ctx.vec(val.get("pos"), 3, where + ".pos", scale)
+
+
+def _rest_bones(scene: Scene, exclude=()) -> list:
+    """(vertices in the rest pose [m], faces) of every body with a mesh, in scene order."""
+    rest = scene.skeleton.poses()
+    return [(rest[body].apply(scene.bone_mesh(body).vertices)[0], scene.bone_mesh(body).faces)
+            for body, bs in scene.bodies.items() if bs.mesh is not None and body not in exclude]
+
+
+def generate_muscle_mesh(scene: Scene, spec: MuscleSpec) -> Mesh:
+    """A generated muscle surface (``spec.generator``): a fusiform tube swept along the muscle's
+    rest-pose path, sized to ``volume`` [m^3], then cleared of every bone by at least ``clearance``
+    [m] (default 1 mm) with the bones' signed distance fields (:func:`warpmuscle.geometry.clear_bones`).
+    Deterministic. Facts about the result go to ``scene.generated[spec.name]``."""
+    from .geometry import bone_surfaces, clear_bones, clear_centre_line, fusiform_profile, fusiform_surface
+
+    g = dict(spec.generator)
+    kind = g.pop("kind", "fusiform")
+    if kind != "fusiform":
+        raise SceneError(f"scene '{scene.name}', muscle '{spec.name}': unknown generator kind '{kind}'")
+    if len(spec.path) < 2:
+        raise SceneError(f"scene '{scene.name}', muscle '{spec.name}': a generated muscle needs a path of >= 2 points")
+    path = scene.path_world(spec.name)[0]
+    centres, radii = fusiform_profile(path, volume=float(g.get("volume", 0)) or None, max_radius=g.get("max_radius"),
+                                      tendon_radius_ratio=float(g.get("tendon_radius_ratio", 0.25)),
+                                      n_along=int(g.get("n_along", 48)))
+    clearance = float(g.get("clearance", 0.001))
+    bones = _rest_bones(scene, exclude=g.get("ignore_bones", ()))
+    pad = radii.max() + 0.05
+    centre_moves, shrunk = clear_centre_line(bone_surfaces(bones, centres.min(axis=0) - pad, centres.max(axis=0) + pad),
+                                             centres, radii, clearance)
+    v, f = fusiform_surface(centres, radii, n_around=int(g.get("n_around", 24)))
+    moved, max_move = clear_bones(bone_surfaces(bones, v.min(axis=0) - 0.05, v.max(axis=0) + 0.05), v, clearance)
+    mesh = clean_mesh(v, f, units="m", name=spec.name, source=f"generated ({kind}) along the {spec.source} path")
+    # end-section radii: the attachment areas are the end caps (see attachment_ids)
+    ends = scene.path_world(spec.name)[0][[0, -1]]
+    for key, p in zip(("start_radius", "end_radius"), ends):
+        d = np.linalg.norm(mesh.vertices - p, axis=1)
+        g[key] = float(np.sort(d)[min(len(d) - 1, int(g.get("n_around", 24)))])
+    scene.generated[spec.name] = {"kind": kind, "vertices_moved_out_of_bones": int(moved),
+                                   "centre_line_largest_move_m": float(centre_moves), "sections_thinned": int(shrunk),
+                                   "largest_move_m": float(max_move), **g}
+    return mesh
 
 
 def attachment_ids(scene: Scene, muscle: str):

@@ -114,3 +114,18 @@ def test_overrides_apply_before_validation(byo):
     assert s.muscle("m").params.n_slices == 12
     with pytest.raises(SceneError, match="unknown key 'n_slicez'"):
         load_scene(path, {"muscles.m.n_slicez": 12})
+
+
+def test_scene_module_does_not_import_scene_definitions():
+    """Data flows one way: importing warpmuscle.scene loads no module of the scenes folder, and a
+    builder module imports the scene module (never the reverse); loading a scene imports only the
+    builder it names."""
+    import subprocess
+    import sys
+
+    code = ("import sys, warpmuscle.scene as s; "
+            "assert not any(m.startswith('warpmuscle.scenes') for m in sys.modules), sorted(sys.modules); "
+            "print(s.list_builders())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "myosuite_leg" in out.stdout
