@@ -25,7 +25,7 @@ __all__ = ["SweepSpec", "Cell", "Job", "SPEC_TABLES", "OPTION_DEFAULTS", "load_s
 
 SPEC_TABLES = NAMESPACES + ("grid", "cells", "options")
 #: the line of /cells summary_rms_cm (British spelling once warpmuscle.lines has it)
-_SUMMARY_LINE = "fibre_centroid" if "fibre_centroid" in L.LINE_TYPES else "fiber_centroid"
+_SUMMARY_LINE = "fibre_centroid"
 OPTION_DEFAULTS = {"pack": True, "max_batch": 8, "summary_line": _SUMMARY_LINE, "summary_method": "fd_poly",
                    "name": ""}
 
