@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["save_figure", "plot_preprocessed", "plot_scene", "plot_metrics_heatmap", "plot_muscle_sweep", "plot_speed_accuracy"]
+__all__ = ["save_figure", "plot_frame_3d", "plot_preprocessed", "plot_scene", "plot_metrics_heatmap", "plot_muscle_sweep", "plot_speed_accuracy"]
 
 
 def _figure(**kw):
@@ -320,4 +320,48 @@ def plot_speed_accuracy(rows, err: dict, ref, varied, *, reference: str = "fines
     txt = side.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", fontsize=6.5, family="monospace",
                     transform=side.transAxes, clip_on=False)
     txt.set_in_layout(False)
+    return fig
+
+
+def plot_frame_3d(geo: dict, frame: int, muscle: str, sweep: str, *, max_fibres: int = 400):
+    """One frame of a muscle in 3D with its bones and fibres, seen from two sides: the posed bones
+    (grey, cut to the muscle's neighbourhood), the muscle surface (translucent red) and every fibre
+    as a polyline (dark), in cm.
+    ``geo``: :func:`warpmuscle.h5.run.read_geometry`."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    n = len(geo["angle"])
+    k = frame if frame >= 0 else n + frame
+    fig = _figure(figsize=(12, 6.5), layout="constrained")
+    surf = geo["surface_vertices"][k] * 100
+    fibres = np.transpose(geo["fibre_nodes"][k], (1, 0, 2)) * 100  # (fibre, slice, 3)
+    lo, hi = surf.min(axis=0), surf.max(axis=0)
+    pad = 0.5 * (hi - lo).max()
+    box_lo, box_hi = lo - pad, hi + pad  # bones are cut to the muscle's neighbourhood
+    bones = {}
+    for body, b in geo["bones"].items():
+        v = (np.einsum("ij,nj->ni", b["rotation"][k], b["vertices"]) + b["translation"][k]) * 100
+        inside = ((v >= box_lo) & (v <= box_hi)).all(axis=1)
+        f = b["faces"][inside[b["faces"]].all(axis=1)]
+        if len(f):
+            bones[body] = (v, f)
+    pts = np.concatenate([surf] + [v[np.unique(f)] for v, f in bones.values()])
+    for p, (elev, azim, title) in enumerate([(10, -90, "front"), (10, 0, "side")]):
+        ax = fig.add_subplot(1, 2, p + 1, projection="3d")
+        for body, (v, f) in bones.items():
+            ax.add_collection3d(Poly3DCollection(v[f], facecolors=(0.75, 0.72, 0.65, 0.45), linewidths=0,
+                                                 label=body))
+        if "surface_faces" in geo:
+            ax.add_collection3d(Poly3DCollection(surf[geo["surface_faces"]], facecolors=(0.85, 0.25, 0.25, 0.12),
+                                                 linewidths=0))
+        for line in fibres[:max_fibres]:
+            ax.plot(*line.T, color="0.1", lw=0.5)
+        _equal_3d(ax, pts)
+        ax.view_init(elev=elev, azim=azim)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("x (cm)")
+        ax.set_ylabel("y (cm)")
+        ax.set_zlabel("z (cm)")
+    fig.suptitle(f"{muscle}, {sweep.replace('_', ' ')} at {np.rad2deg(geo['angle'][k]):.1f} deg (frame {k} of {n}): "
+                 f"{len(fibres)} fibres, bones {', '.join(bones) or 'none'}")
     return fig

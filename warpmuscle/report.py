@@ -14,8 +14,8 @@ from .errors import GridError, OutputError, WarpMuscleError, suggest
 from .h5.common import text
 from .paths import check_output_folder, describe_write_error, safe_filename
 from .h5.grid import cell_moment_arms, is_grid_file, open_grid, read_cells
-from .h5.run import muscle_sweeps, open_run, read_metrics, read_muscle_sweep
-from .plots import _fmt_value, pareto_front, plot_metrics_heatmap, plot_muscle_sweep, plot_speed_accuracy, save_figure
+from .h5.run import muscle_sweeps, open_run, read_geometry, read_metrics, read_muscle_sweep
+from .plots import _fmt_value, pareto_front, plot_frame_3d, plot_metrics_heatmap, plot_muscle_sweep, plot_speed_accuracy, save_figure
 
 __all__ = ["write_report", "write_sweep_report", "speed_accuracy", "pareto_front", "run_status", "status_lines",
            "write_text_file"]
@@ -70,6 +70,7 @@ def _read_run(path, method):
             per = {(m, sw): read_muscle_sweep(h5, m, sw) for m, sw in muscle_sweeps(h5)}
             meta = {"scene": text(h5.attrs.get("scene", "")), "sign": text(h5.attrs.get("sign_convention", ""))}
             status = run_status(h5)
+            geometry = {(m, sw): g for m, sw in per if (g := read_geometry(h5, m, sw)) is not None}
         except (KeyError, OSError, RuntimeError, ValueError, TypeError) as exc:
             raise WarpMuscleError(f"{path}: damaged or incomplete run file ({type(exc).__name__}: {exc}); "
                                   "rerun `warpmuscle run` to write it again") from None
@@ -77,12 +78,14 @@ def _read_run(path, method):
         for ds in ("moment_arm_smoothed", "moment_arm_virtual_work"):
             if ds not in d["fibres"]:
                 raise WarpMuscleError(f"{path}: damaged or incomplete run file (muscles/{m}/{sw}/fibres/{ds} missing)")
-    return rows, per, meta, status
+    return rows, per, meta, status, geometry
 
 
-def write_report(path: str, out: str, method: str = "fd_poly") -> list[str]:
+def write_report(path: str, out: str, method: str = "fd_poly", frame: int | None = None) -> list[str]:
     """Write the report files of a run or sweep file into folder ``out``; returns their paths. The
-    input is read and checked first; a folder this call created is removed again if writing fails."""
+    input is read and checked first; a folder this call created is removed again if writing fails.
+    ``frame``: with a run stored by ``run --store-geometry``, also draw that frame (negative: from
+    the end; default the middle one) of every muscle and sweep in 3D with its bones and fibres."""
     import shutil
 
     from . import lines as L
@@ -93,14 +96,23 @@ def write_report(path: str, out: str, method: str = "fd_poly") -> list[str]:
     check_output_folder(out)
     if os.path.isfile(path) and is_grid_file(path):
         return write_sweep_report(path, out, method=method)
-    rows, per, meta, status = _read_run(path, method)
+    rows, per, meta, status, geometry = _read_run(path, method)
     created = not os.path.isdir(out)
     try:
         os.makedirs(out, exist_ok=True)
     except OSError as exc:
         raise OutputError(describe_write_error(out, exc)) from None
     try:
-        return _write_run_report(rows, per, meta, status, out, method)
+        files = _write_run_report(rows, per, meta, status, out, method)
+        for (m, sw), geo in geometry.items():
+            n = len(geo["angle"])
+            k = n // 2 if frame is None else frame
+            if not -n <= k < n:
+                raise WarpMuscleError(f"--frame {k}: {m}/{sw} has frames 0..{n - 1}")
+            k = k % n
+            p = os.path.join(out, f"{safe_filename(m)}_{safe_filename(sw)}_frame{k}.png")
+            files.append(save_figure(plot_frame_3d(geo, k, m, sw), p, dpi=90))
+        return files
     except BaseException:
         if created:
             shutil.rmtree(out, ignore_errors=True)

@@ -39,6 +39,7 @@ class StudyResult:
     timings: dict = field(default_factory=dict)
     output: str | None = None
     resumed: tuple = ()  #: sweeps read from a checkpoint instead of simulated
+    surfaces: dict = field(default_factory=dict)  #: {muscle: (faces, 3) triangles of its simulated surface}
 
     def moment_arms(self, muscle: str, sweep: str, line: str, method: str = "fd_poly"):
         """(angles [rad], moment arm [m]) of a line; ``line="fibres"`` gives (frames, n_fibres)."""
@@ -160,8 +161,9 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
         shared = {"preprocess_s": time.perf_counter() - t}
     finally:
         bar.close()
-    out = {label: StudyResult(scene=sc.name, analyses={}, frames={}, metrics=[], timings=dict(shared))
-           for label in variants}
+    surfaces = {m: fibres[m].mesh.faces for m in muscles}
+    out = {label: StudyResult(scene=sc.name, analyses={}, frames={}, metrics=[], timings=dict(shared),
+                              surfaces=surfaces) for label in variants}
     resumed = []
     for sw in sweeps:
         got = checkpoint.load(sw) if checkpoint is not None else None
@@ -201,13 +203,14 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
 
 
 def run_to_file(scene, config: StudyConfig, output, *, scene_name=None, scene_overrides=None, fresh: bool = False,
-                command=None, progress: bool = False) -> StudyResult:
+                command=None, progress: bool = False, store_geometry: bool = False) -> StudyResult:
     """:func:`run_study` written to ``output`` (a run file), resumable: the output is locked against a
     second writer, each simulated sweep is checkpointed in ``.<output>.partial/`` and a rerun with
     the same scene, configuration and code version reuses those sweeps (``fresh`` ignores them); the
     checkpoints are removed once ``output`` is written. What ``warpmuscle run`` and
     :func:`warpmuscle.run` do. ``scene_name``/``scene_overrides``: how ``scene`` was loaded (part of
-    the run's identity; default the scene's own name)."""
+    the run's identity; default the scene's own name). ``store_geometry`` also writes every frame's
+    fibre nodes, surface and bone poses (docs/hdf5.md)."""
     output = os.fspath(output)
     check_output_path(output, kind="run")  # refuses to replace anything but a run file
     sc = scene if isinstance(scene, Scene) else load_scene(scene, scene_overrides or None)
@@ -225,7 +228,7 @@ def run_to_file(scene, config: StudyConfig, output, *, scene_name=None, scene_ov
         res = run_study(sc, config, checkpoint=checkpoint, progress=progress)
         res.output = output
         try:
-            write_run(output, res, sc, config, command=command, run_key=key)
+            write_run(output, res, sc, config, command=command, run_key=key, geometry=store_geometry)
         except OutputError as exc:
             kept = f"; the {len(sweeps_of(res))} simulated sweeps are kept in {checkpoint.folder}: rerun the same " \
                    "command to write the file without simulating again"

@@ -15,6 +15,9 @@ def add_parser(sub) -> None:
     rp.add_argument("file", help="an HDF5 file written by `warpmuscle run` or `warpmuscle sweep`")
     rp.add_argument("--output", "-o", default="report", help="output folder")
     rp.add_argument("--method", default="fd_poly", help="moment-arm method of the heatmap")
+    rp.add_argument("--frame", type=int,
+                    help="with a run stored by `run --store-geometry`: the frame drawn in 3D with bones and "
+                         "fibres (negative counts from the end; default the middle frame)")
     rp.set_defaults(func=handle)
 
 
@@ -24,7 +27,7 @@ def handle(args) -> int:
     from ..h5.run import open_run
     from ..report import run_status, status_lines, write_report
 
-    files = write_report(args.file, args.output, method=args.method)
+    files = write_report(args.file, args.output, method=args.method, frame=args.frame)
     print(f"wrote {len(files)} files to {args.output}/: " + ", ".join(os.path.basename(f) for f in files[:6])
           + (" ..." if len(files) > 6 else ""))
     if is_grid_file(args.file):

@@ -40,6 +40,9 @@ def add_parser(sub) -> None:
     pr.add_argument("--fresh", action="store_true",
                     help="start over: ignore the checkpoints of an interrupted run, and replace an existing run "
                          "file of another run")
+    pr.add_argument("--store-geometry", action="store_true",
+                    help="also store every frame's fibre nodes, muscle surface and bone poses (float32, "
+                         "compressed), for `warpmuscle report --frame`")
     pr.add_argument("--quiet", "-q", action="store_true")
     pr.set_defaults(func=handle)
 
@@ -86,7 +89,8 @@ def handle(args) -> int:
     scene = scenes[(run.scene, json.dumps(run.scene_overrides, sort_keys=True, default=str))]
     t0 = time.perf_counter()
     res = run_to_file(scene, run.config, args.output, scene_name=run.scene, scene_overrides=run.scene_overrides,
-                      fresh=args.fresh, command=command_line(), progress=not args.quiet)
+                      fresh=args.fresh, command=command_line(), progress=not args.quiet,
+                      store_geometry=args.store_geometry)
     wall = time.perf_counter() - t0
     if not args.quiet:
         print(format_table(res.metrics, args.method))

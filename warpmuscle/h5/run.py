@@ -14,7 +14,7 @@ from ..errors import FileKindError, WarpMuscleError
 from .common import atomic_h5, file_format, root_attributes, text
 from .schema import FORMATS, METHOD_DATASETS, put
 
-__all__ = ["METRIC_COLUMNS", "write_run", "read_run_key", "write_run_group", "open_run", "read_metrics", "muscle_sweeps",
+__all__ = ["METRIC_COLUMNS", "write_run", "read_run_key", "write_run_group", "read_geometry", "open_run", "read_metrics", "muscle_sweeps",
            "read_muscle_sweep", "read_moment_arms"]
 
 KIND = "run"
@@ -27,12 +27,13 @@ _METRIC_DTYPE = np.dtype([("muscle", "S32"), ("sweep", "S32"), ("joint", "S64"),
                           ("n_frames", "i4"), ("max_via_points", "i4"), ("blown_up", "i1")])
 
 
-def write_run(path, result, scene, config, command=None, *, run_key: str = "") -> None:
+def write_run(path, result, scene, config, command=None, *, run_key: str = "", geometry: bool = False) -> None:
     """Write a :class:`~warpmuscle.study.StudyResult` of ``scene`` under ``config`` to ``path``
     (atomically: a temporary file in the same folder renamed into place); ``run_key`` identifies the
-    run (scene, parameters, code version) for a later rerun into the same file."""
+    run (scene, parameters, code version) for a later rerun into the same file; ``geometry`` also
+    stores every frame's fibre nodes and surface and the bones' poses (``run --store-geometry``)."""
     with atomic_h5(path) as h5:
-        write_run_group(h5, result, scene, config, command)
+        write_run_group(h5, result, scene, config, command, geometry=geometry)
         h5.attrs["run_key"] = run_key
 
 
@@ -47,7 +48,13 @@ def read_run_key(path) -> str:
         return ""
 
 
-def write_run_group(h5, result, scene, config, command=None) -> None:
+#: optional per-frame arrays of SweepFrames written to ``simulation/`` when the simulator gives them
+OPTIONAL_SIMULATION = ("residual", "residual_surface", "peak_speed", "clearance_surface", "clearance_fibres")
+#: bones drawn for display are decimated to at most this many faces
+GEOMETRY_BONE_FACES = 4000
+
+
+def write_run_group(h5, result, scene, config, command=None, *, geometry: bool = False) -> None:
     """The run file's content into an open h5py File or Group (a sweep cell's group)."""
     root_attributes(h5, kind=KIND, seed=config.seed, device=config.device, command=command)
     h5.attrs["scene"] = scene.name
@@ -86,13 +93,81 @@ def write_run_group(h5, result, scene, config, command=None) -> None:
         put(gs, KIND, f"{_MJ}/simulation/steps", fr.steps)
         put(gs, KIND, f"{_MJ}/simulation/settled", fr.settled.astype(np.int8))
         put(gs, KIND, f"{_MJ}/simulation/volume", fr.volume)
+        for name in OPTIONAL_SIMULATION:
+            value = getattr(fr, name, None)
+            if value is not None:
+                put(gs, KIND, f"{_MJ}/simulation/{name}", np.asarray(value, np.float64))
         gs.attrs["rest_volume_m3"] = fr.rest_volume
         gs.attrs["status"] = json.dumps(fr.status)
         gs.attrs["contact_bones"] = json.dumps(fr.contact_bones)
         gs.attrs["stats"] = json.dumps(fr.stats)
+        if geometry:
+            _write_geometry(g.create_group("geometry"), fr, result, scene)
     diverged = {f"{m}/{s}": fr.status for (m, s), fr in result.frames.items() if fr.status["diverged"]}
     h5.attrs["diverged"] = json.dumps(diverged)
     _write_metrics(h5, result.metrics)
+
+
+def _f32(group, path, data):
+    """A float32 dataset, always gzip+shuffle (geometry is large and smooth)."""
+    from .schema import entry
+
+    e = entry(KIND, path)
+    ds = group.create_dataset(e.name, data=np.asarray(data, np.float32), compression="gzip", compression_opts=4,
+                              shuffle=True, chunks=True)
+    ds.attrs["unit"] = e.unit
+    ds.attrs["dims"] = list(e.dims)
+    return ds
+
+
+def _write_geometry(g, fr, result, scene) -> None:
+    """Per-frame fibre nodes and surface, the surface's faces, and the bones near the muscle with
+    their poses at every frame (float32, compressed)."""
+    _f32(g, f"{_MJ}/geometry/fibre_nodes", fr.fibre_nodes)
+    _f32(g, f"{_MJ}/geometry/surface_vertices", fr.surface)
+    faces = result.surfaces.get(fr.muscle)
+    if faces is not None:
+        put(g, KIND, f"{_MJ}/geometry/surface_faces", np.asarray(faces, np.int64))
+    spec = scene.muscle(fr.muscle)
+    bodies = list(dict.fromkeys([spec.origin_body, spec.insertion_body, *fr.contact_bones]))
+    poses = scene.skeleton.poses({fr.joint: np.asarray(fr.angles, float)})
+    gb = g.create_group("bones")
+    for body in bodies:
+        if body not in scene.bodies or scene.bodies[body].mesh is None:
+            continue
+        try:
+            mesh = scene.bone_mesh(body)
+        except WarpMuscleError:
+            continue
+        v, f = _decimated(mesh.vertices, mesh.faces, GEOMETRY_BONE_FACES)
+        gg = gb.create_group(body)
+        _f32(gg, f"{_MJ}/geometry/bones/<body>/vertices", v)
+        put(gg, KIND, f"{_MJ}/geometry/bones/<body>/faces", f.astype(np.int64))
+        put(gg, KIND, f"{_MJ}/geometry/bones/<body>/rotation", poses[body].R)
+        put(gg, KIND, f"{_MJ}/geometry/bones/<body>/translation", poses[body].t)
+
+
+def _decimated(v, f, max_faces):
+    if len(f) <= max_faces:
+        return np.asarray(v), np.asarray(f)
+    import trimesh
+
+    d = trimesh.Trimesh(v, f, process=False).simplify_quadric_decimation(face_count=max_faces)
+    return np.asarray(d.vertices), np.asarray(d.faces)
+
+
+def read_geometry(h5, muscle: str, sweep: str) -> dict | None:
+    """The stored geometry of one muscle and sweep (None when the run did not store it):
+    ``{"fibre_nodes" (F, S, n, 3), "surface_vertices" (F, V, 3), "surface_faces", "angle",
+    "bones": {body: {"vertices", "faces", "rotation" (F, 3, 3), "translation" (F, 3)}}}`` [m]."""
+    g = h5["muscles"][muscle][sweep]
+    if "geometry" not in g:
+        return None
+    geo = g["geometry"]
+    out = {k: geo[k][()] for k in ("fibre_nodes", "surface_vertices", "surface_faces") if k in geo}
+    out["angle"] = g["angle"][()]
+    out["bones"] = {b: {k: gb[k][()] for k in gb} for b, gb in geo.get("bones", {}).items()}
+    return out
 
 
 def _write_metrics(h5, rows) -> None:

@@ -91,6 +91,26 @@ def _run_entries():
         Dataset(f"{_MJ}/simulation/settled", ("frame",), "1", "1 if it settled under the speed tolerance within "
                                                                "the step budget"),
         Dataset(f"{_MJ}/simulation/volume", ("frame",), "m^3", "enclosed volume of the muscle surface"),
+        Dataset(f"{_MJ}/simulation/residual", ("frame",), "m/s", "largest fibre length change rate over the frame's "
+                                                                "last settling window (when the simulator gives it)"),
+        Dataset(f"{_MJ}/simulation/residual_surface", ("frame",), "m/s", "largest surface vertex speed over that "
+                                                                        "window (when given)"),
+        Dataset(f"{_MJ}/simulation/peak_speed", ("frame",), "m/s", "fastest particle at the frame's end (when given)"),
+        Dataset(f"{_MJ}/simulation/clearance_surface", ("frame",), "m", "deepest signed distance of a surface vertex "
+                                                                       "into a bone, negative inside (when given)"),
+        Dataset(f"{_MJ}/simulation/clearance_fibres", ("frame",), "m", "the same for the fibre nodes (when given)"),
+        Dataset(f"{_MJ}/geometry/fibre_nodes", ("frame", "slice", "fibre", "xyz"), "m",
+                "`run --store-geometry`: every fibre node at every frame (float32, gzip)"),
+        Dataset(f"{_MJ}/geometry/surface_vertices", ("frame", "vertex", "xyz"), "m",
+                "the muscle surface at every frame (float32, gzip)"),
+        Dataset(f"{_MJ}/geometry/surface_faces", ("face", "corner"), "index", "its triangles"),
+        Dataset(f"{_MJ}/geometry/bones/<body>/vertices", ("vertex", "xyz"), "m",
+                "a bone the muscle is attached to or may touch, in its body frame, decimated for display to at "
+                "most 4000 faces (float32)"),
+        Dataset(f"{_MJ}/geometry/bones/<body>/faces", ("face", "corner"), "index", "its triangles"),
+        Dataset(f"{_MJ}/geometry/bones/<body>/rotation", ("frame", "row", "col"), "1",
+                "the bone's pose at every frame: x_world = rotation @ x_body + translation"),
+        Dataset(f"{_MJ}/geometry/bones/<body>/translation", ("frame", "xyz"), "m", "(see rotation)"),
         Attrs(f"{_MJ}/simulation", ("rest_volume_m3", "status", "contact_bones", "stats"),
               "rest volume; JSON: ok / NaN or inf / runaway velocity, step; JSON: the bones the muscle may touch; "
               "JSON: particles, springs, batch"),
