@@ -189,3 +189,23 @@ def test_real_mesh_scene_runs_end_to_end(tmp_path):
         assert not fr.status["diverged"] and np.abs(fr.volume / fr.rest_volume - 1).max() < 0.05
     _, knee = res.moment_arms("rectus_femoris", "knee_flexion", "fibres")
     assert (knee.mean(axis=1) < 0).all()  # a knee extensor: negative flexion moment arm (OpenSim sign)
+
+
+def test_run_on_one_or_two_workers_writes_the_same_datasets(tmp_path):
+    """`warpmuscle run --workers 2` (the hip and knee sweeps in two processes) equals one process bit
+    for bit, and shares the preprocessing cache."""
+    from warpmuscle.cli import main
+
+    cache = str(tmp_path / "c")
+    common = ["run", "--muscles", "gem_r,bfsh_r", "--thresholds", "5", "--cache-dir", cache, "-q",
+              "--set", "scene.muscles.gem_r.n_fibres=9", "--set", "scene.muscles.bfsh_r.n_fibres=9",
+              "--set", "scene.muscles.bfsh_r.n_slices=6", "--set", "scene.sweeps.hip_flexion.step_deg=25",
+              "--set", "scene.sweeps.knee_flexion.step_deg=30"]
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    assert main(common + ["--workers", "1", "-o", str(one)]) == 0
+    assert main(common + ["--workers", "2", "-o", str(two)]) == 0
+    a, b = _datasets(one), _datasets(two)
+    assert a.keys() == b.keys() and {"muscles/gem_r/hip_flexion/angle", "muscles/bfsh_r/knee_flexion/angle"} <= set(a)
+    for name in a:
+        assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
+    assert len(list((tmp_path / "c").glob("*.h5"))) == 2  # one cache file per muscle, shared by both runs

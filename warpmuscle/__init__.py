@@ -28,13 +28,14 @@ def load_scene(name_or_path, overrides=None):
     return _load(name_or_path, overrides)
 
 
-def run(scene="lower_limb", output=None, config=None, *, quiet=True, fresh=False, **config_changes):
+def run(scene="lower_limb", output=None, config=None, *, quiet=True, fresh=False, workers=1, **config_changes):
     """Run the whole study on a scene; returns a :class:`warpmuscle.study.StudyResult`.
 
     ``config`` is a :class:`warpmuscle.config.StudyConfig`; keyword arguments change its fields
     (``muscles=("psoas_r",)``, ``thresholds_deg=(3, 10)``...). With ``output`` the result is written
     there as ``warpmuscle run`` writes it (the same function: locked, resumable per sweep; an
-    existing run file of another run is replaced only with ``fresh=True``).
+    existing run file of another run is replaced only with ``fresh=True``; ``workers`` > 1 spreads
+    the sweeps over processes, which needs the usual ``if __name__ == "__main__":`` guard).
     ``result.moment_arms(muscle, sweep, line)`` gives angles [rad] and moment arms [m] (OpenSim sign
     r = -dL/dq).
     """
@@ -46,7 +47,7 @@ def run(scene="lower_limb", output=None, config=None, *, quiet=True, fresh=False
     cfg = dataclasses.replace(config or StudyConfig(), **config_changes)
     if output is None:
         return run_study(scene, cfg, progress=not quiet)
-    return run_to_file(scene, cfg, output, fresh=fresh, progress=not quiet)
+    return run_to_file(scene, cfg, output, fresh=fresh, progress=not quiet, workers=workers)
 
 
 def sweep(spec_or_path, output, workers: int = 1, scheduler=None, quiet: bool = True, *, overrides=None,

@@ -23,6 +23,7 @@ from .h5.run import METRIC_COLUMNS, read_run_key, write_run
 from .paths import check_cache_dir
 from .scene import Scene, load_scene
 from .simulate import SweepFrames, preprocess_scene, simulate_sweep
+from .workers import process_pool
 
 __all__ = ["StudyConfig", "StudyResult", "run_study", "muscle_frames", "kinematics_for", "format_table",
            "metric_rows", "run_to_file", "METRIC_COLUMNS"]
@@ -202,15 +203,71 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
     return out["default"] if single else out
 
 
+def _sweep_job(payload: dict) -> StudyResult:
+    """In a worker process: the study of one sweep (its checkpoint kept like the whole run's)."""
+    sc = load_scene(payload["scene"], payload["scene_overrides"] or None)
+    return run_study(sc, payload["config"], checkpoint=Checkpoint(payload["folder"], payload["key"]))
+
+
+def _merge(parts: list) -> StudyResult:
+    """Per-sweep results (in sweep order) as one: the same dicts, rows and order as one process gives."""
+    first = parts[0]
+    out = StudyResult(scene=first.scene, analyses={}, frames={}, metrics=[], timings={}, surfaces={})
+    resumed = []
+    for r in parts:
+        out.analyses.update(r.analyses)
+        out.frames.update(r.frames)
+        out.metrics += r.metrics
+        out.surfaces.update(r.surfaces)
+        resumed += list(r.resumed)
+        for k, v in r.timings.items():
+            out.timings[k] = out.timings.get(k, 0.0) + v if k in ("preprocess_s", "total_s") else v
+    out.resumed = tuple(resumed)
+    return out
+
+
+def _run_parallel(sc: Scene, config: StudyConfig, source: tuple, checkpoint, workers: int, progress: bool):
+    """The study with its sweeps spread over ``workers`` processes: each sweep is one independent
+    batch (as in one process), so the numbers are identical; the preprocessing cache is filled here
+    first, then only read by the workers (and its files are written atomically anyway)."""
+    muscles = list(config.muscles or sc.muscles)
+    sweeps = [s for s in (config.sweeps or sc.sweeps) if any(sc.crosses(m, s) for m in muscles)]
+    t0 = time.perf_counter()
+    cb, bar = P.callback("preprocess", "muscle", quiet=not progress)
+    try:
+        preprocess_scene(sc, muscles, cache_dir=config.cache_dir, progress=cb)
+    finally:
+        bar.close()
+    jobs = [{"scene": source[0], "scene_overrides": source[1], "key": checkpoint.key, "folder": str(checkpoint.folder),
+             "config": dataclasses.replace(config, sweeps=(s,))} for s in sweeps]
+    bar = P.bar(len(jobs), "sweeps", "sweep", quiet=not progress)
+    pool = process_pool(min(workers, len(jobs)))
+    try:
+        futures = [pool.submit(_sweep_job, j) for j in jobs]
+        parts = []
+        for f in futures:  # in sweep order
+            parts.append(f.result())
+            bar.update(1)
+    finally:
+        bar.close()
+        pool.shutdown(wait=True, cancel_futures=True)
+    res = _merge(parts)
+    res.timings["total_s"] = time.perf_counter() - t0
+    return res
+
+
 def run_to_file(scene, config: StudyConfig, output, *, scene_name=None, scene_overrides=None, fresh: bool = False,
-                command=None, progress: bool = False, store_geometry: bool = False) -> StudyResult:
+                command=None, progress: bool = False, store_geometry: bool = False, workers: int = 1) -> StudyResult:
     """:func:`run_study` written to ``output`` (a run file), resumable: the output is locked against a
     second writer, each simulated sweep is checkpointed in ``.<output>.partial/`` and a rerun with
     the same scene, configuration and code version reuses those sweeps (``fresh`` ignores them); the
     checkpoints are removed once ``output`` is written. What ``warpmuscle run`` and
     :func:`warpmuscle.run` do. ``scene_name``/``scene_overrides``: how ``scene`` was loaded (part of
     the run's identity; default the scene's own name). ``store_geometry`` also writes every frame's
-    fibre nodes, surface and bone poses (docs/hdf5.md)."""
+    fibre nodes, surface and bone poses (docs/hdf5.md). ``workers`` > 1 simulates the sweeps in that
+    many processes (each sweep is one batch either way: identical numbers); it needs a scene that
+    the workers can load again (a name or path, or ``scene_name``), else the run stays in this
+    process."""
     output = os.fspath(output)
     check_output_path(output, kind="run")  # refuses to replace anything but a run file
     sc = scene if isinstance(scene, Scene) else load_scene(scene, scene_overrides or None)
@@ -225,7 +282,13 @@ def run_to_file(scene, config: StudyConfig, output, *, scene_name=None, scene_ov
         checkpoint = Checkpoint(partial_folder(output), key)
         if fresh:
             checkpoint.clear()
-        res = run_study(sc, config, checkpoint=checkpoint, progress=progress)
+        source = (scene_name, scene_overrides) if scene_name else (scene, None) if isinstance(scene, str) else None
+        check_study(sc, list(config.muscles or sc.muscles), list(config.sweeps or sc.sweeps))
+        n_sweeps = sum(any(sc.crosses(m, s) for m in (config.muscles or sc.muscles)) for s in (config.sweeps or sc.sweeps))
+        if workers > 1 and source is not None and n_sweeps > 1:
+            res = _run_parallel(sc, config, source, checkpoint, workers, progress)
+        else:
+            res = run_study(sc, config, checkpoint=checkpoint, progress=progress)
         res.output = output
         try:
             write_run(output, res, sc, config, command=command, run_key=key, geometry=store_geometry)

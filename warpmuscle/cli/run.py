@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 from ..errors import WarpMuscleError
-from .common import check_method, command_line
+from .common import check_method, command_line, positive_int
 
 __all__ = ["add_parser", "handle", "run_params"]
 
@@ -40,6 +40,9 @@ def add_parser(sub) -> None:
     pr.add_argument("--fresh", action="store_true",
                     help="start over: ignore the checkpoints of an interrupted run, and replace an existing run "
                          "file of another run")
+    pr.add_argument("--workers", "-j", type=positive_int, default=None,
+                    help="processes the sweeps are spread over (default: the cores this process may use; each "
+                         "sweep is one batch either way, so the numbers do not depend on it)")
     pr.add_argument("--store-geometry", action="store_true",
                     help="also store every frame's fibre nodes, muscle surface and bone poses (float32, "
                          "compressed), for `warpmuscle report --frame`")
@@ -78,6 +81,7 @@ def handle(args) -> int:
 
     from ..config import check_scenes, resolve
     from ..report import status_lines
+    from ..workers import default_workers
     from ..paths import check_output_path
     from ..study import format_table, run_to_file
 
@@ -90,7 +94,7 @@ def handle(args) -> int:
     t0 = time.perf_counter()
     res = run_to_file(scene, run.config, args.output, scene_name=run.scene, scene_overrides=run.scene_overrides,
                       fresh=args.fresh, command=command_line(), progress=not args.quiet,
-                      store_geometry=args.store_geometry)
+                      store_geometry=args.store_geometry, workers=args.workers or default_workers())
     wall = time.perf_counter() - t0
     if not args.quiet:
         print(format_table(res.metrics, args.method))

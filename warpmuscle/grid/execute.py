@@ -22,6 +22,7 @@ from ..errors import GridError, suggest
 from ..h5.common import check_output_path, code_version, text
 from ..h5.grid import GridWriter, existing_cells
 from ..h5.lock import OutputLock, clean_temporaries
+from ..workers import process_pool
 from .spec import load_spec, plan
 
 __all__ = ["GridResult", "DONE", "sweep", "run_job", "code_version"]
@@ -147,24 +148,6 @@ class GridResult:
         return "\n".join(lines)
 
 
-def _worker_init(parent_pid: int) -> None:
-    """Worker processes: quiet Warp, and exit when the parent dies (a killed sweep leaves no orphans)."""
-    import threading
-
-    with contextlib.suppress(Exception):
-        import warp as wp
-
-        wp.config.quiet = True
-
-    def watch():
-        while True:
-            time.sleep(0.5)
-            if os.getppid() != parent_pid:
-                os._exit(0)
-
-    threading.Thread(target=watch, daemon=True, name="warpmuscle-parent-watch").start()
-
-
 def _run_inprocess(jobs, payload, on_done, quiet):
     for job in jobs:
         on_done(job, run_job(payload(job, not quiet)))
@@ -172,14 +155,11 @@ def _run_inprocess(jobs, payload, on_done, quiet):
 
 def _run_pool(jobs, workers, payload, on_done, on_died):
     import collections
-    import multiprocessing
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures import FIRST_COMPLETED, wait
     from concurrent.futures.process import BrokenProcessPool
 
-    ctx = multiprocessing.get_context("spawn")
-
     def pool(n):
-        return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),))
+        return process_pool(n)
 
     queue = collections.deque(jobs)
     ex = pool(workers)
