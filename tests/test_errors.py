@@ -317,3 +317,15 @@ def test_attachments_next_to_each_other_are_refused():
     near = np.argsort(np.linalg.norm(m.vertices - m.vertices[k], axis=1))[1]
     with pytest.raises(AttachmentError, match="apart"):
         preprocess_ids(m, [k], [near])
+
+
+def test_scene_info_warns_about_an_attachment_in_the_middle_of_a_muscle():
+    """An area at an end passes; a patch in the middle of the muscle is reported."""
+    from warpmuscle.cli.scene import attachment_position_warning
+
+    v, _ = capsule(length=200.0, radius=10.0, n_around=16, n_along=40)
+    v = v * 1e-3
+    end = np.flatnonzero(v[:, 2] > v[:, 2].max() - 0.01)
+    mid = np.flatnonzero(np.abs(v[:, 2] - v[:, 2].mean()) < 0.005)
+    assert attachment_position_warning(v, end) == ""
+    assert "not at an end of the muscle" in attachment_position_warning(v, mid)

@@ -95,7 +95,35 @@ def handle_info(args) -> int:
               f"n_fibres={m.params.n_fibres}, mesh_connections={m.params.mesh_connections}")
         print(f"  {'':14s} crosses: {', '.join(crossing) or 'none'}; may touch: {', '.join(reach) or 'none'}"
               + (f"; path from {m.source} ({len(m.path)} points)" if m.path else ""))
+        for side, ids in (("origin", o), ("insertion", i)):
+            warning = attachment_position_warning(mesh.vertices, ids)
+            if warning:
+                print(f"  {'':14s} WARNING: the {side} area {warning}")
     return 0
+
+
+#: an attachment area whose centre lies further than this fraction of the muscle's length from
+#: both ends is reported by `scene info`
+MID_MUSCLE_FRACTION = 0.25
+
+
+def attachment_position_warning(vertices, ids) -> str:
+    """'' when the area's centre lies near an end of the muscle (along its principal axis), else why
+    not: an area in the middle of a muscle is usually a rule that selected the wrong bone feature."""
+    v = np.asarray(vertices, float)
+    if len(ids) == 0:
+        return "is empty"
+    c = v.mean(axis=0)
+    axis = np.linalg.svd(v - c, full_matrices=False)[2][0]
+    t = (v - c) @ axis
+    lo, hi = float(t.min()), float(t.max())
+    tc = float(np.mean(t[np.asarray(ids)]))
+    frac = min(tc - lo, hi - tc) / max(hi - lo, 1e-12)
+    if frac > MID_MUSCLE_FRACTION:
+        return (f"({len(ids)} vertices) is centred {frac:.0%} of the muscle's length from its nearest end "
+                f"({(min(tc - lo, hi - tc)) * 1e3:.0f} mm of {(hi - lo) * 1e3:.0f} mm): not at an end of the "
+                "muscle; check the attachment rule")
+    return ""
 
 
 def handle_render(args) -> int:
