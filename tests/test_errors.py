@@ -329,3 +329,46 @@ def test_scene_info_warns_about_an_attachment_in_the_middle_of_a_muscle():
     mid = np.flatnonzero(np.abs(v[:, 2] - v[:, 2].mean()) < 0.005)
     assert attachment_position_warning(v, end) == ""
     assert "not at an end of the muscle" in attachment_position_warning(v, mid)
+
+
+def test_a_dropped_mesh_component_is_said_in_the_run_output(tmp_path, capsys):
+    """keep_largest dropping a piece of a muscle mesh is a note in `run`'s output, not silent."""
+    import textwrap
+
+    v, f = capsule(length=200.0, radius=15.0, n_around=12, n_along=12)
+    trimesh.Trimesh(v + [0, 0, 120.0], f).export(tmp_path / "upper.stl")
+    trimesh.Trimesh(v - [0, 0, 120.0], f).export(tmp_path / "lower.stl")
+    mv, mf = capsule(length=180.0, radius=8.0, n_around=16, n_along=24)
+    sv, sf = capsule(length=10.0, radius=2.0, n_around=6, n_along=4)
+    trimesh.Trimesh(np.vstack([mv + [30.0, 0, 0], sv + [60.0, 0, 0]]), np.vstack([mf, sf + len(mv)]),
+                    process=False).export(tmp_path / "muscle.stl")
+    (tmp_path / "s.toml").write_text(textwrap.dedent("""
+        [scene]
+        name = "pieces"
+        units = "mm"
+        [bodies.upper]
+        mesh = "upper.stl"
+        [bodies.lower]
+        mesh = "lower.stl"
+        parent = "upper"
+        [joints.hinge]
+        body = "lower"
+        anchor = [0, 0, 0]
+        axis = [0, 1, 0]
+        range_deg = [0, 90]
+        [sweeps.flexion]
+        joint = "hinge"
+        range_deg = [0, 60]
+        step_deg = 20
+        [muscles.m]
+        mesh = "muscle.stl"
+        keep_largest = true
+        origin = { body = "upper", end = "max", distance = 10, axis = [0, 0, 1] }
+        insertion = { body = "lower", end = "min", distance = 10, axis = [0, 0, 1] }
+        n_slices = 6
+        n_fibres = 9
+    """))
+    rc = main(["run", "--scene", str(tmp_path / "s.toml"), "--thresholds", "5", "--cache-dir", str(tmp_path / "c"),
+               "-o", str(tmp_path / "r.h5"), "-q", "--set", "sweep.max_substeps=400"])
+    out = capsys.readouterr().out
+    assert rc in (0, 1) and "note: m: its mesh had 2 connected components" in out, out

@@ -41,6 +41,7 @@ class StudyResult:
     output: str | None = None
     resumed: tuple = ()  #: sweeps read from a checkpoint instead of simulated
     surfaces: dict = field(default_factory=dict)  #: {muscle: (faces, 3) triangles of its simulated surface}
+    notes: list = field(default_factory=list)  #: what intake changed that a reader should know (dropped components)
 
     def moment_arms(self, muscle: str, sweep: str, line: str, method: str = "fd_poly"):
         """(angles [rad], moment arm [m]) of a line; ``line="fibres"`` gives (frames, n_fibres)."""
@@ -163,8 +164,11 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
     finally:
         bar.close()
     surfaces = {m: fibres[m].mesh.faces for m in muscles}
+    notes = [f"{m}: its mesh had {len(r.components)} connected components; keep_largest kept the largest "
+             f"({r.faces} faces) and dropped {r.component_faces_dropped} faces"
+             for m in muscles if (r := fibres[m].mesh.report).component_faces_dropped]
     out = {label: StudyResult(scene=sc.name, analyses={}, frames={}, metrics=[], timings=dict(shared),
-                              surfaces=surfaces) for label in variants}
+                              surfaces=surfaces, notes=list(notes)) for label in variants}
     resumed = []
     for sw in sweeps:
         got = checkpoint.load(sw) if checkpoint is not None else None
@@ -219,6 +223,7 @@ def _merge(parts: list) -> StudyResult:
         out.frames.update(r.frames)
         out.metrics += r.metrics
         out.surfaces.update(r.surfaces)
+        out.notes += [n for n in r.notes if n not in out.notes]
         resumed += list(r.resumed)
         for k, v in r.timings.items():
             out.timings[k] = out.timings.get(k, 0.0) + v if k in ("preprocess_s", "total_s") else v

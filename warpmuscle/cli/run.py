@@ -102,6 +102,8 @@ def handle(args) -> int:
     print(f"wrote {args.output}: {len(res.analyses)} muscle-sweeps, {frames} muscle-frames in {wall:.1f} s "
           f"({frames / max(wall, 1e-9):.1f} muscle-frames/s)"
           + (f"; resumed {', '.join(res.resumed)} from an interrupted run" if res.resumed else ""))
+    for note in res.notes:
+        print(f"note: {note}")
     problems = status_lines(res.status())
     for line in problems:
         print(line)
