@@ -71,7 +71,9 @@ class Joint:
             raise ParameterError(f"joint '{self.name}': a coupled joint needs both coupled_to and polynomial")
         lo, hi = self.range
         if not lo <= hi:
-            raise ParameterError(f"joint '{self.name}': range {self.range} is empty")
+            shown = (f"[{np.rad2deg(lo):g}, {np.rad2deg(hi):g}] deg" if self.type == "hinge"
+                     else f"[{float(lo):g}, {float(hi):g}] m")
+            raise ParameterError(f"joint '{self.name}': range {shown} is empty (the lower limit must come first)")
 
 
 @dataclass
@@ -145,7 +147,9 @@ class Skeleton:
             if name in seen:
                 return
             if name in stack:
-                raise ParameterError(f"body '{name}': parent chain forms a cycle")
+                chain = " -> ".join([*stack[stack.index(name):], name])
+                raise ParameterError(f"body '{name}': parent chain forms a cycle ({chain}); one of these bodies "
+                                     "must have another parent")
             b = self.bodies[name]
             if b.parent is not None:
                 visit(b.parent, stack + (name,))
