@@ -64,3 +64,12 @@ def angle_at(a, p, b):
     """Angle [rad] at p between p->a and p->b."""
     u, v = a - p, b - p
     return np.arccos(np.clip(u @ v / np.linalg.norm(u) / np.linalg.norm(v), -1, 1))
+
+
+def box_mesh(lo, hi):
+    """(vertices (8, 3), faces (12, 3)) of the box [lo, hi] [m]."""
+    import trimesh
+
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    m = trimesh.creation.box(bounds=np.stack([lo, hi]))
+    return np.asarray(m.vertices), np.asarray(m.faces)

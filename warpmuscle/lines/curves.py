@@ -10,7 +10,7 @@ from .bezier import bernstein_matrix, bezier_segments, fit_bezier_controls
 from .geometry import _closest_fraction, _point_at_fraction, _to_local, arc_fractions, polyline_lengths
 from .inputs import Kinematics, MuscleFrames
 
-__all__ = ["ActionLine"]
+__all__ = ["ActionLine", "nearest_bodies", "frozen_bodies"]
 
 
 @dataclass
@@ -36,6 +36,11 @@ class ActionLine:
         Line lengths [m].
     info : dict
         Extras (Bezier ``segments``, adaptive ``via_point_count`` (F,), ``blown_up``, ...).
+    fd_lengths : (F, B) float or None
+        The lengths whose differences along the sweep give the finite-difference moment arms
+        (default ``lengths``). The improved adaptive line sets its topology-continuous length here:
+        each step's length change is taken with the topology before that step's rules, so merges
+        and splits add no jump (see :func:`~.improved.adaptive_lines`).
     """
 
     name: str
@@ -45,6 +50,7 @@ class ActionLine:
     weights: np.ndarray | None = None
     lengths: np.ndarray | None = None
     info: dict = field(default_factory=dict)
+    fd_lengths: np.ndarray | None = None
 
     def __post_init__(self):
         if self.lengths is None:
@@ -70,17 +76,55 @@ def _arc_bodies(points, origin: int = 0, insertion: int = 1):
     return np.where(arc_fractions(points) <= 0.5, origin, insertion)
 
 
+def nearest_bodies(kin: Kinematics, muscle: MuscleFrames, points, at: str = "rest") -> np.ndarray:
+    """Index into ``muscle.body_names`` of the bone whose surface is nearest each point.
+
+    Parameters
+    ----------
+    points : (k, 3) float at the rest pose (``at="rest"``) or (F, ..., 3) at the sweep's frames
+        (``at="frames"``) [m].
+
+    Returns
+    -------
+    (k,) or (F, ...) int
+    """
+    surf, idx = muscle.bone_surfaces()
+    p = np.asarray(points, float)
+    if at == "rest":
+        R, t = kin.rest_stack(surf.names)
+        extra = p.ndim - 1
+    elif at == "frames":
+        R, t = kin.frame_stack(surf.names)  # (nb, F, ...)
+        extra = p.ndim - 2
+    else:
+        raise ValueError(f"at must be 'rest' or 'frames', got {at!r}")
+    R = R.reshape(R.shape[:-2] + (1,) * extra + (3, 3))
+    t = t.reshape(t.shape[:-1] + (1,) * extra + (3,))
+    return idx[surf.nearest(p, R, t)]
+
+
+def frozen_bodies(kin: Kinematics, muscle: MuscleFrames, points) -> np.ndarray:
+    """Bone of each point of deformable polylines ``points`` (F, ..., P, 3) for the fixed-topology method:
+    the nearest bone surface at that frame with ``muscle.bones``, else the half-arc-length rule; the
+    first point is always on the origin bone (0) and the last on the insertion bone (1)."""
+    if not muscle.bones:
+        return _arc_bodies(points)
+    b = nearest_bodies(kin, muscle, points, at="frames")
+    b[..., 0], b[..., -1] = 0, 1
+    return b
+
+
 def _rest_centroid_path(muscle: MuscleFrames) -> np.ndarray:
     """Rest fibre-centroid path (S, 3): origin centroid, interior slice centroids, insertion centroid."""
     c = muscle.rest_fibre_nodes.mean(axis=1)
     return np.concatenate([muscle.rest_origin_centroid[None], c[1:-1], muscle.rest_insertion_centroid[None]])
 
 
-def _slice_line(centres, muscle: MuscleFrames, name: str, body_names) -> ActionLine:
+def _slice_line(kin, centres, muscle: MuscleFrames, name: str, body_names) -> ActionLine:
     """Deformable line ``origin centroid -> centres[:, 1:-1] -> insertion centroid`` (centres (F, S, 3))."""
     pts = np.concatenate([muscle.origin_centroid[:, None], centres[:, 1:-1], muscle.insertion_centroid[:, None]],
                          axis=1)
-    return _single(pts, _arc_bodies(pts), name, body_names, deformable=True)
+    return _single(pts, frozen_bodies(kin, muscle, pts), name, body_names, deformable=True)
 
 
 def _bone_fixed_world(kin: Kinematics, bodies, body_idx, local):
@@ -102,7 +146,10 @@ def _bezier_line(kin, muscle, degree, body_names, tol):
     path = _rest_centroid_path(muscle)
     ctrl = fit_bezier_controls(path, degree)
     inner = ctrl[1:-1]
-    body_idx = np.where(_closest_fraction(path, inner) <= 0.5, 0, 1)
+    if muscle.bones:
+        body_idx = nearest_bodies(kin, muscle, inner)
+    else:
+        body_idx = np.where(_closest_fraction(path, inner) <= 0.5, 0, 1)
     local = _fix_at_rest(kin, body_names, body_idx, inner)
     inner_w = _bone_fixed_world(kin, body_names, body_idx, local)
     carriers = np.concatenate([muscle.origin_centroid[:, None], inner_w, muscle.insertion_centroid[:, None]], axis=1)
@@ -130,7 +177,10 @@ def _via_line(kin, muscle, body_names):
         names = list(body_names)
         path = _rest_centroid_path(muscle)
         rest = np.stack([_point_at_fraction(path, 1 / 3), _point_at_fraction(path, 2 / 3)])
-        idx = np.array([0, 1])  # 1/3 is nearer the origin, 2/3 nearer the insertion (by arc length)
+        if muscle.bones:
+            idx = nearest_bodies(kin, muscle, rest)
+        else:
+            idx = np.array([0, 1])  # 1/3 is nearer the origin, 2/3 nearer the insertion (by arc length)
         local, auto = _fix_at_rest(kin, names, idx, rest), True
     w = _bone_fixed_world(kin, names, idx, local)
     pts = np.concatenate([muscle.origin_centroid[:, None], w, muscle.insertion_centroid[:, None]], axis=1)

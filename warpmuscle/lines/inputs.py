@@ -163,6 +163,17 @@ class MuscleFrames:
         The scene's via points for the ``via_points`` line; chosen automatically when None.
     name : str
         Muscle name (for tables).
+    bones : dict, optional
+        ``{body: (vertices (n, 3) [m] in the body's own frame, faces (m, 3) int)}``: the bones the
+        muscle can reach (its origin and insertion bones among them; the study passes the scene's
+        ``reachable_bones`` with ``scene.bone_mesh``). With them every bone-fixed point is given to
+        the bone whose surface is nearest when the point is made (automatic via points, Bezier
+        control points, the improved adaptive line's via points, the frozen points of fixed
+        topology); without them the older rules apply (half arc length between the origin and the
+        insertion bone) and the improved adaptive line is not computed. Poses come from
+        :class:`Kinematics`, which must give every one of these bodies.
+    bone_spacing : float
+        Surface sample spacing of the nearest-bone queries [m] (:class:`~.bones.BoneSurfaces`).
     """
 
     origin_body: str
@@ -179,6 +190,9 @@ class MuscleFrames:
     rest_template_centre: np.ndarray | None = None
     via_points: list | None = None
     name: str = "muscle"
+    bones: dict | None = None
+    bone_spacing: float = 1.5e-3
+    _surfaces: object = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         self.origin_centroid = np.asarray(self.origin_centroid, float)
@@ -203,6 +217,8 @@ class MuscleFrames:
             self.contour_points = [np.asarray(c, float) for c in self.contour_points]
             if len(self.contour_points) != self.fibre_nodes.shape[1]:
                 raise ParameterError(f"muscle '{self.name}': contour_points needs one array per slice")
+        if self.bones is not None:
+            self.bones = {b: (np.asarray(v, float), np.asarray(f, int)) for b, (v, f) in self.bones.items()}
 
     @property
     def frames(self) -> int:
@@ -213,3 +229,22 @@ class MuscleFrames:
     def slices(self) -> int:
         """Number of slices S."""
         return self.fibre_nodes.shape[1]
+
+    @property
+    def body_names(self) -> list:
+        """Bodies a line of this muscle may use: origin, insertion, then the other ``bones``."""
+        ends = [self.origin_body, self.insertion_body]
+        return ends + [b for b in (self.bones or {}) if b not in ends]
+
+    def bone_surfaces(self):
+        """(BoneSurfaces over the bodies of ``bones``, their indices (nb,) into :attr:`body_names`), cached;
+        None when the muscle has no ``bones``."""
+        if not self.bones:
+            return None
+        if self._surfaces is None:
+            from .bones import BoneSurfaces
+
+            surf = BoneSurfaces.from_meshes(self.bones, self.bone_spacing)
+            names = self.body_names
+            self._surfaces = (surf, np.array([names.index(b) for b in surf.names]))
+        return self._surfaces

@@ -1,0 +1,53 @@
+"""Nearest bone surface (warpmuscle.lines.bones): sampled distances against trimesh's exact ones."""
+
+import numpy as np
+import trimesh
+
+from warpmuscle import lines as L
+from warpmuscle.lines.bones import surface_samples
+
+
+def test_sampled_surface_distance_is_within_its_error_bound_of_the_exact_distance():
+    """KD-tree distances to a sampled icosphere and box are at most spacing/sqrt(3) above trimesh's exact
+    closest-point distances (and never below them by more than rounding)."""
+    rng = np.random.default_rng(4)
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.03)
+    box = trimesh.creation.box(extents=[0.08, 0.02, 0.03])
+    box.apply_translation([0.07, 0.0, 0.0])
+    bones = {"a": (sphere.vertices, sphere.faces), "b": (box.vertices, box.faces)}
+    spacing = 2e-3
+    surf = L.BoneSurfaces.from_meshes(bones, spacing=spacing)
+    p = rng.uniform([-0.06, -0.05, -0.05], [0.14, 0.05, 0.05], size=(3000, 3))
+    eye = np.broadcast_to(np.eye(3), (2, 3, 3))
+    d = surf.distances(p, eye, np.zeros((2, 3)))
+    for k, m in enumerate((sphere, box)):
+        exact = np.abs(trimesh.proximity.closest_point(m, p)[1])
+        err = d[:, k] - exact
+        assert err.min() > -1e-12 and err.max() <= spacing / np.sqrt(3)
+        assert err.max() > 0.2 * spacing / np.sqrt(3)  # the bound is near-tight, not vacuous
+    np.testing.assert_array_equal(surf.nearest(p, eye, np.zeros((2, 3))), d.argmin(axis=1))
+
+
+def test_nearest_follows_each_bone_pose():
+    """Moving a bone moves its surface: a point near the moved box is given to the box."""
+    box = trimesh.creation.box(extents=[0.02, 0.02, 0.02])
+    bones = {"a": (box.vertices, box.faces), "b": (box.vertices, box.faces)}
+    surf = L.BoneSurfaces.from_meshes(bones)
+    R = np.broadcast_to(np.eye(3), (2, 2, 3, 3))
+    t = np.array([[[0.0, 0, 0], [0.0, 0, 0]], [[0.2, 0, 0], [-0.2, 0, 0]]])  # b at +0.2 then at -0.2
+    p = np.array([[0.19, 0, 0], [0.19, 0, 0]])  # one point per pose
+    np.testing.assert_array_equal(surf.nearest(p, R, t), [1, 0])
+
+
+def test_surface_samples_are_no_further_apart_than_the_spacing():
+    """Every point of a large triangle lies within spacing/sqrt(3) of a sample."""
+    from scipy.spatial import cKDTree
+
+    V = np.array([[0, 0, 0], [0.1, 0, 0], [0.02, 0.07, 0]], float)
+    s = surface_samples(V, np.array([[0, 1, 2]]), 3e-3)
+    rng = np.random.default_rng(0)
+    u, v = rng.uniform(size=(2, 5000))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    q = V[0] + u[:, None] * (V[1] - V[0]) + v[:, None] * (V[2] - V[0])
+    assert cKDTree(s).query(q)[0].max() <= 3e-3 / np.sqrt(3)

@@ -1,0 +1,156 @@
+"""Nearest bone surface of points: which bone a via point, a control point or a frozen point goes in.
+
+A point is given to the bone whose *surface* is closest at the frame the point is created (thesis
+Section 7: "even better could be if the via point would attach to the bone closest to the via
+point"). Each bone's surface is sampled once in its own body frame (its vertices plus points on
+every triangle, no two neighbouring samples further apart than ``spacing``) and put in a KD-tree; a
+query moves the points into each bone's frame and takes the nearest sample. The distance error is
+at most the distance from a triangle point to its nearest sample: under ``spacing / sqrt(3)`` for
+the barycentric grid used (1.5 mm -> 0.87 mm bound; measured against trimesh's exact closest point
+in ``tests/lines/test_bones.py``); the bone chosen can differ from the exact choice only where two
+surfaces are within that of being equally near, where either is as good.
+
+:meth:`BoneSurfaces.nearest` first asks coarse trees (``coarse_spacing``, 8 mm): a bone whose coarse
+distance minus the coarse error bound exceeds the smallest coarse distance cannot be nearest, and
+only points left with two or more candidate bones go to the fine trees, with the search cut at that
+smallest coarse distance plus the fine error bound.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ParameterError
+
+__all__ = ["BoneSurfaces", "surface_samples"]
+
+
+def surface_samples(vertices, faces, spacing: float) -> np.ndarray:
+    """Points on a triangle mesh (k, 3): its vertices and a barycentric grid on every triangle.
+
+    A triangle whose longest edge is ``e`` gets ``n = ceil(e / spacing)`` divisions per edge, so
+    neighbouring grid points are at most ``spacing`` apart [m].
+    """
+    V = np.asarray(vertices, float)
+    Fc = np.asarray(faces, int)
+    if V.ndim != 2 or V.shape[1] != 3 or Fc.ndim != 2 or Fc.shape[1] != 3:
+        raise ParameterError("bone meshes must be vertices (n, 3) and triangle faces (m, 3)")
+    if spacing <= 0:
+        raise ParameterError(f"surface sample spacing must be positive, got {spacing}")
+    a, b, c = V[Fc[:, 0]], V[Fc[:, 1]], V[Fc[:, 2]]
+    e = np.max(np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
+                         np.linalg.norm(a - c, axis=1)]), axis=0)
+    n = np.maximum(np.ceil(e / spacing).astype(int), 1)
+    out = [V]
+    for k in np.unique(n):
+        if k < 2:
+            continue
+        i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+        keep = (i + j <= k) & ~(((i == 0) & (j == 0)) | ((i == k) & (j == 0)) | ((i == 0) & (j == k)))
+        u, v = i[keep] / k, j[keep] / k  # barycentric weights of b and c
+        m = n == k
+        A, B, C = a[m], b[m], c[m]
+        pts = A[:, None] + u[None, :, None] * (B - A)[:, None] + v[None, :, None] * (C - A)[:, None]
+        out.append(pts.reshape(-1, 3))
+    return np.concatenate(out)
+
+
+@dataclass
+class BoneSurfaces:
+    """KD-trees of bone surfaces, each in its bone's body frame.
+
+    Attributes
+    ----------
+    names : list of str
+        The bones, in the order of the distance columns.
+    spacing : float
+        Sample spacing [m] (the distance error is under ``spacing / sqrt(3)``).
+    """
+
+    names: list
+    trees: list
+    spacing: float
+    coarse: list
+    coarse_spacing: float
+
+    @classmethod
+    def from_meshes(cls, bones: dict, spacing: float = 1.5e-3, coarse_spacing: float = 8e-3) -> "BoneSurfaces":
+        """From ``{bone: (vertices (n, 3) [m] in the bone's frame, faces (m, 3))}``."""
+        from scipy.spatial import cKDTree
+
+        names = list(bones)
+        if not names:
+            raise ParameterError("bone proximity needs at least one bone mesh")
+        trees = [cKDTree(surface_samples(*bones[b], spacing)) for b in names]
+        coarse = [cKDTree(surface_samples(*bones[b], coarse_spacing)) for b in names]
+        return cls(names, trees, float(spacing), coarse, float(coarse_spacing))
+
+    def _local(self, k, p, R, t):
+        """Bone ``k``'s body-frame coordinates (N, 3) of world points p (..., 3): ``R^T (p - t)``."""
+        Rk, tk = np.asarray(R[k]), np.asarray(t[k])
+        if Rk.ndim == 2:
+            return ((p - tk) @ Rk).reshape(-1, 3)
+        # frames first, singleton axes in between: one (F, m, 3) @ (F, 3, 3) product
+        F = Rk.shape[0]
+        if Rk.shape[1:-2] == (1,) * (Rk.ndim - 3) and p.shape[0] == F:
+            d = (p - tk).reshape(F, -1, 3)
+            return np.matmul(d, Rk.reshape(F, 3, 3)).reshape(-1, 3)
+        return np.matmul((p - tk)[..., None, :], Rk)[..., 0, :].reshape(-1, 3)
+
+    def distances(self, points, R, t) -> np.ndarray:
+        """Distance [m] of world points to every bone's surface.
+
+        Parameters
+        ----------
+        points : (..., 3) float
+            World points [m].
+        R, t : (nb, ..., 3, 3), (nb, ..., 3)
+            Each bone's world pose for every point (broadcast against ``points``' batch shape),
+            ``x_world = R @ x_body + t``, bones in the order of ``names``.
+
+        Returns
+        -------
+        (..., nb) float
+        """
+        p = np.asarray(points, float)
+        out = np.empty(p.shape[:-1] + (len(self.names),))
+        for k, tree in enumerate(self.trees):
+            out[..., k] = tree.query(self._local(k, p, np.asarray(R), np.asarray(t)))[0].reshape(p.shape[:-1])
+        return out
+
+    def nearest(self, points, R, t) -> np.ndarray:
+        """Index into ``names`` of the nearest bone surface of each point (...,) (arguments as
+        :meth:`distances`); equal to ``distances(...).argmin(-1)``, in two stages (module docstring)."""
+        p = np.asarray(points, float)
+        nb = len(self.names)
+        local = [self._local(k, p, R, t) for k in range(nb)]
+        if nb == 1:
+            return np.zeros(p.shape[:-1], int)
+        err = self.coarse_spacing / np.sqrt(3.0)
+        # coarse distances, searched only out to `reach` (fast); rows whose answer may lie further
+        # are searched again without the cut
+        reach = 0.03
+        dc = np.stack([self.coarse[k].query(local[k], distance_upper_bound=reach)[0] for k in range(nb)], axis=1)
+        best = dc.min(axis=1)
+        far = np.flatnonzero(best > reach - err)
+        if len(far):
+            for k in range(nb):
+                m = far[~np.isfinite(dc[far, k])]
+                if len(m):
+                    dc[m, k] = self.coarse[k].query(local[k][m])[0]
+            best = dc.min(axis=1)
+        cand = dc - err <= best[:, None]
+        out = dc.argmin(axis=1)
+        amb = np.flatnonzero(cand.sum(axis=1) > 1)
+        fine_err = self.spacing / np.sqrt(3.0) + 1e-9
+        if len(amb):
+            df = np.full((len(amb), nb), np.inf)
+            for k in range(nb):
+                m = cand[amb, k]
+                if m.any():
+                    q = self.trees[k].query(local[k][amb[m]], distance_upper_bound=best[amb[m]].max() + fine_err)[0]
+                    df[np.flatnonzero(m), k] = q
+            out[amb] = df.argmin(axis=1)
+        return out.reshape(p.shape[:-1])
