@@ -44,8 +44,8 @@ def test_angle_change_over_threshold_splits_at_segment_midpoints_on_the_same_bon
     kin = hinge_kin(ang)
     path = np.array([[-0.1, 0, 0], [-0.05, 0.05, 0], [0.05, 0.05, 0], [0.1, 0, 0]])  # two 90-deg corners
     m = path_muscle(kin, path)
-    res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(5,)))
-    ln = res.lines["adaptive_5deg"]
+    res = L.adaptive_lines_thesis(kin, m, L.AdaptiveSettings(thresholds_deg=(5,)))
+    ln = res.lines["adaptive_thesis_5deg"]
     np.testing.assert_array_equal(ln.carrier_body[0, 0, :4], [0, 0, 1, 1])  # first half ground, second half arm
     np.testing.assert_array_equal(res.via_point_count[0], [2, 4])
     assert res.splits[0, 1] == 2 and res.merges[0, 1] == 0
@@ -67,7 +67,7 @@ def test_split_compares_with_the_starting_angle_not_the_previous_frame():
     path = np.array([[-0.1, 0, 0], [-0.02, 0.04, 0], [0.1, 0, 0]])  # one via point, on the ground
     m = path_muscle(kin, path)
     T = 3.0
-    res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(T,)))
+    res = L.adaptive_lines_thesis(kin, m, L.AdaptiveSettings(thresholds_deg=(T,)))
     I = m.insertion_centroid
     a = np.array([angle_at(path[0], path[1], I[f]) for f in range(kin.frames)])
     assert np.abs(np.diff(a)).max() < T * DEG
@@ -112,11 +112,11 @@ def test_split_then_merge_in_a_sweep_restores_the_bone_fixed_point():
     kin = hinge_kin(ang)                              # frame 2: the child next to the arm turns < 5 deg
     m = path_muscle(kin, np.stack([O0, p, I0]))
     for restore in (True, False):
-        res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,), merge_restores_split=restore))
+        res = L.adaptive_lines_thesis(kin, m, L.AdaptiveSettings(thresholds_deg=(4,), merge_restores_split=restore))
         np.testing.assert_array_equal(res.splits[0], [0, 1, 0])
         np.testing.assert_array_equal(res.merges[0], [0, 0, 1])
         np.testing.assert_array_equal(res.via_point_count[0], [1, 2, 1])
-        ln = res.lines["adaptive_4deg"]
+        ln = res.lines["adaptive_thesis_4deg"]
         assert ln.carrier_body[2, 0, 1] == 0          # the bone is regained either way
         I1 = m.insertion_centroid[1]
         want = p if restore else (O0 + 2 * p + I1) / 4  # exact / thesis midpoint of the two children
@@ -130,11 +130,11 @@ def test_via_point_blow_up_is_capped_and_flagged():
     path = np.array([[-0.1, 0, 0], [-0.04, 0.03, 0], [0.04, 0.03, 0], [0.1, 0, 0]])
     m = path_muscle(kin, path)
     s = L.AdaptiveSettings(thresholds_deg=(0.5, 30), merge_below_deg=0.0, merge_above_deg=180.0, max_via_points=20)
-    res = L.adaptive_lines(kin, m, s)
+    res = L.adaptive_lines_thesis(kin, m, s)
     assert res.blown_up.tolist() == [True, False]
     assert res.via_point_count.max() <= 20 and res.via_point_count[0].max() == 20
     assert 0 < res.blowup_frame[0] < kin.frames - 1 and res.blowup_frame[1] == -1
-    assert res.lines["adaptive_0.5deg"].info["blown_up"]
+    assert res.lines["adaptive_thesis_0.5deg"].info["blown_up"]
     # frozen after the blow-up: the count stays put
     assert (res.via_point_count[0, res.blowup_frame[0]:] == 20).all()
     # the per-frame rule cap flags too
@@ -148,11 +148,11 @@ def test_all_thresholds_in_one_pass_equal_separate_runs():
     kin = hinge_kin(ang)
     s = np.linspace(0, 1, 8)
     m = path_muscle(kin, np.stack([-0.1 + 0.2 * s, 0.05 * np.sin(np.pi * s) + 0.01 * np.sin(5 * s), 0 * s], -1))
-    both = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(2, 7)))
+    both = L.adaptive_lines_thesis(kin, m, L.AdaptiveSettings(thresholds_deg=(2, 7)))
     for k, T in enumerate((2, 7)):
-        one = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(T,)))
+        one = L.adaptive_lines_thesis(kin, m, L.AdaptiveSettings(thresholds_deg=(T,)))
         np.testing.assert_array_equal(both.via_point_count[k], one.via_point_count[0])
-        a, b = both.lines[f"adaptive_{T}deg"], one.lines[f"adaptive_{T}deg"]
+        a, b = both.lines[f"adaptive_thesis_{T}deg"], one.lines[f"adaptive_thesis_{T}deg"]
         np.testing.assert_array_equal(a.carriers, b.carriers)
     assert (np.diff(both.via_point_count, axis=1) != 0).any()  # topology does change in this sweep
 
@@ -163,8 +163,8 @@ def test_fixed_topology_and_virtual_work_stay_smooth_where_fd_spikes():
     kin = hinge_kin(ang)
     path = np.array([[-0.10, 0, 0], [-0.04, 0.03, 0], [0.04, 0.03, 0], [0.10, 0, 0]])
     m = path_muscle(kin, path)
-    res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(3,)))
-    ln = res.lines["adaptive_3deg"]
+    res = L.adaptive_lines_thesis(kin, m, L.AdaptiveSettings(thresholds_deg=(3,)))
+    ln = res.lines["adaptive_thesis_3deg"]
     changes = np.flatnonzero(np.diff(res.via_point_count[0]))
     assert len(changes) >= 3 and 0 < changes[0] < kin.frames - 2
     fd = L.moment_arm_fd(ln.lengths, ang)[:, 0]

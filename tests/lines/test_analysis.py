@@ -21,16 +21,18 @@ def analysis():
 
 
 def test_every_line_type_is_computed_with_the_right_shapes(analysis):
-    """All line types and adaptive thresholds exist; lengths are (F, B) with B = n_fibres for the fibres."""
+    """All line types and the thesis line's thresholds exist (no bones: no improved line); lengths are
+    (F, B) with B = n_fibres for the fibres."""
     kin, m, an = analysis
-    names = list(L.LINE_TYPES) + [f"adaptive_{T}deg" for T in L.DEFAULT_THRESHOLDS_DEG]
+    names = list(L.LINE_TYPES) + [f"adaptive_thesis_{T}deg" for T in L.DEFAULT_THRESHOLDS_DEG]
     assert list(an.lines) == names
     for name, ln in an.lines.items():
         assert ln.lengths.shape == (kin.frames, 16 if name == "fibres" else 1)
         for meth in L.MOMENT_ARM_METHODS:
             assert an.moment_arms[name][meth].shape == ln.lengths.shape
-    assert an.adaptive.via_point_count.shape == (len(L.DEFAULT_THRESHOLDS_DEG), kin.frames)
-    assert (an.adaptive.via_point_count[:, 0] == m.slices - 2).all()
+    assert an.adaptive is None
+    assert an.adaptive_thesis.via_point_count.shape == (len(L.DEFAULT_THRESHOLDS_DEG), kin.frames)
+    assert (an.adaptive_thesis.via_point_count[:, 0] == m.slices - 2).all()
 
 
 def test_rigidly_moving_lines_give_the_same_moment_arm_by_all_methods(analysis):
@@ -38,8 +40,9 @@ def test_rigidly_moving_lines_give_the_same_moment_arm_by_all_methods(analysis):
     kin, m, an = analysis
     for name in L.LINE_TYPES:
         d = an.moment_arms[name]
-        np.testing.assert_allclose(d["fixed_topology"], d["virtual_work"], atol=1e-8)
-        np.testing.assert_allclose(d["fd"], d["virtual_work"], atol=1e-4)  # FD error O(dq^2), dq = 1 deg
+        vw = L.moment_arm_virtual_work(an.lines[name], kin)
+        np.testing.assert_allclose(d["fixed_topology"], vw, atol=1e-8)
+        np.testing.assert_allclose(d["fd"], vw, atol=1e-4)  # FD error O(dq^2), dq = 1 deg
 
 
 def test_batched_fibres_equal_one_fibre_at_a_time(analysis):
@@ -48,21 +51,23 @@ def test_batched_fibres_equal_one_fibre_at_a_time(analysis):
     fib = an.lines["fibres"]
     for j in (0, 7, 15):
         one = L.ActionLine("one", fib.carriers[:, j:j + 1], fib.carrier_body[:, j:j + 1], fib.body_names)
-        np.testing.assert_allclose(L.moment_arm_virtual_work(one, kin)[:, 0], an.moment_arms["fibres"]["virtual_work"][:, j],
+        np.testing.assert_allclose(L.moment_arm_fixed_topology(one, kin)[:, 0], an.moment_arms["fibres"]["fixed_topology"][:, j],
                                    atol=1e-15)
 
 
 def test_table_has_the_columns_and_one_row_per_line_and_method(analysis):
-    """The metrics table has the required columns, in cm, for every non-reference line and method."""
+    """The metrics table has the required columns, in cm, for every non-reference line and method, each
+    scored against the fibres' smoothed finite-difference moment arm whatever the line's method."""
     kin, m, an = analysis
     rows = an.table()
     cols = {"muscle", "joint", "line", "method", "rms_cm", "std_cm", "in_range", "max_jump_cm"}
     assert all(cols <= set(r) for r in rows)
     assert len(rows) == (len(an.lines) - 1) * len(L.MOMENT_ARM_METHODS)
-    r = next(r for r in rows if r["line"] == "straight" and r["method"] == "virtual_work")
-    ref = L.line_metrics(an.moment_arms["straight"]["virtual_work"][:, 0], an.moment_arms["fibres"]["virtual_work"])
-    assert r["muscle"] == "test_muscle" and r["joint"] == "hinge"
-    np.testing.assert_allclose(r["rms_cm"], 100 * ref["rms"])
+    for method in L.MOMENT_ARM_METHODS:
+        r = next(r for r in rows if r["line"] == "straight" and r["method"] == method)
+        ref = L.line_metrics(an.moment_arms["straight"][method][:, 0], an.moment_arms["fibres"]["fd_poly"])
+        assert r["muscle"] == "test_muscle" and r["joint"] == "hinge"
+        np.testing.assert_allclose([r["rms_cm"], r["rms_sum_cm"]], [100 * ref["rms"], 100 * ref["rms_sum"]])
     assert "max_via_points" in next(r for r in rows if r["line"].startswith("adaptive"))
 
 

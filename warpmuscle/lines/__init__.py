@@ -79,19 +79,28 @@ the origin bone if its arc-length fraction along its own polyline (for fibres: a
 
 from __future__ import annotations
 
-from .adaptive import AdaptiveResult, AdaptiveSettings, adaptive_lines, apply_adaptive_rules, via_point_angles
+from .adaptive import AdaptiveResult, AdaptiveSettings, adaptive_lines_thesis, apply_adaptive_rules, via_point_angles
 from .analysis import LineAnalysis, analyse_muscle, compute_action_lines
 from .bezier import bernstein_matrix, bezier_segments, fit_bezier_controls
+from .bones import BoneSurfaces
 from .constants import (COMMON_LINES, DEFAULT_THRESHOLDS_DEG, DEFORMABLE_LINES, LINE_TYPES, MOMENT_ARM_METHODS,
-                        SIGN_CONVENTION, adaptive_line_name)
-from .curves import ActionLine
+                        REFERENCE, SIGN_CONVENTION, adaptive_line_name, adaptive_threshold)
+from .curves import ActionLine, nearest_bodies
+from .improved import adaptive_lines, apply_improved_rules
 from .geometry import arc_fractions, polyline_lengths
 from .inputs import Kinematics, MuscleFrames
-from .metrics import line_metrics, metrics_table
+from .metrics import line_metrics, metrics_table, reference_moment_arms
 from .moment_arms import (compute_moment_arms, moment_arm_fd, moment_arm_fixed_topology, moment_arm_virtual_work,
                           smooth_poly)
 
 __all__ = [
+    "REFERENCE",
+    "BoneSurfaces",
+    "nearest_bodies",
+    "adaptive_threshold",
+    "adaptive_lines_thesis",
+    "apply_improved_rules",
+    "reference_moment_arms",
     "COMMON_LINES",
     "DEFORMABLE_LINES",
     "adaptive_line_name",

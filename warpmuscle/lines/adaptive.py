@@ -1,4 +1,12 @@
-"""The adaptive action line (thesis 4.3, 6.1.2): via points merged and split by angle rules."""
+"""The thesis's adaptive action line (thesis 4.3, 6.1.2): via points merged and split by angle rules.
+
+:func:`adaptive_lines_thesis` keeps the thesis's rules exactly (lines ``adaptive_thesis_<T>deg``);
+its choices where the thesis is silent (starting bones by half arc length, a merged point on the
+origin-side point's bone, rules from frame 1 on) are what make it fail on long muscles: on the
+default scene's sartorius (hip) points out to 0.97 of the length ride on the pelvis and the moment
+arm has the wrong sign. :mod:`.improved` gives every via point the nearest bone instead
+(``adaptive_<T>deg``). :class:`AdaptiveSettings` serves both.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +20,8 @@ from .curves import ActionLine
 from .geometry import _to_local, arc_fractions
 from .inputs import Kinematics, MuscleFrames
 
-__all__ = ["AdaptiveSettings", "AdaptiveResult", "via_point_angles", "apply_adaptive_rules", "adaptive_lines"]
+__all__ = ["AdaptiveSettings", "AdaptiveResult", "via_point_angles", "apply_adaptive_rules",
+           "adaptive_lines_thesis"]
 
 
 @dataclass(frozen=True)
@@ -39,7 +48,22 @@ class AdaptiveSettings:
         changed since), restore the split via point exactly (its bone and body-frame position,
         with a new starting angle) instead of placing the midpoint of the two. Default False (the
         thesis' midpoint rule, which regains the via-point count and bone but puts the point at
-        ``(A + 2p + B) / 4`` for a split point ``p`` between neighbours ``A`` and ``B``).
+        ``(A + 2p + B) / 4`` for a split point ``p`` between neighbours ``A`` and ``B``). Thesis line only.
+
+    The improved line (:func:`~.improved.adaptive_lines`) also reads:
+
+    reproject : bool
+        Move every via point, each frame before the rules, to its nearest point on that frame's
+        fibre-centroid line (keeping its bone and its place in the topology). Default False.
+    from_rest : bool
+        Start at the rest pose (the via points are the rest fibre-centroid points) and run the rules
+        through the approach from the rest angle to the first frame's angle in steps of at most
+        ``approach_step_deg`` (default True); False starts at frame 0 like the thesis line.
+    approach_step_deg : float
+        Largest joint step [deg] of the approach (and of the steps between frames, with ``substep``).
+    substep : bool
+        Also run the rules at intermediate poses between consecutive frames (bones only, no
+        re-projection there), so a large frame step does not apply many rules in one pose.
     """
 
     thresholds_deg: tuple = DEFAULT_THRESHOLDS_DEG
@@ -49,6 +73,10 @@ class AdaptiveSettings:
     max_ops_per_frame: int = 10000
     adapt_first_frame: bool = False
     merge_restores_split: bool = False
+    reproject: bool = False
+    from_rest: bool = True
+    approach_step_deg: float = 1.0
+    substep: bool = False
 
     def __post_init__(self):
         if len(self.thresholds_deg) == 0 or min(self.thresholds_deg) <= 0:
@@ -57,6 +85,8 @@ class AdaptiveSettings:
             raise ParameterError("need 0 <= merge_below_deg < merge_above_deg <= 180")
         if self.max_via_points < 1 or self.max_ops_per_frame < 1:
             raise ParameterError("max_via_points and max_ops_per_frame must be positive")
+        if not self.approach_step_deg > 0:
+            raise ParameterError(f"approach_step_deg must be positive, got {self.approach_step_deg}")
 
 
 def via_point_angles(origin, vias, insertion) -> np.ndarray:
@@ -103,7 +133,7 @@ class _ViaState:
 def apply_adaptive_rules(world, body, start, origin, insertion, threshold, *, merge_below=np.deg2rad(5.0),
                          merge_above=np.deg2rad(175.0), max_via_points=1000, max_ops=10000, ids=None,
                          next_id=None, split_parents=None, to_local=None, to_world=None):
-    """Apply the adaptive line's merge and split rules at one frame until none applies.
+    """Apply the thesis adaptive line's merge and split rules at one frame until none applies.
 
     Order within a frame: each step recomputes all angles; if any via point is nearly folded or
     nearly straight (angle < ``merge_below`` or > ``merge_above``), the first such one (counting
@@ -208,7 +238,7 @@ class AdaptiveResult:
     ----------
     thresholds_deg : (n_T,) float
     lines : dict
-        ``{"adaptive_<T>deg": ActionLine}``.
+        ``{"adaptive_thesis_<T>deg": ActionLine}`` or ``{"adaptive_<T>deg": ActionLine}``.
     via_point_count : (n_T, F) int
         Via points after the rules at each frame.
     merges, splits : (n_T, F) int
@@ -228,9 +258,10 @@ class AdaptiveResult:
     blowup_frame: np.ndarray
 
 
-def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSettings = AdaptiveSettings(),
-                   initial_via_points=None) -> AdaptiveResult:
-    """Run the adaptive action line for every threshold in one pass over the frames.
+def adaptive_lines_thesis(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSettings = AdaptiveSettings(),
+                          initial_via_points=None) -> AdaptiveResult:
+    """Run the thesis's adaptive action line for every threshold in one pass over the frames
+    (lines ``adaptive_thesis_<T>deg``).
 
     Start (frame 0): the via points are the interior fibre-centroid slice points of frame 0 (the
     origin and insertion centroids are the fixed ends); a via point whose arc-length fraction along
@@ -332,8 +363,8 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
             n = len(rec_w[k][f])
             car[f, 0, :n], car[f, 0, n:] = rec_w[k][f], rec_w[k][f][-1]
             cb[f, 0, :n], cb[f, 0, n:] = rec_b[k][f], 1
-        name = adaptive_line_name(T[k])
+        name = adaptive_line_name(T[k], thesis=True)
         lines[name] = ActionLine(name, car, cb, list(names),
-                                 info={"threshold_deg": float(T[k]), "via_point_count": count[k].copy(),
+                                 info={"threshold_deg": float(T[k]), "thesis": True, "via_point_count": count[k].copy(),
                                        "blown_up": bool(blown[k]), "blowup_frame": int(blow_frame[k])})
     return AdaptiveResult(T, lines, count, merges, splits, blown, blow_frame)

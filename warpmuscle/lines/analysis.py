@@ -8,9 +8,10 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import ParameterError, suggest
-from .adaptive import AdaptiveResult, AdaptiveSettings, adaptive_lines
+from .adaptive import AdaptiveResult, AdaptiveSettings, adaptive_lines_thesis
 from .constants import DEFAULT_THRESHOLDS_DEG, LINE_TYPES, MOMENT_ARM_METHODS
-from .curves import ActionLine, _arc_bodies, _bezier_line, _single, _slice_line, _via_line
+from .curves import ActionLine, _bezier_line, _single, _slice_line, _via_line, frozen_bodies
+from .improved import adaptive_lines
 from .inputs import Kinematics, MuscleFrames
 from .metrics import metrics_table
 from .moment_arms import compute_moment_arms
@@ -34,22 +35,26 @@ def compute_action_lines(kin: Kinematics, muscle: MuscleFrames, *, thresholds_de
     bezier_tol : float
         Length tolerance of the Bezier polylines [m].
     lines : sequence of str, optional
-        Subset of ``LINE_TYPES`` plus ``"adaptive"`` (default: all available).
+        Subset of ``LINE_TYPES`` plus ``"adaptive"`` (the improved line, computed only when the
+        muscle has ``bones``) and ``"adaptive_thesis"`` (default: all available).
 
     Returns
     -------
     lines : dict
-        ``{name: ActionLine}`` in the order of ``LINE_TYPES``, then ``adaptive_<T>deg``.
-    adaptive : AdaptiveResult or None
+        ``{name: ActionLine}`` in the order of ``LINE_TYPES``, then ``adaptive_<T>deg``, then
+        ``adaptive_thesis_<T>deg``.
+    adaptive : dict
+        ``{"adaptive": AdaptiveResult or None, "adaptive_thesis": AdaptiveResult or None}``.
     """
     if kin.frames != muscle.frames:
         raise ParameterError(f"muscle '{muscle.name}' has {muscle.frames} frames, kinematics {kin.frames}")
-    want = set(LINE_TYPES + ("adaptive",)) if lines is None else set(lines)
-    unknown = want - set(LINE_TYPES + ("adaptive",))
+    known = LINE_TYPES + ("adaptive", "adaptive_thesis")
+    want = set(known) if lines is None else set(lines)
+    unknown = want - set(known)
     if unknown:
         u = sorted(unknown)[0]
-        raise ParameterError(f"unknown line type '{u}'{suggest(u, LINE_TYPES + ('adaptive',))}")
-    names = [muscle.origin_body, muscle.insertion_body]
+        raise ParameterError(f"unknown line type '{u}'{suggest(u, known)}")
+    names = muscle.body_names
     if muscle.origin_body == muscle.insertion_body:
         raise ParameterError(f"muscle '{muscle.name}': origin and insertion are on the same body")
     out = {}
@@ -64,19 +69,23 @@ def compute_action_lines(kin: Kinematics, muscle: MuscleFrames, *, thresholds_de
         out["cubic"] = _bezier_line(kin, muscle, 3, names, bezier_tol)
     if "fibres" in want:
         car = np.swapaxes(muscle.fibre_nodes, 1, 2)  # (F, n_fibres, S, 3)
-        out["fibres"] = ActionLine("fibres", car.copy(), _arc_bodies(car), list(names), info={"deformable": True})
+        out["fibres"] = ActionLine("fibres", car.copy(), frozen_bodies(kin, muscle, car), list(names),
+                                   info={"deformable": True})
     if "contour_centre" in want and muscle.contour_points is not None:
         cc = np.stack([c.mean(axis=1) for c in muscle.contour_points], axis=1)  # (F, S, 3)
-        out["contour_centre"] = _slice_line(cc, muscle, "contour_centre", names)
+        out["contour_centre"] = _slice_line(kin, cc, muscle, "contour_centre", names)
     if "fibre_centroid" in want:
-        out["fibre_centroid"] = _slice_line(muscle.fibre_nodes.mean(axis=2), muscle, "fibre_centroid", names)
+        out["fibre_centroid"] = _slice_line(kin, muscle.fibre_nodes.mean(axis=2), muscle, "fibre_centroid", names)
     if "template_centre" in want and muscle.template_centre is not None:
-        out["template_centre"] = _slice_line(muscle.template_centre, muscle, "template_centre", names)
-    res = None
-    if "adaptive" in want:
-        settings = adaptive if adaptive is not None else AdaptiveSettings(thresholds_deg=tuple(thresholds_deg))
-        res = adaptive_lines(kin, muscle, settings)
-        out.update(res.lines)
+        out["template_centre"] = _slice_line(kin, muscle.template_centre, muscle, "template_centre", names)
+    res = {"adaptive": None, "adaptive_thesis": None}
+    settings = adaptive if adaptive is not None else AdaptiveSettings(thresholds_deg=tuple(thresholds_deg))
+    if "adaptive" in want and muscle.bones:
+        res["adaptive"] = adaptive_lines(kin, muscle, settings)
+        out.update(res["adaptive"].lines)
+    if "adaptive_thesis" in want:
+        res["adaptive_thesis"] = adaptive_lines_thesis(kin, muscle, settings)
+        out.update(res["adaptive_thesis"].lines)
     return out, res
 
 
@@ -94,6 +103,9 @@ class LineAnalysis:
     moment_arms : dict
         ``{name: {method: (F, B)}}`` [m], OpenSim sign (``SIGN_CONVENTION``).
     adaptive : AdaptiveResult or None
+        The improved adaptive line (None without ``MuscleFrames.bones``).
+    adaptive_thesis : AdaptiveResult or None
+        The thesis's adaptive line.
     """
 
     muscle: str
@@ -102,9 +114,11 @@ class LineAnalysis:
     lines: dict
     moment_arms: dict
     adaptive: AdaptiveResult | None = None
+    adaptive_thesis: AdaptiveResult | None = None
 
     def table(self) -> list:
-        """:func:`metrics_table` of this analysis."""
+        """:func:`metrics_table` of this analysis: every line and method against the fibres'
+        tendon-excursion moment arm (:func:`~.metrics.reference_moment_arms`)."""
         return metrics_table(self.moment_arms, muscle=self.muscle, joint=self.joint,
                              info={k: v.info for k, v in self.lines.items()})
 
@@ -123,4 +137,4 @@ def analyse_muscle(kin: Kinematics, muscle: MuscleFrames, *, thresholds_deg=DEFA
     ls, res = compute_action_lines(kin, muscle, thresholds_deg=thresholds_deg, adaptive=adaptive,
                                    bezier_tol=bezier_tol, lines=lines)
     ma = compute_moment_arms(ls, kin, h=h, degree=degree, methods=methods)
-    return LineAnalysis(muscle.name, kin.joint, kin.angles.copy(), ls, ma, res)
+    return LineAnalysis(muscle.name, kin.joint, kin.angles.copy(), ls, ma, res["adaptive"], res["adaptive_thesis"])

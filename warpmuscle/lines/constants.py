@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 __all__ = ["SIGN_CONVENTION", "LINE_TYPES", "COMMON_LINES", "DEFORMABLE_LINES", "DEFAULT_THRESHOLDS_DEG",
-           "MOMENT_ARM_METHODS", "adaptive_line_name"]
+           "MOMENT_ARM_METHODS", "REFERENCE", "adaptive_line_name",
+           "adaptive_threshold"]
 
 SIGN_CONVENTION = ("moment arm r = -dL/dq [m] (OpenSim); positive when shortening the line "
                    "increases q. The thesis reported +dl/dtheta in cm, i.e. -100 * r.")
@@ -20,13 +21,34 @@ DEFORMABLE_LINES = ("contour_centre", "fibre_centroid", "template_centre")
 
 DEFAULT_THRESHOLDS_DEG = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 15, 20)
 
-#: moment-arm methods in the tables: FD raw, FD smoothed (thesis "Poly"), fixed topology, virtual work
-MOMENT_ARM_METHODS = ("fd", "fd_poly", "fixed_topology", "virtual_work")
+#: moment-arm methods of the lines in the tables: finite differences along the sweep (raw), the same
+#: smoothed by a degree-4 polynomial (thesis "Poly"), fixed topology (points frozen in their bones, bones
+#: moved by +-h). The virtual-work formula is the same computation as fixed topology and serves as its
+#: test (:func:`~.moment_arms.moment_arm_virtual_work`), not as a method of its own.
+MOMENT_ARM_METHODS = ("fd", "fd_poly", "fixed_topology")
+
+#: the ground truth every line and method is scored against: the fibres' tendon-excursion moment arm,
+#: each fibre's FD moment arm smoothed by the degree-4 polynomial, mean over fibres
+REFERENCE = ("fibres", "fd_poly")
 
 _EPS = 1e-15
 
 
-def adaptive_line_name(threshold_deg) -> str:
-    """The adaptive line's name at a threshold [deg]: ``adaptive_3deg``, ``adaptive_2.5deg``."""
+def adaptive_line_name(threshold_deg, thesis: bool = False) -> str:
+    """The adaptive line's name at a threshold [deg]: ``adaptive_3deg``, ``adaptive_2.5deg`` (the improved
+    line), ``adaptive_thesis_3deg`` (the thesis's rules, ``thesis=True``)."""
     T = float(threshold_deg)
-    return f"adaptive_{int(T)}deg" if T == int(T) else f"adaptive_{T:g}deg"
+    t = f"{int(T)}" if T == int(T) else f"{T:g}"
+    return f"adaptive_{'thesis_' if thesis else ''}{t}deg"
+
+
+def adaptive_threshold(name: str):
+    """(threshold [deg], thesis?) of an adaptive line's name, or None for any other line."""
+    if not (name.startswith("adaptive_") and name.endswith("deg")):
+        return None
+    body = name[len("adaptive_"):-len("deg")]
+    thesis = body.startswith("thesis_")
+    try:
+        return float(body[len("thesis_"):] if thesis else body), thesis
+    except ValueError:
+        return None

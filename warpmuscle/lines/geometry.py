@@ -73,3 +73,22 @@ def _apply_per_body(points, body, A, c):
 def _to_local(R, t, p):
     """Body-frame coordinates of world points p (..., 3) for a pose R (3, 3), t (3,)."""
     return (p - t) @ R
+
+
+def closest_points_on_polyline(path, q) -> np.ndarray:
+    """Nearest point (k, 3) of polyline ``path`` (P, 3) to each of ``q`` (k, 3) [m]."""
+    path = np.asarray(path, float)
+    q = np.asarray(q, float).reshape(-1, 3)
+    a, b = path[:-1], path[1:]
+    d = b - a
+    dd = np.maximum((d * d).sum(-1), _EPS)
+    w = np.clip(((q[:, None, :] - a) * d).sum(-1) / dd, 0.0, 1.0)  # (k, P-1)
+    x = a + w[..., None] * d
+    j = np.linalg.norm(q[:, None, :] - x, axis=-1).argmin(axis=1)
+    return x[np.arange(len(q)), j]
+
+
+def distance_to_polyline(path, q) -> np.ndarray:
+    """Distance [m] (k,) of each of ``q`` (k, 3) to polyline ``path`` (P, 3)."""
+    q = np.asarray(q, float).reshape(-1, 3)
+    return np.linalg.norm(q - closest_points_on_polyline(path, q), axis=-1)

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ParameterError
+from .constants import REFERENCE
 
-__all__ = ["line_metrics", "metrics_table"]
+__all__ = ["line_metrics", "reference_moment_arms", "metrics_table"]
 
 
 def line_metrics(moment_arm, fibre_moment_arms) -> dict:
@@ -17,7 +18,7 @@ def line_metrics(moment_arm, fibre_moment_arms) -> dict:
     moment_arm : (F,) float
         The line's moment arm [m].
     fibre_moment_arms : (F, n_fibres) float
-        The fibres' moment arms by the same method [m].
+        The fibres' moment arms [m] (the reference: their tendon-excursion moment arms).
 
     Returns
     -------
@@ -48,38 +49,50 @@ def line_metrics(moment_arm, fibre_moment_arms) -> dict:
     }
 
 
-def metrics_table(moment_arms: dict, *, muscle: str = "muscle", joint: str = "joint",
-                  reference: str = "fibres", info: dict | None = None) -> list:
-    """One row per (line, method) comparing the line with the fibres by the same method.
+def reference_moment_arms(moment_arms: dict, reference=REFERENCE) -> np.ndarray:
+    """The fibres' tendon-excursion moment arms (F, n_fibres) [m]: each simulated fibre's length
+    differentiated along the sweep and smoothed by the degree-4 polynomial (``REFERENCE``, the
+    thesis's "Poly" curves); their mean over fibres is the ground truth of every score."""
+    line, method = reference
+    if line not in moment_arms or method not in moment_arms[line]:
+        raise ParameterError(f"metrics need the '{line}' moment arms by '{method}'")
+    return np.asarray(moment_arms[line][method])
+
+
+def metrics_table(moment_arms: dict, *, muscle: str = "muscle", joint: str = "joint", reference=REFERENCE,
+                  info: dict | None = None) -> list:
+    """One row per (line, method), every one scored against the same ground truth.
+
+    The reference is independent of the line's method: the fibres' tendon-excursion moment arm
+    (:func:`reference_moment_arms`), so the columns are comparable (fixed topology of a line is
+    scored against the same curve as its finite differences).
 
     Parameters
     ----------
     moment_arms : dict
-        ``{line: {method: (F, B)}}`` from :func:`compute_moment_arms`; must hold ``reference``.
+        ``{line: {method: (F, B)}}`` from :func:`compute_moment_arms`; must hold the reference.
     muscle, joint : str
         Labels for the rows.
-    reference : str
-        The ground-truth line (its own rows are omitted).
+    reference : (line, method)
+        The ground truth (default ``REFERENCE``); that line's own rows are omitted.
     info : dict, optional
         ``{line: ActionLine.info}``; adaptive lines add ``max_via_points`` and ``blown_up``.
 
     Returns
     -------
     list of dict
-        Columns ``muscle, joint, line, method, rms_cm, std_cm, in_range, max_jump_cm`` (cm, the
-        moment arms' OpenSim sign), plus ``rms_sum_cm`` (the thesis' sum form, see
-        :func:`line_metrics`) and ``n_frames``.
+        Columns ``muscle, joint, line, method``, ``rms_cm`` (root mean square of the error over
+        frames), ``rms_sum_cm`` (the thesis's root-sum-square, ``sqrt(sum err^2)``, labelled as such),
+        ``std_cm``, ``in_range`` (against the fibres' [min, max] of the reference method),
+        ``max_jump_cm`` (largest frame-to-frame change of the line's moment arm), ``n_frames``.
     """
-    if reference not in moment_arms:
-        raise ParameterError(f"metrics need the '{reference}' moment arms")
+    ref = reference_moment_arms(moment_arms, reference)
     rows = []
     for name, by_method in moment_arms.items():
-        if name == reference:
+        if name == reference[0]:
             continue
         for method, r in by_method.items():
-            if method not in moment_arms[reference]:
-                continue
-            m = line_metrics(np.asarray(r)[:, 0] if np.ndim(r) == 2 else r, moment_arms[reference][method])
+            m = line_metrics(np.asarray(r)[:, 0] if np.ndim(r) == 2 else r, ref)
             row = {"muscle": muscle, "joint": joint, "line": name, "method": method,
                    "rms_cm": 100 * m["rms"], "std_cm": 100 * m["std"], "in_range": m["in_range"],
                    "max_jump_cm": 100 * m["max_jump"], "rms_sum_cm": 100 * m["rms_sum"], "n_frames": m["n_frames"]}

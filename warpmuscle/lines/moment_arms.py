@@ -83,7 +83,8 @@ def moment_arm_fixed_topology(line: ActionLine, kin: Kinematics, h: float = 1e-4
     At every frame the carriers are fixed in their bones (``line.carrier_body``), the bones are
     moved to the poses at ``q +- h`` through ``Kinematics.poses``, and
     ``r = -(L(q + h) - L(q - h)) / (2 h)`` [m] (the thesis' ``+dl/dtheta`` with the sign flipped).
-    Deformable lines use the per-frame arc-length attachment described in the module docstring;
+    Deformable lines freeze each frame's points in the bone :func:`~.curves.frozen_bodies` gives
+    (the nearest bone surface at that frame with ``MuscleFrames.bones``, else half arc length);
     Bezier lines move their control points and resample the curve with the same segments.
 
     Parameters
@@ -111,6 +112,9 @@ def moment_arm_fixed_topology(line: ActionLine, kin: Kinematics, h: float = 1e-4
 
 def moment_arm_virtual_work(line: ActionLine, kin: Kinematics, h: float = 1e-4) -> np.ndarray:
     """Analytic virtual-work moment arm of the frozen point set, OpenSim sign.
+
+    The same quantity as :func:`moment_arm_fixed_topology` (the derivative of the frozen length),
+    computed analytically: kept as that method's test, not as a method of the tables.
 
     With ``e_k`` the unit vector of segment ``k`` of the polyline, each point ``i`` carries the unit
     tension ``u_out - u_in = e_i - e_{i-1}`` (zero beyond the ends), and
@@ -148,8 +152,8 @@ def compute_moment_arms(lines: dict, kin: Kinematics, *, h: float = 1e-4, degree
     -------
     dict
         ``{line: {method: (F, B) array}}`` with methods among ``MOMENT_ARM_METHODS``: ``fd`` (raw
-        finite differences along the sweep), ``fd_poly`` (``fd`` smoothed by a ``degree``
-        polynomial), ``fixed_topology`` and ``virtual_work``.
+        finite differences along the sweep, of ``ActionLine.fd_lengths`` where a line sets them),
+        ``fd_poly`` (``fd`` smoothed by a ``degree`` polynomial) and ``fixed_topology``.
     """
     bad = [m for m in methods if m not in MOMENT_ARM_METHODS]
     if bad:
@@ -158,14 +162,12 @@ def compute_moment_arms(lines: dict, kin: Kinematics, *, h: float = 1e-4, degree
     for name, line in lines.items():
         d = {}
         if "fd" in methods or "fd_poly" in methods:
-            fd = moment_arm_fd(line.lengths, kin.angles)
+            fd = moment_arm_fd(line.lengths if line.fd_lengths is None else line.fd_lengths, kin.angles)
             if "fd" in methods:
                 d["fd"] = fd
             if "fd_poly" in methods:
                 d["fd_poly"] = smooth_poly(fd, kin.angles, degree)
         if "fixed_topology" in methods:
             d["fixed_topology"] = moment_arm_fixed_topology(line, kin, h)
-        if "virtual_work" in methods:
-            d["virtual_work"] = moment_arm_virtual_work(line, kin, h)
         out[name] = d
     return out

@@ -1,0 +1,126 @@
+"""The improved adaptive line (warpmuscle.lines.improved): nearest-bone via points, symmetric rules,
+the approach from rest, and moment arms that do not jump at a topology change."""
+
+import numpy as np
+
+from warpmuscle import lines as L
+
+from .helpers import DEG, box_mesh, hinge_kin, path_muscle
+
+# a hinge about z through the origin: ground bone on the left (x < -5 mm), arm bone on the right
+BONES = {"ground": box_mesh([-0.15, -0.03, -0.01], [-0.005, 0.0, 0.01]),
+         "arm": box_mesh([0.005, -0.03, -0.01], [0.15, 0.0, 0.01])}
+
+
+def bony_muscle(kin, path):
+    m = path_muscle(kin, path)
+    m.bones = BONES
+    return m
+
+
+def test_merge_gives_the_merged_point_the_nearer_bone_and_the_moment_arm_stays_continuous():
+    """A ground via point becomes straight as the arm turns and merges with the arm via point: the thesis
+    puts the midpoint on the ground (origin side), the improved line on the arm, whose surface is nearer.
+    The improved line's moment arm (FD of the topology-continuous length, and fixed topology) changes by
+    under 2.5 mm at the merge (the two lines differ by the 5-deg bend the merge removes); the thesis
+    line's FD jumps by over 20 times that, and its midpoint on the wrong bone turns the moment arm's trend
+    (over 1 cm off by the end)."""
+    O, I = np.array([-0.1, 0.02, 0.0]), np.array([0.1, 0.02, 0.0])
+    v2 = np.array([0.08, 0.03, 0.0])                   # on the arm
+    v1 = 0.5 * (O + v2) + np.array([0.0, 0.008, 0.0])  # on the ground, above the line O -> v2
+    ang = np.arange(0.0, 20.01, 0.5) * DEG
+    kin = hinge_kin(ang)
+    m = bony_muscle(kin, np.stack([O, v1, v2, I]))
+    s = L.AdaptiveSettings(thresholds_deg=(90,))      # no splits: merges only
+    imp = L.adaptive_lines(kin, m, s).lines["adaptive_90deg"]
+    th = L.adaptive_lines_thesis(kin, m, s).lines["adaptive_thesis_90deg"]
+    count = imp.info["via_point_count"]
+    assert count[0] == 2 and count[-1] == 1
+    f = int(np.flatnonzero(count == 1)[0])              # the merge frame
+    assert 2 < f < kin.frames - 2
+    np.testing.assert_array_equal(th.info["via_point_count"], count)  # same rules, same frame
+    names = imp.body_names
+    assert names[imp.carrier_body[0, 0, 1]] == "ground" and names[imp.carrier_body[0, 0, 2]] == "arm"
+    assert names[imp.carrier_body[f, 0, 1]] == "arm"    # merged point: the nearer surface
+    assert th.body_names[th.carrier_body[f, 0, 1]] == "ground"  # thesis: the origin-side point's bone
+    ma = L.compute_moment_arms({"i": imp, "t": th}, kin, methods=("fd", "fixed_topology"))
+    smooth = lambda r: np.abs(np.diff(r[:, 0], 2)).max()  # second difference: jumps, not slopes
+    for meth in ("fd", "fixed_topology"):
+        assert smooth(ma["i"][meth]) < 2.5e-3, meth
+    assert smooth(ma["t"]["fd"]) > 20 * smooth(ma["i"]["fd"])
+    assert abs(ma["t"]["fixed_topology"][-1, 0] - ma["i"]["fixed_topology"][-1, 0]) > 0.01
+    # the raw length does jump at the merge; the continuous length does not
+    assert abs(np.diff(imp.lengths[:, 0])[f - 1]) > 10 * abs(np.diff(imp.fd_lengths[:, 0])[f - 1] -
+                                                             np.diff(imp.fd_lengths[:, 0])[f - 2])
+
+
+def test_improved_rules_are_symmetric_under_reversing_the_line():
+    """Reversing the line (origin <-> insertion, via points reversed) gives the reversed result."""
+    rng = np.random.default_rng(2)
+    s = np.linspace(0, 1, 9)[1:-1]
+    W = np.stack([-0.1 + 0.2 * s, 0.03 * np.sin(np.pi * s) + rng.normal(scale=0.003, size=7), 0 * s], -1)
+    W[3] = 0.45 * W[2] + 0.55 * W[4]                   # one straight point in the middle
+    O, I = np.array([-0.1, 0, 0.0]), np.array([0.1, 0, 0.0])
+    start = L.via_point_angles(O, W, I) + rng.normal(scale=4 * DEG, size=7)
+    near = lambda p: (np.asarray(p)[:, 0] > 0).astype(int)
+    a = L.apply_improved_rules(W, near(W), start, O, I, 3 * DEG, near)
+    b = L.apply_improved_rules(W[::-1], near(W[::-1]), start[::-1], I, O, 3 * DEG, near)
+    assert a["merges"] >= 1 and a["splits"] >= 1
+    np.testing.assert_allclose(a["world"], b["world"][::-1], atol=1e-15)
+    np.testing.assert_array_equal(a["body"], b["body"][::-1])
+    # the thesis rules are not symmetric here (first rule from the origin, origin-side bone)
+    c = L.apply_adaptive_rules(W, near(W), start, O, I, 3 * DEG)
+    d = L.apply_adaptive_rules(W[::-1], near(W[::-1]), start[::-1], I, O, 3 * DEG)
+    assert len(c["world"]) != len(d["world"]) or not np.allclose(c["world"], d["world"][::-1])
+
+
+def test_rules_run_through_the_approach_from_rest():
+    """A nearly straight muscle (angles 177-179 deg) and a sweep starting 40 deg from rest: the thesis line
+    skips the rules at frame 0, so every merge due lands at frame 1; the improved line applies them from
+    the rest pose on (reported at frame 0), and frame 1 gets at most one rule."""
+    s = np.linspace(0, 1, 9)
+    path = np.stack([-0.1 + 0.2 * s, 0.02 + 0.004 * np.sin(np.pi * s), 0 * s], -1)
+    ang = np.arange(40.0, 60.01, 2.0) * DEG
+    kin = hinge_kin(ang)
+    m = bony_muscle(kin, path)
+    st = L.AdaptiveSettings(thresholds_deg=(3,))
+    th = L.adaptive_lines_thesis(kin, m, st)
+    imp = L.adaptive_lines(kin, m, st)
+    assert th.merges[0, 0] == 0 and th.merges[0, 1] >= 3
+    assert imp.merges[0, 0] >= 3 and imp.merges[0, 1] + imp.splits[0, 1] <= 1
+    # with from_rest=False the improved line starts at frame 0 like the thesis line
+    late = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(3,), from_rest=False))
+    assert late.merges[0, 0] == 0 and late.merges[0, 1] >= 3
+
+
+def test_reprojection_keeps_via_points_on_the_centroid_line_with_their_bones():
+    """With reproject=True every via point, new ones included, lies on that frame's fibre-centroid line."""
+    ang = np.arange(0.0, 30.01, 2.0) * DEG
+    kin = hinge_kin(ang)
+    s = np.linspace(0, 1, 9)
+    m = bony_muscle(kin, np.stack([-0.1 + 0.2 * s, 0.02 + 0.02 * np.sin(np.pi * s), 0 * s], -1))
+    res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,), reproject=True))
+    ln = res.lines["adaptive_4deg"]
+    from warpmuscle.lines.geometry import distance_to_polyline
+
+    for f in range(kin.frames):
+        n = res.via_point_count[0, f]
+        line = np.concatenate([m.origin_centroid[f][None], m.fibre_nodes[f].mean(axis=1)[1:-1],
+                               m.insertion_centroid[f][None]])
+        assert distance_to_polyline(line, ln.carriers[f, 0, 1:n + 1]).max() < 1e-12
+    assert ln.info["reprojected"]
+
+
+def test_improved_line_needs_bones():
+    """Without MuscleFrames.bones the improved line is skipped by the analysis and refused when asked."""
+    import pytest
+
+    from warpmuscle.errors import ParameterError
+
+    kin = hinge_kin(np.arange(0, 10.01, 5) * DEG)
+    m = path_muscle(kin, [[-0.1, 0, 0], [0, 0.02, 0], [0.1, 0, 0]])
+    with pytest.raises(ParameterError, match="bones"):
+        L.adaptive_lines(kin, m)
+    lines, res = L.compute_action_lines(kin, m)
+    assert res["adaptive"] is None and res["adaptive_thesis"] is not None
+    assert not any(L.adaptive_threshold(n) and not L.adaptive_threshold(n)[1] for n in lines)

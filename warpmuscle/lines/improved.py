@@ -1,0 +1,301 @@
+"""The improved adaptive action line (``adaptive_<T>deg``): the thesis's angle rules, every via point
+on the bone whose surface is nearest when it is made.
+
+The thesis's rules (Section 4.3: merge a nearly straight or folded via point with its neighbour into
+their midpoint; split a via point whose angle moved more than ``T`` from its starting angle into the
+midpoints of its two segments) are kept. What changes, and why (measured on the default scene's
+sartorius, hip flexion: with the thesis's choices points out to 0.97 of the length ride on the
+pelvis and the line grows from 57 to 132 cm while the fibres shorten):
+
+- **Bones by proximity.** Every via point, whether a starting point, a merged point or a split
+  child, is fixed in the bone whose surface is nearest at the pose it is made (among the muscle's
+  ``MuscleFrames.bones``), the fix the thesis names in Section 7. The thesis gives starting points
+  by half arc length, a merged point the origin-side point's bone, split children the parent's.
+- **Symmetric merges.** The rule that fires first is the one violated most (largest excess over
+  the straight / folded limit, then over the threshold), not the first from the origin; a merged
+  point pairs with the neighbour nearer to merging itself (the straighter one), then the nearer
+  one. Reversing the line's direction changes nothing.
+- **From the rest pose.** The via points start as the rest fibre-centroid points and the rules run
+  at every step of the approach from the rest angle to the first frame (``approach_step_deg``),
+  so no burst of merges waiting since the rest pose lands in one frame.
+- **Optional re-projection** (``AdaptiveSettings.reproject``): each frame, before the rules, every
+  via point moves to its nearest point on that frame's fibre-centroid line, keeping its bone and
+  its place in the topology; points made by a rule at a frame are placed on that line too
+  (projected midpoints), so they do not slide onto it at the next frame.
+- **Continuous length for finite differences.** Each step's length change is taken with the
+  topology before that step's rules (``ActionLine.fd_lengths``), so a merge or split adds no jump
+  to the FD moment arm; the fixed-topology method uses each frame's post-rule points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import ParameterError
+from .adaptive import AdaptiveResult, AdaptiveSettings, via_point_angles
+from .constants import adaptive_line_name
+from .curves import ActionLine
+from .geometry import closest_points_on_polyline, polyline_lengths
+from .inputs import Kinematics, MuscleFrames
+
+__all__ = ["apply_improved_rules", "adaptive_lines"]
+
+
+def apply_improved_rules(world, body, start, origin, insertion, threshold, nearest, *,
+                         merge_below=np.deg2rad(5.0), merge_above=np.deg2rad(175.0), max_via_points=1000,
+                         max_ops=10000, project=None):
+    """Apply the improved adaptive line's rules at one pose until none applies.
+
+    Each step recomputes all angles. If a via point is nearly straight or folded (angle over
+    ``merge_above`` or under ``merge_below``, and at least two via points), the one with the largest
+    excess is merged into their midpoint with the via-point neighbour nearer to merging itself (larger
+    excess; at equal excess the nearer one); otherwise, if a via
+    point's angle differs from its starting angle by more than ``threshold``, the one with the
+    largest excess is replaced by the midpoints of its two segments. Every new via point goes in
+    the bone ``nearest`` gives for it and takes its angle now as its starting angle.
+
+    Parameters
+    ----------
+    world : (n, 3) float
+        Via points [m], origin to insertion.
+    body : (n,) int
+        Bone of each via point.
+    start : (n,) float
+        Starting angles [rad].
+    origin, insertion : (3,) float
+        Fixed ends [m].
+    threshold : float
+        Split threshold [rad].
+    nearest : callable
+        ``(k, 3) world points -> (k,) int`` bone of the nearest surface at this pose.
+    project : callable, optional
+        ``(k, 3) -> (k, 3)``: where new via points go instead of the midpoints (the re-projection onto
+        the fibre-centroid line, so that a new point does not slide onto it at the next frame).
+
+    Returns
+    -------
+    dict
+        ``world``, ``body``, ``start`` (new arrays), ``merges``, ``splits``, ``ops``, ``blown_up``.
+    """
+    world = np.asarray(world, float).reshape(-1, 3).copy()
+    body = np.asarray(body, int).copy()
+    start = np.asarray(start, float).copy()
+    merges = splits = ops = 0
+    blown = False
+    while True:
+        n = len(world)
+        ang = via_point_angles(origin, world, insertion)
+        excess_m = np.maximum(merge_below - ang, ang - merge_above)
+        straight = (excess_m > 0) & (n >= 2)
+        excess_s = np.abs(ang - start) - threshold
+        changed = excess_s > 0
+        if not (straight.any() or changed.any()):
+            break
+        if ops >= max_ops:
+            blown = True
+            break
+        if straight.any():
+            i = int(np.argmax(np.where(straight, excess_m, -np.inf)))
+            if i == 0:
+                j = 1
+            elif i == n - 1:
+                j = n - 2
+            else:  # the neighbour nearer to merging itself, then the nearer one
+                ep, en = excess_m[i - 1], excess_m[i + 1]
+                if ep != en:
+                    j = i - 1 if ep > en else i + 1
+                else:
+                    dp, dn = np.linalg.norm(world[i] - world[i - 1]), np.linalg.norm(world[i + 1] - world[i])
+                    j = i - 1 if dp <= dn else i + 1
+            a, b = min(i, j), max(i, j)
+            new = 0.5 * (world[a] + world[b])
+            if project is not None:
+                new = project(new[None])[0]
+            nb = int(nearest(new[None])[0])
+            world = np.concatenate([world[:a], new[None], world[b + 1:]])
+            body = np.concatenate([body[:a], [nb], body[b + 1:]])
+            start = np.concatenate([start[:a], [via_point_angles(origin, world, insertion)[a]], start[b + 1:]])
+            merges += 1
+        else:
+            if n + 1 > max_via_points:
+                blown = True
+                break
+            i = int(np.argmax(np.where(changed, excess_s, -np.inf)))
+            prev = origin if i == 0 else world[i - 1]
+            nxt = insertion if i == n - 1 else world[i + 1]
+            m = np.stack([0.5 * (prev + world[i]), 0.5 * (world[i] + nxt)])
+            if project is not None:
+                m = project(m)
+            nb = np.asarray(nearest(m), int)
+            world = np.concatenate([world[:i], m, world[i + 1:]])
+            body = np.concatenate([body[:i], nb, body[i + 1:]])
+            na = via_point_angles(origin, world, insertion)
+            start = np.concatenate([start[:i], na[i:i + 2], start[i + 1:]])
+            splits += 1
+        ops += 1
+    return dict(world=world, body=body, start=start, merges=merges, splits=splits, ops=ops, blown_up=blown)
+
+
+def _schedule(kin: Kinematics, settings: AdaptiveSettings):
+    """Joint values of every step (K,) and the frame each one is (-1 for approach / intermediate steps)."""
+    step = np.deg2rad(settings.approach_step_deg)
+    ang, frame = [], []
+
+    def between(a, b):
+        n = int(np.ceil(abs(b - a) / step - 1e-9))
+        for k in range(1, n):
+            ang.append(a + (b - a) * k / n)
+            frame.append(-1)
+
+    if settings.from_rest:
+        between(float(kin.rest_angle), float(kin.angles[0]))
+    for f, a in enumerate(kin.angles):
+        if f > 0 and settings.substep:
+            between(float(kin.angles[f - 1]), float(a))
+        ang.append(float(a))
+        frame.append(f)
+    return np.array(ang), np.array(frame)
+
+
+def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSettings = AdaptiveSettings()
+                   ) -> AdaptiveResult:
+    """Run the improved adaptive line (module docstring) for every threshold in one pass.
+
+    Needs ``muscle.bones``. All thresholds' via points move with their bones in one batch per step
+    and their angles are tested in one batch; only thresholds where a rule fires go through
+    :func:`apply_improved_rules`.
+
+    Returns
+    -------
+    AdaptiveResult
+        Lines ``adaptive_<T>deg`` whose ``info`` holds ``threshold_deg``, ``via_point_count`` (F,),
+        ``blown_up``, ``blowup_frame``, ``reprojected``; ``fd_lengths`` is the topology-continuous
+        length.
+    """
+    if not muscle.bones:
+        raise ParameterError(f"muscle '{muscle.name}': the improved adaptive line needs the muscle's bones "
+                             "(MuscleFrames.bones = {body: (vertices, faces)}); adaptive_lines_thesis does not")
+    T = np.asarray(settings.thresholds_deg, float)
+    nT, F = len(T), kin.frames
+    names = muscle.body_names
+    surf, col = muscle.bone_surfaces()
+    sched, frame_of = _schedule(kin, settings)
+    K = len(sched)
+    poses = kin.poses_at(sched)
+    R, t = kin._stack(poses, names)  # (nb, K, 3, 3), (nb, K, 3)
+    Rs, ts = R[col], t[col]
+    Rr, tr = kin.rest_stack(names)
+    # the ends: the simulated centroids at frames, carried rigidly from rest in between
+    oloc = (muscle.rest_origin_centroid - tr[0]) @ Rr[0]
+    iloc = (muscle.rest_insertion_centroid - tr[1]) @ Rr[1]
+    O = np.einsum("kij,j->ki", R[0], oloc) + t[0]
+    I = np.einsum("kij,j->ki", R[1], iloc) + t[1]
+    isf = frame_of >= 0
+    O[isf], I[isf] = muscle.origin_centroid[frame_of[isf]], muscle.insertion_centroid[frame_of[isf]]
+    centroid = muscle.fibre_nodes.mean(axis=2)  # (F, S, 3)
+
+    def nearest_at(Rb, tb):
+        return lambda p: col[surf.nearest(p, Rb, tb)]
+
+    if settings.from_rest:
+        v0 = muscle.rest_fibre_nodes.mean(axis=1)[1:-1]
+        O0, I0, R0, t0 = muscle.rest_origin_centroid, muscle.rest_insertion_centroid, Rr, tr
+    else:
+        k0 = int(np.flatnonzero(frame_of == 0)[0])
+        v0 = centroid[0, 1:-1]
+        O0, I0, R0, t0 = O[k0], I[k0], R[:, k0], t[:, k0]
+    b0 = nearest_at(R0[col], t0[col])(v0) if len(v0) else np.zeros(0, int)
+    loc0 = np.einsum("nji,nj->ni", R0[b0], v0 - t0[b0]) if len(v0) else np.zeros((0, 3))
+    ang0 = via_point_angles(O0, v0, I0)
+    L0 = polyline_lengths(np.concatenate([O0[None], v0, I0[None]]))
+    st = [dict(local=loc0.copy(), body=b0.copy(), start=ang0.copy(), world=None, frozen=False) for _ in range(nT)]
+    lo, hi = np.deg2rad(settings.merge_below_deg), np.deg2rad(settings.merge_above_deg)
+    thr = np.deg2rad(T)
+    count = np.zeros((nT, F), int)
+    merges = np.zeros((nT, F), int)
+    splits = np.zeros((nT, F), int)
+    blown = np.zeros(nT, bool)
+    blow_frame = np.full(nT, -1)
+    post = np.full(nT, L0)
+    cont = np.full(nT, L0)  # topology-continuous length
+    rec_w, rec_b = [[None] * F for _ in range(nT)], [[None] * F for _ in range(nT)]
+    rec_c = np.zeros((nT, F))
+    pend_m, pend_s = np.zeros(nT, int), np.zeros(nT, int)
+    for k in range(K):
+        f = int(frame_of[k])
+        sizes = [len(s["local"]) for s in st]
+        tot = sum(sizes)
+        loc = np.concatenate([s["local"] for s in st]) if tot else np.zeros((0, 3))
+        bod = np.concatenate([s["body"] for s in st]).astype(int) if tot else np.zeros(0, int)
+        W = np.einsum("nij,nj->ni", R[bod, k], loc) + t[bod, k]
+        project = None
+        if settings.reproject and f >= 0:
+            line = np.concatenate([O[k][None], centroid[f, 1:-1], I[k][None]])
+            project = lambda q, line=line: closest_points_on_polyline(line, q)
+            if tot:
+                W = project(W)
+                loc = np.einsum("nji,nj->ni", R[bod, k], W - t[bod, k])
+        parts = np.split(W, np.cumsum(sizes)[:-1])
+        lparts = np.split(loc, np.cumsum(sizes)[:-1])
+        for s, w, lc in zip(st, parts, lparts):
+            s["world"], s["local"] = w, lc
+        pre = np.array([polyline_lengths(np.concatenate([O[k][None], w, I[k][None]])) for w in parts])
+        cont += pre - post
+        post = pre.copy()
+        if settings.from_rest or f > 0 or settings.adapt_first_frame:
+            P = np.concatenate([np.concatenate([O[k][None], w, I[k][None]]) for w in parts])
+            inner = np.concatenate([np.arange(1, n + 1) + o for n, o in
+                                    zip(sizes, np.cumsum([0] + [n + 2 for n in sizes[:-1]]))]).astype(int)
+            a, b = P[inner - 1] - P[inner], P[inner + 1] - P[inner]
+            ang = np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), (a * b).sum(-1))
+            ang = np.where((np.linalg.norm(a, axis=-1) < 1e-14) | (np.linalg.norm(b, axis=-1) < 1e-14), np.pi, ang)
+            start = np.concatenate([s["start"] for s in st]) if tot else np.zeros(0)
+            owner = np.repeat(np.arange(nT), sizes)
+            n_of = np.asarray(sizes)[owner]
+            fire = (((ang < lo) | (ang > hi)) & (n_of >= 2)) | (np.abs(ang - start) > thr[owner])
+            near = nearest_at(Rs[:, k], ts[:, k])
+            for j in np.unique(owner[fire]):
+                s = st[j]
+                if s["frozen"]:
+                    continue
+                out = apply_improved_rules(s["world"], s["body"], s["start"], O[k], I[k], thr[j], near,
+                                           merge_below=lo, merge_above=hi, max_via_points=settings.max_via_points,
+                                           max_ops=settings.max_ops_per_frame, project=project)
+                s["world"], s["body"], s["start"] = out["world"], out["body"], out["start"]
+                s["local"] = (np.einsum("nji,nj->ni", R[s["body"], k], s["world"] - t[s["body"], k])
+                              if len(s["world"]) else np.zeros((0, 3)))
+                post[j] = polyline_lengths(np.concatenate([O[k][None], s["world"], I[k][None]]))
+                pend_m[j] += out["merges"]
+                pend_s[j] += out["splits"]
+                if out["blown_up"]:
+                    s["frozen"], blown[j] = True, True
+                    if blow_frame[j] < 0:
+                        blow_frame[j] = max(f, 0)
+        if f >= 0:
+            for j, s in enumerate(st):
+                count[j, f] = len(s["world"])
+                rec_w[j][f] = np.concatenate([O[k][None], s["world"], I[k][None]])
+                rec_b[j][f] = np.concatenate([[0], s["body"], [1]]).astype(int)
+            rec_c[:, f] = cont
+            merges[:, f], splits[:, f] = pend_m, pend_s
+            pend_m[:], pend_s[:] = 0, 0
+
+    lines = {}
+    for j in range(nT):
+        C = max(len(x) for x in rec_w[j])
+        car = np.empty((F, 1, C, 3))
+        cb = np.empty((F, 1, C), int)
+        for f in range(F):
+            n = len(rec_w[j][f])
+            car[f, 0, :n], car[f, 0, n:] = rec_w[j][f], rec_w[j][f][-1]
+            cb[f, 0, :n], cb[f, 0, n:] = rec_b[j][f], 1
+        name = adaptive_line_name(T[j])
+        ln = ActionLine(name, car, cb, list(names),
+                        info={"threshold_deg": float(T[j]), "thesis": False, "via_point_count": count[j].copy(),
+                              "blown_up": bool(blown[j]), "blowup_frame": int(blow_frame[j]),
+                              "reprojected": bool(settings.reproject), "merges": merges[j].copy(),
+                              "splits": splits[j].copy()})
+        # continuous length: equal to the line's length at frame 0, then the topology-safe increments
+        ln.fd_lengths = (rec_c[j] - rec_c[j, 0] + ln.lengths[0, 0])[:, None]
+        lines[name] = ln
+    return AdaptiveResult(T, lines, count, merges, splits, blown, blow_frame)
