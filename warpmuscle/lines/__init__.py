@@ -90,10 +90,16 @@ from .improved import adaptive_lines, apply_improved_rules
 from .geometry import arc_fractions, polyline_lengths
 from .inputs import Kinematics, MuscleFrames
 from .metrics import line_metrics, metrics_table, reference_moment_arms
+from .tables import best_line_grid, best_line_table, format_markdown, goal_count, goal_table
 from .moment_arms import (compute_moment_arms, moment_arm_fd, moment_arm_fixed_topology, moment_arm_virtual_work,
                           smooth_poly)
 
 __all__ = [
+    "best_line_table",
+    "best_line_grid",
+    "goal_table",
+    "goal_count",
+    "format_markdown",
     "REFERENCE",
     "BoneSurfaces",
     "nearest_bodies",

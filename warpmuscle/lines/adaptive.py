@@ -54,16 +54,19 @@ class AdaptiveSettings:
 
     reproject : bool
         Move every via point, each frame before the rules, to its nearest point on that frame's
-        fibre-centroid line (keeping its bone and its place in the topology). Default False.
+        fibre-centroid line (keeping its bone and its place in the topology), and put new via points
+        on it. Default True: on the default scene it meets the goal of issue 12 on 11 of 15
+        muscle-joint pairs at 2 deg, against 1 without it (docs/action_lines.md).
     from_rest : bool
-        Start at the rest pose (the via points are the rest fibre-centroid points) and run the rules
-        through the approach from the rest angle to the first frame's angle in steps of at most
-        ``approach_step_deg`` (default True); False starts at frame 0 like the thesis line.
+        Start at the rest pose (the via points are the rest fibre-centroid points) and run the merge
+        rule through the approach from the rest angle to the first frame's angle in steps of at most
+        ``approach_step_deg`` (default True; splits wait for the simulated frames); False starts at
+        frame 0 like the thesis line.
     approach_step_deg : float
         Largest joint step [deg] of the approach (and of the steps between frames, with ``substep``).
     substep : bool
-        Also run the rules at intermediate poses between consecutive frames (bones only, no
-        re-projection there), so a large frame step does not apply many rules in one pose.
+        Also run the merge rule at intermediate poses between consecutive frames (bones only, no
+        re-projection, no splits there). Default False (measured: no better on the default scene).
     """
 
     thresholds_deg: tuple = DEFAULT_THRESHOLDS_DEG
@@ -73,7 +76,7 @@ class AdaptiveSettings:
     max_ops_per_frame: int = 10000
     adapt_first_frame: bool = False
     merge_restores_split: bool = False
-    reproject: bool = False
+    reproject: bool = True
     from_rest: bool = True
     approach_step_deg: float = 1.0
     substep: bool = False

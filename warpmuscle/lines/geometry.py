@@ -92,3 +92,25 @@ def distance_to_polyline(path, q) -> np.ndarray:
     """Distance [m] (k,) of each of ``q`` (k, 3) to polyline ``path`` (P, 3)."""
     q = np.asarray(q, float).reshape(-1, 3)
     return np.linalg.norm(q - closest_points_on_polyline(path, q), axis=-1)
+
+
+def points_at_fractions(path, fractions) -> np.ndarray:
+    """Points (k, 3) at arc-length fractions (k,) of polyline ``path`` (P, 3)."""
+    s = arc_fractions(path)
+    f = np.asarray(fractions, float)
+    return np.stack([np.interp(f, s, path[:, i]) for i in range(3)], axis=-1)
+
+
+def project_in_order(path, q) -> np.ndarray:
+    """Project an ordered point sequence ``q`` (k, 3) onto polyline ``path`` (P, 3), keeping its order.
+
+    Each point goes to its nearest point on the path; where that would put a point before its
+    predecessor (a curved path, two points near each other) it goes to the predecessor's place
+    instead (running maximum of the arc-length fractions), so the projected sequence never turns
+    back along the path.
+    """
+    q = np.asarray(q, float).reshape(-1, 3)
+    if len(q) == 0:
+        return q.copy()
+    frac = _closest_fraction(np.asarray(path, float), q)
+    return points_at_fractions(path, np.maximum.accumulate(frac))

@@ -15,12 +15,15 @@ pelvis and the line grows from 57 to 132 cm while the fibres shorten):
   the straight / folded limit, then over the threshold), not the first from the origin; a merged
   point pairs with the neighbour nearer to merging itself (the straighter one), then the nearer
   one. Reversing the line's direction changes nothing.
-- **From the rest pose.** The via points start as the rest fibre-centroid points and the rules run
-  at every step of the approach from the rest angle to the first frame (``approach_step_deg``),
-  so no burst of merges waiting since the rest pose lands in one frame.
+- **From the rest pose.** The via points start as the rest fibre-centroid points and the merge rule
+  runs at every step of the approach from the rest angle to the first frame (``approach_step_deg``),
+  so no burst of merges waiting since the rest pose lands in one frame. Splits wait for the
+  simulated frames: they add detail from the muscle's shape, which only the frames know (splitting
+  in the approach, with bones alone, multiplied the piriformis's via points to 971 at 1 deg).
 - **Optional re-projection** (``AdaptiveSettings.reproject``): each frame, before the rules, every
   via point moves to its nearest point on that frame's fibre-centroid line, keeping its bone and
-  its place in the topology; points made by a rule at a frame are placed on that line too
+  its place in the topology (never before its predecessor along the line:
+  :func:`~.geometry.project_in_order`); points made by a rule at a frame are placed on that line too
   (projected midpoints), so they do not slide onto it at the next frame.
 - **Continuous length for finite differences.** Each step's length change is taken with the
   topology before that step's rules (``ActionLine.fd_lengths``), so a merge or split adds no jump
@@ -35,7 +38,7 @@ from ..errors import ParameterError
 from .adaptive import AdaptiveResult, AdaptiveSettings, via_point_angles
 from .constants import adaptive_line_name
 from .curves import ActionLine
-from .geometry import closest_points_on_polyline, polyline_lengths
+from .geometry import closest_points_on_polyline, polyline_lengths, project_in_order
 from .inputs import Kinematics, MuscleFrames
 
 __all__ = ["apply_improved_rules", "adaptive_lines"]
@@ -43,7 +46,7 @@ __all__ = ["apply_improved_rules", "adaptive_lines"]
 
 def apply_improved_rules(world, body, start, origin, insertion, threshold, nearest, *,
                          merge_below=np.deg2rad(5.0), merge_above=np.deg2rad(175.0), max_via_points=1000,
-                         max_ops=10000, project=None):
+                         max_ops=10000, project=None, split=True):
     """Apply the improved adaptive line's rules at one pose until none applies.
 
     Each step recomputes all angles. If a via point is nearly straight or folded (angle over
@@ -52,7 +55,11 @@ def apply_improved_rules(world, body, start, origin, insertion, threshold, neare
     excess; at equal excess the nearer one); otherwise, if a via
     point's angle differs from its starting angle by more than ``threshold``, the one with the
     largest excess is replaced by the midpoints of its two segments. Every new via point goes in
-    the bone ``nearest`` gives for it and takes its angle now as its starting angle.
+    the bone ``nearest`` gives for it and takes its angle now as its starting angle. A point made
+    at this pose takes part in no further rule at this pose (it waits for the next pose), so each
+    call applies at most one rule per via point and cannot undo its own splits (with ``project``
+    a split's children can lie straight on the line); steps stop when no rule applies or at the
+    caps (``blown_up``).
 
     Parameters
     ----------
@@ -82,13 +89,20 @@ def apply_improved_rules(world, body, start, origin, insertion, threshold, neare
     start = np.asarray(start, float).copy()
     merges = splits = ops = 0
     blown = False
+    fresh = np.zeros(len(world), bool)  # made at this pose: left alone until the next one
     while True:
         n = len(world)
         ang = via_point_angles(origin, world, insertion)
         excess_m = np.maximum(merge_below - ang, ang - merge_above)
-        straight = (excess_m > 0) & (n >= 2)
+        ok = ~fresh
+        # a merge needs a via-point neighbour that is not fresh either
+        has_pair = np.zeros(n, bool)
+        if n >= 2:
+            has_pair[:-1] |= ok[1:]
+            has_pair[1:] |= ok[:-1]
+        straight = (excess_m > 0) & ok & has_pair
         excess_s = np.abs(ang - start) - threshold
-        changed = excess_s > 0
+        changed = (excess_s > 0) & ok & split
         if not (straight.any() or changed.any()):
             break
         if ops >= max_ops:
@@ -96,10 +110,10 @@ def apply_improved_rules(world, body, start, origin, insertion, threshold, neare
             break
         if straight.any():
             i = int(np.argmax(np.where(straight, excess_m, -np.inf)))
-            if i == 0:
-                j = 1
-            elif i == n - 1:
-                j = n - 2
+            if i == 0 or not ok[i - 1]:
+                j = i + 1
+            elif i == n - 1 or not ok[i + 1]:
+                j = i - 1
             else:  # the neighbour nearer to merging itself, then the nearer one
                 ep, en = excess_m[i - 1], excess_m[i + 1]
                 if ep != en:
@@ -115,6 +129,7 @@ def apply_improved_rules(world, body, start, origin, insertion, threshold, neare
             world = np.concatenate([world[:a], new[None], world[b + 1:]])
             body = np.concatenate([body[:a], [nb], body[b + 1:]])
             start = np.concatenate([start[:a], [via_point_angles(origin, world, insertion)[a]], start[b + 1:]])
+            fresh = np.concatenate([fresh[:a], [True], fresh[b + 1:]])
             merges += 1
         else:
             if n + 1 > max_via_points:
@@ -131,6 +146,7 @@ def apply_improved_rules(world, body, start, origin, insertion, threshold, neare
             body = np.concatenate([body[:i], nb, body[i + 1:]])
             na = via_point_angles(origin, world, insertion)
             start = np.concatenate([start[:i], na[i:i + 2], start[i + 1:]])
+            fresh = np.concatenate([fresh[:i], [True, True], fresh[i + 1:]])
             splits += 1
         ops += 1
     return dict(world=world, body=body, start=start, merges=merges, splits=splits, ops=ops, blown_up=blown)
@@ -229,13 +245,14 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
         bod = np.concatenate([s["body"] for s in st]).astype(int) if tot else np.zeros(0, int)
         W = np.einsum("nij,nj->ni", R[bod, k], loc) + t[bod, k]
         project = None
+        parts = np.split(W, np.cumsum(sizes)[:-1])
         if settings.reproject and f >= 0:
             line = np.concatenate([O[k][None], centroid[f, 1:-1], I[k][None]])
             project = lambda q, line=line: closest_points_on_polyline(line, q)
             if tot:
-                W = project(W)
+                parts = [project_in_order(line, w) for w in parts]
+                W = np.concatenate(parts)
                 loc = np.einsum("nji,nj->ni", R[bod, k], W - t[bod, k])
-        parts = np.split(W, np.cumsum(sizes)[:-1])
         lparts = np.split(loc, np.cumsum(sizes)[:-1])
         for s, w, lc in zip(st, parts, lparts):
             s["world"], s["local"] = w, lc
@@ -252,7 +269,7 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
             start = np.concatenate([s["start"] for s in st]) if tot else np.zeros(0)
             owner = np.repeat(np.arange(nT), sizes)
             n_of = np.asarray(sizes)[owner]
-            fire = (((ang < lo) | (ang > hi)) & (n_of >= 2)) | (np.abs(ang - start) > thr[owner])
+            fire = (((ang < lo) | (ang > hi)) & (n_of >= 2)) | ((np.abs(ang - start) > thr[owner]) & (f >= 0))
             near = nearest_at(Rs[:, k], ts[:, k])
             for j in np.unique(owner[fire]):
                 s = st[j]
@@ -260,7 +277,7 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
                     continue
                 out = apply_improved_rules(s["world"], s["body"], s["start"], O[k], I[k], thr[j], near,
                                            merge_below=lo, merge_above=hi, max_via_points=settings.max_via_points,
-                                           max_ops=settings.max_ops_per_frame, project=project)
+                                           max_ops=settings.max_ops_per_frame, project=project, split=f >= 0)
                 s["world"], s["body"], s["start"] = out["world"], out["body"], out["start"]
                 s["local"] = (np.einsum("nji,nj->ni", R[s["body"], k], s["world"] - t[s["body"], k])
                               if len(s["world"]) else np.zeros((0, 3)))

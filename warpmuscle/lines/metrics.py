@@ -29,7 +29,9 @@ def line_metrics(moment_arm, fibre_moment_arms) -> dict:
         ``x_RMS = sqrt(x_1^2 + ... + x_n^2)`` (a root of the sum of squares, sqrt(n) * rms, not a
         mean); ``in_range`` = fraction of frames where the moment arm lies within the fibres'
         [min, max]; ``max_jump`` = largest |change| between consecutive frames [m];
-        ``n_frames`` used.
+        ``max_jump_excess`` = largest |change of err| between consecutive frames [m] (the jump beyond
+        the reference's own change: a topology change shows here, a steep but smooth curve does
+        not); ``n_frames`` used.
     """
     r = np.asarray(moment_arm, float).reshape(-1)
     fm = np.asarray(fibre_moment_arms, float).reshape(len(r), -1)
@@ -39,12 +41,15 @@ def line_metrics(moment_arm, fibre_moment_arms) -> dict:
     inside = (r[ok] >= fm[ok].min(axis=1)) & (r[ok] <= fm[ok].max(axis=1))
     jumps = np.abs(np.diff(r))
     jumps = jumps[np.isfinite(jumps)]
+    ej = np.abs(np.diff(r - fm.mean(axis=1)))
+    ej = ej[np.isfinite(ej)]
     return {
         "rms": float(np.sqrt(np.mean(err ** 2))) if n else np.nan,
         "std": float(np.std(err)) if n else np.nan,
         "rms_sum": float(np.sqrt(np.sum(err ** 2))) if n else np.nan,
         "in_range": float(inside.mean()) if n else np.nan,
         "max_jump": float(jumps.max()) if jumps.size else np.nan,
+        "max_jump_excess": float(ej.max()) if ej.size else np.nan,
         "n_frames": n,
     }
 
@@ -84,7 +89,8 @@ def metrics_table(moment_arms: dict, *, muscle: str = "muscle", joint: str = "jo
         Columns ``muscle, joint, line, method``, ``rms_cm`` (root mean square of the error over
         frames), ``rms_sum_cm`` (the thesis's root-sum-square, ``sqrt(sum err^2)``, labelled as such),
         ``std_cm``, ``in_range`` (against the fibres' [min, max] of the reference method),
-        ``max_jump_cm`` (largest frame-to-frame change of the line's moment arm), ``n_frames``.
+        ``max_jump_cm`` (largest frame-to-frame change of the line's moment arm),
+        ``max_jump_excess_cm`` (the same of its error against the reference), ``n_frames``.
     """
     ref = reference_moment_arms(moment_arms, reference)
     rows = []
@@ -95,7 +101,8 @@ def metrics_table(moment_arms: dict, *, muscle: str = "muscle", joint: str = "jo
             m = line_metrics(np.asarray(r)[:, 0] if np.ndim(r) == 2 else r, ref)
             row = {"muscle": muscle, "joint": joint, "line": name, "method": method,
                    "rms_cm": 100 * m["rms"], "std_cm": 100 * m["std"], "in_range": m["in_range"],
-                   "max_jump_cm": 100 * m["max_jump"], "rms_sum_cm": 100 * m["rms_sum"], "n_frames": m["n_frames"]}
+                   "max_jump_cm": 100 * m["max_jump"], "max_jump_excess_cm": 100 * m["max_jump_excess"],
+                   "rms_sum_cm": 100 * m["rms_sum"], "n_frames": m["n_frames"]}
             if info and name in info and "via_point_count" in info[name]:
                 row["max_via_points"] = int(np.max(info[name]["via_point_count"]))
                 row["blown_up"] = bool(info[name]["blown_up"])
