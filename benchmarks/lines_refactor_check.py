@@ -59,7 +59,7 @@ def main():
         mf = St.muscle_frames(sc, fib[m], fr)
         kin = St.kinematics_for(sc, sw)
         kin_old = old.Kinematics(angles=kin.angles, poses=kin.poses, joint=sw, rest_angle=0.0)
-        mf_old = old.MuscleFrames(**{f.name: getattr(mf, f.name) for f in dataclasses.fields(mf)})
+        mf_old = old.MuscleFrames(**{f.name: getattr(mf, f.name) for f in dataclasses.fields(old.MuscleFrames)})
         a, b = old.analyse_muscle(kin_old, mf_old).table(), L.analyse_muscle(kin, mf).table()
         assert len(a) == len(b), (m, sw)
         for ra, rb in zip(a, b):

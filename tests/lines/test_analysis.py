@@ -91,6 +91,7 @@ def test_metrics_on_synthetic_data():
     assert m["in_range"] == pytest.approx(0.9)
     np.testing.assert_allclose(m["max_jump"], np.abs(np.diff(line)).max(), rtol=1e-12)
     np.testing.assert_allclose(m["max_jump"], (0.004 - 0.001) + (base[3] - base[2]), rtol=1e-12)
+    np.testing.assert_allclose(m["max_jump_excess"], 0.004 - 0.001, rtol=1e-12)  # the error's own jump, no slope
     # constant error: rms = offset, std = 0
     m = L.line_metrics(base + 0.003, fibres)
     np.testing.assert_allclose([m["rms"], m["std"], m["in_range"]], [0.003, 0.0, 0.0], atol=1e-15)

@@ -25,3 +25,12 @@ def test_line_names_are_british_and_grouped():
     assert set(L.COMMON_LINES) | set(L.DEFORMABLE_LINES) | {"fibres"} == set(L.LINE_TYPES)
     assert not any("center" in n or "fiber" in n for n in L.LINE_TYPES)
     assert [L.adaptive_line_name(t) for t in (3, 3.0, 2.5)] == ["adaptive_3deg", "adaptive_3deg", "adaptive_2.5deg"]
+
+
+def test_adaptive_names_parse_back():
+    """adaptive_threshold inverts adaptive_line_name for both lines and rejects other names."""
+    for T in (1, 2.5, 20):
+        for thesis in (False, True):
+            assert L.adaptive_threshold(L.adaptive_line_name(T, thesis)) == (float(T), thesis)
+    assert L.adaptive_threshold("fibre_centroid") is None and L.adaptive_threshold("adaptive_xdeg") is None
+    assert "virtual_work" not in L.MOMENT_ARM_METHODS and L.REFERENCE == ("fibres", "fd_poly")

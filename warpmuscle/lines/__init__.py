@@ -22,17 +22,18 @@ Line types (``LINE_TYPES``; ``COMMON_LINES`` and ``DEFORMABLE_LINES`` name two g
 ``via_points``
     Origin centroid -> via points fixed in bone frames -> insertion centroid. The scene's via
     points when it gives them (``MuscleFrames.via_points``); otherwise two points on the rest
-    fibre-centroid path at 1/3 and 2/3 of its arc length, each fixed in the nearer (by arc length)
-    of the origin and insertion bones: the 1/3 point in the origin bone, the 2/3 point in the
-    insertion bone.
+    fibre-centroid path at 1/3 and 2/3 of its arc length, each fixed in the bone whose surface is
+    nearest at rest (with ``MuscleFrames.bones``; without them the 1/3 point in the origin bone and
+    the 2/3 point in the insertion bone).
 ``quadratic``, ``cubic``
     Bezier curves (thesis eq. 12-13) from the origin to the insertion centroid with one / two
     bone-fixed control points. The control points are chosen once, at rest, as the least-squares
     fit of the curve to the rest fibre-centroid path (ends clamped to the rest centroids; parameters
     start at normalised chord length and are corrected by orthogonal projection onto the curve
     until they stop moving, so the fit minimises the point-to-curve distances). Each control point
-    is then fixed in the frame of the nearer bone, nearer meaning: the arc-length fraction of its
-    closest point on the rest path is <= 0.5 (origin bone) or > 0.5 (insertion bone). A curve is
+    is then fixed in the bone whose surface is nearest at rest (with ``MuscleFrames.bones``;
+    without them: the origin bone if the arc-length fraction of its closest point on the rest path
+    is <= 0.5, else the insertion bone). A curve is
     evaluated as a polyline of ``n`` uniform-in-``u`` segments, ``n`` doubled until the Richardson
     estimate of the length error is under a tenth of ``bezier_tol`` (1e-6 m) on every frame
     (:func:`bezier_segments`).
@@ -46,18 +47,23 @@ Line types (``LINE_TYPES``; ``COMMON_LINES`` and ``DEFORMABLE_LINES`` name two g
     are replaced by the origin and insertion centroids, so these lines run
     ``origin centroid -> slices 1..S-2 -> insertion centroid``.
 ``adaptive_<T>deg``
-    The adaptive line (thesis 4.3, 6.1.2) for each threshold ``T``; see :func:`adaptive_lines` and
-    :func:`apply_adaptive_rules`. Choices made where the thesis is silent: the via points start as
-    the interior fibre-centroid points of frame 0, the first half by arc length fixed in the origin
-    bone and the second half in the insertion bone; the rules run from frame 1 on; within a frame
-    one rule is applied at a time (merges before splits, the first via point from the origin
-    first) until none applies; a merged via point goes in the bone of the origin-side one of the
-    pair; a lone via point is never merged; split children keep the removed point's bone; new
-    points take their angle at creation as starting angle; ``max_via_points`` and
+    The improved adaptive line for each threshold ``T`` (:mod:`.improved`, needs
+    ``MuscleFrames.bones``): the thesis's angle rules with every via point on its nearest bone,
+    symmetric rules, rules from the rest pose, via points re-projected onto the fibre-centroid line,
+    and finite differences of its topology-continuous length.
+``adaptive_thesis_<T>deg``
+    The thesis's adaptive line (thesis 4.3, 6.1.2; :func:`adaptive_lines_thesis` and
+    :func:`apply_adaptive_rules`), kept exactly. Choices made where the thesis is silent: the via
+    points start as the interior fibre-centroid points of frame 0, the first half by arc length
+    fixed in the origin bone and the second half in the insertion bone; the rules run from frame 1
+    on; within a frame one rule is applied at a time (merges before splits, the first via point
+    from the origin first) until none applies; a merged via point goes in the bone of the
+    origin-side one of the pair; a lone via point is never merged; split children keep the removed
+    point's bone; new points take their angle at creation as starting angle; ``max_via_points`` and
     ``max_ops_per_frame`` cap a run, which is then flagged and its topology frozen. The thesis'
     midpoint merge does not invert a split exactly (it lands at ``(A + 2p + B) / 4``);
     ``AdaptiveSettings.merge_restores_split`` makes the merge of a split's two children restore
-    the split via point exactly.
+    the split via point exactly. On long muscles these bone choices fail (docs/action_lines.md).
 
 Moment arms
 -----------
@@ -65,16 +71,21 @@ Every method returns metres with OpenSim's sign, ``r = -dL/dq`` (``SIGN_CONVENTI
 (eq. 14) reported ``+dl/dtheta`` in cm: multiply by -100 to compare with its figures.
 
 - :func:`moment_arm_fd`: the thesis method, finite differences of the length along the sweep,
-  and :func:`smooth_poly` for its 4th-degree "Poly" curves.
+  and :func:`smooth_poly` for its 4th-degree "Poly" curves (``fd``, ``fd_poly``).
 - :func:`moment_arm_fixed_topology`: at each frame the frame's points are held fixed in their bone
   frames and the bones are moved by +-h through ``Kinematics.poses``; central difference.
 - :func:`moment_arm_virtual_work`: the analytic virtual-work moment arm of the same frozen point set
-  (the derivative of the frozen length, the moment of the unit tension about the joint axis).
+  (the derivative of the frozen length): the same computation as fixed topology, kept as its test
+  and not listed in ``MOMENT_ARM_METHODS``.
 
-Bone attachment of deformable points (fixed-topology and virtual-work methods only): at each frame
-every point of ``fibres``, ``contour_centre``, ``fibre_centroid`` and ``template_centre`` is fixed in
-the origin bone if its arc-length fraction along its own polyline (for fibres: along its fibre) is
-<= 0.5, else in the insertion bone.
+Every line and method is scored against one reference (``REFERENCE``): the fibres' tendon-excursion
+moment arm (each fibre's ``fd_poly``, mean over fibres); :func:`metrics_table`.
+
+Bone attachment of deformable points (fixed-topology method): at each frame every point of
+``fibres``, ``contour_centre``, ``fibre_centroid`` and ``template_centre`` is fixed in the bone whose
+surface is nearest at that frame (with ``MuscleFrames.bones``; else the origin bone if its arc-length
+fraction along its own polyline is <= 0.5, else the insertion bone); the end points are always on the
+origin and insertion bones.
 """
 
 from __future__ import annotations

@@ -1,0 +1,127 @@
+"""The adaptive lines on a scene: the goal table of issue 12, the best line per muscle and joint, the
+moment-arm jumps and the cost of thresholds (tables for docs/action_lines.md).
+
+Simulates every sweep of the scene once (or loads the frames from ``--frames``), gives each muscle its
+reachable bones (``scene.reachable_bones`` with ``scene.bone_mesh``), then analyses every muscle with
+the improved adaptive line re-projected onto the fibre-centroid line (the default) and without, and
+with the thesis's line.
+
+    python benchmarks/adaptive_lines.py [--scene lower_limb] [--threshold 2] [--frames /tmp/frames.pkl]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import pickle
+import time
+
+import numpy as np
+
+from warpmuscle import lines as L
+from warpmuscle.scene import load_scene
+from warpmuscle.simulate import preprocess_scene, simulate_sweep
+from warpmuscle.study import kinematics_for, muscle_frames
+
+
+def scene_frames(sc, cache_dir):
+    """{(muscle, sweep): MuscleFrames with bones} and the simulation time."""
+    fib = preprocess_scene(sc, list(sc.muscles), cache_dir=cache_dir)
+    out, sim_s = {}, 0.0
+    for sw in sc.sweeps:
+        t = time.perf_counter()
+        frames = simulate_sweep(sc, sw, fib)
+        sim_s += time.perf_counter() - t
+        for fr in frames:
+            if fr.status["diverged"]:
+                continue
+            out[(fr.muscle, sw)] = muscle_frames(sc, fib[fr.muscle], fr)
+    return out, sim_s
+
+
+def with_bones(sc, m, mf):
+    """A copy of ``mf`` carrying the muscle's reachable bones (what the study passes)."""
+    reach = list(sc.reachable_bones(m))
+    for b in (mf.origin_body, mf.insertion_body):
+        if b not in reach:
+            reach.append(b)
+    kw = {f.name: getattr(mf, f.name) for f in dataclasses.fields(L.MuscleFrames) if f.init and hasattr(mf, f.name)}
+    kw["bones"] = {b: (sc.bone_mesh(b).vertices, sc.bone_mesh(b).faces) for b in reach}
+    return L.MuscleFrames(**kw)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scene", default="lower_limb")
+    ap.add_argument("--threshold", type=float, default=2.0, help="the one threshold of the goal table [deg]")
+    ap.add_argument("--frames", help="pickle of the simulated frames: read if present, else written")
+    ap.add_argument("--cache-dir", default=".warpmuscle_cache")
+    args = ap.parse_args()
+    sc = load_scene(args.scene)
+    if args.frames and os.path.exists(args.frames):
+        d = pickle.load(open(args.frames, "rb"))
+        frames, sim_s = d["muscle_frames"], d.get("simulation_s", float("nan"))
+    else:
+        frames, sim_s = scene_frames(sc, args.cache_dir)
+        if args.frames:
+            pickle.dump({"scene": args.scene, "muscle_frames": frames, "simulation_s": sim_s}, open(args.frames, "wb"))
+    rows = {True: [], False: []}
+    lines_s = {True: 0.0, False: 0.0}
+    frames = {k: with_bones(sc, k[0], mf) for k, mf in frames.items()}
+    for (m, sw), mf in frames.items():
+        kin = kinematics_for(sc, sw)
+        for rp in (True, False):
+            t = time.perf_counter()
+            a = L.analyse_muscle(kin, mf, adaptive=L.AdaptiveSettings(reproject=rp))
+            lines_s[rp] += time.perf_counter() - t
+            rows[rp] += a.table()
+    T = args.threshold
+    print(f"# scene {args.scene}: {len(frames)} muscle-joint pairs; simulation {sim_s:.1f} s; "
+          f"lines (all lines, 12 thresholds x 2 adaptive lines, 3 methods) {lines_s[True]:.1f} s\n")
+    for rp in (True, False):
+        c = L.goal_count(rows[rp])
+        print(f"pairs meeting the goal, improved line {'re-projected' if rp else 'bones only'}: "
+              + ", ".join(f"{t:g} deg {k}/{n}" for t, (k, n) in c.items()))
+    c = L.goal_count(rows[True], thesis=True)
+    print("pairs meeting the goal, thesis line: " + ", ".join(f"{t:g} deg {k}/{n}" for t, (k, n) in c.items()))
+    g = L.goal_table(rows[True], T)
+    print(f"\n## goal table at {T:g} deg (fd_poly RMS against the fibres, cm)\n")
+    print(L.format_markdown(g))
+    print(f"\n{sum(r['meets'] for r in g)} of {len(g)} pairs; median gap {np.median([r['gap_cm'] for r in g]):.3f} cm\n")
+    cand = list(L.COMMON_LINES) + list(L.DEFORMABLE_LINES) + [L.adaptive_line_name(T), L.adaptive_line_name(T, True)]
+    print(f"## best line per muscle and joint (fd_poly RMS, cm; candidates: {', '.join(cand)})\n")
+    muscles, joints, cells = L.best_line_grid(rows[True], lines=cand)
+    grid = [{"muscle": m, **{j: (f"{cells[(m, j)][0]} {cells[(m, j)][1]:.3f}" if (m, j) in cells else "")
+                             for j in joints}} for m in muscles]
+    print(L.format_markdown(grid))
+    print(f"\n## moment-arm jumps of adaptive_{T:g}deg (cm): largest frame-to-frame change, and of its error\n")
+    name = L.adaptive_line_name(T)
+    jr = {}
+    for r in rows[True]:
+        if r["line"] == name and r["method"] in ("fd", "fixed_topology"):
+            d = jr.setdefault((r["muscle"], r["joint"]), {"muscle": r["muscle"], "joint": r["joint"]})
+            d[f"{r['method']}_jump"] = r["max_jump_cm"]
+            d[f"{r['method']}_excess"] = r["max_jump_excess_cm"]
+    print(L.format_markdown(list(jr.values()), digits=2))
+    # the cost of thresholds, on one muscle
+    (m, sw), mf = next(iter(frames.items()))
+    kin = kinematics_for(sc, sw)
+    print(f"\n## cost of thresholds ({m}, {sw}; seconds, best of 3)\n")
+    out = []
+    for n in (1, 12, 24):
+        th = tuple(np.linspace(1, 24, n)) if n > 1 else (3.0,)
+        row = {"thresholds": n}
+        for which in ("adaptive", "adaptive_thesis"):
+            best = np.inf
+            for _ in range(3):
+                t = time.perf_counter()
+                L.compute_action_lines(kin, mf, thresholds_deg=th, lines=[which])
+                best = min(best, time.perf_counter() - t)
+            row[which + "_s"] = best
+        out.append(row)
+    print(L.format_markdown(out))
+
+
+if __name__ == "__main__":
+    main()
