@@ -44,7 +44,7 @@ def with_bones(sc, m, mf):
     """A copy of ``mf`` carrying the muscle's reachable bones (what the study passes)."""
     reach = list(sc.reachable_bones(m))
     for b in (mf.origin_body, mf.insertion_body):
-        if b not in reach:
+        if b not in reach and sc.bodies[b].mesh is not None:  # a body may have no mesh (bp3d_knee's pelvis)
             reach.append(b)
     kw = {f.name: getattr(mf, f.name) for f in dataclasses.fields(L.MuscleFrames) if f.init and hasattr(mf, f.name)}
     kw["bones"] = {b: (sc.bone_mesh(b).vertices, sc.bone_mesh(b).faces) for b in reach}

@@ -2,9 +2,9 @@
 
 Muscles: the default scene's hip muscles, 1, 2, 4 and 8 of them as worlds of one model, through a
 short hip sweep; time per muscle should fall as launch overhead is shared. Thresholds: the adaptive
-line at 1, 4, 12 and 24 thresholds on one simulation; thresholds are post-processing of the same
-simulated frames, so they should cost almost nothing next to the simulation (shown as the share of
-the study's time).
+line at 1, 4, 12 and 24 thresholds on one simulation, for the improved and the thesis's adaptive
+line each; thresholds are post-processing of the same simulated frames, so they should cost almost
+nothing next to the simulation (shown as the share of the study's time).
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ def run(quick: bool = False, cache_dir: str = ".warpmuscle_cache", log=print) ->
     fr = simulate_sweep(scene, "hip_flexion", {"psoas_r": fibres["psoas_r"]}, settings=settings)[0]
     kin = kinematics_for(scene, "hip_flexion")
     mf = muscle_frames(scene, fibres["psoas_r"], fr)
+    mf.bones = {b: (scene.bone_mesh(b).vertices, scene.bone_mesh(b).faces) for b in scene.reachable_bones("psoas_r")}
     sim_s = fr.stats["batch_wall_time_s"]
     trows = []
     for n in ([1, 4, 12] if quick else [1, 4, 12, 24]):
@@ -50,8 +51,16 @@ def run(quick: bool = False, cache_dir: str = ".warpmuscle_cache", log=print) ->
         t = time.perf_counter()
         L.analyse_muscle(kin, mf, thresholds_deg=th)
         wall = time.perf_counter() - t
-        trows.append({"thresholds": n, "lines_s": wall, "simulation_s": sim_s, "share_of_study": wall / (wall + sim_s)})
-        log(f"  {n} thresholds: lines {wall:.2f} s against simulation {sim_s:.1f} s")
+        # each adaptive line alone (the improved line and the thesis's), all n thresholds
+        each = {}
+        for which in ("adaptive", "adaptive_thesis"):
+            t = time.perf_counter()
+            L.compute_action_lines(kin, mf, thresholds_deg=th, lines=[which])
+            each[which] = time.perf_counter() - t
+        trows.append({"thresholds": n, "lines_s": wall, "simulation_s": sim_s, "share_of_study": wall / (wall + sim_s),
+                      "improved_adaptive_s": each["adaptive"], "thesis_adaptive_s": each["adaptive_thesis"]})
+        log(f"  {n} thresholds: lines {wall:.2f} s (improved adaptive {each['adaptive']:.2f} s, thesis adaptive "
+            f"{each['adaptive_thesis']:.2f} s) against simulation {sim_s:.1f} s")
     return {"muscles": mrows, "thresholds": trows}
 
 
