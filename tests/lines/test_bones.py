@@ -51,3 +51,25 @@ def test_surface_samples_are_no_further_apart_than_the_spacing():
     u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
     q = V[0] + u[:, None] * (V[1] - V[0]) + v[:, None] * (V[2] - V[0])
     assert cKDTree(s).query(q)[0].max() <= 3e-3 / np.sqrt(3)
+
+
+def test_fixed_topology_freezes_each_deformable_point_in_its_nearest_bone():
+    """With bones, the fibre-centroid line's frozen points go to the nearest bone at each frame (ends on
+    the origin and insertion bones); without bones, half arc length decides."""
+    from .helpers import DEG, box_mesh, hinge_kin, path_muscle
+
+    kin = hinge_kin(np.arange(0, 30.01, 10) * DEG)
+    s = np.linspace(0, 1, 9)
+    path = np.stack([-0.1 + 0.2 * s, 0.02 + 0.01 * np.sin(np.pi * s), 0 * s], -1)
+    m = path_muscle(kin, path)
+    m.bones = {"ground": box_mesh([-0.15, -0.03, -0.01], [-0.06, 0.0, 0.01]),   # ends at x = -6 cm
+               "arm": box_mesh([-0.045, -0.03, -0.01], [0.15, 0.0, 0.01])}     # starts at x = -4.5 cm
+    lines, _ = L.compute_action_lines(kin, m, lines=["fibre_centroid"])
+    body = lines["fibre_centroid"].carrier_body[0, 0]
+    np.testing.assert_array_equal(body, [0, 0, 1, 1, 1, 1, 1, 1, 1])  # x = -7.5 cm: ground; -5 cm: arm
+    m.bones = None
+    m._surfaces = None
+    lines, _ = L.compute_action_lines(kin, m, lines=["fibre_centroid"])
+    half = np.where(L.arc_fractions(lines["fibre_centroid"].carriers[0, 0]) <= 0.5, 0, 1)
+    np.testing.assert_array_equal(lines["fibre_centroid"].carrier_body[0, 0], half)
+    assert half[2] == 0 and half[-2] == 1
