@@ -77,12 +77,11 @@ def test_run_writes_the_documented_schema(small_run):
         g = h5["muscles/bfsh_r/knee_flexion"]
         F = len(g["angle"])
         assert F == 7 and g["angle"].attrs["unit"] == "rad"
-        for line in [t for t in L.LINE_TYPES if t != "fibres"] + ["adaptive_2deg", "adaptive_10deg"]:
-            for ds in ("length", "moment_arm", "moment_arm_smoothed", "moment_arm_fixed_topology",
-                       "moment_arm_virtual_work"):
+        for line in [t for t in L.LINE_TYPES if t != "fibres"] + ["adaptive_thesis_2deg", "adaptive_thesis_10deg"]:
+            for ds in ("length", "moment_arm", "moment_arm_smoothed", "moment_arm_fixed_topology"):
                 assert g[f"lines/{line}/{ds}"].shape == (F,), (line, ds)
                 assert g[f"lines/{line}/{ds}"].attrs["unit"] == "m"
-        assert g["lines/adaptive_2deg/via_point_count"].shape == (F,)
+        assert g["lines/adaptive_thesis_2deg/via_point_count"].shape == (F,)
         assert g["fibres/length"].shape == (F, 16) and g["fibres/moment_arm"].shape == (F, 16)
         assert g.attrs["joint"] == "knee_angle_r" and h5.attrs["format_version"] == "2"
         assert g["simulation/volume"].attrs["unit"] == "m^3"
@@ -91,7 +90,7 @@ def test_run_writes_the_documented_schema(small_run):
             assert c in m.dtype.names
         assert {(r["sweep"], r["joint"]) for r in m} == {(b"hip_flexion", b"hip_flexion_r"),
                                                          (b"knee_flexion", b"knee_angle_r")}
-        assert len(m) == 2 * 9 * 4  # 2 muscle-sweeps x 9 lines x 4 methods
+        assert len(m) == 2 * 9 * 3  # 2 muscle-sweeps x 9 lines x 3 methods
         visit = []
         h5.visititems(lambda n, o: visit.append((n, o)) if isinstance(o, h5py.Dataset) else None)
         for n, o in visit:
@@ -120,7 +119,7 @@ def test_report_writes_tables_and_figures(small_run):
     names = {p.name for p in rep.iterdir()}
     assert {"metrics.csv", "metrics.md", "rms_heatmap_fd_poly.png", "gem_r_hip_flexion.png",
             "bfsh_r_knee_flexion.png"} <= names
-    assert len((rep / "metrics.csv").read_text().splitlines()) == 1 + 72
+    assert len((rep / "metrics.csv").read_text().splitlines()) == 1 + 54  # 2 x 9 lines x 3 methods
     assert main(["report", str(tmp / "nope.h5"), "--output", str(rep)]) == 2
 
 
@@ -141,7 +140,7 @@ def test_python_api_mirrors_the_command(tmp_path):
     scene = wm.load_scene("lower_limb", {"muscles.gem_r.n_fibres": 9, "sweeps.hip_flexion.step_deg": 25})
     res = wm.run(scene, output=str(tmp_path / "api.h5"), muscles=("gem_r",), thresholds_deg=(5,),
                  cache_dir=str(tmp_path / "c"))
-    ang, r = res.moment_arms("gem_r", "hip_flexion", "adaptive_5deg", method="virtual_work")
+    ang, r = res.moment_arms("gem_r", "hip_flexion", "adaptive_thesis_5deg", method="fixed_topology")
     assert isinstance(r, np.ndarray) and r.shape == ang.shape == (6,)
     assert (tmp_path / "api.h5").exists()
 

@@ -121,11 +121,11 @@ def test_packing_and_the_file_layout(reference):
             by_params[(p["sim.stiffness_frequency"], p["sweep.dt"], tuple(p["study.thresholds_deg"]))] = g
             assert {"metrics", "muscles"} <= set(g) and "config" in g.attrs
             lines = set(g["muscles/gem_r/hip_flexion/lines"])
-            assert ("adaptive_10deg" in lines) == (len(p["study.thresholds_deg"]) == 2)
+            assert ("adaptive_thesis_10deg" in lines) == (len(p["study.thresholds_deg"]) == 2)
             assert len(g["muscles/gem_r/hip_flexion/angle"]) == 6
         one, two = by_params[(1000.0, 1e-4, (5.0,))], by_params[(1000.0, 1e-4, (5.0, 10.0))]
-        np.testing.assert_array_equal(one["muscles/gem_r/hip_flexion/lines/adaptive_5deg/moment_arm"][()],
-                                      two["muscles/gem_r/hip_flexion/lines/adaptive_5deg/moment_arm"][()])
+        np.testing.assert_array_equal(one["muscles/gem_r/hip_flexion/lines/adaptive_thesis_5deg/moment_arm"][()],
+                                      two["muscles/gem_r/hip_flexion/lines/adaptive_thesis_5deg/moment_arm"][()])
         assert one.attrs["batch"] == two.attrs["batch"]  # one simulation for both
         assert by_params[(1500.0, 1e-4, (5.0,))].attrs["batch"] == one.attrs["batch"]  # stiffness packed
         assert by_params[(1000.0, 8e-5, (5.0,))].attrs["batch"] != one.attrs["batch"]  # dt is not
@@ -320,8 +320,8 @@ def test_run_with_set_config_seed_resumes_per_sweep(work, capsys, monkeypatch):
         g = h5["muscles/gem_r/hip_flexion"]  # the sweep read back from its checkpoint: the same numbers
         np.testing.assert_array_equal(g["fibres/moment_arm_smoothed"][()],
                                       ref.analyses[("gem_r", "hip_flexion")].moment_arms["fibres"]["fd_poly"])
-        np.testing.assert_array_equal(g["lines/adaptive_5deg/moment_arm"][()],
-                                      ref.analyses[("gem_r", "hip_flexion")].moment_arms["adaptive_5deg"]["fd"][:, 0])
+        np.testing.assert_array_equal(g["lines/adaptive_thesis_5deg/moment_arm"][()],
+                                      ref.analyses[("gem_r", "hip_flexion")].moment_arms["adaptive_thesis_5deg"]["fd"][:, 0])
         assert len(h5["metrics"]) == len(ref.metrics)
 
 

@@ -187,10 +187,10 @@ def plot_muscle_sweep(data: dict, muscle: str, sweep: str):
     fibres = data["fibres"]
     common = [t for t in L.LINE_TYPES if t != "fibres"]
     lines = data["lines"]
-    adaptive = sorted([n for n in lines if n.startswith("adaptive_")], key=lambda n: float(n[9:-3]))
+    adaptive = sorted([n for n in lines if L.adaptive_threshold(n)], key=lambda n: L.adaptive_threshold(n)[::-1])
     for ax, title, names, ds in [
         (axs[0, 0], "Common and built lines (thesis method, smoothed)", common, "moment_arm_smoothed"),
-        (axs[0, 1], "Common and built lines (virtual work)", common, "moment_arm_virtual_work"),
+        (axs[0, 1], "Common and built lines (fixed topology)", common, "moment_arm_fixed_topology"),
         (axs[1, 1], "Adaptive lines per threshold (thesis method, smoothed)", adaptive, "moment_arm_smoothed"),
     ]:
         f = fibres[ds] * 100

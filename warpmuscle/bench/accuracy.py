@@ -5,7 +5,7 @@ Every setting is a full study of that muscle and sweep (preprocess, simulate, li
 end. Errors (cm): ``fibres_vs_finest`` is the RMS over frames of the fibres' mean moment arm
 against the finest setting's; ``line_vs_own_fibres`` is the RMS error of the fibre_centroid line
 against the setting's own fibres (the study's metric); ``line_vs_finest`` the same line against the
-finest fibres. Moment arms by the virtual-work method (smooth, no finite-difference noise) and by
+finest fibres. Moment arms by the fixed-topology method (smooth, no finite-difference noise) and by
 the thesis's finite differences + polynomial (``*_fd`` keys).
 """
 
@@ -75,9 +75,9 @@ def _run_setting(setting: dict, muscle: str, sweep: str, step_deg: float, cache_
     if a is None:
         return {"wall_s": wall, "diverged": True, "status": fr.status}
     return {"wall_s": wall, "diverged": False, "angles": a.angles,
-            "fibres_vw": a.moment_arms["fibres"]["virtual_work"].mean(axis=1),
+            "fibres_ft": a.moment_arms["fibres"]["fixed_topology"].mean(axis=1),
             "fibres_fd": a.moment_arms["fibres"]["fd_poly"].mean(axis=1),
-            "line_vw": a.moment_arms["fibre_centroid"]["virtual_work"][:, 0],
+            "line_ft": a.moment_arms["fibre_centroid"]["fixed_topology"][:, 0],
             "line_fd": a.moment_arms["fibre_centroid"]["fd_poly"][:, 0],
             "volume_error": float(np.abs(fr.volume / fr.rest_volume - 1).max()),
             "steps": int(fr.steps.sum())}
@@ -105,10 +105,10 @@ def run(quick: bool = False, muscle: str = "psoas_r", sweep: str = "hip_flexion"
         row = {"setting": label, **s, "wall_s": r["wall_s"], "diverged": r["diverged"]}
         if not r["diverged"] and not ref["diverged"]:
             row.update({
-                "fibres_vs_finest_cm": _rms_cm(r["fibres_vw"], ref["fibres_vw"]),
+                "fibres_vs_finest_cm": _rms_cm(r["fibres_ft"], ref["fibres_ft"]),
                 "fibres_vs_finest_fd_cm": _rms_cm(r["fibres_fd"], ref["fibres_fd"]),
-                "line_vs_own_fibres_cm": _rms_cm(r["line_vw"], r["fibres_vw"]),
-                "line_vs_finest_cm": _rms_cm(r["line_vw"], ref["fibres_vw"]),
+                "line_vs_own_fibres_cm": _rms_cm(r["line_ft"], r["fibres_ft"]),
+                "line_vs_finest_cm": _rms_cm(r["line_ft"], ref["fibres_ft"]),
                 "volume_error": r["volume_error"], "steps": r["steps"]})
         rows.append(row)
     ok = [r for r in rows if "fibres_vs_finest_cm" in r and r["setting"] != "finest"]

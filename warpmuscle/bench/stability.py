@@ -6,7 +6,7 @@
    marked diverged when the world is flagged (NaN/inf or runaway speed). The analytic explicit
    bound dt = 2 / omega_max (Gershgorin, per world) is drawn on the map.
 2. The adaptive line: via-point count against threshold and what the moment arm does, by the
-   thesis's finite differences and by the fixed-topology and virtual-work methods (largest jump
+   thesis's finite differences and by the fixed-topology method (largest jump
    between frames), for the muscles of a study.
 """
 
@@ -82,16 +82,16 @@ def adaptive_blowup(study_result) -> dict:
     """Via-point counts and moment-arm jumps per threshold from a StudyResult."""
     rows = []
     for (muscle, sweep), a in study_result.analyses.items():
-        res = a.adaptive
-        if res is None:
-            continue
-        for k, T in enumerate(res.thresholds_deg):
-            name = [n for n in a.lines if n.startswith("adaptive_")][k]
-            ma = a.moment_arms[name]
-            jumps = {m: float(100 * np.nanmax(np.abs(np.diff(ma[m][:, 0])))) for m in ("fd", "fixed_topology", "virtual_work")}
-            rows.append({"muscle": muscle, "sweep": sweep, "threshold_deg": float(T),
-                         "max_via_points": int(res.via_point_count[k].max()), "blown_up": bool(res.blown_up[k]),
-                         **{f"max_jump_{m}_cm": v for m, v in jumps.items()}})
+        for res in (a.adaptive, a.adaptive_thesis):  # the improved line (with bones) and the thesis's
+            if res is None:
+                continue
+            for k, T in enumerate(res.thresholds_deg):
+                name = list(res.lines)[k]
+                ma = a.moment_arms[name]
+                jumps = {m: float(100 * np.nanmax(np.abs(np.diff(ma[m][:, 0])))) for m in ("fd", "fixed_topology")}
+                rows.append({"muscle": muscle, "sweep": sweep, "line": name, "threshold_deg": float(T),
+                             "max_via_points": int(res.via_point_count[k].max()), "blown_up": bool(res.blown_up[k]),
+                             **{f"max_jump_{m}_cm": v for m, v in jumps.items()}})
     return {"rows": rows}
 
 
@@ -125,12 +125,13 @@ def figure_adaptive(res: dict):
     ax1, ax2 = fig.subplots(1, 2)
     by = {}
     for r in res["rows"]:
-        by.setdefault((r["muscle"], r["sweep"]), []).append(r)
-    for (m, s), rows in by.items():
+        kind = "thesis" if "thesis" in r.get("line", "thesis") else "improved"
+        by.setdefault((r["muscle"], r["sweep"], kind), []).append(r)
+    for (m, s, kind), rows in by.items():
         T = [r["threshold_deg"] for r in rows]
-        ax1.plot(T, [r["max_via_points"] for r in rows], "o-", label=f"{m} / {s}")
-        ax2.plot(T, [r["max_jump_fd_cm"] for r in rows], "o-", label=f"{m} / {s} FD")
-        ax2.plot(T, [r["max_jump_virtual_work_cm"] for r in rows], "x--", color=ax2.lines[-1].get_color())
+        ax1.plot(T, [r["max_via_points"] for r in rows], "o-", label=f"{m} / {s} ({kind})")
+        ax2.plot(T, [r["max_jump_fd_cm"] for r in rows], "o-", label=f"{m} / {s} ({kind}) FD")
+        ax2.plot(T, [r["max_jump_fixed_topology_cm"] for r in rows], "x--", color=ax2.lines[-1].get_color())
     ax1.set_yscale("log")
     ax1.set_xlabel("Adaptive threshold (deg)")
     ax1.set_ylabel("Largest via-point count over the sweep")
@@ -138,6 +139,6 @@ def figure_adaptive(res: dict):
     ax2.set_yscale("log")
     ax2.set_xlabel("Adaptive threshold (deg)")
     ax2.set_ylabel("Largest moment-arm jump between frames (cm)")
-    ax2.set_title("solid: thesis finite differences, dashed: virtual work", fontsize=9)
+    ax2.set_title("solid: thesis finite differences, dashed: fixed topology", fontsize=9)
     ax2.legend(fontsize=7)
     return fig

@@ -46,8 +46,7 @@ def _stability(args, log):
     for r in res["adaptive"]["rows"]:
         print(f"  {r['muscle']:10s} T={r['threshold_deg']:4g} deg: up to {r['max_via_points']:4d} via points"
               f"{' (BLOWN UP)' if r['blown_up'] else ''}; max jump FD {r['max_jump_fd_cm']:7.2f} cm, "
-              f"fixed topology {r['max_jump_fixed_topology_cm']:6.2f} cm, virtual work "
-              f"{r['max_jump_virtual_work_cm']:6.2f} cm")
+              f"fixed topology {r['max_jump_fixed_topology_cm']:6.2f} cm")
     return res
 
 

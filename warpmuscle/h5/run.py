@@ -45,8 +45,7 @@ def write_run_group(h5, result, scene, config, command=None) -> None:
     h5.attrs["moment_arm_methods"] = json.dumps({
         "moment_arm": "thesis: finite differences dl/dq along the sweep (raw)",
         "moment_arm_smoothed": f"thesis 'Poly': moment_arm fitted by a degree-{config.poly_degree} polynomial",
-        "moment_arm_fixed_topology": "dl/dq with the frame's points fixed in their bones, bones moved by +-h",
-        "moment_arm_virtual_work": "sum over points of unit tension . point velocity (OpenSim's approach)"})
+        "moment_arm_fixed_topology": "dl/dq with the frame's points fixed in their bones, bones moved by +-h"})
     g_m = h5.create_group("muscles")
     for (muscle, sweep), a in result.analyses.items():
         g = g_m.require_group(muscle).create_group(sweep)
@@ -89,9 +88,10 @@ def _write_metrics(h5, rows) -> None:
             v = r.get(c, -1 if c in ("max_via_points", "blown_up") else np.nan)
             arr[k][c] = v.encode() if isinstance(v, str) else v
     ds = put(h5, KIND, "metrics", arr)
-    ds.attrs["reference"] = ("the fibres: each line's moment arm against the mean of the fibres' moment arms by the "
-                             "same method; in_range: fraction of frames within the fibres' [min, max]; rms_sum_cm: "
-                             "the thesis's root of the summed squares")
+    ds.attrs["reference"] = ("every line and method against one reference, the fibres' tendon-excursion moment arm "
+                             "(each fibre's finite differences smoothed by the degree-4 polynomial, mean over fibres); "
+                             "rms_cm: root mean square over frames; rms_sum_cm: the thesis's root-sum-square; "
+                             "in_range: fraction of frames within the fibres' [min, max]")
 
 
 @contextlib.contextmanager

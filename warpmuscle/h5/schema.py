@@ -19,8 +19,7 @@ __all__ = ["Dataset", "Attrs", "SCHEMA", "FORMATS", "METHOD_DATASETS", "COMMON_R
            "markdown", "line_names"]
 
 #: the dataset of each moment-arm method (``lines.MOMENT_ARM_METHODS``)
-METHOD_DATASETS = {"fd": "moment_arm", "fd_poly": "moment_arm_smoothed", "fixed_topology": "moment_arm_fixed_topology",
-                   "virtual_work": "moment_arm_virtual_work"}
+METHOD_DATASETS = {"fd": "moment_arm", "fd_poly": "moment_arm_smoothed", "fixed_topology": "moment_arm_fixed_topology"}
 
 #: the ``format`` root attribute of each file kind
 FORMATS = {"preprocess": "warpmuscle-preprocess", "run": "warpmuscle-run", "grid": "warpmuscle-sweep",
@@ -51,7 +50,7 @@ class Attrs:
 
 def line_names() -> str:
     """The action lines a run file holds (from :data:`warpmuscle.lines.LINE_TYPES`)."""
-    return ", ".join([t for t in L.LINE_TYPES if t != "fibres"] + ["adaptive_<T>deg"])
+    return ", ".join([t for t in L.LINE_TYPES if t != "fibres"] + ["adaptive_<T>deg", "adaptive_thesis_<T>deg"])
 
 
 _MJ = "muscles/<muscle>/<sweep>"
@@ -59,8 +58,6 @@ _METHOD_MEANING = {
     "moment_arm": "thesis method: finite differences of the length along the sweep (raw)",
     "moment_arm_smoothed": "thesis \"Poly\": the raw moment arm fitted by a 4th-degree polynomial",
     "moment_arm_fixed_topology": "dl/dq with the frame's points held fixed in their bones, bones moved by +-h",
-    "moment_arm_virtual_work": "sum over the points of the unit tension dotted with the point's velocity "
-                               "(OpenSim's approach)",
 }
 
 
