@@ -52,7 +52,7 @@ def main():
     sc = load_scene(args.scene)
     cfg = St.StudyConfig(muscles=tuple(args.muscles) if args.muscles else None,
                          sweeps=tuple(args.sweeps) if args.sweeps else None, cache_dir=args.cache_dir)
-    res = St.run_study(sc, None, cfg, quiet=True)
+    res = St.run_study(sc, cfg)
     fib = preprocess_scene(sc, list(cfg.muscles or sc.muscles), cache_dir=cfg.cache_dir)
     n = bad = 0
     for (m, sw), fr in res.frames.items():
