@@ -52,14 +52,14 @@ def main():
     sc = load_scene(args.scene)
     cfg = St.StudyConfig(muscles=tuple(args.muscles) if args.muscles else None,
                          sweeps=tuple(args.sweeps) if args.sweeps else None, cache_dir=args.cache_dir)
-    res = St.run_study(sc, None, cfg, quiet=True)
+    res = St.run_study(sc, cfg)
     fib = preprocess_scene(sc, list(cfg.muscles or sc.muscles), cache_dir=cfg.cache_dir)
     n = bad = 0
     for (m, sw), fr in res.frames.items():
         mf = St.muscle_frames(sc, fib[m], fr)
         kin = St.kinematics_for(sc, sw)
         kin_old = old.Kinematics(angles=kin.angles, poses=kin.poses, joint=sw, rest_angle=0.0)
-        mf_old = old.MuscleFrames(**{f.name: getattr(mf, f.name) for f in dataclasses.fields(mf)})
+        mf_old = old.MuscleFrames(**{f.name: getattr(mf, f.name) for f in dataclasses.fields(old.MuscleFrames)})
         a, b = old.analyse_muscle(kin_old, mf_old).table(), L.analyse_muscle(kin, mf).table()
         assert len(a) == len(b), (m, sw)
         for ra, rb in zip(a, b):

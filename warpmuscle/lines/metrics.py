@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ParameterError
+from .constants import REFERENCE
 
-__all__ = ["line_metrics", "metrics_table"]
+__all__ = ["line_metrics", "reference_moment_arms", "metrics_table"]
 
 
 def line_metrics(moment_arm, fibre_moment_arms) -> dict:
@@ -17,7 +18,7 @@ def line_metrics(moment_arm, fibre_moment_arms) -> dict:
     moment_arm : (F,) float
         The line's moment arm [m].
     fibre_moment_arms : (F, n_fibres) float
-        The fibres' moment arms by the same method [m].
+        The fibres' moment arms [m] (the reference: their tendon-excursion moment arms).
 
     Returns
     -------
@@ -28,7 +29,9 @@ def line_metrics(moment_arm, fibre_moment_arms) -> dict:
         ``x_RMS = sqrt(x_1^2 + ... + x_n^2)`` (a root of the sum of squares, sqrt(n) * rms, not a
         mean); ``in_range`` = fraction of frames where the moment arm lies within the fibres'
         [min, max]; ``max_jump`` = largest |change| between consecutive frames [m];
-        ``n_frames`` used.
+        ``max_jump_excess`` = largest |change of err| between consecutive frames [m] (the jump beyond
+        the reference's own change: a topology change shows here, a steep but smooth curve does
+        not); ``n_frames`` used.
     """
     r = np.asarray(moment_arm, float).reshape(-1)
     fm = np.asarray(fibre_moment_arms, float).reshape(len(r), -1)
@@ -38,51 +41,68 @@ def line_metrics(moment_arm, fibre_moment_arms) -> dict:
     inside = (r[ok] >= fm[ok].min(axis=1)) & (r[ok] <= fm[ok].max(axis=1))
     jumps = np.abs(np.diff(r))
     jumps = jumps[np.isfinite(jumps)]
+    ej = np.abs(np.diff(r - fm.mean(axis=1)))
+    ej = ej[np.isfinite(ej)]
     return {
         "rms": float(np.sqrt(np.mean(err ** 2))) if n else np.nan,
         "std": float(np.std(err)) if n else np.nan,
         "rms_sum": float(np.sqrt(np.sum(err ** 2))) if n else np.nan,
         "in_range": float(inside.mean()) if n else np.nan,
         "max_jump": float(jumps.max()) if jumps.size else np.nan,
+        "max_jump_excess": float(ej.max()) if ej.size else np.nan,
         "n_frames": n,
     }
 
 
-def metrics_table(moment_arms: dict, *, muscle: str = "muscle", joint: str = "joint",
-                  reference: str = "fibres", info: dict | None = None) -> list:
-    """One row per (line, method) comparing the line with the fibres by the same method.
+def reference_moment_arms(moment_arms: dict, reference=REFERENCE) -> np.ndarray:
+    """The fibres' tendon-excursion moment arms (F, n_fibres) [m]: each simulated fibre's length
+    differentiated along the sweep and smoothed by the degree-4 polynomial (``REFERENCE``, the
+    thesis's "Poly" curves); their mean over fibres is the ground truth of every score."""
+    line, method = reference
+    if line not in moment_arms or method not in moment_arms[line]:
+        raise ParameterError(f"metrics need the '{line}' moment arms by '{method}'")
+    return np.asarray(moment_arms[line][method])
+
+
+def metrics_table(moment_arms: dict, *, muscle: str = "muscle", joint: str = "joint", reference=REFERENCE,
+                  info: dict | None = None) -> list:
+    """One row per (line, method), every one scored against the same ground truth.
+
+    The reference is independent of the line's method: the fibres' tendon-excursion moment arm
+    (:func:`reference_moment_arms`), so the columns are comparable (fixed topology of a line is
+    scored against the same curve as its finite differences).
 
     Parameters
     ----------
     moment_arms : dict
-        ``{line: {method: (F, B)}}`` from :func:`compute_moment_arms`; must hold ``reference``.
+        ``{line: {method: (F, B)}}`` from :func:`compute_moment_arms`; must hold the reference.
     muscle, joint : str
         Labels for the rows.
-    reference : str
-        The ground-truth line (its own rows are omitted).
+    reference : (line, method)
+        The ground truth (default ``REFERENCE``); that line's own rows are omitted.
     info : dict, optional
         ``{line: ActionLine.info}``; adaptive lines add ``max_via_points`` and ``blown_up``.
 
     Returns
     -------
     list of dict
-        Columns ``muscle, joint, line, method, rms_cm, std_cm, in_range, max_jump_cm`` (cm, the
-        moment arms' OpenSim sign), plus ``rms_sum_cm`` (the thesis' sum form, see
-        :func:`line_metrics`) and ``n_frames``.
+        Columns ``muscle, joint, line, method``, ``rms_cm`` (root mean square of the error over
+        frames), ``rms_sum_cm`` (the thesis's root-sum-square, ``sqrt(sum err^2)``, labelled as such),
+        ``std_cm``, ``in_range`` (against the fibres' [min, max] of the reference method),
+        ``max_jump_cm`` (largest frame-to-frame change of the line's moment arm),
+        ``max_jump_excess_cm`` (the same of its error against the reference), ``n_frames``.
     """
-    if reference not in moment_arms:
-        raise ParameterError(f"metrics need the '{reference}' moment arms")
+    ref = reference_moment_arms(moment_arms, reference)
     rows = []
     for name, by_method in moment_arms.items():
-        if name == reference:
+        if name == reference[0]:
             continue
         for method, r in by_method.items():
-            if method not in moment_arms[reference]:
-                continue
-            m = line_metrics(np.asarray(r)[:, 0] if np.ndim(r) == 2 else r, moment_arms[reference][method])
+            m = line_metrics(np.asarray(r)[:, 0] if np.ndim(r) == 2 else r, ref)
             row = {"muscle": muscle, "joint": joint, "line": name, "method": method,
                    "rms_cm": 100 * m["rms"], "std_cm": 100 * m["std"], "in_range": m["in_range"],
-                   "max_jump_cm": 100 * m["max_jump"], "rms_sum_cm": 100 * m["rms_sum"], "n_frames": m["n_frames"]}
+                   "max_jump_cm": 100 * m["max_jump"], "max_jump_excess_cm": 100 * m["max_jump_excess"],
+                   "rms_sum_cm": 100 * m["rms_sum"], "n_frames": m["n_frames"]}
             if info and name in info and "via_point_count" in info[name]:
                 row["max_via_points"] = int(np.max(info[name]["via_point_count"]))
                 row["blown_up"] = bool(info[name]["blown_up"])
