@@ -8,6 +8,10 @@ segmented data needs no hand-picked landmark:
   femoral head, whose vertices are picked automatically;
 - :func:`knee_axis`: the femoral flexion axis as the line through the centres of spheres fitted to
   the two posterior condyles;
+- :func:`femur_landmarks`: femoral head centre, greater and lesser trochanter, found on the femur's
+  shape (the places where the hip muscles attach);
+- :func:`acetabulum_centre`: the centre of the sphere fitted to the acetabulum of a hip bone (the
+  socket's centre, to check a hip centre fitted on the femur);
 - :func:`repair_mesh`: close the holes of an open or non-manifold mesh with MeshFix and say what
   changed and how far the surface moved.
 
@@ -32,6 +36,12 @@ __all__ = [
     "surface_distance",
     "femoral_head_centre",
     "knee_axis",
+    "femur_landmarks",
+    "acetabulum_centre",
+    "hip_bone_landmarks",
+    "tibia_landmarks",
+    "fibula_landmarks",
+    "LANDMARK_FINDERS",
     "repair_mesh",
 ]
 
@@ -387,6 +397,223 @@ def knee_axis(femur: Mesh, proximal=(0.0, 0.0, 1.0), medial=(1.0, 0.0, 0.0),
     out["angle_to_medial_deg"] = float(np.degrees(np.arccos(np.clip(axis @ um, -1.0, 1.0))))
     out["intercondylar_distance"] = length
     return point, axis, out
+
+
+# --------------------------------------------------------------------------------------------------
+# proximal femur: trochanters
+# --------------------------------------------------------------------------------------------------
+
+def _shaft_axis(v, up):
+    """Point and direction of the femoral shaft axis: the line fitted through the centroids of
+    slabs at 30..60% of the bone's length below its proximal end."""
+    h = v @ up
+    top, length = h.max(), np.ptp(h)
+    cs = []
+    for frac in np.linspace(0.3, 0.6, 7):
+        sl = np.abs(h - (top - frac * length)) < 0.025 * length
+        if sl.sum() < 3:
+            raise MeshError("femur landmarks: the shaft has no vertices at 30..60% of the length; "
+                            "is this a whole femur?")
+        cs.append(v[sl].mean(axis=0))
+    cs = np.array(cs)
+    centre = cs.mean(axis=0)
+    _, _, vt = np.linalg.svd(cs - centre)
+    d = vt[0] if vt[0] @ up > 0 else -vt[0]
+    return centre, d
+
+
+def femur_landmarks(femur: Mesh, proximal=(0.0, 0.0, 1.0), medial=(1.0, 0.0, 0.0),
+                    posterior=(0.0, 1.0, 0.0), *, lesser_band=(0.045, 0.09), lesser_sector=(-15.0, 105.0)):
+    """Femoral head centre, greater trochanter and lesser trochanter, found on the femur's shape.
+
+    Rules (directions as in :func:`knee_axis`; lengths in metres):
+
+    - *Femoral head centre*: :func:`femoral_head_centre`.
+    - *Shaft axis*: the line through the centroids of slabs (5% of the length thick) at 30..60% of
+      the bone's length below its proximal end.
+    - *Greater trochanter* (its apex): the most proximal vertex lateral of the shaft axis by more
+      than half the head radius (the head and neck are medial, so this is the trochanter's tip, where
+      the piriformis inserts).
+    - *Lesser trochanter*: the vertex farthest from the shaft axis among those ``lesser_band``
+      (default 4.5..9 cm) below the head centre and within ``lesser_sector`` (default -15..105 deg)
+      of the head's direction around the shaft axis, measured towards posterior: the posteromedial
+      prominence below the neck, where psoas and iliacus insert.
+
+    On the two femurs of ``../shared/data`` the lesser trochanter so found lies 4 mm from the
+    BodyParts3D README's location and 4.7 mm from the LHDL psoas's insertion end.
+
+    Returns
+    -------
+    dict
+        ``femoral_head_centre``, ``greater_trochanter``, ``lesser_trochanter``: (3,) positions [m] in
+        the mesh frame; ``head_radius`` [m]; ``shaft_point``, ``shaft_direction``; ``head_info``.
+    """
+    up, um, uq = _frame(proximal, medial, posterior)
+    v = femur.vertices
+    centre, radius, info = femoral_head_centre(femur, proximal=up, medial=um)
+    p0, d = _shaft_axis(v, up)
+    rel = v - p0
+    along = rel @ d
+    off = rel - along[:, None] * d  # offset from the shaft axis
+    med = off @ um
+    lateral = np.flatnonzero(med < -0.5 * radius)
+    if len(lateral) == 0:
+        raise MeshError(f"femur landmarks of '{femur.name}': no vertex lateral of the shaft axis")
+    gt = lateral[np.argmax(v[lateral] @ up)]
+    # the head's direction around the shaft axis, and each vertex's angle from it towards posterior
+    hc = centre - p0
+    hc -= (hc @ d) * d
+    e1 = hc / np.linalg.norm(hc)
+    e2 = np.cross(d, e1)
+    if e2 @ uq < 0:
+        e2 = -e2
+    ang = np.degrees(np.arctan2(off @ e2, off @ e1))
+    below = (centre @ up) - v @ up
+    cand = np.flatnonzero((below >= lesser_band[0]) & (below <= lesser_band[1])
+                          & (ang >= lesser_sector[0]) & (ang <= lesser_sector[1]))
+    if len(cand) == 0:
+        raise MeshError(f"femur landmarks of '{femur.name}': no vertex {lesser_band[0] * 1e3:.0f}.."
+                        f"{lesser_band[1] * 1e3:.0f} mm below the head on its posteromedial side")
+    lt = cand[np.argmax(np.linalg.norm(off[cand], axis=1))]
+    return {"femoral_head_centre": np.asarray(centre, float), "head_radius": float(radius),
+            "greater_trochanter": v[gt].copy(), "lesser_trochanter": v[lt].copy(),
+            "shaft_point": p0, "shaft_direction": d, "head_info": info}
+
+
+def acetabulum_centre(hip_bone: Mesh, head_centre, head_radius: float, *, shell: float = 0.006,
+                      max_normal_angle: float = 45.0, tolerance: float = 0.08, min_vertices: int = 12):
+    """Centre of the sphere fitted to the acetabulum (the hip socket) of a hip bone mesh.
+
+    Rule: the hip bone's vertices within ``head_radius + shell`` of the femoral head centre whose
+    outward normal points towards that centre (within ``max_normal_angle``; the socket is concave)
+    form the initial patch; a sphere is fitted and refitted to the patch's vertices within
+    ``tolerance * radius`` of it, as in :func:`femoral_head_centre` but with normals pointing
+    inwards. The distance between this centre and the head's is a check on the hip joint centre
+    (an anatomical hip has the two within a millimetre or two).
+
+    Returns
+    -------
+    centre : (3,) ndarray [m]
+    radius : float [m]
+    info : dict
+        ``n_vertices``, ``rms_residual`` [m], ``distance_to_head_centre`` [m].
+    """
+    hc = np.asarray(head_centre, float)
+    v = hip_bone.vertices
+    n = vertex_normals(hip_bone)
+    d = v - hc
+    dist = np.linalg.norm(d, axis=1)
+    inward = -np.einsum("ij,ij->i", n, d) / np.maximum(dist, 1e-300)
+    cos_max = np.cos(np.radians(max_normal_angle))
+    patch = (dist <= head_radius + shell) & (inward >= cos_max)
+    if patch.sum() < min_vertices:
+        raise MeshError(f"acetabulum of '{hip_bone.name}': only {int(patch.sum())} vertices face the femoral "
+                        f"head within {shell * 1e3:.0f} mm of it (need {min_vertices})")
+    centre, radius, rms = fit_sphere(v[patch])
+    for _ in range(20):
+        dd = v - centre
+        r_i = np.linalg.norm(dd, axis=1)
+        inw = -np.einsum("ij,ij->i", n, dd) / np.maximum(r_i, 1e-300)
+        new = patch & (np.abs(r_i - radius) <= tolerance * radius) & (inw >= cos_max)
+        if new.sum() < min_vertices or np.array_equal(new, patch):
+            break
+        patch = new
+        centre, radius, rms = fit_sphere(v[patch])
+    return centre, radius, {"n_vertices": int(patch.sum()), "rms_residual": float(rms),
+                            "distance_to_head_centre": float(np.linalg.norm(centre - hc))}
+
+
+def hip_bone_landmarks(hip_bone: Mesh, proximal=(0.0, 0.0, 1.0), medial=(1.0, 0.0, 0.0),
+                       posterior=(0.0, 1.0, 0.0), *, hip_centre=None) -> dict:
+    """Landmarks of a hip bone (os coxae) from extreme points, in the frame of the directions given
+    (defaults: a right hip bone with +x left, +y posterior, +z superior). Heights are fractions of
+    the bone's superior-inferior extent ``h`` (0 = lowest vertex):
+
+    - ``iliac_crest``: the highest vertex;
+    - ``anterior_superior_iliac_spine``: the most anterior vertex with ``h > 0.6``;
+    - ``anterior_inferior_iliac_spine`` (with ``hip_centre``, the femoral head centre [m]): the most
+      anterior vertex 25..50 mm above the hip centre and lateral of it minus 1 cm (the spine just
+      above the acetabular rim);
+    - ``ischial_tuberosity``: the lowest vertex posterior of the bone's middle;
+    - ``pubic_tubercle``: the most anterior vertex with ``h < 0.35``.
+    """
+    up, um, uq = _frame(proximal, medial, posterior)
+    v = hip_bone.vertices
+    z = v @ up
+    h = (z - z.min()) / max(np.ptp(z), 1e-300)
+    ant = -(v @ uq)
+    post = v @ uq
+
+    def pick(mask, score, what):
+        idx = np.flatnonzero(mask)
+        if len(idx) == 0:
+            raise MeshError(f"hip bone landmarks of '{hip_bone.name}': no vertex for the {what}")
+        return v[idx[np.argmax(score[idx])]].copy()
+
+    out = {"iliac_crest": pick(h >= 0, h, "iliac crest"),
+           "anterior_superior_iliac_spine": pick(h > 0.6, ant, "anterior superior iliac spine"),
+           "ischial_tuberosity": pick(post > np.median(post), -h, "ischial tuberosity"),
+           "pubic_tubercle": pick(h < 0.35, ant, "pubic tubercle")}
+    if hip_centre is not None:
+        hc = np.asarray(hip_centre, float)
+        above = z - hc @ up
+        out["anterior_inferior_iliac_spine"] = pick((above > 0.025) & (above < 0.05) & (v @ um < hc @ um + 0.01),
+                                                    ant, "anterior inferior iliac spine")
+    return out
+
+
+def tibia_landmarks(tibia: Mesh, proximal=(0.0, 0.0, 1.0), medial=(1.0, 0.0, 0.0),
+                    posterior=(0.0, 1.0, 0.0), **_) -> dict:
+    """Landmarks of a tibia from extreme points (directions as in :func:`hip_bone_landmarks`):
+    ``tibial_tuberosity``, the most anterior vertex 2..7 cm below the highest; ``medial_condyle``,
+    the most medial vertex within 3 cm of the highest (the medial proximal tibia, beside the pes
+    anserinus insertions of gracilis and sartorius)."""
+    up, um, uq = _frame(proximal, medial, posterior)
+    v = tibia.vertices
+    below = (v @ up).max() - v @ up
+    tub = np.flatnonzero((below > 0.02) & (below < 0.07))
+    top = np.flatnonzero(below < 0.03)
+    if len(tub) == 0 or len(top) == 0:
+        raise MeshError(f"tibia landmarks of '{tibia.name}': the proximal tibia has too few vertices")
+    return {"tibial_tuberosity": v[tub[np.argmax(-(v[tub] @ uq))]].copy(),
+            "medial_condyle": v[top[np.argmax(v[top] @ um)]].copy()}
+
+
+def fibula_landmarks(fibula: Mesh, proximal=(0.0, 0.0, 1.0), medial=(1.0, 0.0, 0.0),
+                     posterior=(0.0, 1.0, 0.0), **_) -> dict:
+    """``fibular_head``: the centroid of the fibula's vertices within 1.5 cm of its highest one."""
+    up = _unit(proximal, "proximal")
+    v = fibula.vertices
+    h = v @ up
+    return {"fibular_head": v[h >= h.max() - 0.015].mean(axis=0)}
+
+
+def _femur_points(femur: Mesh, **_) -> dict:
+    lm = femur_landmarks(femur)
+    v = femur.vertices
+    up, um, uq = _frame((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+    gt, lt = lm["greater_trochanter"], lm["lesser_trochanter"]
+    # intertrochanteric crest: the most posterior vertex between the two trochanters' heights,
+    # lateral of the lesser trochanter (the quadrate tubercle lies on it, halfway up)
+    h = v @ up
+    band = (h > lt @ up) & (h < gt @ up) & (v @ um < lt @ um)
+    crest = v[np.flatnonzero(band)[np.argmax(v[band] @ uq)]] if band.any() else 0.5 * (gt + lt)
+    # linea aspera: the most posterior vertex of the shaft at 35..55% of the length below the top
+    below = (h.max() - h) / max(np.ptp(h), 1e-300)
+    mid = (below > 0.35) & (below < 0.55)
+    aspera = v[np.flatnonzero(mid)[np.argmax(v[mid] @ uq)]]
+    return {"femoral_head_centre": lm["femoral_head_centre"], "greater_trochanter": gt, "lesser_trochanter": lt,
+            "intertrochanteric_crest": crest.copy(), "linea_aspera": aspera.copy()}
+
+
+#: Landmark finders by bone kind (a body's ``anatomy`` in a scene): ``finder(mesh, hip_centre=...)``
+#: with the mesh in the rest frame [m] -> {name: (3,) position}. Directions: right-side bones, +x
+#: left, +y posterior, +z superior. ``femur``: femoral head centre, greater trochanter (apex),
+#: lesser trochanter (:func:`femur_landmarks`), intertrochanteric crest (the most posterior vertex
+#: between the trochanters' heights, lateral of the lesser) and linea aspera (the most posterior
+#: vertex at 35..55% of the length below the top).
+LANDMARK_FINDERS = {"femur": _femur_points, "hip_bone": hip_bone_landmarks, "tibia": tibia_landmarks,
+                    "fibula": fibula_landmarks}
 
 
 # --------------------------------------------------------------------------------------------------

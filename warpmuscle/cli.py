@@ -237,6 +237,10 @@ def cmd_scene_info(args) -> int:
               f"n_fibres={m.params.n_fibres}, mesh_connections={m.params.mesh_connections}")
         print(f"  {'':14s} crosses: {', '.join(crossing) or 'none'}; may touch: {', '.join(reach) or 'none'}"
               + (f"; path from {m.source} ({len(m.path)} points)" if m.path else ""))
+    from .scene import attachment_report, attachment_report_lines
+
+    print("attachment areas:")
+    print("\n".join(attachment_report_lines(attachment_report(s))))
     return 0
 
 

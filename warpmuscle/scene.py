@@ -37,7 +37,7 @@ from .preprocess.pipeline import PreprocessParams
 
 __all__ = ["SceneError", "SceneUnavailable", "Scene", "BodySpec", "MuscleSpec", "Sweep", "load_scene",
            "list_scenes", "list_builders", "scene_dir", "shared_data_dir", "attachment_ids",
-           "generate_muscle_mesh"]
+           "attachment_details", "attachment_report", "attachment_report_lines", "generate_muscle_mesh"]
 
 
 class SceneError(WarpMuscleError):
@@ -103,15 +103,19 @@ class BodySpec:
     repair: bool = False
     mesh_transform: tuple | None = None  #: (R (3, 3), t (3,)) mesh -> body, set by builders
     loader: object = None  #: builders: callable returning (vertices in the body frame [m], faces)
+    anatomy: str | None = None  #: which bone this is ("femur", "hip_bone", ...): landmarks are found on it
 
 
 @dataclass
 class Sweep:
-    """A joint driven through angles while all others stay at zero."""
+    """A joint driven through angles while the other independent joints are held: at the values in
+    ``hold`` [rad or m], else at 0. Values are the joints' coordinates (0 = each joint's zero pose;
+    see :attr:`Scene.mesh_pose` for the pose the meshes were captured in)."""
 
     name: str
     joint: str
     angles: np.ndarray  #: (frames,) [rad]
+    hold: dict = field(default_factory=dict)  #: other joint -> held coordinate value [rad or m]
 
     @property
     def range_deg(self):
@@ -137,6 +141,7 @@ class MuscleSpec:
     via_points: list = field(default_factory=list)  #: [(body, pos)] for the via-point action line
     source: str = ""  #: where the path came from (e.g. "myosuite", "gait2392")
     wrapping: list = field(default_factory=list)  #: wrapping geometry of the source model (not simulated)
+    clear_bones: float | None = None  #: push loaded surface vertices this far [m] out of every bone at rest
 
 
 @dataclass
@@ -153,7 +158,11 @@ class Scene:
     fits: dict = field(default_factory=dict)  #: anatomical fits made while loading (joint centres, axes)
     generated: dict = field(default_factory=dict)  #: facts about generated muscle surfaces
     repairs: dict = field(default_factory=dict)  #: mesh -> pymeshfix repair report (never silent)
+    mesh_pose: dict = field(default_factory=dict)  #: joint -> its coordinate [rad or m] in the captured meshes
+    cleared: dict = field(default_factory=dict)  #: muscle -> vertices moved out of bones at rest (loaded meshes)
     _bone_cache: dict = field(default_factory=dict, repr=False)
+    _attach_cache: dict = field(default_factory=dict, repr=False)
+    _landmark_cache: dict = field(default_factory=dict, repr=False)
     _muscle_cache: dict = field(default_factory=dict, repr=False)
     _reach_cache: dict = field(default_factory=dict, repr=False)
 
@@ -209,8 +218,22 @@ class Scene:
                     from .anatomy import repair_mesh
 
                     m, self.repairs[muscle] = repair_mesh(m)
+                if spec.clear_bones is not None:
+                    m = self._clear_loaded(muscle, m, spec.clear_bones)
                 self._muscle_cache[muscle] = m
         return self._muscle_cache[muscle]
+
+    def _clear_loaded(self, muscle: str, m: Mesh, clearance: float) -> Mesh:
+        """Resolve segmentation overlaps at rest: vertices inside a bone (or closer than
+        ``clearance``) move onto its surface plus ``clearance``; what moved is in :attr:`cleared`."""
+        from .geometry import bone_surfaces, clear_bones
+
+        v = m.vertices.copy()
+        bones = _rest_bones(self)
+        moved, largest = clear_bones(bone_surfaces(bones, v.min(axis=0) - 0.05, v.max(axis=0) + 0.05), v, clearance)
+        self.cleared[muscle] = {"clearance_m": float(clearance), "vertices_moved": int(moved),
+                                "largest_move_m": float(largest)}
+        return Mesh(v, m.faces, m.name, m.report)
 
     def muscle(self, name: str) -> MuscleSpec:
         if name not in self.muscles:
@@ -242,9 +265,69 @@ class Scene:
         moved = self.bodies_moved_by(self.sweeps[sweep].joint)
         return (spec.origin_body in moved) != (spec.insertion_body in moved)
 
-    def sweep_q(self, sweep: str) -> dict:
+    def sweep_q(self, sweep: str, angles=None) -> dict:
+        """Skeleton joint values (``skeleton.poses(q)``) for the sweep's angles (or the given
+        ``angles`` of its joint [rad]): the swept joint at its angles, every other independent joint
+        held (:attr:`Sweep.hold`, else 0), each less its :attr:`mesh_pose` value, since the skeleton
+        measures joints from the pose the meshes were captured in. Use this, not
+        ``{sweep.joint: sweep.angles}``, wherever a sweep is turned into poses."""
         s = self.sweeps[sweep]
-        return {s.joint: s.angles}
+        a = np.atleast_1d(np.asarray(s.angles if angles is None else angles, float))
+        q = {s.joint: a - self.mesh_pose.get(s.joint, 0.0)}
+        for j in self.skeleton.coordinates:
+            if j == s.joint:
+                continue
+            v = s.hold.get(j, 0.0) - self.mesh_pose.get(j, 0.0)
+            if v != 0.0:
+                q[j] = np.full(len(a), v)
+        return q
+
+    def coordinates_q(self, values: dict | None = None) -> dict:
+        """Skeleton joint values for joint coordinates ``values`` (others at 0): each less its
+        :attr:`mesh_pose`. ``coordinates_q({})`` is the zero pose."""
+        values = values or {}
+        frames = max([np.size(v) for v in values.values()] + [1])
+        out = {}
+        for j in self.skeleton.coordinates:
+            v = np.broadcast_to(np.asarray(values.get(j, 0.0), float), (frames,)) - self.mesh_pose.get(j, 0.0)
+            if j in values or self.mesh_pose.get(j, 0.0) != 0.0:
+                out[j] = v
+        return out
+
+    # -- anatomical landmarks
+    def landmarks(self) -> dict:
+        """Named landmarks found on the bones (:mod:`warpmuscle.anatomy`), in the rest frame [m]:
+        ``{name: {"body": body, "pos": (3,)}}``. Femoral landmarks (head centre, greater and lesser
+        trochanter) on every body marked ``anatomy = "femur"`` or carrying a ``femoral_head`` fit;
+        hip-bone, tibia and fibula landmarks on bodies so marked (see :func:`warpmuscle.anatomy`'s
+        ``*_landmarks``). A second bone of one kind suffixes its names with ``@body``."""
+        if "all" in self._landmark_cache:
+            return self._landmark_cache["all"]
+        from . import anatomy
+
+        kinds = {b: bs.anatomy for b, bs in self.bodies.items() if bs.anatomy}
+        for fit in self.fits.values():
+            if fit.get("fit") == "femoral_head":
+                kinds.setdefault(fit["body"], "femur")
+        rest = self.skeleton.poses()
+        out = {}
+        # femurs first: their head centre places the hip bone's anterior inferior iliac spine
+        for body, kind in sorted(kinds.items(), key=lambda bk: bk[1] != "femur"):
+            finder = anatomy.LANDMARK_FINDERS.get(kind)
+            if finder is None or self.bodies[body].mesh is None:
+                continue
+            bm = self.bone_mesh(body)
+            world = Mesh(rest[body].apply(bm.vertices)[0], bm.faces, body, bm.report)
+            hip = out.get("femoral_head_centre", {}).get("pos")
+            try:
+                found = finder(world, hip_centre=hip)
+            except WarpMuscleError as exc:
+                raise SceneError(f"scene '{self.name}': landmarks of body '{body}' ({kind}): {exc}") from None
+            for name, pos in found.items():
+                key = name if name not in out else f"{name}@{body}"
+                out[key] = {"body": body, "pos": np.asarray(pos, float)}
+        self._landmark_cache["all"] = out
+        return out
 
     def reachable_bones(self, muscle: str, margin: float = 0.01) -> dict:
         """Bones the muscle may touch during any sweep it crosses: those whose bounding box meets
@@ -282,13 +365,16 @@ class Scene:
 # ----------------------------------------------------------------------------- loading
 
 _SCENE_KEYS = {"name", "description", "units", "builder", "credits"}
-_BODY_KEYS = {"mesh", "units", "parent", "pos", "quat", "mesh_frame", "keep_largest", "repair"}
-_JOINT_KEYS = {"body", "type", "axis", "anchor", "range_deg", "range", "coupled_to", "polynomial"}
-_SWEEP_KEYS = {"joint", "range_deg", "step_deg"}
-_ATTACH_KEYS = {"body", "bone_distance", "end_fraction", "path_end", "ids", "point", "radius", "end", "distance", "axis"}
+_BODY_KEYS = {"mesh", "units", "parent", "pos", "quat", "mesh_frame", "keep_largest", "repair", "anatomy"}
+_JOINT_KEYS = {"body", "type", "axis", "anchor", "range_deg", "range", "coupled_to", "polynomial", "mesh_pose_deg",
+               "mesh_pose"}
+_SWEEP_KEYS = {"joint", "range_deg", "step_deg", "hold_deg", "hold"}
+_ATTACH_KEYS = {"body", "bone_distance", "end_fraction", "tip_fraction", "path_end", "ids", "point", "radius", "end",
+                "distance", "axis", "bone", "landmark"}
+_ANATOMY = ("femur", "hip_bone", "tibia", "fibula", "patella", "sacrum", "vertebra")
 _PARAM_KEYS = {f.name for f in dataclasses.fields(PreprocessParams)}
 _MUSCLE_KEYS = {"mesh", "units", "keep_largest", "repair", "generator", "origin", "insertion", "via_points",
-                "path"} | _PARAM_KEYS
+                "path", "clear_bones"} | _PARAM_KEYS
 _TOP_KEYS = {"scene", "builder", "bodies", "joints", "sweeps", "muscles", "defaults"}
 
 
@@ -366,12 +452,14 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
             name=bname, mesh=_mesh_path(bt.get("mesh"), base, ctx, where, name) if bt.get("mesh") else None,
             units=bunits, parent=bt.get("parent"), pos=ctx.vec(bt.get("pos", [0, 0, 0]), 3, where + ".pos", scale),
             quat=ctx.vec(bt.get("quat", [1, 0, 0, 0]), 4, where + ".quat"), mesh_frame=mf,
-            keep_largest=bool(bt.get("keep_largest", True)), repair=bool(bt.get("repair", False)))
+            keep_largest=bool(bt.get("keep_largest", True)), repair=bool(bt.get("repair", False)),
+            anatomy=_anatomy(bt.get("anatomy"), ctx, where + ".anatomy"))
     for bname, b in bodies.items():
         if b.parent is not None and b.parent not in bodies:
             raise ctx.err(f"bodies.{bname}.parent", f"body '{b.parent}' does not exist{suggest(b.parent, bodies)}")
 
     joints = list(built["joints"])
+    mesh_pose = {}
     skeleton_bodies = [Body(b.name, b.parent, b.pos, b.quat) for b in bodies.values()]
     pre = Skeleton(skeleton_bodies, []) if bodies else None
     for jname, jt in data.get("joints", {}).items():
@@ -397,6 +485,19 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
         else:
             rng = (-np.inf, np.inf)
         poly = tuple(float(c) for c in jt.get("polynomial", ()))
+        if "mesh_pose_deg" in jt or "mesh_pose" in jt:
+            if jt.get("coupled_to"):
+                raise ctx.err(where, "a coupled joint follows its driver; give mesh_pose on the driver")
+            if "mesh_pose_deg" in jt:
+                if jtype != "hinge":
+                    raise ctx.err(where + ".mesh_pose_deg", "is for hinges; a slide takes mesh_pose (length)")
+                mesh_pose[jname] = float(np.deg2rad(ctx.vec(jt["mesh_pose_deg"], 1, where + ".mesh_pose_deg")[0]))
+            else:
+                mesh_pose[jname] = float(ctx.vec(jt["mesh_pose"], 1, where + ".mesh_pose",
+                                                 scale if jtype == "slide" else 1.0)[0])
+            lo_r, hi_r = rng
+            if not lo_r - 1e-9 <= mesh_pose[jname] <= hi_r + 1e-9:
+                raise ctx.err(where + ".mesh_pose", "lies outside the joint's range")
         try:
             joints.append(Joint(jname, jt["body"], jtype, axis_b, anchor_b, rng, jt.get("coupled_to"), poly))
         except WarpMuscleError as exc:
@@ -426,7 +527,22 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
             raise ctx.err(where + ".range_deg", f"[{lo}, {hi}] leaves joint '{j}' range "
                           f"[{np.rad2deg(jr[0]):g}, {np.rad2deg(jr[1]):g}] deg")
         n = int(round((hi - lo) / step)) + 1
-        sweeps[sname] = Sweep(sname, j, np.deg2rad(np.linspace(lo, lo + (n - 1) * step, n)))
+        hold = {}
+        for key, unit in (("hold_deg", np.pi / 180), ("hold", None)):
+            table = st.get(key, {})
+            ctx.keys(table, set(skel.coordinates) - {j}, f"{where}.{key}")
+            for hj, hv in table.items():
+                if hj in hold:
+                    raise ctx.err(f"{where}.{key}.{hj}", "is held twice (hold and hold_deg)")
+                jt_ = skel.joints[hj].type
+                if unit is not None and jt_ != "hinge":
+                    raise ctx.err(f"{where}.{key}.{hj}", "is a slide: hold it in [sweeps] hold (a length)")
+                f_ = unit if unit is not None else (scale if jt_ == "slide" else 1.0)
+                hold[hj] = float(ctx.vec(hv, 1, f"{where}.{key}.{hj}", f_)[0])
+                jr_ = skel.joints[hj].range
+                if not jr_[0] - 1e-9 <= hold[hj] <= jr_[1] + 1e-9:
+                    raise ctx.err(f"{where}.{key}.{hj}", "lies outside the joint's range")
+        sweeps[sname] = Sweep(sname, j, np.deg2rad(np.linspace(lo, lo + (n - 1) * step, n)), hold)
 
     defaults = data.get("defaults", {})
     ctx.keys(defaults, _PARAM_KEYS, "[defaults]")
@@ -447,7 +563,7 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
             changes = {"params": params}
             for k in ("origin", "insertion"):
                 if k in mt:
-                    ob, sel = _attachment(mt[k], bodies, ctx, f"{where}.{k}", units)
+                    ob, sel = _attachment(mt[k], bodies, ctx, f"{where}.{k}", units, base, name)
                     changes[f"{k}_body"], changes[k] = ob, sel
             if "generator" in mt:
                 changes["generator"] = {**(prev.generator or {}), **mt["generator"]}
@@ -458,27 +574,59 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
                 raise ctx.err(where, f"needs '{k}'")
         if "mesh" not in mt and "generator" not in mt:
             raise ctx.err(where, "needs 'mesh' or 'generator'")
-        ob, osel = _attachment(mt["origin"], bodies, ctx, where + ".origin", units)
-        ib, isel = _attachment(mt["insertion"], bodies, ctx, where + ".insertion", units)
+        ob, osel = _attachment(mt["origin"], bodies, ctx, where + ".origin", units, base, name)
+        ib, isel = _attachment(mt["insertion"], bodies, ctx, where + ".insertion", units, base, name)
         munits = mt.get("units", units)
         if munits not in UNITS:
             raise ctx.err(where + ".units", f"must be one of {sorted(UNITS)}, got {munits!r}")
         path_pts = [_point(p, bodies, ctx, f"{where}.path[{k}]", scale) for k, p in enumerate(mt.get("path", []))]
         vias = [_point(p, bodies, ctx, f"{where}.via_points[{k}]", scale) for k, p in enumerate(mt.get("via_points", []))]
+        clear = None
+        if "clear_bones" in mt:
+            clear = float(ctx.vec(mt["clear_bones"], 1, where + ".clear_bones", UNITS[munits])[0])
+            if clear < 0:
+                raise ctx.err(where + ".clear_bones", "must be a length >= 0")
         muscles[mname] = MuscleSpec(
             name=mname, origin_body=ob, insertion_body=ib, origin=osel, insertion=isel, params=params,
             mesh=_mesh_path(mt["mesh"], base, ctx, where + ".mesh", name) if "mesh" in mt else None,
             units=munits, keep_largest=bool(mt.get("keep_largest", True)), repair=bool(mt.get("repair", False)),
-            generator=mt.get("generator"), path=path_pts, via_points=vias, source="scene")
+            generator=mt.get("generator"), path=path_pts, via_points=vias, source="scene", clear_bones=clear)
     for mname, m in muscles.items():
         for k in ("origin_body", "insertion_body"):
             if getattr(m, k) not in bodies:
                 raise ctx.err(f"muscles.{mname}", f"{k.replace('_', ' ')} '{getattr(m, k)}' does not exist"
                               f"{suggest(getattr(m, k), bodies)}")
+        for k in ("origin", "insertion"):
+            extra = getattr(m, k).get("bodies", ())
+            moved_with = [jn for jn in skel.coordinates
+                          if len({b in _moved(skel, jn) for b in (getattr(m, k + "_body"), *extra)}) > 1]
+            if moved_with:
+                raise ctx.err(f"muscles.{mname}.{k}.body", f"bodies {[getattr(m, k + '_body'), *extra]} are not "
+                              f"fixed to each other (joint '{moved_with[0]}' moves one and not the other); an "
+                              "area on several bones must move as one")
     if not muscles:
         raise ctx.err("muscles", "the scene has no muscle")
     return Scene(name=name, description=sc.get("description", ""), path=path, bodies=bodies, skeleton=skel,
-                 sweeps=sweeps, muscles=muscles, text=text, credits=built.get("credits", ""), fits=ctx.fits)
+                 sweeps=sweeps, muscles=muscles, text=text, credits=built.get("credits", ""), fits=ctx.fits,
+                 mesh_pose=mesh_pose)
+
+
+def _moved(skel: Skeleton, joint: str) -> set:
+    roots = {j.body for j in skel.joints.values() if j.name == joint or j.coupled_to == joint}
+    moved = set()
+    for name in skel.order:
+        b = skel.bodies[name]
+        if name in roots or (b.parent is not None and b.parent in moved):
+            moved.add(name)
+    return moved
+
+
+def _anatomy(val, ctx, where):
+    if val is None:
+        return None
+    if val not in _ANATOMY:
+        raise ctx.err(where, f"must be one of {list(_ANATOMY)}, got {val!r}{suggest(str(val), _ANATOMY)}")
+    return val
 
 
 def _read(name_or_path):
@@ -545,7 +693,7 @@ def _fitted(val, what, bodies, base, ctx, where, skel, scene, scale):
         if fit == "femoral_head":
             centre, radius, info = ctx.cache[key]
             rec = {"fit": fit, "body": body, "centre_m": np.asarray(centre, float).tolist(), "radius_m": float(radius),
-                   "rms_m": float(info.get("rms", np.nan)) if isinstance(info, dict) else None}
+                   "rms_m": float(info.get("rms_residual", np.nan)) if isinstance(info, dict) else None}
             if "landmark" in val:
                 lm = ctx.vec(val["landmark"], 3, f"{where}.{what}.landmark", scale)
                 rec["landmark_m"] = lm.tolist()
@@ -566,18 +714,90 @@ def _fitted(val, what, bodies, base, ctx, where, skel, scene, scale):
     return ctx.vec(val, 3, f"{where}.{what}", scale)
 
 
-def _attachment(val, bodies, ctx, where, units):
+def _attachment(val, bodies, ctx, where, units, base, scene_name):
+    """An attachment table: ``body`` (one body, or a list of bodies fixed to each other: the area
+    moves with the first and is selected against all their bones) and one selection rule."""
     ctx.keys(val, _ATTACH_KEYS | {"units"}, where)
     body = val.get("body")
     if body is None:
         raise ctx.err(where, "needs 'body'")
-    if body not in bodies:
-        raise ctx.err(where + ".body", f"body '{body}' does not exist{suggest(body, bodies)}")
+    names = body if isinstance(body, list) else [body]
+    if not names or not all(isinstance(b, str) for b in names):
+        raise ctx.err(where + ".body", f"must be a body name or a list of body names, got {body!r}")
+    for b in names:
+        if b not in bodies:
+            raise ctx.err(where + ".body", f"body '{b}' does not exist{suggest(b, bodies)}")
+    if len(set(names)) != len(names):
+        raise ctx.err(where + ".body", f"names a body twice: {names}")
     sel = {k: v for k, v in val.items() if k != "body"}
     sel.setdefault("units", units)
-    if not set(sel) - {"units", "end_fraction"}:
-        raise ctx.err(where, "needs a selection: bone_distance, ids, point + radius, or end + distance")
-    return body, sel
+    if sel["units"] not in UNITS:
+        raise ctx.err(where + ".units", f"must be one of {sorted(UNITS)}, got {sel['units']!r}")
+    if len(names) > 1:
+        sel["bodies"] = names[1:]
+    rules = [k for k in ("bone_distance", "ids", "point", "end", "path_end", "bone", "landmark") if k in sel]
+    if not rules:
+        raise ctx.err(where, "needs a selection: bone_distance, ids, point + radius, end + distance, "
+                      "bone = \"PATH:D\" or landmark + radius")
+    if len(rules) > 1:
+        raise ctx.err(where, f"has {len(rules)} selection rules ({', '.join(rules)}); give one")
+    rule = rules[0]
+    for key in ("end_fraction", "tip_fraction"):
+        if key in sel:
+            if rule != "bone_distance":
+                raise ctx.err(f"{where}.{key}", "applies to the bone_distance rule only")
+            f = sel[key]
+            if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0 < f <= 1:
+                raise ctx.err(f"{where}.{key}", f"must be a fraction in (0, 1], got {f!r}")
+    if rule == "bone_distance":
+        d = sel["bone_distance"]
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not np.isfinite(d) or d <= 0:
+            raise ctx.err(where + ".bone_distance", f"must be a positive length, got {d!r}")
+        for b in names:
+            if bodies[b].mesh is None:
+                raise ctx.err(where + ".bone_distance", f"body '{b}' has no mesh to measure the distance to")
+    elif rule == "ids" and isinstance(sel["ids"], str):
+        spec = sel["ids"]
+        if not spec.startswith("@"):
+            raise ctx.err(where + ".ids", f"must be a list of vertex ids or \"@file\", got {spec!r}")
+        p = Path(spec[1:])
+        p = p if p.is_absolute() else base / p
+        try:
+            tokens = p.read_text().replace(",", " ").split()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ctx.err(where + ".ids", f"cannot read vertex ids from {p}: {exc}") from None
+        try:
+            sel["ids"] = [int(t) for t in tokens]
+        except ValueError:
+            bad = next(t for t in tokens if not t.lstrip("-").isdigit())
+            raise ctx.err(where + ".ids", f"{p}: {bad!r} is not a vertex id (whole numbers separated by "
+                          "spaces, commas or new lines)") from None
+        sel["ids_file"] = str(p)
+    elif rule == "ids":
+        ids = sel["ids"]
+        if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
+            raise ctx.err(where + ".ids", "must be a list of whole numbers or \"@file\"")
+    elif rule == "bone":
+        spec = sel["bone"]
+        if not isinstance(spec, str) or ":" not in spec:
+            raise ctx.err(where + ".bone", f"must be \"PATH:D\" (a bone mesh and a distance), got {spec!r}")
+        mpath, _, d = spec.rpartition(":")
+        try:
+            dist = float(d)
+        except ValueError:
+            dist = float("nan")
+        if not np.isfinite(dist) or dist <= 0:
+            raise ctx.err(where + ".bone", f"the distance after the last ':' must be a positive length, got {d!r}")
+        sel["bone"] = _mesh_path(mpath, base, ctx, where + ".bone", scene_name)
+        sel["distance"] = dist
+        sel.setdefault("bone_units", sel["units"])
+    elif rule == "landmark":
+        if not isinstance(sel["landmark"], str):
+            raise ctx.err(where + ".landmark", f"must be a landmark name, got {sel['landmark']!r}")
+        r = sel.get("radius")
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not np.isfinite(r) or r <= 0:
+            raise ctx.err(where + ".radius", f"a landmark area needs a positive radius, got {r!r}")
+    return names[0], sel
 
 
 def _point(val, bodies, ctx, where, scale):
@@ -630,40 +850,73 @@ def generate_muscle_mesh(scene: Scene, spec: MuscleSpec) -> Mesh:
     return mesh
 
 
-def attachment_ids(scene: Scene, muscle: str):
-    """Origin and insertion vertex ids of a scene muscle, resolving scene-level rules.
+#: Defaults of the ``bone_distance`` rule (see :func:`attachment_ids`).
+END_FRACTION = 0.35
+TIP_FRACTION = 0.05
+#: Largest gap [m] between a muscle's end and its bone that the ``bone_distance`` rule bridges.
+MAX_END_GAP = 0.015
 
-    ``bone_distance = d``: muscle vertices within ``d`` of the attachment body's bone surface (rest
-    pose), kept to the muscle's end nearer that bone: the ``end_fraction`` (default 0.35) of the
-    muscle's length along its principal axis at that end.
+
+def attachment_ids(scene: Scene, muscle: str):
+    """Origin and insertion vertex ids of a scene muscle, resolving the scene-level rules.
+
+    ``bone_distance = d``: the area where the muscle's end meets its bone. The muscle's length is
+    measured along its principal axis; its *end* is the ``end_fraction`` (default 0.35) of that
+    length at the end nearer the bone, and its *tip* the last ``tip_fraction`` (default 0.10). The
+    area is the surface patches (connected on the mesh) within ``gap + d`` of the bone that lie in
+    the end and reach into the tip, where ``gap`` is the tip's own distance from the bone (0 when the
+    mesh touches the bone there; segmented data often stops a few millimetres short, up to
+    :data:`MAX_END_GAP`). So a patch where the muscle only passes over the bone (mid-muscle, or on a
+    neighbouring feature such as the femoral head for an insertion at the lesser trochanter) is
+    never chosen; the patches dropped and the gap are in :func:`attachment_details`. With several
+    bodies (``body = [a, b]``) the distance is to the nearest of their bones.
+
+    ``landmark = NAME, radius = r``: the vertices within ``r`` of the muscle's surface point nearest
+    the named landmark (:meth:`Scene.landmarks`).
+
+    ``path_end``: generated muscles: the end cap around the path's end point.
+
+    Other selections (``ids``, ``point``, ``end``, ``bone = "PATH:D"``) are those of
+    :func:`warpmuscle.preprocess.attachments.select_vertices`.
     """
-    from .preprocess.attachments import attachment_areas, distance_to_surface, principal_axis
+    o, i, _ = _resolve_attachments(scene, muscle)
+    return o, i
+
+
+def attachment_details(scene: Scene, muscle: str) -> tuple[dict, dict]:
+    """What the origin and insertion rules found: for each, ``rule`` and rule facts (``gap_m``,
+    ``distance_m``, ``patches_dropped`` for ``bone_distance``; ``landmark_gap_m`` for a landmark)."""
+    return _resolve_attachments(scene, muscle)[2]
+
+
+def _resolve_attachments(scene: Scene, muscle: str):
+    if muscle in scene._attach_cache:
+        return scene._attach_cache[muscle]
+    from .preprocess.attachments import attachment_areas
 
     spec = scene.muscle(muscle)
     mesh = scene.muscle_mesh(muscle)
-    rest = scene.skeleton.poses()
-    sels = []
-    for body, sel in ((spec.origin_body, spec.origin), (spec.insertion_body, spec.insertion)):
+    sels, infos = [], []
+    for end, body, sel in (("origin", spec.origin_body, spec.origin), ("insertion", spec.insertion_body, spec.insertion)):
+        info = {"rule": next((k for k in ("bone_distance", "landmark", "path_end", "ids", "point", "end", "bone")
+                              if k in sel), "?")}
         if "bone_distance" in sel:
-            d = float(sel["bone_distance"]) * UNITS[sel.get("units", "m")]
-            bone_w = rest[body].apply(scene.bone_mesh(body).vertices)[0]
-            bone = Mesh(bone_w, scene.bone_mesh(body).faces, body, scene.bone_mesh(body).report)
-            dist = distance_to_surface(bone, mesh.vertices, max_distance=d)
-            axis = principal_axis(mesh.vertices)
-            s = mesh.vertices @ axis
-            s = (s - s.min()) / max(np.ptp(s), 1e-300)
-            frac = float(sel.get("end_fraction", 0.35))
-            near = dist <= d
-            if not near.any():
-                raise SceneError(f"scene '{scene.name}', muscle '{muscle}': no vertex within {d * 1e3:.1f} mm "
-                                 f"of bone '{body}' (closest {dist.min() * 1e3:.1f} mm)")
-            low = near & (s <= frac)
-            high = near & (s >= 1 - frac)
-            # the end nearer the bone: the end whose candidates are closer on average
-            pick = low if (low.sum() and (not high.sum() or dist[low].mean() <= dist[high].mean())) else high
-            if pick.sum() == 0:
-                pick = near
-            sels.append({"ids": np.flatnonzero(pick).tolist()})
+            ids, facts = _bone_distance_area(scene, muscle, end, [body, *sel.get("bodies", ())], sel)
+            info.update(facts)
+            sels.append({"ids": ids})
+        elif "landmark" in sel:
+            marks = scene.landmarks()
+            name = sel["landmark"]
+            if name not in marks:
+                raise SceneError(f"scene '{scene.name}', muscle '{muscle}' {end}: no landmark '{name}'"
+                                 f"{suggest(name, marks)}; the scene knows: {', '.join(marks) or 'none'} (mark a "
+                                 "body with anatomy = \"femur\" etc.)")
+            lm = marks[name]["pos"]
+            d = np.linalg.norm(mesh.vertices - lm, axis=1)
+            near = int(np.argmin(d))
+            r = float(sel["radius"]) * UNITS[sel.get("units", "m")]
+            sels.append({"ids": np.flatnonzero(np.linalg.norm(mesh.vertices - mesh.vertices[near], axis=1) <= r)})
+            info.update(landmark=name, landmark_gap_m=float(d[near]), radius_m=r)
         elif "path_end" in sel:
             # generated muscles: the vertices around the path's end point, within radius_factor
             # times the end section's radius (their cap and the first ring)
@@ -671,10 +924,173 @@ def attachment_ids(scene: Scene, muscle: str):
             start = sel["path_end"] == "origin"
             p = pts[0] if start else pts[-1]
             dist = np.linalg.norm(mesh.vertices - p, axis=1)
-            info = scene.generated.get(muscle, {})
-            r = float(sel.get("radius", 0.0)) * UNITS[sel.get("units", "m")] or 1.05 * info.get(
+            g = scene.generated.get(muscle, {})
+            r = float(sel.get("radius", 0.0)) * UNITS[sel.get("units", "m")] or 1.05 * g.get(
                 "start_radius" if start else "end_radius", float(np.sort(dist)[min(len(dist) - 1, 24)]))
             sels.append({"ids": np.flatnonzero(dist <= r).tolist()})
         else:
-            sels.append({k: v for k, v in sel.items() if k != "end_fraction"})
-    return attachment_areas(mesh, sels[0], sels[1])
+            sels.append({k: v for k, v in sel.items() if k not in ("end_fraction", "tip_fraction", "bodies", "ids_file")})
+        infos.append(info)
+    o, i = attachment_areas(mesh, sels[0], sels[1])
+    scene._attach_cache[muscle] = (o, i, (infos[0], infos[1]))
+    return scene._attach_cache[muscle]
+
+
+def _axial(vertices):
+    """Each vertex's position along the principal axis, as a fraction 0..1, and the length [m]."""
+    from .preprocess.attachments import principal_axis
+
+    s = vertices @ principal_axis(vertices)
+    length = max(float(np.ptp(s)), 1e-300)
+    return (s - s.min()) / length, length
+
+
+def _bone_distance_area(scene: Scene, muscle: str, end: str, bodies: list, sel: dict):
+    """The ``bone_distance`` rule (see :func:`attachment_ids`): ids and facts."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from .preprocess.attachments import distance_to_surface
+
+    mesh = scene.muscle_mesh(muscle)
+    v = mesh.vertices
+    d = float(sel["bone_distance"]) * UNITS[sel.get("units", "m")]
+    frac = float(sel.get("end_fraction", END_FRACTION))
+    tip = float(sel.get("tip_fraction", TIP_FRACTION))
+    rest = scene.skeleton.poses()
+    dist = np.full(len(v), np.inf)
+    for body in bodies:
+        bm = scene.bone_mesh(body)
+        bone = Mesh(rest[body].apply(bm.vertices)[0], bm.faces, body, bm.report)
+        dist = np.minimum(dist, distance_to_surface(bone, v, max_distance=d + MAX_END_GAP))
+    s, length = _axial(v)
+    where = f"scene '{scene.name}', muscle '{muscle}' {end} on {'+'.join(bodies)}"
+    ends = {}
+    for side, from_end in (("min", s), ("max", 1.0 - s)):
+        t = from_end <= tip
+        ends[side] = (from_end, float(dist[t].min()))
+    # the end nearer the bone: the one whose tip is closer to it
+    side = min(ends, key=lambda k: ends[k][1])
+    from_end, gap = ends[side]
+    if gap > MAX_END_GAP:
+        raise SceneError(f"{where}: neither end of the muscle comes within {MAX_END_GAP * 1e3:.0f} mm of the bone "
+                         f"(its tips are {ends['min'][1] * 1e3:.1f} and {ends['max'][1] * 1e3:.1f} mm away); select "
+                         "the area another way (ids, point + radius, landmark + radius)")
+    cand = (dist <= gap + d) & (from_end <= frac)
+    # patches: connected components of the candidate vertices on the mesh's edges
+    f = mesh.faces
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = e[cand[e[:, 0]] & cand[e[:, 1]]]
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v)))
+    _, label = connected_components(g, directed=False)
+    idx = np.flatnonzero(cand)
+    keep, dropped = [], []
+    for lab in np.unique(label[idx]):
+        members = idx[label[idx] == lab]
+        if (from_end[members] <= tip).any():
+            keep.append(members)
+        else:
+            dropped.append({"vertices": int(len(members)),
+                            "from_end_mm": float(from_end[members].min() * length * 1e3),
+                            "centroid_m": v[members].mean(axis=0).tolist()})
+    if not keep:
+        raise SceneError(f"{where}: no vertex within {(gap + d) * 1e3:.1f} mm of the bone reaches the muscle's "
+                         f"tip (the last {tip:.0%} of its length)")
+    ids = np.sort(np.concatenate(keep))
+    return ids, {"distance_m": d, "gap_m": gap, "muscle_end": side, "end_fraction": frac, "tip_fraction": tip,
+                 "patches_dropped": dropped, "bones": list(bodies)}
+
+
+def _vertex_areas(mesh: Mesh) -> np.ndarray:
+    tri = mesh.vertices[mesh.faces]
+    a = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    out = np.zeros(len(mesh.vertices))
+    np.add.at(out, mesh.faces.reshape(-1), np.repeat(a / 3.0, 3))
+    return out
+
+
+#: An area whose centroid lies farther than this fraction of the muscle's length from the muscle's
+#: nearer end is reported as not at an end.
+END_WARNING_FRACTION = 0.25
+
+
+def attachment_report(scene: Scene, muscles=None) -> list[dict]:
+    """One row per attachment area of every muscle (or of ``muscles``): where it is, how big, and
+    whether it sits at an end of the muscle.
+
+    Row keys: ``muscle``, ``end`` (origin/insertion), ``body`` (with any extra bones: ``bones``),
+    ``rule``, ``vertices``, ``area_m2`` (the area's share of the surface: a third of each adjacent
+    triangle), ``centroid_m`` (rest frame), ``from_end_m`` (the centroid's distance along the
+    muscle's principal axis from the nearer end of the muscle) and ``from_end_fraction`` (that
+    distance over the muscle's length), ``bone_gap_m`` (the area's smallest distance from its bone(s);
+    None without a bone mesh), ``landmark`` and ``landmark_m`` (the nearest landmark on the area's
+    bones, and its distance from the centroid; None when the scene knows none there), the rule's
+    facts (:func:`attachment_details`) and ``warnings`` (a list of sentences: an area not at an end,
+    both areas at the same end, patches the rule dropped, a muscle that does not reach its bone).
+    """
+    from .preprocess.attachments import distance_to_surface
+
+    marks = scene.landmarks()
+    rest = scene.skeleton.poses()
+    rows = []
+    for name in (muscles or list(scene.muscles)):
+        spec = scene.muscle(name)
+        mesh = scene.muscle_mesh(name)
+        o, i, infos = _resolve_attachments(scene, name)
+        s, length = _axial(mesh.vertices)
+        areas = _vertex_areas(mesh)
+        sides = []
+        for end, body, sel, ids, info in (("origin", spec.origin_body, spec.origin, o, infos[0]),
+                                          ("insertion", spec.insertion_body, spec.insertion, i, infos[1])):
+            bones = [body, *sel.get("bodies", ())]
+            c = mesh.vertices[ids].mean(axis=0)
+            sc = float(np.mean(s[ids]))
+            frac = min(sc, 1.0 - sc)
+            sides.append("min" if sc < 0.5 else "max")
+            gap = None
+            with_mesh = [b for b in bones if scene.bodies[b].mesh is not None]
+            if with_mesh:
+                gap = min(float(distance_to_surface(Mesh(rest[b].apply(scene.bone_mesh(b).vertices)[0],
+                                                         scene.bone_mesh(b).faces, b, scene.bone_mesh(b).report),
+                                                    mesh.vertices[ids]).min()) for b in with_mesh)
+            near = [(float(np.linalg.norm(m["pos"] - c)), k) for k, m in marks.items() if m["body"] in bones]
+            lm_d, lm = min(near) if near else (None, None)
+            warn = []
+            if frac > END_WARNING_FRACTION:
+                warn.append(f"the area is not at an end of the muscle: its centroid is {frac:.0%} of the muscle's "
+                            f"length ({frac * length * 1e3:.0f} mm) from the nearer end")
+            for p in info.get("patches_dropped", ()):
+                warn.append(f"dropped a patch of {p['vertices']} vertices near the bone {p['from_end_mm']:.0f} mm "
+                            "from the end (the muscle passes over the bone there; not its attachment)")
+            if info.get("gap_m", 0.0) > 1e-3:
+                warn.append(f"the muscle's end stops {info['gap_m'] * 1e3:.1f} mm short of the bone (segmentation); "
+                            f"the area is within {(info['gap_m'] + info['distance_m']) * 1e3:.1f} mm of it")
+            if gap is not None and gap > 5e-3:
+                warn.append(f"the area is {gap * 1e3:.1f} mm from the bone of '{'+'.join(with_mesh)}' it moves with "
+                            "(the bone it arises from may be missing from the data)")
+            if info.get("landmark_gap_m", 0.0) > 5e-3:
+                warn.append(f"the muscle comes no closer than {info['landmark_gap_m'] * 1e3:.1f} mm to landmark "
+                            f"'{info['landmark']}'")
+            rows.append({"muscle": name, "end": end, "body": body, "bones": bones, "vertices": int(len(ids)),
+                         "area_m2": float(areas[ids].sum()), "centroid_m": c.tolist(),
+                         "from_end_m": float(frac * length), "from_end_fraction": float(frac),
+                         "bone_gap_m": gap, "landmark": lm, "landmark_m": lm_d, **info, "warnings": warn})
+        if sides[0] == sides[1]:
+            for r in rows[-2:]:
+                r["warnings"].append("origin and insertion lie at the same end of the muscle")
+    return rows
+
+
+def attachment_report_lines(rows: list[dict]) -> list[str]:
+    """:func:`attachment_report` rows as text lines (millimetres), for ``scene info``."""
+    out = []
+    for r in rows:
+        c = np.round(np.asarray(r["centroid_m"]) * 1e3, 1).tolist()
+        gap = "no bone mesh" if r["bone_gap_m"] is None else f"{r['bone_gap_m'] * 1e3:.1f} mm from bone"
+        lm = "" if r["landmark"] is None else f", {r['landmark_m'] * 1e3:.1f} mm from {r['landmark']}"
+        out.append(f"  {r['muscle']:14s} {r['end']:9s} on {'+'.join(r['bones'])}: {r['rule']}, {r['vertices']} vertices, "
+                   f"{r['area_m2'] * 1e4:.2f} cm2, centroid {c} mm, {r['from_end_m'] * 1e3:.0f} mm from the "
+                   f"muscle's end, {gap}{lm}")
+        for w in r["warnings"]:
+            out.append(f"  {'':14s} warning: {w}")
+    return out
