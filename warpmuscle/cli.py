@@ -209,6 +209,9 @@ def cmd_scene_info(args) -> int:
         if fit["fit"] == "femoral_head":
             extra = (f"; {fit['landmark_distance_m'] * 1e3:.2f} mm from the dataset landmark"
                      if "landmark_distance_m" in fit else "")
+            extra += f"; fit rms {fit['rms_m'] * 1e3:.2f} mm" if fit.get("rms_m") is not None else ""
+            extra += (f"; acetabulum sphere centre {fit['acetabulum_distance_m'] * 1e3:.2f} mm from it"
+                      if "acetabulum_distance_m" in fit else "")
             print(f"  fit {where}: femoral head sphere centre {np.round(np.array(fit['centre_m']) * 1e3, 2).tolist()} mm, "
                   f"radius {fit['radius_m'] * 1e3:.2f} mm{extra}")
         else:
@@ -237,10 +240,9 @@ def cmd_scene_info(args) -> int:
               f"n_fibres={m.params.n_fibres}, mesh_connections={m.params.mesh_connections}")
         print(f"  {'':14s} crosses: {', '.join(crossing) or 'none'}; may touch: {', '.join(reach) or 'none'}"
               + (f"; path from {m.source} ({len(m.path)} points)" if m.path else ""))
-    from .scene import attachment_report, attachment_report_lines
+    from .scene import scene_report_lines
 
-    print("attachment areas:")
-    print("\n".join(attachment_report_lines(attachment_report(s))))
+    print("\n".join(scene_report_lines(s)))
     return 0
 
 

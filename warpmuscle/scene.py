@@ -7,8 +7,9 @@ insertion bodies with attachment selections, and preprocessing overrides). A ``[
 names a Python builder module in ``warpmuscle.scenes`` that fills in generated parts (the default
 ``lower_limb`` scene reads the MyoSuite leg).
 
-Mesh paths may be absolute, relative to the scene file, ``shared:<path>`` (the project's shared data
-folder, see :func:`shared_data_dir`) or ``myosuite:<file>`` (a mesh of the installed ``myo-sim``).
+Mesh paths may be absolute, relative to the scene file, ``data:<path>`` (the data bundled with the
+package, see :func:`bundled_data_dir`), ``shared:<path>`` (the project's shared data folder, see
+:func:`shared_data_dir`) or ``myosuite:<file>`` (a mesh of the installed ``myo-sim``).
 All lengths in a scene file are in its ``units`` (``[scene] units``, default ``m``), angles in degrees
 where the key ends in ``_deg``. Inside, everything is SI.
 
@@ -36,8 +37,8 @@ from .preprocess.mesh import UNITS, Mesh, clean_mesh, load_mesh
 from .preprocess.pipeline import PreprocessParams
 
 __all__ = ["SceneError", "SceneUnavailable", "Scene", "BodySpec", "MuscleSpec", "Sweep", "load_scene",
-           "list_scenes", "list_builders", "scene_dir", "shared_data_dir", "attachment_ids",
-           "attachment_details", "attachment_report", "attachment_report_lines", "generate_muscle_mesh"]
+           "list_scenes", "list_builders", "scene_dir", "shared_data_dir", "bundled_data_dir", "read_mesh", "attachment_ids",
+           "attachment_details", "attachment_report", "attachment_report_lines", "scene_report_lines", "auto_via_points", "generate_muscle_mesh"]
 
 
 class SceneError(WarpMuscleError):
@@ -66,6 +67,32 @@ def list_builders() -> list[str]:
     """Names of the scene builders: the Python modules of the bundled scenes folder, each with a
     ``build(options, ctx) -> dict`` (see ``warpmuscle.scenes``), named by ``[scene] builder``."""
     return sorted(p.stem for p in scene_dir().glob("*.py") if not p.stem.startswith("_"))
+
+
+def bundled_data_dir() -> Path:
+    """The data installed with the package (``warpmuscle.data``; the checkout's top-level ``data/``
+    folder when running from source). Scene mesh paths ``data:<path>`` are relative to it."""
+    try:
+        spec = importlib.util.find_spec(f"{__package__}.data")
+    except (ImportError, ValueError):
+        spec = None
+    if spec is not None and spec.submodule_search_locations:
+        return Path(list(spec.submodule_search_locations)[0]).resolve()
+    return Path(__file__).resolve().parents[1] / "data"
+
+
+def read_mesh(path, *, units: str, name: str | None = None, **kw) -> Mesh:
+    """:func:`~warpmuscle.preprocess.load_mesh`, plus the bundled ``.npz`` form (``vertices``,
+    ``faces``; see ``data/bodyparts3d/README.md``), cleaned exactly as a mesh file is."""
+    p = os.fspath(path)
+    if p.endswith(".npz"):
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                v, f = np.asarray(z["vertices"], np.float64), np.asarray(z["faces"], np.int64)
+        except (OSError, KeyError, ValueError) as exc:
+            raise SceneError(f"{p}: cannot read a mesh archive (needs 'vertices' and 'faces'): {exc}") from None
+        return clean_mesh(v, f, units=units, name=name or Path(p).stem, source=p, **kw)
+    return load_mesh(p, units=units, name=name, **kw)
 
 
 def shared_data_dir() -> Path | None:
@@ -160,6 +187,7 @@ class Scene:
     repairs: dict = field(default_factory=dict)  #: mesh -> pymeshfix repair report (never silent)
     mesh_pose: dict = field(default_factory=dict)  #: joint -> its coordinate [rad or m] in the captured meshes
     cleared: dict = field(default_factory=dict)  #: muscle -> vertices moved out of bones at rest (loaded meshes)
+    via_rule: dict = field(default_factory=dict)  #: muscle -> how its automatic via points were found
     _bone_cache: dict = field(default_factory=dict, repr=False)
     _attach_cache: dict = field(default_factory=dict, repr=False)
     _landmark_cache: dict = field(default_factory=dict, repr=False)
@@ -185,7 +213,7 @@ class Scene:
                     m, self.repairs[body] = repair_mesh(m)
                 self._bone_cache[body] = m
                 return m
-            m = load_mesh(b.mesh, units=b.units, keep_largest=b.keep_largest, require_closed=False, name=body)
+            m = read_mesh(b.mesh, units=b.units, keep_largest=b.keep_largest, require_closed=False, name=body)
             if b.repair and not m.report.watertight:
                 from .anatomy import repair_mesh
 
@@ -212,7 +240,7 @@ class Scene:
             if spec.generator is not None:
                 self._muscle_cache[muscle] = generate_muscle_mesh(self, spec)
             else:
-                m = load_mesh(spec.mesh, units=spec.units, keep_largest=spec.keep_largest,
+                m = read_mesh(spec.mesh, units=spec.units, keep_largest=spec.keep_largest,
                               require_closed=not spec.repair, name=muscle)
                 if spec.repair and not m.report.watertight:
                     from .anatomy import repair_mesh
@@ -230,9 +258,48 @@ class Scene:
 
         v = m.vertices.copy()
         bones = _rest_bones(self)
-        moved, largest = clear_bones(bone_surfaces(bones, v.min(axis=0) - 0.05, v.max(axis=0) + 0.05), v, clearance)
+        surfaces = bone_surfaces(bones, v.min(axis=0) - 0.05, v.max(axis=0) + 0.05)
+        start = v.copy()
+        moved, largest = clear_bones(surfaces, v, clearance, iterations=20)
+        from .kernels.sdf import signed_distance
+
+        # vertices wedged between two bones (pushed out of one into the other): move them along the
+        # sum of both pushes, half a step at a time, which takes them out of the gap sideways
+        for _ in range(100):
+            push = np.zeros_like(v)
+            for srf in surfaces:
+                d, c = signed_distance(srf, v, max_dist=0.05)
+                bad = d < clearance - 1e-7
+                if bad.any():
+                    out = v[bad] - c[bad]
+                    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+                    out[d[bad] < 0] *= -1
+                    push[bad] += (clearance - d[bad])[:, None] * out
+            if not push.any():
+                break
+            v += 0.5 * push
+        # what is still inside (a gap narrower than two clearances, or bones that overlap each
+        # other) moves by the shortest of 26 directions x steps of 0.25 mm that clears every bone
+        def depth(p):
+            return np.min([signed_distance(srf, p, max_dist=0.05)[0] for srf in surfaces], axis=0)
+
+        stuck = np.flatnonzero(depth(v) < clearance - 1e-7) if surfaces else np.zeros(0, int)
+        if len(stuck):
+            dirs = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
+                             if (x, y, z) != (0, 0, 0)], float)
+            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            for k in stuck:
+                for step in np.arange(1, 41) * 2.5e-4:
+                    cand = v[k] + step * dirs
+                    ok = depth(cand) >= clearance
+                    if ok.any():
+                        v[k] = cand[np.flatnonzero(ok)[0]]
+                        break
+        disp = np.linalg.norm(v - start, axis=1)
+        moved, largest = int((disp > 0).sum()), float(disp.max())
+        deepest = min((float(signed_distance(s, v, max_dist=0.05)[0].min()) for s in surfaces), default=np.inf)
         self.cleared[muscle] = {"clearance_m": float(clearance), "vertices_moved": int(moved),
-                                "largest_move_m": float(largest)}
+                                "largest_move_m": float(largest), "closest_after_m": deepest}
         return Mesh(v, m.faces, m.name, m.report)
 
     def muscle(self, name: str) -> MuscleSpec:
@@ -547,6 +614,7 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
     defaults = data.get("defaults", {})
     ctx.keys(defaults, _PARAM_KEYS, "[defaults]")
     muscles = {}
+    auto_via = []
     for mname, base_spec in built["muscles"].items():
         muscles[mname] = base_spec
     for mname, mt in data.get("muscles", {}).items():
@@ -580,7 +648,13 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
         if munits not in UNITS:
             raise ctx.err(where + ".units", f"must be one of {sorted(UNITS)}, got {munits!r}")
         path_pts = [_point(p, bodies, ctx, f"{where}.path[{k}]", scale) for k, p in enumerate(mt.get("path", []))]
-        vias = [_point(p, bodies, ctx, f"{where}.via_points[{k}]", scale) for k, p in enumerate(mt.get("via_points", []))]
+        vp = mt.get("via_points", [])
+        if vp == "auto":
+            auto_via.append(mname)
+            vp = []
+        elif not isinstance(vp, list):
+            raise ctx.err(where + ".via_points", f"must be a list of {{ body, pos }} tables or \"auto\", got {vp!r}")
+        vias = [_point(p, bodies, ctx, f"{where}.via_points[{k}]", scale) for k, p in enumerate(vp)]
         clear = None
         if "clear_bones" in mt:
             clear = float(ctx.vec(mt["clear_bones"], 1, where + ".clear_bones", UNITS[munits])[0])
@@ -606,9 +680,14 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
                               "area on several bones must move as one")
     if not muscles:
         raise ctx.err("muscles", "the scene has no muscle")
-    return Scene(name=name, description=sc.get("description", ""), path=path, bodies=bodies, skeleton=skel,
-                 sweeps=sweeps, muscles=muscles, text=text, credits=built.get("credits", ""), fits=ctx.fits,
-                 mesh_pose=mesh_pose)
+    scene = Scene(name=name, description=sc.get("description", ""), path=path, bodies=bodies, skeleton=skel,
+                  sweeps=sweeps, muscles=muscles, text=text, credits=built.get("credits", ""), fits=ctx.fits,
+                  mesh_pose=mesh_pose)
+    for mname in auto_via:
+        pts, facts = auto_via_points(scene, mname)
+        scene.muscles[mname] = dataclasses.replace(scene.muscles[mname], via_points=pts)
+        scene.via_rule[mname] = facts
+    return scene
 
 
 def _moved(skel: Skeleton, joint: str) -> set:
@@ -662,6 +741,12 @@ def _mesh_path(spec: str, base: Path, ctx: _Ctx, where: str, scene: str) -> str:
         if not p.is_file():
             raise ctx.err(where, f"{p} not found in the shared data folder", SceneUnavailable)
         return str(p)
+    if spec.startswith("data:"):
+        p = bundled_data_dir() / spec[len("data:"):]
+        if not p.is_file():
+            raise ctx.err(where, f"{p} is not in the package's bundled data "
+                          f"({', '.join(sorted(q.name for q in bundled_data_dir().iterdir() if q.is_dir())) or 'empty'})")
+        return str(p)
     if spec.startswith("myosuite:"):
         from .myosuite import mesh_dir
 
@@ -678,7 +763,7 @@ def _mesh_path(spec: str, base: Path, ctx: _Ctx, where: str, scene: str) -> str:
 def _fitted(val, what, bodies, base, ctx, where, skel, scene, scale):
     """A vector, or a fitted anatomical feature {fit = "femoral_head"|"knee_condyles", body = ...}."""
     if isinstance(val, dict):
-        ctx.keys(val, {"fit", "body", "towards", "landmark"}, f"{where}.{what}")
+        ctx.keys(val, {"fit", "body", "towards", "landmark", "acetabulum"}, f"{where}.{what}")
         fit, body = val.get("fit"), val.get("body")
         if body not in bodies or bodies[body].mesh is None:
             raise ctx.err(f"{where}.{what}.body", f"body {body!r} with a mesh does not exist{suggest(str(body), bodies)}")
@@ -687,17 +772,32 @@ def _fitted(val, what, bodies, base, ctx, where, skel, scene, scale):
 
         key = (fit, body)
         if key not in ctx.cache and fit in ("femoral_head", "knee_condyles"):
-            mesh = load_mesh(b.mesh, units=b.units, keep_largest=True, require_closed=False, name=body)
+            mesh = read_mesh(b.mesh, units=b.units, keep_largest=True, require_closed=False, name=body)
             ctx.cache[key] = (anatomy.femoral_head_centre(mesh) if fit == "femoral_head"
                               else anatomy.knee_axis(mesh))
         if fit == "femoral_head":
             centre, radius, info = ctx.cache[key]
             rec = {"fit": fit, "body": body, "centre_m": np.asarray(centre, float).tolist(), "radius_m": float(radius),
                    "rms_m": float(info.get("rms_residual", np.nan)) if isinstance(info, dict) else None}
+            rec["vertices"] = int(info.get("n_vertices", 0)) if isinstance(info, dict) else None
             if "landmark" in val:
                 lm = ctx.vec(val["landmark"], 3, f"{where}.{what}.landmark", scale)
                 rec["landmark_m"] = lm.tolist()
                 rec["landmark_distance_m"] = float(np.linalg.norm(lm - centre))
+            if "acetabulum" in val:
+                hip = val["acetabulum"]
+                if hip not in bodies or bodies[hip].mesh is None:
+                    raise ctx.err(f"{where}.{what}.acetabulum", f"body {hip!r} with a mesh does not exist"
+                                  f"{suggest(str(hip), bodies)}")
+                hb = bodies[hip]
+                hmesh = read_mesh(hb.mesh, units=hb.units, keep_largest=True, require_closed=False, name=hip)
+                try:
+                    ac, ar, ainfo = anatomy.acetabulum_centre(hmesh, centre, radius)
+                except WarpMuscleError as exc:
+                    raise ctx.err(f"{where}.{what}.acetabulum", str(exc)) from None
+                rec.update(acetabulum_centre_m=np.asarray(ac, float).tolist(), acetabulum_radius_m=float(ar),
+                           acetabulum_rms_m=ainfo["rms_residual"],
+                           acetabulum_distance_m=ainfo["distance_to_head_centre"])
             ctx.fits[f"{where}.{what}"] = rec
             return np.asarray(centre, float)
         if fit == "knee_condyles":
@@ -929,7 +1029,11 @@ def _resolve_attachments(scene: Scene, muscle: str):
                 "start_radius" if start else "end_radius", float(np.sort(dist)[min(len(dist) - 1, 24)]))
             sels.append({"ids": np.flatnonzero(dist <= r).tolist()})
         else:
-            sels.append({k: v for k, v in sel.items() if k not in ("end_fraction", "tip_fraction", "bodies", "ids_file")})
+            plain = {k: v for k, v in sel.items() if k not in ("end_fraction", "tip_fraction", "bodies", "ids_file")}
+            if isinstance(plain.get("bone"), str):
+                plain["bone"] = read_mesh(plain["bone"], units=plain.pop("bone_units", plain.get("units", "m")),
+                                          keep_largest=True, require_closed=False)
+            sels.append(plain)
         infos.append(info)
     o, i = attachment_areas(mesh, sels[0], sels[1])
     scene._attach_cache[muscle] = (o, i, (infos[0], infos[1]))
@@ -999,6 +1103,93 @@ def _bone_distance_area(scene: Scene, muscle: str, end: str, bodies: list, sel: 
     ids = np.sort(np.concatenate(keep))
     return ids, {"distance_m": d, "gap_m": gap, "muscle_end": side, "end_fraction": frac, "tip_fraction": tip,
                  "patches_dropped": dropped, "bones": list(bodies)}
+
+
+#: Parameters of the automatic via-point rule (see :func:`auto_via_points`).
+VIA_STATIONS = 24
+VIA_SMOOTHING = 3
+VIA_TOLERANCE = 0.006
+VIA_MIN_TURN_DEG = 15.0
+VIA_BONE_DISTANCE = 0.01
+
+
+def auto_via_points(scene: Scene, muscle: str, *, stations: int = VIA_STATIONS, smoothing: int = VIA_SMOOTHING,
+                    tolerance: float = VIA_TOLERANCE, min_turn_deg: float = VIA_MIN_TURN_DEG,
+                    bone_distance: float = VIA_BONE_DISTANCE):
+    """Via points where the muscle's centre line turns around a bone, at rest; no hand-placed point.
+
+    Rule: the muscle's centre line is the polyline from the origin area's centroid through the
+    centroids of the surface vertices in ``stations`` (24) equal slabs across the straight line
+    from the origin to the insertion centroid, to the insertion centroid, smoothed by ``smoothing``
+    (3) passes of ``p_k <- (p_{k-1} + 2 p_k + p_{k+1}) / 4``. Slabs that hold attachment vertices
+    are left out (the line's ends are the areas' centroids). Douglas-Peucker with ``tolerance``
+    (6 mm) keeps the line's corners; a corner becomes a via point when the line turns there by at
+    least ``min_turn_deg`` (15 deg) and the muscle's surface in that slab comes within
+    ``bone_distance`` (10 mm, measured to the nearest bone vertex) of a bone: the via point is the
+    corner, fixed to the body of that bone. A muscle whose centre line is straight gets none.
+    Returns ``([(body, pos in the body frame [m])], facts)``.
+    """
+    from scipy.spatial import cKDTree
+
+    mesh = scene.muscle_mesh(muscle)
+    o, i = attachment_ids(scene, muscle)
+    v = mesh.vertices
+    a, b = v[o].mean(axis=0), v[i].mean(axis=0)
+    d = b - a
+    u = (v - a) @ d / float(d @ d)
+    attached = np.zeros(len(v), bool)
+    attached[o] = attached[i] = True
+    cents, members = [a], [None]
+    for k in range(stations):
+        sl = (u >= k / stations) & (u < (k + 1) / stations)
+        if sl.sum() >= 3 and not (sl & attached).any():
+            cents.append(v[sl].mean(axis=0))
+            members.append(sl)
+    cents.append(b)
+    members.append(None)
+    line = np.array(cents)
+    for _ in range(smoothing):
+        line[1:-1] = 0.25 * (line[:-2] + 2 * line[1:-1] + line[2:])
+    keep = _douglas_peucker(line, tolerance)
+    rest = scene.skeleton.poses()
+    trees = {body: cKDTree(rest[body].apply(scene.bone_mesh(body).vertices)[0])
+             for body, bs in scene.bodies.items() if bs.mesh is not None}
+    out, facts = [], {"rule": "centre-line corners near a bone", "stations": stations, "smoothing": smoothing,
+                      "tolerance_m": tolerance, "min_turn_deg": min_turn_deg, "bone_distance_m": bone_distance,
+                      "corners": []}
+    for j in range(1, len(keep) - 1):
+        k0, k, k1 = keep[j - 1], keep[j], keep[j + 1]
+        t0, t1 = line[k] - line[k0], line[k1] - line[k]
+        turn = float(np.degrees(np.arccos(np.clip(t0 @ t1 / (np.linalg.norm(t0) * np.linalg.norm(t1)), -1, 1))))
+        slab = v[members[k]]
+        near = [(float(tree.query(slab)[0].min()), body) for body, tree in trees.items()]
+        gap, body = min(near) if near else (np.inf, None)
+        corner = {"point_m": line[k].tolist(), "turn_deg": turn, "bone": body, "bone_gap_m": gap, "via_point": False}
+        if turn >= min_turn_deg and gap <= bone_distance:
+            out.append((body, rest[body].inverse_apply(line[k][None, None])[0, 0]))
+            corner["via_point"] = True
+        facts["corners"].append(corner)
+    return out, facts
+
+
+def _douglas_peucker(points: np.ndarray, tol: float) -> list:
+    """Indices of the points Douglas-Peucker keeps (first and last always)."""
+    def rec(lo, hi):
+        if hi <= lo + 1:
+            return []
+        seg = points[hi] - points[lo]
+        n = np.linalg.norm(seg)
+        rel = points[lo + 1:hi] - points[lo]
+        if n < 1e-12:
+            dist = np.linalg.norm(rel, axis=1)
+        else:
+            dist = np.linalg.norm(rel - np.outer(rel @ seg / n ** 2, seg), axis=1)
+        k = int(np.argmax(dist))
+        if dist[k] <= tol:
+            return []
+        mid = lo + 1 + k
+        return rec(lo, mid) + [mid] + rec(mid, hi)
+    return [0] + rec(0, len(points) - 1) + [len(points) - 1]
 
 
 def _vertex_areas(mesh: Mesh) -> np.ndarray:
@@ -1079,6 +1270,40 @@ def attachment_report(scene: Scene, muscles=None) -> list[dict]:
             for r in rows[-2:]:
                 r["warnings"].append("origin and insertion lie at the same end of the muscle")
     return rows
+
+
+def scene_report_lines(scene: Scene) -> list[str]:
+    """What ``scene info`` prints after the muscles: each loaded muscle's real-data handling (sliver
+    shells dropped, handles, vertices pushed out of bones at rest), its automatic via points, and
+    the attachment report (:func:`attachment_report_lines`)."""
+    out = ["real data:"]
+    for name, spec in scene.muscles.items():
+        if spec.generator is not None:
+            continue
+        rep = scene.muscle_mesh(name).report
+        comps = rep.components
+        parts = [f"{rep.faces} faces"]
+        if len(comps) > 1:
+            parts.append(f"{len(comps) - 1} sliver shells dropped ({rep.component_faces_dropped} faces: "
+                         f"{', '.join(str(c) for c in comps[1:])})")
+        if rep.genus:
+            parts.append(f"genus {rep.genus:g} (handles left to the field/contour stage)")
+        if name in scene.cleared:
+            c = scene.cleared[name]
+            parts.append(f"{c['vertices_moved']} vertices pushed out of bones at rest (up to "
+                         f"{c['largest_move_m'] * 1e3:.1f} mm; now >= {c['closest_after_m'] * 1e3:.2f} mm outside)")
+        if name in scene.repairs:
+            parts.append(f"repaired: {scene.repairs[name].get('summary', '')}")
+        out.append(f"  {name:14s} " + "; ".join(parts))
+        if name in scene.via_rule:
+            vp = [c for c in scene.via_rule[name]["corners"] if c["via_point"]]
+            out.append(f"  {'':14s} via points ({scene.via_rule[name]['rule']}): "
+                       + (", ".join(f"{c['bone']} (turn {c['turn_deg']:.0f} deg, {c['bone_gap_m'] * 1e3:.1f} mm "
+                                    "from it)" for c in vp) or "none (straight centre line)"))
+    if len(out) == 1:
+        out = []
+    out.append("attachment areas:")
+    return out + attachment_report_lines(attachment_report(scene))
 
 
 def attachment_report_lines(rows: list[dict]) -> list[str]:

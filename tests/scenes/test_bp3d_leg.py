@@ -1,0 +1,156 @@
+"""The bp3d_leg scene: the thesis's eleven real muscles from the bundled BodyParts3D data.
+
+The scene needs nothing outside the package; the check against the original OBJ files needs
+../shared/data (skipped without). The reduced run (few fibres, coarse sweeps) checks health and
+the anatomically clear moment-arm signs; the full study is a benchmark (benchmarks/README.md).
+"""
+
+import numpy as np
+import pytest
+
+from tests.conftest import shared_file
+from warpmuscle.scene import attachment_report, bundled_data_dir, load_scene
+
+MUSCLES = ["biceps_femoris_long_head", "biceps_femoris_short_head", "gracilis", "sartorius", "rectus_femoris",
+           "psoas", "iliacus", "pectineus", "piriformis", "gemellus_inferior", "quadratus_femoris"]
+
+#: (muscle, end) -> (bone(s) of the area, the landmark it must lie within 30 mm of, or None)
+ANATOMY = {
+    ("biceps_femoris_long_head", "origin"): (["pelvis"], "ischial_tuberosity"),
+    ("biceps_femoris_long_head", "insertion"): (["fibula", "tibia"], "fibular_head"),
+    ("biceps_femoris_short_head", "origin"): (["femur"], None),  # linea aspera: a line, checked below
+    ("biceps_femoris_short_head", "insertion"): (["fibula", "tibia"], "fibular_head"),
+    ("gracilis", "origin"): (["pelvis"], None),  # inferior pubic ramus, checked below
+    ("gracilis", "insertion"): (["tibia"], None),  # medial proximal tibia, checked below
+    ("sartorius", "origin"): (["pelvis"], "anterior_superior_iliac_spine"),
+    ("sartorius", "insertion"): (["tibia"], None),  # medial proximal tibia, checked below
+    ("rectus_femoris", "origin"): (["pelvis"], "anterior_inferior_iliac_spine"),
+    ("rectus_femoris", "insertion"): (["tibia"], "tibial_tuberosity"),
+    ("psoas", "origin"): ([f"lumbar_{k}" for k in range(1, 6)], None),
+    ("psoas", "insertion"): (["femur"], "lesser_trochanter"),
+    ("iliacus", "origin"): (["pelvis"], None),  # iliac fossa, checked below
+    ("iliacus", "insertion"): (["femur"], "lesser_trochanter"),
+    ("pectineus", "origin"): (["pelvis"], "pubic_tubercle"),
+    ("pectineus", "insertion"): (["femur"], None),  # pectineal line, checked below
+    ("piriformis", "origin"): (["sacrum"], None),
+    ("piriformis", "insertion"): (["femur"], "greater_trochanter"),
+    ("gemellus_inferior", "origin"): (["pelvis"], None),  # upper ischial tuberosity, checked below
+    ("gemellus_inferior", "insertion"): (["femur"], "greater_trochanter"),
+    ("quadratus_femoris", "origin"): (["pelvis"], "ischial_tuberosity"),
+    ("quadratus_femoris", "insertion"): (["femur"], "intertrochanteric_crest"),
+}
+
+
+@pytest.fixture(scope="module")
+def leg():
+    return load_scene("bp3d_leg")
+
+
+def test_bp3d_leg_needs_only_bundled_data(leg):
+    """Every mesh of the scene is in the package's data folder, with its licence beside it."""
+    assert "shared:" not in leg.text
+    root = bundled_data_dir()
+    for b in leg.bodies.values():
+        assert b.mesh is not None and str(root) in b.mesh
+    for m in leg.muscles.values():
+        assert str(root) in m.mesh
+    lic = (root / "bodyparts3d" / "LICENSE.md").read_text()
+    assert "CC Attribution-Share Alike 2.1 Japan" in lic and "The Database Center for Life Science" in lic
+    assert "CC BY-SA 2.1 JP" in leg.credits or "Attribution-Share Alike 2.1 Japan" in leg.credits
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("part", ["femur_r", "psoas_major_r", "sartorius_r", "sacrum"])
+def test_bundled_meshes_equal_the_original_obj(part):
+    """A bundled archive, cleaned, is the original OBJ cleaned (positions to float32 rounding)."""
+    from warpmuscle.preprocess import load_mesh
+    from warpmuscle.scene import read_mesh
+
+    a = load_mesh(shared_file("bodyparts3d", f"{part}.obj"), units="mm", keep_largest=True, require_closed=False)
+    b = read_mesh(bundled_data_dir() / "bodyparts3d" / f"{part}.npz", units="mm", keep_largest=True,
+                  require_closed=False)
+    np.testing.assert_array_equal(a.faces, b.faces)
+    np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-7)  # 0.1 um
+    assert a.report.components == b.report.components and a.report.euler_number == b.report.euler_number
+
+
+def test_bp3d_leg_structure(leg):
+    """Eleven muscles, the thesis's sweeps, hip from the femoral head (with its acetabulum check),
+    knee from the condyles, patella coupled, fibula/sacrum/vertebrae fixed."""
+    assert sorted(leg.muscles) == sorted(MUSCLES)
+    assert leg.sweeps["hip_flexion"].range_deg == pytest.approx((-30.0, 95.0))
+    assert leg.sweeps["knee_flexion"].range_deg == pytest.approx((0.0, 90.0))
+    hip = leg.fits["joints.hip_flexion.anchor"]
+    assert hip["fit"] == "femoral_head" and 0.02 < hip["radius_m"] < 0.026 and hip["rms_m"] < 1e-3
+    assert hip["acetabulum_distance_m"] < 0.005  # the socket's centre agrees with the head's
+    assert leg.skeleton.joints["patella_flexion"].coupled_to == "knee_flexion"
+    assert set(leg.bodies_moved_by("knee_flexion")) == {"tibia", "fibula", "patella"}
+    assert {"femur", "tibia", "fibula", "patella"} <= leg.bodies_moved_by("hip_flexion")
+    for m in MUSCLES:
+        crossed = {sw for sw in leg.sweeps if leg.crosses(m, sw)}
+        expect = {"biceps_femoris_long_head": {"hip_flexion", "knee_flexion"},
+                  "biceps_femoris_short_head": {"knee_flexion"}, "gracilis": {"hip_flexion", "knee_flexion"},
+                  "sartorius": {"hip_flexion", "knee_flexion"}, "rectus_femoris": {"hip_flexion", "knee_flexion"}}
+        assert crossed == expect.get(m, {"hip_flexion"}), m
+
+
+def test_bp3d_leg_meshes_start_outside_the_bones(leg):
+    """Slivers dropped, overlaps resolved at rest: no muscle vertex starts inside a bone."""
+    from warpmuscle.geometry import bone_surfaces
+    from warpmuscle.kernels.sdf import signed_distance
+    from warpmuscle.scene import _rest_bones
+
+    surfaces = bone_surfaces(_rest_bones(leg))
+    for m in MUSCLES:
+        mesh = leg.muscle_mesh(m)
+        assert mesh.report.watertight, m
+        assert leg.cleared[m]["vertices_moved"] > 0  # real data overlaps its bones
+        d = np.min([signed_distance(s, mesh.vertices, max_dist=0.05)[0] for s in surfaces], axis=0)
+        assert d.min() > 0.0004, (m, d.min())
+    sliver = {m: leg.muscle_mesh(m).report.components for m in MUSCLES}
+    assert len(sliver["iliacus"]) > 1 and len(sliver["sartorius"]) > 1  # README: slivers beside them
+
+
+def test_bp3d_leg_attachment_report(leg):
+    """Every muscle's origin and insertion area lies on the bone anatomy names, at an end of the
+    muscle, and within 30 mm of the landmark it attaches at (where the scene knows one)."""
+    rows = {(r["muscle"], r["end"]): r for r in attachment_report(leg)}
+    marks = leg.landmarks()
+    assert set(rows) == set(ANATOMY)
+    for key, (bones, landmark) in ANATOMY.items():
+        r = rows[key]
+        assert r["bones"] == bones, key
+        assert r["vertices"] >= 10 and r["area_m2"] > 5e-5, key
+        assert r["from_end_fraction"] < 0.25, key
+        assert not any("not at an end" in w for w in r["warnings"]), key
+        if landmark is not None:
+            d = np.linalg.norm(np.asarray(r["centroid_m"]) - marks[landmark]["pos"])
+            assert d < 0.03, (key, landmark, d)
+    c = {k: np.asarray(r["centroid_m"]) for k, r in rows.items()}
+    lt, la = marks["lesser_trochanter"]["pos"], marks["linea_aspera"]["pos"]
+    tt = marks["tibial_tuberosity"]["pos"]
+    # pectineal line: between the lesser trochanter and the linea aspera, on the femur's back
+    assert la[2] < c[("pectineus", "insertion")][2] < lt[2]
+    # the biceps short head arises from the distal linea aspera: below the femur's middle
+    assert c[("biceps_femoris_short_head", "origin")][2] < la[2]
+    # gracilis and sartorius insert medial of the tibial tuberosity, on the proximal tibia
+    for m in ("gracilis", "sartorius"):
+        assert c[(m, "insertion")][0] > tt[0] + 0.01 and c[(m, "insertion")][2] > tt[2] - 0.06
+    # gracilis arises from the pubis: medial and anterior of the hip joint
+    hip = marks["femoral_head_centre"]["pos"]
+    assert c[("gracilis", "origin")][0] > hip[0] + 0.04
+    # iliacus arises high on the ilium (the iliac fossa), gemellus from the ischium (below the hip)
+    assert c[("iliacus", "origin")][2] > hip[2] + 0.08
+    assert c[("gemellus_inferior", "origin")][2] < hip[2]
+
+
+def test_bp3d_leg_via_points_follow_a_rule(leg):
+    """Via points come from the centre-line rule, each fixed to a body of the scene; the psoas
+    gets some (it turns around the pelvic brim and the femoral head)."""
+    for m in MUSCLES:
+        facts = leg.via_rule[m]
+        assert facts["rule"] == "centre-line corners near a bone"
+        assert len(leg.muscle(m).via_points) == sum(c["via_point"] for c in facts["corners"])
+        for body, pos in leg.muscle(m).via_points:
+            assert body in leg.bodies and np.isfinite(pos).all()
+    assert len(leg.muscle("psoas").via_points) >= 2
