@@ -154,3 +154,56 @@ def test_bp3d_leg_via_points_follow_a_rule(leg):
         for body, pos in leg.muscle(m).via_points:
             assert body in leg.bodies and np.isfinite(pos).all()
     assert len(leg.muscle("psoas").via_points) >= 2
+
+
+#: The simulator's volume stiffness is a pressure [Pa], not normalised by mass like the springs:
+#: the small real muscles (inferior gemellus 4 cm3, quadratus femoris 13 cm3) and the thin
+#: sartorius diverge at the default 5e5 Pa within 50 substeps; 5e4 Pa keeps every world healthy.
+VOLUME_STIFFNESS = 5.0e4
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """All eleven muscles, 8 fibres, 6 slices (5 for quadratus femoris), hip flexion -30..95 deg in
+    25 deg steps, knee flexion 0..90 deg in 30 deg steps."""
+    from warpmuscle.sim.model import SimParams
+    from warpmuscle.study import StudyConfig, run_study
+
+    tmp = tmp_path_factory.mktemp("bp3d")
+    over = {"defaults.n_fibres": 8, "defaults.n_slices": 6, "muscles.quadratus_femoris.n_slices": 5,
+            "sweeps.hip_flexion.step_deg": 25, "sweeps.knee_flexion.step_deg": 30}
+    scene = load_scene("bp3d_leg", over)
+    cfg = StudyConfig(thresholds_deg=(5,), sim=SimParams(volume_stiffness=VOLUME_STIFFNESS),
+                      cache_dir=str(tmp / "cache"))
+    return run_study(scene, str(tmp / "bp3d_leg.h5"), cfg, quiet=True)
+
+
+def _mean_fibre_moment_arm(res, muscle, sweep):
+    _, ma = res.moment_arms(muscle, sweep, "fibres")
+    return float(np.median(ma, axis=1).mean())
+
+
+def test_bp3d_leg_reduced_run_is_healthy(small_run):
+    """Every muscle crossing a sweep ran it: no world diverged, volume kept within 8%."""
+    assert len(small_run.frames) == 15  # 10 muscles cross the hip, 5 the knee
+    for key, fr in small_run.frames.items():
+        assert not fr.status["diverged"], key
+        assert np.abs(fr.volume / fr.rest_volume - 1).max() < 0.08, key
+        assert key in small_run.analyses
+
+
+@pytest.mark.parametrize("muscle, sweep, sign", [
+    ("psoas", "hip_flexion", 1), ("iliacus", "hip_flexion", 1), ("rectus_femoris", "hip_flexion", 1),
+    ("sartorius", "hip_flexion", 1), ("pectineus", "hip_flexion", 1),
+    ("biceps_femoris_long_head", "hip_flexion", -1),
+    ("biceps_femoris_long_head", "knee_flexion", 1), ("biceps_femoris_short_head", "knee_flexion", 1),
+    ("gracilis", "knee_flexion", 1),
+    pytest.param("sartorius", "knee_flexion", 1, marks=pytest.mark.xfail(
+        strict=True, reason="in the BodyParts3D standing pose the sartorius runs 12-21 mm anterior of the "
+        "fitted knee flexion axis at the joint line, so its fibres extend the knee from 0 to about 40 deg")),
+    ("rectus_femoris", "knee_flexion", -1),
+])
+def test_bp3d_leg_anatomical_signs(small_run, muscle, sweep, sign):
+    """The clear cases have the anatomical sign (OpenSim convention, positive = flexion): the
+    fibres' median moment arm, averaged over the sweep."""
+    assert sign * _mean_fibre_moment_arm(small_run, muscle, sweep) > 0
