@@ -14,7 +14,8 @@ from ..kinematics import Pose
 from .assets import _id, _mujoco, _name, load_mujoco_model
 from .convert import MyoLeg, load_leg
 
-__all__ = ["mujoco_qpos", "mujoco_poses", "mujoco_tendon_lengths", "mujoco_moment_arms"]
+__all__ = ["mujoco_qpos", "mujoco_poses", "mujoco_tendon_lengths", "mujoco_moment_arms", "BP3D_TO_MYOSUITE", "BP3D_SWEEPS",
+           "compare_fibres_with_mujoco", "read_fibre_medians"]
 
 
 # ----------------------------------------------------------------------------------- MuJoCo sweeps
@@ -201,3 +202,66 @@ def mujoco_moment_arms(tendon: str, joint: str, angles, coordinate: str | None =
     rows = np.array(_run(leg, q, lambda m, d: _tendon_jacobian(m, d, tid)))
     out = sum(rows[:, k] * w for k, w in terms)
     return -out if convention == "opensim" else out
+
+
+# ----------------------------------------------------------------------------------- real anatomy
+
+#: Muscles of the ``bp3d_leg`` scene that the MyoSuite leg has too (its tendon names).
+BP3D_TO_MYOSUITE = {"biceps_femoris_long_head": "bflh_r", "biceps_femoris_short_head": "bfsh_r",
+                    "gracilis": "grac_r", "psoas": "psoas_r", "iliacus": "iliacus_r", "piriformis": "piri_r",
+                    "rectus_femoris": "recfem_r", "sartorius": "sart_r"}
+
+#: ``bp3d_leg`` sweeps -> the MyoSuite coordinate with the same meaning (positive = flexion in both).
+BP3D_SWEEPS = {"hip_flexion": "hip_flexion_r", "knee_flexion": "knee_angle_r"}
+
+
+def compare_fibres_with_mujoco(fibres: dict, names: dict | None = None, sweeps: dict | None = None) -> list[dict]:
+    """Fibre moment arms of a real-anatomy run beside MuJoCo's tendon moment arms of the MyoSuite
+    muscle of the same name, over the same angles (OpenSim sign, other coordinates at 0).
+
+    Parameters
+    ----------
+    fibres : dict
+        ``{(muscle, sweep): (angles (F,) [rad], moment arm (F,) [m])}``, e.g. the fibres' median
+        moment arm per frame.
+    names, sweeps : dict
+        Scene muscle -> MyoSuite tendon, scene sweep -> MyoSuite coordinate (defaults
+        :data:`BP3D_TO_MYOSUITE`, :data:`BP3D_SWEEPS`); pairs without an entry are left out.
+
+    Returns
+    -------
+    list of dict
+        Per pair: ``muscle``, ``sweep``, ``tendon``, ``fibre_min/mean/max_m``, ``mujoco_min/mean/max_m``,
+        ``sign_agreement`` (share of frames where the two have the same sign) and ``ratio`` (mean
+        fibre moment arm over mean MuJoCo moment arm).
+    """
+    names = BP3D_TO_MYOSUITE if names is None else names
+    sweeps = BP3D_SWEEPS if sweeps is None else sweeps
+    rows = []
+    for (muscle, sweep), (angles, ma) in sorted(fibres.items()):
+        if muscle not in names or sweep not in sweeps:
+            continue
+        ref = mujoco_moment_arms(names[muscle], sweeps[sweep], angles, convention="opensim")
+        ma = np.asarray(ma, float)
+        rows.append({"muscle": muscle, "sweep": sweep, "tendon": names[muscle],
+                     "fibre_min_m": float(ma.min()), "fibre_mean_m": float(ma.mean()), "fibre_max_m": float(ma.max()),
+                     "mujoco_min_m": float(ref.min()), "mujoco_mean_m": float(ref.mean()),
+                     "mujoco_max_m": float(ref.max()), "sign_agreement": float((np.sign(ma) == np.sign(ref)).mean()),
+                     "ratio": float(ma.mean() / ref.mean()) if ref.mean() != 0 else float("nan")})
+    return rows
+
+
+def read_fibre_medians(run_file) -> dict:
+    """``{(muscle, sweep): (angles, median fibre moment arm)}`` from a ``warpmuscle run`` file (the
+    smoothed per-fibre moment arms; groups ``fibres`` or, in files before format 2, ``fibers``)."""
+    import h5py
+
+    out = {}
+    with h5py.File(run_file, "r") as f:
+        for muscle, g in f["muscles"].items():
+            for sweep, s in g.items():
+                fg = s["fibres"] if "fibres" in s else s.get("fibers")
+                if fg is None or "moment_arm_smoothed" not in fg:
+                    continue
+                out[(muscle, sweep)] = (np.asarray(s["angle"]), np.median(np.asarray(fg["moment_arm_smoothed"]), axis=1))
+    return out
