@@ -207,3 +207,22 @@ def test_bp3d_leg_anatomical_signs(small_run, muscle, sweep, sign):
     """The clear cases have the anatomical sign (OpenSim convention, positive = flexion): the
     fibres' median moment arm, averaged over the sweep."""
     assert sign * _mean_fibre_moment_arm(small_run, muscle, sweep) > 0
+
+
+@pytest.mark.parametrize("muscle", ["sartorius", "iliacus", "gracilis"])
+def test_bp3d_leg_handles_are_handled_by_the_contour_stage(leg, muscle):
+    """The muscles with handles (sartorius genus 6, iliacus and gracilis 4) preprocess into closed
+    contours at every slice and finite fibres, most of their points inside their contours."""
+    from warpmuscle.preprocess import PreprocessParams
+    from warpmuscle.preprocess.pipeline import preprocess_ids
+    from warpmuscle.scene import attachment_ids
+
+    mesh = leg.muscle_mesh(muscle)
+    assert mesh.report.genus >= 4
+    o, i = attachment_ids(leg, muscle)
+    res = preprocess_ids(mesh, o, i, PreprocessParams(n_fibres=16, n_slices=10))
+    assert len(res.field.interior_extrema) == 0
+    for k in range(res.n_slices):
+        assert res.contour_offsets[k + 1] - res.contour_offsets[k] >= 4
+    assert np.isfinite(res.fibre_nodes).all()
+    assert res.outside.mean() < 0.3
