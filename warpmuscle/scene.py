@@ -1116,7 +1116,8 @@ VIA_BONE_DISTANCE = 0.01
 def auto_via_points(scene: Scene, muscle: str, *, stations: int = VIA_STATIONS, smoothing: int = VIA_SMOOTHING,
                     tolerance: float = VIA_TOLERANCE, min_turn_deg: float = VIA_MIN_TURN_DEG,
                     bone_distance: float = VIA_BONE_DISTANCE):
-    """Via points where the muscle's centre line turns around a bone, at rest; no hand-placed point.
+    """Via points where the muscle's centre line turns around a bone or runs along one it does not
+    attach to, at rest; no hand-placed point.
 
     Rule: the muscle's centre line is the polyline from the origin area's centroid through the
     centroids of the surface vertices in ``stations`` (24) equal slabs across the straight line
@@ -1126,8 +1127,12 @@ def auto_via_points(scene: Scene, muscle: str, *, stations: int = VIA_STATIONS, 
     (6 mm) keeps the line's corners; a corner becomes a via point when the line turns there by at
     least ``min_turn_deg`` (15 deg) and the muscle's surface in that slab comes within
     ``bone_distance`` (10 mm, measured to the nearest bone vertex) of a bone: the via point is the
-    corner, fixed to the body of that bone. A muscle whose centre line is straight gets none.
-    Returns ``([(body, pos in the body frame [m])], facts)``.
+    corner, fixed to the body of that bone. Then every bone that is the nearest bone of at least
+    three consecutive slabs and is not one the muscle attaches to (the femur under a hamstring or
+    the gracilis, the hip bone under the psoas) gets a via point at the middle of that run, fixed to
+    it, unless a corner already sits on that bone: without one, a line across two joints would be
+    tied only to its end bones. Via points are ordered along the line. Returns
+    ``([(body, pos in the body frame [m])], facts)``.
     """
     from scipy.spatial import cKDTree
 
@@ -1139,6 +1144,9 @@ def auto_via_points(scene: Scene, muscle: str, *, stations: int = VIA_STATIONS, 
     u = (v - a) @ d / float(d @ d)
     attached = np.zeros(len(v), bool)
     attached[o] = attached[i] = True
+    spec = scene.muscle(muscle)
+    attached_bodies = {spec.origin_body, spec.insertion_body, *spec.origin.get("bodies", ()),
+                       *spec.insertion.get("bodies", ())}
     cents, members = [a], [None]
     for k in range(stations):
         sl = (u >= k / stations) & (u < (k + 1) / stations)
@@ -1157,6 +1165,7 @@ def auto_via_points(scene: Scene, muscle: str, *, stations: int = VIA_STATIONS, 
     out, facts = [], {"rule": "centre-line corners near a bone", "stations": stations, "smoothing": smoothing,
                       "tolerance_m": tolerance, "min_turn_deg": min_turn_deg, "bone_distance_m": bone_distance,
                       "corners": []}
+    found = []  # (station index, body, rest point)
     for j in range(1, len(keep) - 1):
         k0, k, k1 = keep[j - 1], keep[j], keep[j + 1]
         t0, t1 = line[k] - line[k0], line[k1] - line[k]
@@ -1166,10 +1175,31 @@ def auto_via_points(scene: Scene, muscle: str, *, stations: int = VIA_STATIONS, 
         gap, body = min(near) if near else (np.inf, None)
         corner = {"point_m": line[k].tolist(), "turn_deg": turn, "bone": body, "bone_gap_m": gap, "via_point": False}
         if turn >= min_turn_deg and gap <= bone_distance:
-            out.append((body, rest[body].inverse_apply(line[k][None, None])[0, 0]))
+            found.append((k, body, line[k]))
             corner["via_point"] = True
         facts["corners"].append(corner)
+    # bones the centre line runs along without attaching there
+    nearest = [None] + [min(trees, key=lambda b, sl=sl: float(tree_min(trees[b], v[sl]))) for sl in members[1:-1]] + [None]
+    facts["runs"] = []
+    k = 1
+    while k < len(nearest) - 1:
+        k_end = k
+        while k_end + 1 < len(nearest) - 1 and nearest[k_end + 1] == nearest[k]:
+            k_end += 1
+        body = nearest[k]
+        if k_end - k + 1 >= 3 and body not in attached_bodies and not any(b == body for _, b, _ in found):
+            mid = (k + k_end) // 2
+            found.append((mid, body, line[mid]))
+            facts["runs"].append({"bone": body, "stations": k_end - k + 1, "point_m": line[mid].tolist()})
+        k = k_end + 1
+    for _, body, p in sorted(found, key=lambda t: t[0]):
+        out.append((body, rest[body].inverse_apply(p[None, None])[0, 0]))
     return out, facts
+
+
+def tree_min(tree, points) -> float:
+    """Smallest distance from ``points`` to the points of a k-d tree."""
+    return float(tree.query(points)[0].min())
 
 
 def _douglas_peucker(points: np.ndarray, tol: float) -> list:

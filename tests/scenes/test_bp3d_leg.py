@@ -145,15 +145,20 @@ def test_bp3d_leg_attachment_report(leg):
 
 
 def test_bp3d_leg_via_points_follow_a_rule(leg):
-    """Via points come from the centre-line rule, each fixed to a body of the scene; the psoas
-    gets some (it turns around the pelvic brim and the femoral head)."""
+    """Via points come from the centre-line rule, each fixed to a body of the scene: the psoas
+    turns around the pelvic brim and the femoral head; the muscles crossing hip and knee run along
+    the femur and get a via point fixed to it; the piriformis runs along the hip bone."""
     for m in MUSCLES:
         facts = leg.via_rule[m]
         assert facts["rule"] == "centre-line corners near a bone"
-        assert len(leg.muscle(m).via_points) == sum(c["via_point"] for c in facts["corners"])
+        assert len(leg.muscle(m).via_points) == sum(c["via_point"] for c in facts["corners"]) + len(facts["runs"])
         for body, pos in leg.muscle(m).via_points:
             assert body in leg.bodies and np.isfinite(pos).all()
     assert len(leg.muscle("psoas").via_points) >= 2
+    assert {"pelvis", "femur"} <= {b for b, _ in leg.muscle("psoas").via_points}
+    for m in ("biceps_femoris_long_head", "gracilis", "sartorius", "rectus_femoris"):
+        assert "femur" in [b for b, _ in leg.muscle(m).via_points], m
+    assert [b for b, _ in leg.muscle("piriformis").via_points] == ["pelvis"]
 
 
 #: The simulator's volume stiffness is a pressure [Pa], not normalised by mass like the springs:
