@@ -171,8 +171,12 @@ class MuscleSpec:
     clear_bones: float | None = None  #: push loaded surface vertices this far [m] out of every bone at rest
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class Scene:
+    """A loaded scene; immutable after loading (fields cannot be reassigned; meshes are loaded lazily
+    and memoised, derived data that never changes once computed). Hashed by identity, so plain
+    data resolved from it (:mod:`warpmuscle.setup`) can be memoised per scene."""
+
     name: str
     description: str
     path: Path | None

@@ -180,7 +180,7 @@ def small_run(tmp_path_factory):
     scene = load_scene("bp3d_leg", over)
     cfg = StudyConfig(thresholds_deg=(5,), sim=SimParams(volume_stiffness=VOLUME_STIFFNESS),
                       cache_dir=str(tmp / "cache"))
-    return run_study(scene, str(tmp / "bp3d_leg.h5"), cfg, quiet=True)
+    return run_study(scene, cfg)
 
 
 def _mean_fibre_moment_arm(res, muscle, sweep):

@@ -23,9 +23,7 @@ def lhdl_run(tmp_path_factory):
         over[f"muscles.{m}.n_fibres"] = 16
         over[f"muscles.{m}.n_slices"] = 10
     scene = load_scene("lhdl_hip", over)
-    res = run_study(scene, str(tmp / "lhdl.h5"), StudyConfig(thresholds_deg=(5,), cache_dir=str(tmp / "cache")),
-                    quiet=True)
-    return res
+    return run_study(scene, StudyConfig(thresholds_deg=(5,), cache_dir=str(tmp / "cache")))
 
 
 def _median_fibre_moment_arm(res, muscle):
