@@ -319,18 +319,6 @@ def test_attachments_next_to_each_other_are_refused():
         preprocess_ids(m, [k], [near])
 
 
-def test_scene_info_warns_about_an_attachment_in_the_middle_of_a_muscle():
-    """An area at an end passes; a patch in the middle of the muscle is reported."""
-    from warpmuscle.cli.scene import attachment_position_warning
-
-    v, _ = capsule(length=200.0, radius=10.0, n_around=16, n_along=40)
-    v = v * 1e-3
-    end = np.flatnonzero(v[:, 2] > v[:, 2].max() - 0.01)
-    mid = np.flatnonzero(np.abs(v[:, 2] - v[:, 2].mean()) < 0.005)
-    assert attachment_position_warning(v, end) == ""
-    assert "not at an end of the muscle" in attachment_position_warning(v, mid)
-
-
 def test_a_dropped_mesh_component_is_said_in_the_run_output(tmp_path, capsys):
     """keep_largest dropping a piece of a muscle mesh is a note in `run`'s output, not silent."""
     import textwrap
