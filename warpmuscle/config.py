@@ -86,6 +86,12 @@ def _nonneg(v):
     return v >= 0
 
 
+def _model_ok(v):
+    from .ladder import check_model  # the fibre-model ladder (issue 16)
+
+    return check_model(v)
+
+
 _CHECKS = {
     "sim.density": (_pos, "must be positive"),
     "sim.stiffness_frequency": (_pos, "must be positive (or none)"),
@@ -101,6 +107,8 @@ _CHECKS = {
     "sim.dt_scale": (_pos, "must be positive"),
     "sim.max_speed": (_pos, "must be positive"),
     "sim.gravity": (lambda v: len(v) == 3, "must be 3 numbers"),
+    "sim.model": (_model_ok,
+                  "must be path, kinematic, surface, full or auto[:tolerance_cm], or 'muscle=rung, ..., default'"),
     "sweep.integrator": (lambda v: v in ("semi_implicit", "xpbd"), "must be 'semi_implicit' or 'xpbd'"),
     "sweep.dt": (_pos, "must be positive"),
     "sweep.min_substeps": (lambda v: v >= 1, "must be >= 1"),

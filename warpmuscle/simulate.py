@@ -74,6 +74,11 @@ def simulate_sweep(scene: Scene, sweep: str, fibres: dict, variants: dict | None
         return []
     setups = {m: resolve_muscle(scene, m) for m in muscles}
     worlds = [(setups[m], fibres[m], p, f"{m}/{v}") for m in muscles for v, p in variants.items()]
+    from .ladder import simulate_rungs  # sim.model: worlds on other rungs than "full" (docs/ladder.md)
+
+    worlds, other = simulate_rungs(scene, sweep, worlds, settings, device=device, progress=progress)
+    if not worlds:
+        return other
     t0 = time.perf_counter()
     model, order = build_scene_model(resolve_bones(scene), worlds, device=device)
     sw = scene.sweeps[sweep]
@@ -108,4 +113,4 @@ def simulate_sweep(scene: Scene, sweep: str, fibres: dict, variants: dict | None
                    "springs": int(model.spring_world_start[w + 1] - model.spring_world_start[w]),
                    "worlds_in_batch": model.world_count, "batch_wall_time_s": res.wall_time,
                    "stability_dt_max_s": float(res.stability.dt_max) if res.stability else None}))
-    return out
+    return out + other

@@ -47,6 +47,7 @@ class SimParams:
     fibre_pretension: float = 0.3  #: fibre springs rest at (1 - this) x their preprocessed length (resting tension)
     dt_scale: float = 1.0  #: this world steps with dt x dt_scale (semi-implicit; stability studies)
     max_speed: float = 100.0  #: a world faster than this is flagged diverged [m/s]
+    model: str = "full"  #: fibre model rung: path | kinematic | surface | full | auto[:tol_cm], or "muscle=rung, ..." (docs/ladder.md)
 
     def replace(self, **kw) -> "SimParams":
         import dataclasses

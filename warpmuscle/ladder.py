@@ -1,0 +1,603 @@
+"""A ladder of fibre models, cheapest first: ``path``, ``kinematic``, ``surface``, ``full`` (issue 16).
+
+``sim.model`` (:attr:`warpmuscle.sim.SimParams.model`) picks the rung of every world; each rung
+returns the same :class:`~warpmuscle.simulate.SweepFrames` that :func:`warpmuscle.simulate.simulate_sweep`
+returns for ``full``, so every action line, moment-arm method, metric and run-file dataset works on
+each. :func:`simulate_rungs` is the one dispatch (``simulate_sweep`` hands it its worlds). What each
+rung models, the blend of the kinematic rung and how it relates to Modenese & Kohout (2020):
+docs/ladder.md.
+
+``path``
+    The model's path only (the scene's ``path`` points, else its via points between the attachment
+    centroids, else the automatic via-point line), no volume: every fibre is that polyline resampled
+    at the S slices, so the fibre lines all equal the path.
+``kinematic``
+    No dynamics: every surface vertex and fibre node follows a blend of its bones' motions weighted
+    smoothly by its harmonic-field value (:func:`blend_weights`, :func:`blend_points`), then is projected
+    out of any bone it would enter.
+``surface``
+    The surface mass-spring system simulated (no fibres), the fibres re-morphed every frame into the
+    deformed surface's contours with the stored contour weights and mean value coordinates (thesis
+    eq. 6, :mod:`warpmuscle.preprocess.morph`).
+``full``
+    The surface and fibre mass-spring systems (:func:`warpmuscle.simulate.simulate_sweep`).
+``auto``
+    Per muscle, the cheapest rung whose fibres' mean moment arm is within a tolerance (``auto`` =
+    0.1 cm, ``auto:0.5`` = 0.5 cm) of ``full`` on a coarse probe sweep; the choice and the probe's
+    errors go into ``SweepFrames.stats`` (``model``, ``model_probe``) and the run file.
+
+Per muscle: ``sim.model = "psoas_r=kinematic, iliacus_r=auto:0.5, surface"`` (entries
+``muscle=rung``; a bare rung is the default of the other muscles, ``full`` when none is given).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import weakref
+
+import numpy as np
+
+from .errors import ParameterError, suggest
+
+__all__ = ["RUNGS", "MODELS", "AUTO_TOLERANCE_CM", "parse_model", "check_model", "rung_of", "blend_weights",
+           "blend_points", "relative_power", "body_motion", "simulate_rungs", "kinematic_frames", "path_frames",
+           "surface_frames", "auto_choose", "fibre_moment_arm", "probe_angles"]
+
+#: the rungs, cheapest first
+RUNGS = ("path", "kinematic", "surface", "full")
+#: every value a rung entry of ``sim.model`` may take
+MODELS = RUNGS + ("auto",)
+#: [cm] tolerance of a bare ``auto``
+AUTO_TOLERANCE_CM = 0.1
+#: frames of the probe sweep of ``auto`` (at most; the sweep's own frames, evenly thinned)
+PROBE_FRAMES = 6
+
+
+# ============================================================================ the sim.model value
+
+def _rung(text: str, where: str):
+    name, _, tol = text.partition(":")
+    name = name.strip()
+    if name not in MODELS:
+        raise ParameterError(f"{where}: unknown fibre model '{name}'{suggest(name, MODELS)}; "
+                             f"choose one of {', '.join(MODELS)}")
+    if tol.strip():
+        if name != "auto":
+            raise ParameterError(f"{where}: only 'auto' takes a tolerance ('auto:0.5' = 0.5 cm), got {text!r}")
+        try:
+            t = float(tol)
+        except ValueError:
+            raise ParameterError(f"{where}: the tolerance of {text!r} must be a number [cm]") from None
+        if not (np.isfinite(t) and t >= 0):
+            raise ParameterError(f"{where}: the tolerance of {text!r} must be >= 0 [cm]")
+        return name, t
+    return name, (AUTO_TOLERANCE_CM if name == "auto" else None)
+
+
+def parse_model(spec: str, where: str = "sim.model"):
+    """``sim.model`` -> (default (rung, tolerance), {muscle: (rung, tolerance)}); tolerance [cm] is
+    None except for ``auto``. Raises ParameterError with the nearest name on a typo."""
+    if not isinstance(spec, str):
+        raise ParameterError(f"{where}: must be a string such as 'full' or 'psoas_r=kinematic, full', got {spec!r}")
+    default, per = ("full", None), {}
+    seen_default = False
+    for part in [p.strip() for p in spec.split(",") if p.strip()]:
+        muscle, eq, rung = part.rpartition("=")
+        if eq:
+            if not muscle.strip():
+                raise ParameterError(f"{where}: expected muscle=rung, got {part!r}")
+            per[muscle.strip()] = _rung(rung, where)
+        else:
+            if seen_default:
+                raise ParameterError(f"{where}: two default rungs in {spec!r}")
+            default, seen_default = _rung(part, where), True
+    return default, per
+
+
+def check_model(spec) -> bool:
+    """Whether ``spec`` is a valid ``sim.model`` (the config check)."""
+    try:
+        parse_model(spec)
+    except ParameterError:
+        return False
+    return True
+
+
+def rung_of(params, muscle: str):
+    """(rung, tolerance [cm] or None) of ``muscle`` under SimParams ``params``."""
+    default, per = parse_model(getattr(params, "model", "full"))
+    return per.get(muscle, default)
+
+
+# ============================================================================ the kinematic blend
+
+def _skew_apply(a, x):
+    return np.cross(a, x)
+
+
+def _series(theta):
+    """c1 = (1 - cos t) / t^2, c2 = (t - sin t) / t^3 (Taylor series near 0)."""
+    t = np.asarray(theta, float)
+    small = t < 1e-4
+    ts = np.where(small, 1.0, t)
+    c1 = np.where(small, 0.5 - t ** 2 / 24, (1 - np.cos(ts)) / ts ** 2)
+    c2 = np.where(small, 1 / 6 - t ** 2 / 120, (ts - np.sin(ts)) / ts ** 3)
+    return c1, c2
+
+
+def relative_power(R: np.ndarray, t: np.ndarray, w: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``D^w p`` for a rigid motion ``D = (R (F, 3, 3), t (F, 3))`` raised to powers ``w`` (n,) in
+    [0, 1], applied to points ``p`` (n, 3) [m] -> (F, n, 3).
+
+    ``D^w = exp(w log D)``: the screw motion a fraction ``w`` of the way (rotation ``w theta`` about
+    the same screw axis, ``w`` of the translation along it), so ``D^0 = I`` and ``D^1 = D`` exactly.
+    With ``D = (exp[phi], t)`` the twist is ``v = V(phi)^-1 t``, ``V(phi) = I + c1 [phi] + c2 [phi]^2``,
+    and ``D^w p = exp(w [phi]) p + V(w phi) w v``.
+    """
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, float)
+    t = np.asarray(t, float)
+    phi = Rotation.from_matrix(R).as_rotvec()  # (F, 3)
+    theta = np.linalg.norm(phi, axis=1)
+    c1, c2 = _series(theta)
+    K = np.zeros((len(phi), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    V = np.eye(3)[None] + c1[:, None, None] * K + c2[:, None, None] * (K @ K)
+    v = np.linalg.solve(V, t[..., None])[..., 0]  # (F, 3)
+    w = np.asarray(w, float)[None, :, None]  # (1, n, 1)
+    p = np.asarray(points, float)[None]  # (1, n, 3)
+    pw = w * phi[:, None, :]  # (F, n, 3) rotation vectors
+    th = np.linalg.norm(pw, axis=2, keepdims=True)
+    k = np.divide(pw, th, out=np.zeros_like(pw), where=th > 1e-300)
+    cos, sin = np.cos(th), np.sin(th)
+    rot = p * cos + np.cross(k, p) * sin + k * (k * p).sum(axis=2, keepdims=True) * (1 - cos)
+    c1w, c2w = _series(th[..., 0])
+    vw = w * v[:, None, :]
+    trans = vw + c1w[..., None] * np.cross(pw, vw) + c2w[..., None] * np.cross(pw, np.cross(pw, vw))
+    return rot + trans
+
+
+def body_motion(poses: dict, rest: dict, body: str):
+    """The world-to-world motion ``A = P(f) P(rest)^-1`` of ``body``: R (F, 3, 3), t (F, 3)."""
+    P, P0 = poses[body], rest[body]
+    R0, t0 = np.asarray(P0.R[0], float), np.asarray(P0.t[0], float)
+    R = P.R @ R0.T
+    return R, P.t - np.einsum("fij,j->fi", R, t0)
+
+
+def _smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def blend_weights(values, controls):
+    """Segment index and smooth weight of every node value ``values`` (n,) between the ``controls``
+    [(field value, body), ...] sorted by value: a node between controls ``j`` and ``j + 1`` moves
+    as ``A_j (A_j^-1 A_{j+1})^s`` with ``s = smoothstep((u - u_j) / (u_{j+1} - u_j))``; nodes
+    before the first (after the last) control follow the first (last) body rigidly. Returns
+    (segment (n,) int, s (n,))."""
+    u = np.asarray(values, float)
+    cu = np.array([c[0] for c in controls], float)
+    seg = np.clip(np.searchsorted(cu, u, side="right") - 1, 0, len(cu) - 2)
+    lo, hi = cu[seg], cu[seg + 1]
+    s = _smoothstep(np.where(hi > lo, (u - lo) / np.where(hi > lo, hi - lo, 1.0), 1.0))
+    return seg, s
+
+
+def blend_points(points, values, controls, motions) -> np.ndarray:
+    """(F, n, 3) world positions of rest-pose world ``points`` (n, 3) whose field values are
+    ``values`` (n,), blended between ``controls`` (see :func:`blend_weights`); ``motions`` maps each
+    body to its motion (R (F, 3, 3), t (F, 3)) (:func:`body_motion`). Exact rigid motion where the
+    two bodies of a segment are one body (``A^-1 A = I``)."""
+    p = np.asarray(points, float)
+    seg, s = blend_weights(values, controls)
+    F = next(iter(motions.values()))[0].shape[0]
+    out = np.empty((F, len(p), 3))
+    for j in np.unique(seg):
+        idx = np.flatnonzero(seg == j)
+        Ra, ta = motions[controls[j][1]]
+        Rb, tb = motions[controls[j + 1][1]]
+        if controls[j][1] == controls[j + 1][1]:
+            local = np.broadcast_to(p[idx], (F, len(idx), 3))
+        else:
+            # D = A_a^-1 A_b (world at rest -> world at rest)
+            RaT = np.swapaxes(Ra, 1, 2)
+            RD = RaT @ Rb
+            tD = np.einsum("fij,fj->fi", RaT, tb - ta)
+            local = relative_power(RD, tD, s[idx], p[idx])
+        out[:, idx] = np.einsum("fij,fnj->fni", Ra, local) + ta[:, None, :]
+    return out
+
+
+def _controls(setup, fib, rest):
+    """Blend controls of a muscle: origin (first slice value), its holds (mean field value of each
+    hold ring), insertion (last slice value)."""
+    u = fib.field.values
+    ctl = [(float(fib.slice_values[0]), setup.origin_body)]
+    holds = sorted((float(u[np.asarray(ids)].mean()), body) for ids, body in setup.holds)
+    ctl += [h for h in holds if fib.slice_values[0] < h[0] < fib.slice_values[-1]]
+    ctl.append((float(fib.slice_values[-1]), setup.insertion_body))
+    return ctl
+
+
+_SURFACES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _bone_surfaces(scene, names):
+    """{body: (BoneSurface in the body frame, watertight)} (built once per scene)."""
+    from .kernels.sdf import BoneSurface
+    from .setup import resolve_bones
+
+    memo = _SURFACES.setdefault(scene, {})
+    bones = {b.name: b for b in resolve_bones(scene)}
+    for n in names:
+        if n not in memo and bones[n].vertices is not None:
+            memo[n] = (BoneSurface(bones[n].vertices, bones[n].faces), bool(bones[n].watertight))
+    return {n: memo[n] for n in names if n in memo}
+
+
+def _distance(bone, points, max_dist):
+    """Signed distance and closest point: the face-normal sign on a watertight bone (cheap), the
+    winding-number sign otherwise (robust to holes)."""
+    from .kernels.ladder import signed_distance_normal
+    from .kernels.sdf import signed_distance
+
+    surf, watertight = bone
+    return (signed_distance_normal if watertight else signed_distance)(surf, points, max_dist=max_dist)
+
+
+def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, poses: dict, rest: dict, margin: float,
+                iterations: int = 2) -> int:
+    """Move world points (F, n, 3) (in place) that lie inside a bone, or closer than ``margin`` [m]
+    to it, onto its surface plus ``margin`` outwards (the bone in the frame's pose). Returns how
+    many point-frames moved.
+
+    Only points that may have come that close are queried: a point's distance to a bone changes by
+    at most how far it moved in the bone's frame since the rest pose (``rest_points`` (n, 3), world at
+    rest), so a point whose move is shorter than its rest distance minus the margin is skipped
+    (exactly; the distance is 1-Lipschitz), and so is a point that did not move against the bone
+    at all (it stays as it is at rest)."""
+    F, n, _ = points.shape
+    moved = np.zeros((F, n), bool)
+    rest_d, rest_local = {}, {}
+    for body, surf in surfaces.items():
+        P0 = rest[body]
+        rest_local[body] = (np.asarray(rest_points, float) - P0.t[0]) @ P0.R[0]  # R0^T (x - t0)
+        rest_d[body], _ = _distance(surf, rest_local[body], 0.5)
+    last = np.ones((F, n), bool)  # after the first pass, only points just moved can change
+    for _ in range(iterations):
+        changed = False
+        now = np.zeros((F, n), bool)
+        for body, surf in surfaces.items():
+            P = poses[body]
+            local = np.einsum("fji,fnj->fni", P.R, points - P.t[:, None, :])  # R^T (x - t)
+            shift = np.linalg.norm(local - rest_local[body][None], axis=2)
+            cand = (shift > np.maximum(rest_d[body][None] - margin, 0.0) + 1e-9) & last
+            if not cand.any():
+                continue
+            d, c = _distance(surf, local[cand], 0.05)
+            bad = d < margin - 1e-7
+            if not bad.any():
+                continue
+            fi, ni = np.nonzero(cand)
+            fi, ni, c, d = fi[bad], ni[bad], c[bad], d[bad]
+            direction = local[fi, ni] - c
+            norm = np.linalg.norm(direction, axis=1, keepdims=True)
+            direction = np.where(norm > 1e-12, direction / np.maximum(norm, 1e-300), 0.0)
+            direction[d < 0] *= -1  # inside: outwards is from the point to the surface
+            new_local = c + margin * direction
+            points[fi, ni] = np.einsum("fij,fj->fi", P.R[fi], new_local) + P.t[fi]
+            moved[fi, ni] = now[fi, ni] = True
+            changed = True
+        if not changed:
+            break
+        last = now
+    return int(moved.sum())
+
+
+# ============================================================================ shared pieces
+
+def _contours(fib, surf):
+    """Contour points (S arrays (F, m_k, 3)) and template centre (F, S, 3) on surfaces (F, V, 3)."""
+    F = surf.shape[0]
+    contours, centre = [], np.zeros((F, fib.n_slices, 3))
+    for k in range(fib.n_slices):
+        a, b = fib.contour_offsets[k], fib.contour_offsets[k + 1]
+        pts = np.einsum("mc,fmcd->fmd", fib.contour_vertex_weights[a:b], surf[:, fib.contour_vertex_ids[a:b]])
+        contours.append(pts)
+        w = fib.centre_weights[a:b]
+        centre[:, k] = np.einsum("m,fmd->fd", w, pts) / w.sum()
+    return contours, centre
+
+
+def _volume(surf, faces):
+    """(F,) enclosed volume [m^3] of surfaces (F, V, 3)."""
+    a, b, c = surf[:, faces[:, 0]], surf[:, faces[:, 1]], surf[:, faces[:, 2]]
+    return np.einsum("fni,fni->f", a, np.cross(b, c)) / 6.0
+
+
+def _ok_status(label):
+    return {"world": label, "status": "ok", "diverged": False, "step": None}
+
+
+def _sweep_poses(scene, sweep, angles=None):
+    sw = scene.sweeps[sweep]
+    a = sw.angles if angles is None else angles
+    return sw, a, scene.skeleton.poses({sw.joint: a}), scene.skeleton.poses()
+
+
+def _frames(setup, fib, label, sweep, sw, angles, *, nodes, contours, centre, origin, insertion, surf, volume,
+            rest_volume, steps, settled, status, t0, stats):
+    from .simulate import SweepFrames
+
+    F = len(angles)
+    return SweepFrames(
+        muscle=setup.name, variant=label.split("/", 1)[1], sweep=sweep, joint=sw.joint, angles=np.asarray(angles),
+        fibre_nodes=nodes, contour_points=contours, template_centre=centre, origin_centroid=origin,
+        insertion_centroid=insertion, surface=surf, volume=volume, rest_volume=float(rest_volume),
+        steps=np.asarray(steps, np.int64).reshape(F), settled=np.asarray(settled, bool).reshape(F), status=status,
+        contact_bones=list(setup.reachable_bones), wall_time=time.perf_counter() - t0, stats=stats)
+
+
+def _attachment_centroids(setup, fib, poses, rest):
+    """Origin and insertion area centroids (F, 3): rigid with their bones, as in every rung."""
+    v = fib.mesh.vertices
+    out = []
+    for ids, body in ((fib.origin, setup.origin_body), (fib.insertion, setup.insertion_body)):
+        R, t = body_motion(poses, rest, body)
+        out.append(np.einsum("fij,j->fi", R, v[ids].mean(axis=0)) + t)
+    return out
+
+
+# ============================================================================ the rungs
+
+def kinematic_frames(scene, sweep, setup, fib, params, label, angles=None):
+    """The ``kinematic`` rung of one muscle (no dynamics; see the module docstring)."""
+    t0 = time.perf_counter()
+    sw, angles, poses, rest = _sweep_poses(scene, sweep, angles)
+    ctl = _controls(setup, fib, rest)
+    motions = {b: body_motion(poses, rest, b) for b in {c[1] for c in ctl}}
+    surf = blend_points(fib.mesh.vertices, fib.field.values, ctl, motions)
+    S, n = fib.n_slices, fib.n_fibres
+    node_u = np.repeat(np.asarray(fib.slice_values, float), n)
+    nodes = blend_points(fib.fibre_nodes.reshape(-1, 3), node_u, ctl, motions)
+    # attached vertices and the end slices' nodes stay exactly on their bones (as in `full`)
+    free_v = np.ones(len(surf[0]), bool)
+    free_v[fib.origin] = free_v[fib.insertion] = False
+    bones = _bone_surfaces(scene, setup.reachable_bones)
+    margin = float(params.contact_margin)
+    sub = surf[:, free_v].copy()
+    moved = project_out(sub, fib.mesh.vertices[free_v], bones, poses, rest, margin)
+    surf[:, free_v] = sub
+    inner = nodes[:, n:(S - 1) * n].copy()
+    moved += project_out(inner, fib.fibre_nodes[1:S - 1].reshape(-1, 3), bones, poses, rest, margin)
+    nodes[:, n:(S - 1) * n] = inner
+    nodes = nodes.reshape(len(angles), S, n, 3)
+    contours, centre = _contours(fib, surf)
+    o, i = _attachment_centroids(setup, fib, poses, rest)
+    F = len(angles)
+    return _frames(setup, fib, label, sweep, sw, angles, nodes=nodes, contours=contours, centre=centre, origin=o,
+                   insertion=i, surf=surf, volume=_volume(surf, fib.mesh.faces),
+                   rest_volume=fib.mesh.volume(), steps=np.zeros(F), settled=np.ones(F), status=_ok_status(label),
+                   t0=t0, stats={"model": "kinematic", "blend_controls": [[u, b] for u, b in ctl],
+                                 "projected_point_frames": moved})
+
+
+def _resample(poly, n):
+    """(F, n, 3): polylines (F, P, 3) resampled at ``n`` points evenly spaced in arc length."""
+    seg = np.linalg.norm(np.diff(poly, axis=1), axis=2)
+    s = np.concatenate([np.zeros((len(poly), 1)), np.cumsum(seg, axis=1)], axis=1)
+    out = np.empty((len(poly), n, 3))
+    for f in range(len(poly)):
+        target = np.linspace(0.0, s[f, -1], n)
+        for d in range(3):
+            out[f, :, d] = np.interp(target, s[f], poly[f, :, d])
+    return out
+
+
+def _path_points(scene, setup, fib, poses, rest, o, i):
+    """(F, P, 3) the muscle's model path and where it came from."""
+    spec = scene.muscle(setup.name)
+    if spec.path:
+        return np.stack([poses[b].apply(np.asarray(p, float)[None])[:, 0] for b, p in spec.path], axis=1), "path"
+    if spec.via_points:
+        via = [poses[b].apply(np.asarray(p, float)[None])[:, 0] for b, p in spec.via_points]
+        return np.stack([o, *via, i], axis=1), "via_points"
+    # the automatic via-point line: 1/3 and 2/3 of the rest fibre-centroid path, in the nearer bone
+    c = fib.fibre_nodes.mean(axis=1)
+    c = np.concatenate([fib.mesh.vertices[fib.origin].mean(axis=0)[None], c,
+                        fib.mesh.vertices[fib.insertion].mean(axis=0)[None]])
+    pts = _resample(c[None], 4)[0, 1:3]
+    via = []
+    for p, body in zip(pts, (setup.origin_body, setup.insertion_body)):
+        R, t = body_motion(poses, rest, body)
+        via.append(np.einsum("fij,j->fi", R, p) + t)
+    return np.stack([o, *via, i], axis=1), "automatic_via_points"
+
+
+def path_frames(scene, sweep, setup, fib, params, label, angles=None):
+    """The ``path`` rung of one muscle: every fibre is the model's path resampled at the S slices."""
+    t0 = time.perf_counter()
+    sw, angles, poses, rest = _sweep_poses(scene, sweep, angles)
+    o, i = _attachment_centroids(setup, fib, poses, rest)
+    poly, source = _path_points(scene, setup, fib, poses, rest, o, i)
+    S, n, F = fib.n_slices, fib.n_fibres, len(angles)
+    line = _resample(poly, S)  # (F, S, 3)
+    nodes = np.repeat(line[:, :, None, :], n, axis=2)
+    contours = [line[:, k][:, None, :].copy() for k in range(S)]
+    return _frames(setup, fib, label, sweep, sw, angles, nodes=nodes, contours=contours, centre=line.copy(), origin=o,
+                   insertion=i, surf=np.zeros((F, 0, 3)), volume=np.full(F, np.nan), rest_volume=np.nan,
+                   steps=np.zeros(F), settled=np.ones(F), status=_ok_status(label), t0=t0,
+                   stats={"model": "path", "path_source": source, "path_points": int(poly.shape[1])})
+
+
+def _morph_weights(fib):
+    """Per slice the (n_fibres, m_k) mean value coordinates of the template fibre points w.r.t. the
+    slice's matched template polygon (what preprocessing morphed with, eq. 6)."""
+    from .preprocess.morph import mean_value_coordinates
+
+    out = []
+    for k in range(fib.n_slices):
+        a, b = fib.contour_offsets[k], fib.contour_offsets[k + 1]
+        out.append(mean_value_coordinates(fib.contour_template_points[a:b], fib.template_positions[k]))
+    return out
+
+
+def remorph(fib, contours, weights=None) -> np.ndarray:
+    """(F, S, n_fibres, 3) fibre nodes morphed into deformed contours (S arrays (F, m_k, 3))."""
+    from .preprocess.morph import morph_points
+
+    weights = weights or _morph_weights(fib)
+    F = contours[0].shape[0]
+    out = np.empty((F, fib.n_slices, fib.n_fibres, 3))
+    for k, lam in enumerate(weights):
+        for f in range(F):
+            out[f, k] = morph_points(lam, contours[k][f])
+    return out
+
+
+def surface_frames(scene, sweep, worlds, settings, device=None, progress=None, angles=None) -> list:
+    """The ``surface`` rung of ``worlds`` [(MuscleSetup, MuscleFibres, SimParams, label)], all in one
+    batch: the surface mass-spring systems without fibres, fibres re-morphed per frame."""
+    from .setup import build_scene_model, resolve_bones
+    from .simulate import approach_angles
+    from .sim.sweep import poses_array, run_sweep
+
+    t0 = time.perf_counter()
+    sw, angles, poses, rest = _sweep_poses(scene, sweep, angles)
+    model, order = build_scene_model(resolve_bones(scene), [(s, None, p, lab) for s, _, p, lab in worlds],
+                                     device=device)
+    frames = poses_array(poses, order)
+    app = approach_angles(float(angles[0]), settings.approach_step_deg)
+    approach = poses_array(scene.skeleton.poses({sw.joint: app}), order)
+    res = run_sweep(model, frames, settings, approach_poses=approach, angles=angles, progress=progress)
+    out = []
+    for w, (setup, fib, _, label) in enumerate(worlds):
+        surf = res.world(model, w).astype(np.float64)
+        contours, centre = _contours(fib, surf)
+        nodes = remorph(fib, contours)
+        o, i = _attachment_centroids(setup, fib, poses, rest)
+        out.append(_frames(setup, fib, label, sweep, sw, angles, nodes=nodes, contours=contours, centre=centre,
+                           origin=o, insertion=i, surf=surf, volume=res.volume[:, w],
+                           rest_volume=float(res.rest_volume[w]), steps=res.steps, settled=res.settled,
+                           status=res.status[w], t0=t0,
+                           stats={"model": "surface",
+                                  "particles": int(model.particle_world_start[w + 1] - model.particle_world_start[w]),
+                                  "springs": int(model.spring_world_start[w + 1] - model.spring_world_start[w]),
+                                  "worlds_in_batch": model.world_count, "batch_wall_time_s": res.wall_time}))
+    return out
+
+
+def _full_frames(scene, sweep, worlds, settings, device=None, progress=None):
+    """``full`` for ``worlds`` through :func:`warpmuscle.simulate.simulate_sweep` (one batch)."""
+    from .simulate import simulate_sweep
+
+    out = []
+    for setup, fib, p, label in worlds:
+        v = label.split("/", 1)[1]
+        out += simulate_sweep(scene, sweep, {setup.name: fib}, {v: dataclasses.replace(p, model="full")}, settings,
+                              device=device, progress=progress)
+    return out
+
+
+# ============================================================================ auto
+
+def probe_angles(angles, frames: int = PROBE_FRAMES) -> np.ndarray:
+    """At most ``frames`` of the sweep's angles, evenly thinned, both ends kept."""
+    a = np.asarray(angles, float)
+    if len(a) <= frames:
+        return a.copy()
+    return a[np.unique(np.round(np.linspace(0, len(a) - 1, frames)).astype(int))]
+
+
+def fibre_moment_arm(fr, degree: int = 4) -> np.ndarray:
+    """(F,) the fibres' mean moment arm [m] (finite differences of each fibre's length along the
+    sweep, each fitted by a degree-``degree`` polynomial, as the study's ``fd_poly``; OpenSim sign)."""
+    from .lines import moment_arm_fd, smooth_poly
+
+    L = np.linalg.norm(np.diff(fr.fibre_nodes, axis=1), axis=3).sum(axis=1)  # (F, n_fibres)
+    ma = smooth_poly(moment_arm_fd(L, fr.angles), fr.angles, degree)
+    return ma.mean(axis=1)
+
+
+def auto_choose(scene, sweep, setup, fib, params, label, tolerance_cm, settings, device=None):
+    """(rung, probe record): the cheapest rung whose fibres' mean moment arm is within
+    ``tolerance_cm`` (RMS over the probe's frames) of ``full`` on the coarse probe sweep."""
+    t0 = time.perf_counter()
+    angles = probe_angles(scene.sweeps[sweep].angles)
+    probe = _probe_scene(scene, sweep, angles)
+    lab = label.split("/", 1)[0] + "/probe"
+    ref = _full_frames(probe, sweep, [(setup, fib, params, lab)], settings, device=device)[0]
+    errors, timings = {}, {"full": ref.wall_time}
+    ma_ref = fibre_moment_arm(ref)
+    choice = "full"
+    for rung in RUNGS[:-1]:
+        fr = _one(probe, sweep, rung, setup, fib, params, lab, settings, device)
+        timings[rung] = fr.wall_time
+        err = float(np.sqrt(np.mean((fibre_moment_arm(fr) - ma_ref) ** 2)) * 100.0)
+        errors[rung] = err
+        if err <= tolerance_cm and not ref.status["diverged"]:
+            choice = rung
+            break
+    errors["full"] = 0.0
+    return choice, {"tolerance_cm": float(tolerance_cm), "probe_angles_deg": np.rad2deg(angles).round(6).tolist(),
+                    "error_cm": errors, "probe_wall_s": timings, "probe_total_s": time.perf_counter() - t0,
+                    "measure": "RMS over the probe's frames of the fibres' mean fd_poly moment arm against full"}
+
+
+def _probe_scene(scene, sweep, angles):
+    """The scene with sweep ``sweep`` thinned to ``angles`` (meshes and caches shared)."""
+    sw = scene.sweeps[sweep]
+    sweeps = {**scene.sweeps, sweep: dataclasses.replace(sw, angles=np.asarray(angles, float))}
+    return dataclasses.replace(scene, sweeps=sweeps)
+
+
+def _one(scene, sweep, rung, setup, fib, params, label, settings, device=None, progress=None):
+    if rung == "path":
+        return path_frames(scene, sweep, setup, fib, params, label)
+    if rung == "kinematic":
+        return kinematic_frames(scene, sweep, setup, fib, params, label)
+    if rung == "surface":
+        return surface_frames(scene, sweep, [(setup, fib, params, label)], settings, device, progress)[0]
+    return _full_frames(scene, sweep, [(setup, fib, params, label)], settings, device, progress)[0]
+
+
+# ============================================================================ the dispatch
+
+def simulate_rungs(scene, sweep, worlds, settings, device=None, progress=None):
+    """Split ``worlds`` [(MuscleSetup, MuscleFibres, SimParams, label)] by rung: returns (the ``full``
+    worlds, for :func:`warpmuscle.simulate.simulate_sweep` to batch as before, and the SweepFrames of
+    every other world). ``auto`` worlds are resolved here (probe, then their chosen rung)."""
+    full, groups, autos = [], {r: [] for r in RUNGS[:-1]}, []
+    for p in {id(w[2]): w[2] for w in worlds}.values():
+        for m in parse_model(getattr(p, "model", "full"))[1]:
+            if m not in scene.muscles:
+                raise ParameterError(f"sim.model names muscle '{m}', which scene '{scene.name}' does not have"
+                                     f"{suggest(m, scene.muscles)}")
+    for w in worlds:
+        rung, tol = rung_of(w[2], w[0].name)
+        if rung == "full":
+            full.append(w)
+        elif rung == "auto":
+            autos.append((w, tol))
+        else:
+            groups[rung].append(w)
+    if not autos and not any(groups.values()):
+        return full, []
+    out = []
+    for w in groups["path"]:
+        out.append(path_frames(scene, sweep, *w))
+    for w in groups["kinematic"]:
+        out.append(kinematic_frames(scene, sweep, *w))
+    if groups["surface"]:
+        out += surface_frames(scene, sweep, groups["surface"], settings, device=device, progress=progress)
+    for w, tol in autos:
+        choice, record = auto_choose(scene, sweep, *w, tol, settings, device=device)
+        fr = _one(scene, sweep, choice, *w, settings, device, progress)
+        fr.stats = {**fr.stats, "model": choice, "model_requested": f"auto:{tol:g}", "model_probe": record}
+        fr.wall_time += record["probe_total_s"]
+        out.append(fr)
+    return full, out
