@@ -42,7 +42,7 @@ from .errors import ParameterError, suggest
 
 __all__ = ["RUNGS", "MODELS", "AUTO_TOLERANCE_CM", "parse_model", "check_model", "rung_of", "blend_weights",
            "blend_points", "relative_power", "body_motion", "simulate_rungs", "kinematic_frames", "path_frames",
-           "surface_frames", "auto_choose", "fibre_moment_arm", "probe_angles"]
+           "surface_frames", "auto_choose", "fibre_moment_arm", "probe_angles", "remorph", "project_out", "summary"]
 
 #: the rungs, cheapest first
 RUNGS = ("path", "kinematic", "surface", "full")
@@ -250,7 +250,7 @@ def _distance(bone, points, max_dist):
 
 
 def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, poses: dict, rest: dict, margin: float,
-                iterations: int = 2) -> int:
+                iterations: int = 6) -> int:
     """Move world points (F, n, 3) (in place) that lie inside a bone, or closer than ``margin`` [m]
     to it, onto its surface plus ``margin`` outwards (the bone in the frame's pose). Returns how
     many point-frames moved.
@@ -601,3 +601,19 @@ def simulate_rungs(scene, sweep, worlds, settings, device=None, progress=None):
         fr.wall_time += record["probe_total_s"]
         out.append(fr)
     return full, out
+
+
+def summary(frames: dict) -> str:
+    """One line per muscle-sweep not simulated with ``full`` or chosen by ``auto`` (for the run's
+    printed summary); "" when every world ran ``full`` as asked. ``frames``: {(muscle, sweep): SweepFrames}."""
+    out = []
+    for (m, sw), fr in frames.items():
+        model = fr.stats.get("model", "full")
+        probe = fr.stats.get("model_probe")
+        if probe:
+            errs = ", ".join(f"{r} {e:.2f}" for r, e in probe["error_cm"].items() if r != "full")
+            out.append(f"  {m}/{sw}: auto chose {model} (tolerance {probe['tolerance_cm']:g} cm; probe error against "
+                       f"full over {len(probe['probe_angles_deg'])} frames, cm: {errs})")
+        elif model != "full":
+            out.append(f"  {m}/{sw}: {model}")
+    return ("fibre models (docs/ladder.md):\n" + "\n".join(out)) if out else ""

@@ -85,6 +85,10 @@ def handle(args) -> int:
     wall = time.perf_counter() - t0
     if not args.quiet:
         print(format_table(res.metrics, args.method))
+    from ..ladder import summary  # the fibre models used (sim.model, docs/ladder.md)
+
+    if summary(res.frames):
+        print(summary(res.frames))
     frames = sum(len(f.angles) for f in res.frames.values())
     div = res.diverged
     print(f"wrote {args.output}: {len(res.analyses)} muscle-sweeps, {frames} muscle-frames in {wall:.1f} s "

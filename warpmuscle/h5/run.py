@@ -77,6 +77,8 @@ def write_run_group(h5, result, scene, config, command=None) -> None:
         gs.attrs["status"] = json.dumps(fr.status)
         gs.attrs["contact_bones"] = json.dumps(fr.contact_bones)
         gs.attrs["stats"] = json.dumps(fr.stats)
+        gs.attrs["model"] = fr.stats.get("model", "full")  # the fibre-model rung (docs/ladder.md)
+        gs.attrs["model_probe"] = json.dumps(fr.stats.get("model_probe", {}))
     diverged = {f"{m}/{s}": fr.status for (m, s), fr in result.frames.items() if fr.status["diverged"]}
     h5.attrs["diverged"] = json.dumps(diverged)
     _write_metrics(h5, result.metrics)

@@ -92,6 +92,10 @@ def _run_entries():
         Attrs(f"{_MJ}/simulation", ("rest_volume_m3", "status", "contact_bones", "stats"),
               "rest volume; JSON: ok / NaN or inf / runaway velocity, step; JSON: the bones the muscle may touch; "
               "JSON: particles, springs, batch"),
+        Attrs(f"{_MJ}/simulation", ("model", "model_probe"),
+              "the fibre model that made these frames (`path`, `kinematic`, `surface` or `full`, docs/ladder.md); "
+              "JSON: with `sim.model = auto`, the tolerance [cm], probe angles [deg] and each rung's probe error "
+              "[cm] against `full` (`{}` otherwise)"),
         Dataset("metrics", ("row",), "cm; fraction (in_range)",
                 "compound: muscle, sweep, joint (the swept joint), line, method, rms_cm, std_cm, in_range, max_jump_cm, rms_sum_cm, "
                 "n_frames, max_via_points (-1 if none), blown_up (-1 if none); attribute `reference` says what "

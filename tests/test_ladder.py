@@ -1,0 +1,232 @@
+"""The ladder of fibre models (sim.model): the kinematic blend's exact cases, bones kept out, rungs that
+must agree, ``auto``'s choice and every rung writing the standard run file. Small on purpose: a
+capsule scene, 9 fibres x 5 slices, 4 frames."""
+
+import dataclasses
+import json
+import textwrap
+
+import h5py
+import numpy as np
+import pytest
+import trimesh
+
+from warpmuscle import ladder as LD
+from warpmuscle.config import parse_assignments
+from warpmuscle.errors import ConfigError, ParameterError
+from warpmuscle.geometry import capsule
+from warpmuscle.h5.run import write_run
+from warpmuscle.scene import Scene, load_scene
+from warpmuscle.setup import resolve_muscle
+from warpmuscle.sim import SimParams
+from warpmuscle.sim.sweep import SweepSettings
+from warpmuscle.simulate import preprocess_scene, simulate_sweep
+from warpmuscle.study import StudyConfig, run_study
+
+SETTINGS = SweepSettings(min_substeps=150, max_substeps=1500)
+SLOW = SweepSettings(min_substeps=1000, max_substeps=3000, settle_speed=2e-3)
+CALM = SimParams(gravity=(0.0, 0.0, 0.0), fibre_pretension=0.0)  # the rest shape is an equilibrium
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """Two capsule bones on a hinge about y (upper, lower) and a body fixed to the lower one (tip);
+    muscles: ``outer`` and ``inner`` cross the hinge on either side, ``shank`` runs lower -> tip."""
+    tmp = tmp_path_factory.mktemp("ladder")
+    v, f = capsule(length=200.0, radius=15.0, n_around=16, n_along=20)
+    trimesh.Trimesh(v + [0, 0, 120.0], f).export(tmp / "upper.stl")
+    trimesh.Trimesh(v - [0, 0, 120.0], f).export(tmp / "lower.stl")
+    mv, mf = capsule(length=150.0, radius=6.0, n_around=16, n_along=24)
+    trimesh.Trimesh(mv + [-23.0, 0, 0], mf).export(tmp / "inner.stl")
+    trimesh.Trimesh(mv + [30.0, 0, 0], mf).export(tmp / "outer.stl")
+    sv, sf = capsule(length=100.0, radius=6.0, n_around=16, n_along=20)
+    trimesh.Trimesh(sv + [30.0, 0, -150.0], sf).export(tmp / "shank.stl")
+    muscle = textwrap.dedent("""
+        [muscles.{name}]
+        mesh = "{name}.stl"
+        origin = {{ body = "{o}", end = "max", distance = 10, axis = [0, 0, 1] }}
+        insertion = {{ body = "{i}", end = "min", distance = 10, axis = [0, 0, 1] }}
+        n_slices = 5
+        n_fibres = 9
+    """)
+    text = textwrap.dedent("""
+        [scene]
+        name = "ladder_test"
+        description = "two capsule bones on a hinge, a third body fixed to the lower one"
+        units = "mm"
+        [bodies.upper]
+        mesh = "upper.stl"
+        [bodies.lower]
+        mesh = "lower.stl"
+        parent = "upper"
+        [bodies.tip]
+        parent = "lower"
+        [joints.hinge]
+        body = "lower"
+        anchor = [0, 0, 0]
+        axis = [0, 1, 0]
+        range_deg = [0, 90]
+        [sweeps.flexion]
+        joint = "hinge"
+        range_deg = [0, 90]
+        step_deg = 30
+    """) + "".join(muscle.format(name=n, o=o, i=i) for n, o, i in
+                   (("outer", "upper", "lower"), ("inner", "upper", "lower"), ("shank", "lower", "tip")))
+    (tmp / "scene.toml").write_text(text)
+    sc = load_scene(tmp / "scene.toml")
+    fibres = preprocess_scene(sc, cache_dir=str(tmp / "cache"))
+    return sc, fibres, tmp
+
+
+def _bone_distance(sc, body, points):
+    """(F, n) signed distance [m] of world points (F, n, 3) to ``body`` posed at each frame."""
+    from warpmuscle.kernels.sdf import BoneSurface, signed_distance
+
+    sw = sc.sweeps["flexion"]
+    P = sc.skeleton.poses({sw.joint: sw.angles})[body]
+    m = sc.bone_mesh(body)
+    surf = BoneSurface(m.vertices, m.faces)
+    local = np.einsum("fji,fnj->fni", P.R, points - P.t[:, None, :])
+    d, _ = signed_distance(surf, local.reshape(-1, 3), max_dist=0.5)
+    return d.reshape(points.shape[:2])
+
+
+def test_screw_power_ends_and_halves():
+    """D^0 = I and D^1 = D exactly; two half powers compose to D (a rotation with translation)."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec([[0.3, -1.1, 0.5]]).as_matrix()
+    t = np.array([[0.02, -0.01, 0.05]])
+    p = np.random.default_rng(0).normal(size=(7, 3)) * 0.1
+    np.testing.assert_allclose(LD.relative_power(R, t, np.zeros(7), p)[0], p, atol=1e-15)
+    np.testing.assert_allclose(LD.relative_power(R, t, np.ones(7), p)[0], p @ R[0].T + t[0], atol=1e-14)
+    half = LD.relative_power(R, t, np.full(7, 0.5), p)[0]
+    np.testing.assert_allclose(LD.relative_power(R, t, np.full(7, 0.5), half)[0], p @ R[0].T + t[0], atol=1e-14)
+
+
+def test_kinematic_is_exactly_rigid_on_one_moving_body(scene):
+    """Origin and insertion on the same moving body: every node and vertex moves rigidly with it."""
+    sc, fibres, _ = scene
+    setup = dataclasses.replace(resolve_muscle(sc, "shank"), insertion_body="lower")
+    fib = fibres["shank"]
+    fr = LD.kinematic_frames(sc, "flexion", setup, fib, SimParams(), "shank/default")
+    sw = sc.sweeps["flexion"]
+    P, P0 = sc.skeleton.poses({sw.joint: sw.angles})["lower"], sc.skeleton.poses()["lower"]
+    rigid = lambda x: P.apply(P0.inverse_apply(x[None])[0])  # noqa: E731
+    assert np.ptp(np.rad2deg(sw.angles)) == pytest.approx(90.0)
+    np.testing.assert_allclose(fr.fibre_nodes, rigid(fib.fibre_nodes.reshape(-1, 3)).reshape(fr.fibre_nodes.shape),
+                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fr.surface, rigid(fib.mesh.vertices), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fr.volume, fib.mesh.volume(), rtol=1e-9)
+
+
+def test_kinematic_keeps_nodes_outside_bones(scene):
+    """On the inside of the bend the blend alone drives nodes into the bones; the rung projects
+    every free vertex and inner fibre node back out to the contact margin."""
+    sc, fibres, _ = scene
+    setup, fib = resolve_muscle(sc, "inner"), fibres["inner"]
+    sw = sc.sweeps["flexion"]
+    poses, rest = sc.skeleton.poses({sw.joint: sw.angles}), sc.skeleton.poses()
+    ctl = LD._controls(setup, fib, rest)
+    motions = {b: LD.body_motion(poses, rest, b) for b in ("upper", "lower")}
+    raw = LD.blend_points(fib.mesh.vertices, fib.field.values, ctl, motions)
+    assert min(_bone_distance(sc, b, raw).min() for b in ("upper", "lower")) < 0  # the case is real
+    fr = LD.kinematic_frames(sc, "flexion", setup, fib, SimParams(), "inner/default")
+    assert fr.stats["projected_point_frames"] > 0
+    free = np.setdiff1d(np.arange(len(fib.mesh.vertices)), np.concatenate([fib.origin, fib.insertion]))
+    inner_nodes = fr.fibre_nodes[:, 1:-1].reshape(len(sw.angles), -1, 3)
+    margin = SimParams().contact_margin
+    for b in ("upper", "lower"):
+        assert _bone_distance(sc, b, fr.surface[:, free]).min() > 0.5 * margin
+        assert _bone_distance(sc, b, inner_nodes).min() > 0.5 * margin
+
+
+def test_all_rungs_agree_for_a_muscle_that_does_not_cross(scene, monkeypatch):
+    """A muscle whose ends ride on bodies the hinge moves together: path and kinematic move it
+    exactly rigidly (zero fibre moment arm); the two simulated rungs agree with them up to how far a
+    quasi-statically settled soft body creeps (measured: 3-6 mm, under 0.2 cm of moment arm)."""
+    sc, fibres, _ = scene
+    assert not sc.crosses("shank", "flexion")
+    setup, fib = resolve_muscle(sc, "shank"), fibres["shank"]
+    got = {"path": LD.path_frames(sc, "flexion", setup, fib, CALM, "shank/x"),
+           "kinematic": LD.kinematic_frames(sc, "flexion", setup, fib, CALM, "shank/x"),
+           "surface": LD.surface_frames(sc, "flexion", [(setup, fib, CALM, "shank/x")], SLOW)[0]}
+    monkeypatch.setattr(Scene, "crosses", lambda self, m, s: True)  # simulate_sweep skips it otherwise
+    got["full"] = simulate_sweep(sc, "flexion", {"shank": fib}, {"x": CALM}, SLOW)[0]
+    assert got["full"].settled.all() and got["surface"].settled.all()
+    for rung, fr in got.items():
+        assert fr.stats.get("model", "full") == rung
+        np.testing.assert_allclose(LD.fibre_moment_arm(fr), 0.0, atol=1e-9 if rung in ("path", "kinematic") else 3e-3,
+                                   err_msg=rung)
+    for rung in ("surface", "full"):
+        np.testing.assert_allclose(got[rung].fibre_nodes, got["kinematic"].fibre_nodes, atol=1e-2, err_msg=rung)
+        np.testing.assert_allclose(got[rung].fibre_nodes[0], got["kinematic"].fibre_nodes[0], atol=1e-6, err_msg=rung)
+
+
+@pytest.fixture(scope="module")
+def ladder_runs(scene):
+    """One study of ``outer`` with every rung (and ``auto:0``) as a variant, written to run files."""
+    sc, _, tmp = scene
+    models = {r: SimParams(model=r) for r in LD.RUNGS}
+    models["auto0"] = SimParams(model="auto:0")
+    cfg = StudyConfig(muscles=("outer",), sweeps=("flexion",), thresholds_deg=(5.0,), sweep=SETTINGS,
+                      cache_dir=str(tmp / "cache"))
+    res = run_study(sc, cfg, variants=models)
+    paths = {}
+    for label, r in res.items():
+        paths[label] = tmp / f"run_{label}.h5"
+        write_run(paths[label], r, sc, dataclasses.replace(cfg, sim=models[label]))
+    return res, paths
+
+
+def _datasets(path):
+    out = set()
+    with h5py.File(path, "r") as h5:
+        h5.visititems(lambda name, obj: out.add(name) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def test_auto_with_zero_tolerance_picks_full(ladder_runs):
+    """``auto:0`` accepts no cheaper rung (each misses full on the probe) and says so in the file."""
+    res, paths = ladder_runs
+    fr = res["auto0"].frames[("outer", "flexion")]
+    probe = fr.stats["model_probe"]
+    assert fr.stats["model"] == "full" and probe["tolerance_cm"] == 0.0
+    assert all(probe["error_cm"][r] > 0 for r in ("path", "kinematic", "surface"))
+    with h5py.File(paths["auto0"], "r") as h5:
+        g = h5["muscles/outer/flexion/simulation"]
+        assert g.attrs["model"] == "full" and json.loads(g.attrs["model_probe"])["tolerance_cm"] == 0.0
+    # the choice is full's own numbers: the same as the plain full variant
+    np.testing.assert_allclose(fr.fibre_nodes, res["full"].frames[("outer", "flexion")].fibre_nodes, atol=1e-12)
+    assert "auto chose full" in LD.summary(res["auto0"].frames)
+
+
+def test_every_rung_writes_the_standard_run_file(ladder_runs):
+    """Each rung's run file holds exactly full's datasets and metrics rows, and names its rung."""
+    res, paths = ladder_runs
+    want = _datasets(paths["full"])
+    assert "muscles/outer/flexion/fibres/moment_arm_smoothed" in want
+    rows = {(r["line"], r["method"]) for r in res["full"].metrics}
+    for rung in LD.RUNGS:
+        assert _datasets(paths[rung]) == want, rung
+        assert {(r["line"], r["method"]) for r in res[rung].metrics} == rows, rung
+        with h5py.File(paths[rung], "r") as h5:
+            assert h5["muscles/outer/flexion/simulation"].attrs["model"] == rung
+    # the rungs are different models: the path's fibres are one line, the others have a spread
+    spread = {r: np.ptp(res[r].analyses[("outer", "flexion")].lines["fibres"].lengths, axis=1).max() for r in LD.RUNGS}
+    assert spread["path"] < 1e-12 < min(spread[r] for r in ("kinematic", "surface", "full"))
+
+
+def test_model_values_are_checked_with_suggestions(scene):
+    """Typos in sim.model fail early with the nearest name; per-muscle entries name real muscles."""
+    with pytest.raises(ParameterError, match="did you mean 'kinematic'"):
+        LD.parse_model("kinematc")
+    with pytest.raises(ParameterError, match="only 'auto' takes a tolerance"):
+        LD.parse_model("path:0.1")
+    assert LD.parse_model("outer=kinematic, auto:0.5") == (("auto", 0.5), {"outer": ("kinematic", None)})
+    assert LD.rung_of(SimParams(model="outer=path, surface"), "inner") == ("surface", None)
+    with pytest.raises(ConfigError, match="sim.model"):
+        parse_assignments(["sim.model=ful"])
+    sc, fibres, _ = scene
+    with pytest.raises(ParameterError, match="did you mean 'outer'"):
+        simulate_sweep(sc, "flexion", {"outer": fibres["outer"]}, {"x": SimParams(model="outr=path")}, SETTINGS)
