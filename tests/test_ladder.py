@@ -127,7 +127,7 @@ def test_kinematic_keeps_nodes_outside_bones(scene):
     setup, fib = resolve_muscle(sc, "inner"), fibres["inner"]
     sw = sc.sweeps["flexion"]
     poses, rest = sc.skeleton.poses({sw.joint: sw.angles}), sc.skeleton.poses()
-    ctl = LD._controls(setup, fib, rest)
+    ctl = LD._controls(setup, fib, rest, sc.skeleton)
     motions = {b: LD.body_motion(poses, rest, b) for b in ("upper", "lower")}
     raw = LD.blend_points(fib.mesh.vertices, fib.field.values, ctl, motions)
     assert min(_bone_distance(sc, b, raw).min() for b in ("upper", "lower")) < 0  # the case is real
@@ -230,3 +230,20 @@ def test_model_values_are_checked_with_suggestions(scene):
     sc, fibres, _ = scene
     with pytest.raises(ParameterError, match="did you mean 'outer'"):
         simulate_sweep(sc, "flexion", {"outer": fibres["outer"]}, {"x": SimParams(model="outr=path")}, SETTINGS)
+
+
+def test_bench_ladder_charts_every_rung(scene):
+    """``bench ladder`` on the capsule scene: full is its own reference (0 cm), the fronts hold the
+    cheapest rung and full, the cheapest-within answers are rungs, and the chart shows four rungs."""
+    from warpmuscle.bench import ladder as LB
+
+    sc, _, tmp = scene
+    res = LB.run(scenes=(str(sc.path),), muscles=("outer",), cache_dir=str(tmp / "cache"), log=lambda *a: None)
+    (row,) = res["rows"]
+    assert row["error_cm"]["full"] == 0.0 and row["pareto"][-1] == "full"
+    assert row["pareto"][0] == min(LD.RUNGS, key=lambda r: row["wall_s"][r])
+    assert row["cheapest_within_0.5cm"] in LD.RUNGS and row["cheapest_within_0.1cm"] in LD.RUNGS
+    assert LB.pareto({"a": (1, 2), "b": (2, 1), "c": (3, 3)}) == ["a", "b"]
+    fig = LB.figure(res)
+    assert len(fig.axes[0].collections) == len(LD.RUNGS)
+    assert "Pareto front of the totals" in LB.report(res)

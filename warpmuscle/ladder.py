@@ -212,14 +212,43 @@ def blend_points(points, values, controls, motions) -> np.ndarray:
     return out
 
 
-def _controls(setup, fib, rest):
-    """Blend controls of a muscle: origin (first slice value), its holds (mean field value of each
-    hold ring), insertion (last slice value)."""
+def _chain(skeleton, a: str, b: str) -> list:
+    """Bodies on the kinematic chain from ``a`` to ``b`` (both included)."""
+    def up(x):
+        out = [x]
+        while skeleton.bodies[out[-1]].parent is not None:
+            out.append(skeleton.bodies[out[-1]].parent)
+        return out
+
+    ua, ub = up(a), up(b)
+    common = next(x for x in ua if x in ub)
+    return ua[:ua.index(common) + 1] + ub[:ub.index(common)][::-1]
+
+
+def _joint_point(skeleton, rest, x: str, y: str) -> np.ndarray:
+    """World rest position of the joint between neighbouring chain bodies ``x`` and ``y`` (the mean
+    anchor of the child's joints; the child's origin when it is fixed to its parent)."""
+    child = y if skeleton.bodies[y].parent == x else x
+    anchors = [np.asarray(j.anchor, float) for j in skeleton.joints.values() if j.body == child]
+    local = np.mean(anchors, axis=0) if anchors else np.zeros(3)
+    return rest[child].apply(local[None])[0, 0]
+
+
+def _controls(setup, fib, rest, skeleton=None):
+    """Blend controls [(field value, body)] of a muscle, sorted by value: the origin body at the first
+    slice's value; every body of the chain between origin and insertion bodies (a biarticular
+    muscle's middle bone) halfway between the field values nearest its two joints; the body of each
+    hold ring at the ring's mean value; the insertion body at the last slice's value."""
     u = fib.field.values
-    ctl = [(float(fib.slice_values[0]), setup.origin_body)]
-    holds = sorted((float(u[np.asarray(ids)].mean()), body) for ids, body in setup.holds)
-    ctl += [h for h in holds if fib.slice_values[0] < h[0] < fib.slice_values[-1]]
-    ctl.append((float(fib.slice_values[-1]), setup.insertion_body))
+    u0, u1 = float(fib.slice_values[0]), float(fib.slice_values[-1])
+    inner = [(float(u[np.asarray(ids)].mean()), body) for ids, body in setup.holds]
+    if skeleton is not None and setup.origin_body != setup.insertion_body:
+        chain = _chain(skeleton, setup.origin_body, setup.insertion_body)
+        v = fib.mesh.vertices
+        uj = [float(u[np.argmin(np.linalg.norm(v - _joint_point(skeleton, rest, x, y), axis=1))])
+              for x, y in zip(chain[:-1], chain[1:])]
+        inner += [(0.5 * (uj[k - 1] + uj[k]), chain[k]) for k in range(1, len(chain) - 1)]
+    ctl = [(u0, setup.origin_body)] + sorted(c for c in inner if u0 < c[0] < u1) + [(u1, setup.insertion_body)]
     return ctl
 
 
@@ -358,7 +387,7 @@ def kinematic_frames(scene, sweep, setup, fib, params, label, angles=None):
     """The ``kinematic`` rung of one muscle (no dynamics; see the module docstring)."""
     t0 = time.perf_counter()
     sw, angles, poses, rest = _sweep_poses(scene, sweep, angles)
-    ctl = _controls(setup, fib, rest)
+    ctl = _controls(setup, fib, rest, scene.skeleton)
     motions = {b: body_motion(poses, rest, b) for b in {c[1] for c in ctl}}
     surf = blend_points(fib.mesh.vertices, fib.field.values, ctl, motions)
     S, n = fib.n_slices, fib.n_fibres

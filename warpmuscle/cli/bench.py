@@ -67,9 +67,18 @@ def _endtoend(args, log):
     return res
 
 
+def _ladder(args, log):
+    from ..bench import ladder as LB
+
+    res = LB.run(quick=args.quick, cache_dir=args.cache_dir, log=log)
+    print(LB.report(res))
+    LB.figure(res).savefig(os.path.join(args.output, "ladder_pareto.png"), dpi=110)
+    return res
+
+
 #: name -> function(args, log) -> results dict; ``all`` runs them in this order
 BENCHMARKS = {"throughput": _throughput, "accuracy": _accuracy, "stability": _stability, "scaling": _scaling,
-              "endtoend": _endtoend}
+              "endtoend": _endtoend, "ladder": _ladder}
 
 
 def add_parser(sub) -> None:
