@@ -208,7 +208,7 @@ def blend_points(points, values, controls, motions) -> np.ndarray:
             RD = RaT @ Rb
             tD = np.einsum("fij,fj->fi", RaT, tb - ta)
             local = relative_power(RD, tD, s[idx], p[idx])
-        out[:, idx] = np.einsum("fij,fnj->fni", Ra, local) + ta[:, None, :]
+        out[:, idx] = local @ np.swapaxes(Ra, 1, 2) + ta[:, None, :]  # R x + t, batched
     return out
 
 
@@ -302,7 +302,7 @@ def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, pos
         now = np.zeros((F, n), bool)
         for body, surf in surfaces.items():
             P = poses[body]
-            local = np.einsum("fji,fnj->fni", P.R, points - P.t[:, None, :])  # R^T (x - t)
+            local = (points - P.t[:, None, :]) @ P.R  # R^T (x - t), batched
             shift = np.linalg.norm(local - rest_local[body][None], axis=2)
             cand = (shift > np.maximum(rest_d[body][None] - margin, 0.0) + 1e-9) & last
             if not cand.any():
