@@ -87,10 +87,21 @@ def _subset(a, thresholds):
 
 
 def kinematics_for(scene: Scene, sweep: str) -> L.Kinematics:
-    """The kinematics of sweep ``sweep``: its joint's angles and the skeleton's poses."""
+    """The kinematics of sweep ``sweep``: its joint's angles and the skeleton's poses (other joints
+    held as the sweep says, every joint measured from the pose the meshes were captured in)."""
     sw = scene.sweeps[sweep]
-    return L.Kinematics(angles=sw.angles, poses=lambda a, j=sw.joint: scene.skeleton.poses({j: a}), joint=sw.joint,
-                        rest_angle=0.0)
+    rest = scene.skeleton.poses()
+    return L.Kinematics(angles=sw.angles, poses=lambda a, s=sweep: scene.skeleton.poses(scene.sweep_q(s, a)),
+                        joint=sw.joint, rest_poses={b: (p.R[0], p.t[0]) for b, p in rest.items()})
+
+
+def line_bones(scene: Scene, muscle: str) -> dict:
+    """``{bone: (vertices, faces)}`` in each bone's own frame: the bones the muscle can reach, with
+    its origin and insertion bones (what the lines give their bone-fixed points to, by proximity)."""
+    spec = scene.muscle(muscle)
+    names = dict.fromkeys([spec.origin_body, spec.insertion_body, *scene.reachable_bones(muscle)])
+    return {b: (scene.bone_mesh(b).vertices, scene.bone_mesh(b).faces) for b in names
+            if scene.bodies[b].mesh is not None}
 
 
 def muscle_frames(scene: Scene, fibres, fr: SweepFrames) -> L.MuscleFrames:
@@ -102,7 +113,8 @@ def muscle_frames(scene: Scene, fibres, fr: SweepFrames) -> L.MuscleFrames:
         insertion_centroid=fr.insertion_centroid, fibre_nodes=fr.fibre_nodes,
         rest_origin_centroid=rest_v[fibres.origin].mean(axis=0), rest_insertion_centroid=rest_v[fibres.insertion].mean(axis=0),
         rest_fibre_nodes=fibres.fibre_nodes, contour_points=fr.contour_points, template_centre=fr.template_centre,
-        via_points=[(b, np.asarray(p)) for b, p in spec.via_points] or None, name=fr.muscle)
+        via_points=[(b, np.asarray(p)) for b, p in spec.via_points] or None, name=fr.muscle,
+        bones=line_bones(scene, fr.muscle) or None)
 
 
 #: fewest frames a sweep needs for moment arms (finite differences of lengths along the sweep)
