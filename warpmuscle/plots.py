@@ -187,50 +187,65 @@ def plot_metrics_heatmap(rows, method: str = "fd_poly"):
                 ax.text(j, i, f"{M[i, j]:.1f}", ha="center", va="center", fontsize=6,
                         color="w" if norm is not None and M[i, j] < np.sqrt(norm.vmin * norm.vmax) else "k")
     fig.colorbar(im, ax=ax, label="RMS error vs fibres (cm)")
-    ax.set_title(f"Moment-arm RMS error against the fibres' mean ({method})", fontsize=10)
+    ax.set_title(f"Moment-arm RMS error against the fibres' tendon-excursion moment arm ({method})", fontsize=10)
     return fig
 
 
 def plot_muscle_sweep(data: dict, muscle: str, sweep: str):
-    """Thesis Appendix A style: the fibres' moment arms with the common lines, the via-point count
-    per threshold, and the adaptive moment arms per threshold (all methods' smoothed curves).
+    """Thesis Appendix A style: the fibres' moment arms with the common lines (thesis method and
+    fixed topology), the via-point count per threshold, and the adaptive moment arms per threshold,
+    the thesis's adaptive line beside the improved one (smoothed thesis method).
     ``data``: :func:`warpmuscle.h5.run.read_muscle_sweep` (angles [rad], moment arms [m])."""
     from . import lines as L
 
     ang = np.rad2deg(data["angle"])
     label = sweep.replace("_", " ").capitalize()
-    fig = _figure(figsize=(14, 9), layout="constrained")
-    axs = fig.subplots(2, 2)
+    fig = _figure(figsize=(19, 9), layout="constrained")
+    axs = fig.subplots(2, 3)
     fibres = data["fibres"]
     common = [t for t in L.LINE_TYPES if t != "fibres"]
     lines = data["lines"]
-    adaptive = sorted([n for n in lines if L.adaptive_threshold(n)], key=lambda n: L.adaptive_threshold(n)[::-1])
+
+    def family(thesis):
+        names = [n for n in lines if (a := L.adaptive_threshold(n)) and a[1] == thesis]
+        return sorted(names, key=lambda n: L.adaptive_threshold(n)[0])
+
+    improved, thesis = family(False), family(True)
+    viridis = __import__("matplotlib").colormaps["viridis"]
     for ax, title, names, ds in [
         (axs[0, 0], "Common and built lines (thesis method, smoothed)", common, "moment_arm_smoothed"),
         (axs[0, 1], "Common and built lines (fixed topology)", common, "moment_arm_fixed_topology"),
-        (axs[1, 1], "Adaptive lines per threshold (thesis method, smoothed)", adaptive, "moment_arm_smoothed"),
+        (axs[1, 0], "Improved adaptive line per threshold (smoothed)", improved, "moment_arm_smoothed"),
+        (axs[1, 1], "Thesis's adaptive line per threshold (smoothed)", thesis, "moment_arm_smoothed"),
     ]:
         f = fibres[ds] * 100
         ax.fill_between(ang, f.min(axis=1), f.max(axis=1), color="0.85", label="fibres (range)")
         ax.plot(ang, f.mean(axis=1), "k--", lw=1.5, label="fibres (mean)")
-        cmap = __import__("matplotlib").colormaps["viridis" if names is adaptive else "tab10"]
+        adaptive = names is improved or names is thesis
+        cmap = viridis if adaptive else __import__("matplotlib").colormaps["tab10"]
         for k, n in enumerate(names):
             if n in lines:
-                col = cmap(k / max(len(names) - 1, 1)) if names is adaptive else cmap(k)
+                col = cmap(k / max(len(names) - 1, 1)) if adaptive else cmap(k)
                 ax.plot(ang, lines[n][ds] * 100, color=col, lw=1, label=n)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel(f"{label} (deg)")
         ax.set_ylabel("Moment arm (cm)")
         ax.legend(fontsize=6, ncol=2)
-    ax = axs[1, 0]
-    cmap = __import__("matplotlib").colormaps["viridis"]
-    for k, n in enumerate(adaptive):
-        ax.plot(ang, lines[n]["via_point_count"], color=cmap(k / max(len(adaptive) - 1, 1)), label=n)
-    ax.set_yscale("symlog")
-    ax.set_title("Via points of the adaptive line per threshold", fontsize=10)
-    ax.set_xlabel(f"{label} (deg)")
-    ax.set_ylabel("Via points")
-    ax.legend(fontsize=6, ncol=2)
+    # the thesis's line can run off by metres: the improved panel keeps the fibres' scale
+    f = fibres["moment_arm_smoothed"] * 100
+    span = max(float(np.ptp(f)), 1.0)
+    lo, hi = float(f.min()) - span, float(f.max()) + span
+    axs[1, 0].set_ylim(lo, hi)
+    for ax, names, title in [(axs[0, 2], improved, "Via points of the improved adaptive line"),
+                             (axs[1, 2], thesis, "Via points of the thesis's adaptive line")]:
+        for k, n in enumerate(names):
+            ax.plot(ang, lines[n]["via_point_count"], color=viridis(k / max(len(names) - 1, 1)), label=n)
+        ax.set_yscale("symlog")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel(f"{label} (deg)")
+        ax.set_ylabel("Via points")
+        if names:
+            ax.legend(fontsize=6, ncol=2)
     fig.suptitle(f"{muscle}, {label}: moment arms (OpenSim sign r = -dL/dq)")
     return fig
 

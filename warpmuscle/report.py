@@ -10,6 +10,7 @@ import os
 
 import numpy as np
 
+from . import lines as L
 from .errors import GridError, OutputError, WarpMuscleError, suggest
 from .h5.common import text
 from .paths import check_output_folder, describe_write_error, safe_filename
@@ -75,7 +76,7 @@ def _read_run(path, method):
             raise WarpMuscleError(f"{path}: damaged or incomplete run file ({type(exc).__name__}: {exc}); "
                                   "rerun `warpmuscle run` to write it again") from None
     for (m, sw), d in per.items():
-        for ds in ("moment_arm_smoothed", "moment_arm_virtual_work"):
+        for ds in ("moment_arm_smoothed", "moment_arm_fixed_topology"):
             if ds not in d["fibres"]:
                 raise WarpMuscleError(f"{path}: damaged or incomplete run file (muscles/{m}/{sw}/fibres/{ds} missing)")
     return rows, per, meta, status, geometry
@@ -137,8 +138,10 @@ def _write_run_report(rows, per, meta, status, out, method) -> list[str]:
             problems = status_lines(status)
             if problems:
                 fh.write("**The run is not clean:**\n\n" + "".join(f"- {line}\n" for line in problems) + "\n")
-            fh.write(f"{meta['sign']}. Errors against the fibres' mean moment arm by the same method; `in_range`: "
-                     "fraction of frames inside the fibres' range.\n\n")
+            fh.write(f"{meta['sign']}. Every line and method is scored against one reference: "
+                     f"{L.REFERENCE_DESCRIPTION}; `rms_cm`: root mean square over the frames, `rms_sum_cm`: the "
+                     "thesis's root of the summed squares; `in_range`: fraction of frames inside the fibres' "
+                     "range.\n\n")
             show = ["muscle", "sweep", "line", "method", "rms_cm", "std_cm", "in_range", "max_jump_cm"]
             fh.write("| " + " | ".join(show) + " |\n|" + "---|" * len(show) + "\n")
             for r in rows:
@@ -146,12 +149,43 @@ def _write_run_report(rows, per, meta, status, out, method) -> list[str]:
 
     files.append(write_text_file(os.path.join(out, "metrics.md"), md_file))
     if any(r["method"] == method for r in rows):
+        files.append(write_text_file(os.path.join(out, "best_lines.md"),
+                                     lambda p: _write_best_lines(p, rows, meta, method)))
+    if any(r["method"] == method for r in rows):
         files.append(save_figure(plot_metrics_heatmap(rows, method), os.path.join(out, f"rms_heatmap_{method}.png"),
                                  dpi=110))
     for (muscle, sweep), data in per.items():
         p = os.path.join(out, f"{safe_filename(muscle)}_{safe_filename(sweep)}.png")
         files.append(save_figure(plot_muscle_sweep(data, muscle, sweep), p, dpi=90))
     return files
+
+
+def best_lines_markdown(rows, method: str = "fd_poly") -> str:
+    """The thesis's question answered: the best line per muscle (rows) and joint (columns), cell =
+    winning line and its RMS error [cm]; then the improved adaptive line at the threshold chosen for
+    every muscle (:data:`warpmuscle.lines.GOAL_THRESHOLD_DEG`) against the best common line."""
+    muscles, joints, cells = L.best_line_grid(rows, method)
+    out = [f"## Best line per muscle and joint ({method}, RMS error in cm)", "",
+           "| muscle | " + " | ".join(joints) + " |", "|---|" + "---|" * len(joints)]
+    for m in muscles:
+        out.append(f"| {m} | " + " | ".join(f"{cells[(m, j)][0]} {cells[(m, j)][1]:.3f}" if (m, j) in cells else ""
+                                              for j in joints) + " |")
+    T = L.GOAL_THRESHOLD_DEG
+    goal = L.goal_table(rows, T, method)
+    if goal:
+        n = sum(r["meets"] for r in goal)
+        out += ["", f"## The improved adaptive line at {T:g} deg against the best common line", "",
+                f"{n} of {len(goal)} muscle-joint pairs at most the best common line's error "
+                f"(gap = adaptive minus best common, cm; <= 0 meets it).", "",
+                L.format_markdown(goal, ["muscle", "joint", "adaptive_rms_cm", "best_common", "best_common_rms_cm",
+                                         "gap_cm", "meets", "thesis_rms_cm"])]
+    return "\n".join(out) + "\n"
+
+
+def _write_best_lines(path, rows, meta, method) -> None:
+    with open(path, "w") as fh:
+        fh.write(f"# Which line predicts the moment arm best: {meta['scene']}\n\n")
+        fh.write(best_lines_markdown(rows, method))
 
 
 # ============================================================================ sweep files

@@ -325,7 +325,7 @@ def format_table(rows, method: str = "fd_poly") -> str:
     """The metrics as a text table (one method), like the thesis's Figures 18 and 20."""
     sel = [r for r in rows if r["method"] == method]
     head = f"{'muscle':12s} {'sweep':13s} {'line':18s} {'rms cm':>8s} {'std cm':>8s} {'in range':>9s} {'max jump':>9s}"
-    out = [f"moment-arm errors against the fibres' mean ({method}; OpenSim sign r = -dL/dq)", head, "-" * len(head)]
+    out = [f"moment-arm errors ({method}) against the fibres' tendon-excursion moment arm (OpenSim sign r = -dL/dq)", head, "-" * len(head)]
     for r in sel:
         out.append(f"{r['muscle']:12s} {r['sweep']:13s} {r['line']:18s} {r['rms_cm']:8.2f} {r['std_cm']:8.2f} "
                    f"{r['in_range']:9.2f} {r['max_jump_cm']:9.2f}")

@@ -95,7 +95,7 @@ from .analysis import LineAnalysis, analyse_muscle, compute_action_lines
 from .bezier import bernstein_matrix, bezier_segments, fit_bezier_controls
 from .bones import BoneSurfaces
 from .constants import (COMMON_LINES, DEFAULT_THRESHOLDS_DEG, DEFORMABLE_LINES, LINE_TYPES, MOMENT_ARM_METHODS,
-                        REFERENCE, SIGN_CONVENTION, adaptive_line_name, adaptive_threshold)
+                        REFERENCE, REFERENCE_DESCRIPTION, GOAL_THRESHOLD_DEG, SIGN_CONVENTION, adaptive_line_name, adaptive_threshold)
 from .curves import ActionLine, nearest_bodies
 from .improved import adaptive_lines, apply_improved_rules
 from .geometry import arc_fractions, polyline_lengths
@@ -112,6 +112,8 @@ __all__ = [
     "goal_count",
     "format_markdown",
     "REFERENCE",
+    "REFERENCE_DESCRIPTION",
+    "GOAL_THRESHOLD_DEG",
     "BoneSurfaces",
     "nearest_bodies",
     "adaptive_threshold",

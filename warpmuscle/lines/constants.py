@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 __all__ = ["SIGN_CONVENTION", "LINE_TYPES", "COMMON_LINES", "DEFORMABLE_LINES", "DEFAULT_THRESHOLDS_DEG",
-           "MOMENT_ARM_METHODS", "REFERENCE", "adaptive_line_name",
+           "MOMENT_ARM_METHODS", "REFERENCE", "REFERENCE_DESCRIPTION", "GOAL_THRESHOLD_DEG", "adaptive_line_name",
            "adaptive_threshold"]
 
 SIGN_CONVENTION = ("moment arm r = -dL/dq [m] (OpenSim); positive when shortening the line "
@@ -30,6 +30,12 @@ MOMENT_ARM_METHODS = ("fd", "fd_poly", "fixed_topology")
 #: the ground truth every line and method is scored against: the fibres' tendon-excursion moment arm,
 #: each fibre's FD moment arm smoothed by the degree-4 polynomial, mean over fibres
 REFERENCE = ("fibres", "fd_poly")
+#: what :data:`REFERENCE` is, in words (reports and file attributes)
+REFERENCE_DESCRIPTION = ("the fibres' tendon-excursion moment arm: each simulated fibre's length differentiated "
+                         "along the sweep (finite differences), smoothed by the degree-4 polynomial, mean over the fibres")
+#: the one adaptive threshold reported for every muscle (docs/action_lines.md: 1 and 2 deg tie on the
+#: default scene's goal count; 2 deg has the lower mean error and fewer via points)
+GOAL_THRESHOLD_DEG = 2.0
 
 _EPS = 1e-15
 
