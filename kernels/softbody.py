@@ -33,6 +33,7 @@ wp.set_module_options({"enable_backward": False})
 STATUS_OK = 0
 STATUS_NAN = 1
 STATUS_VELOCITY = 2
+CONTACT_PASSES = wp.constant(3)  #: projections per particle and bone in solve_bone_contacts
 
 
 @wp.func
@@ -70,14 +71,15 @@ def eval_bone_transforms(
     # Control:
     bone_pose_prev: wp.array(dtype=wp.transform),
     bone_pose_next: wp.array(dtype=wp.transform),
-    alpha: float,
+    bone_alpha: wp.array(dtype=float),
     # Out:
     bone_X_out: wp.array(dtype=wp.transform),
     bone_X_inv_out: wp.array(dtype=wp.transform),
 ):
-    """Each bone's pose for this step, interp(prev, next, alpha), and its inverse (once per bone)."""
+    """Each bone's pose for this step, interp(prev, next, alpha) with alpha = ``bone_alpha[0]`` (on the
+    device, so captured substeps need no host), and its inverse (once per bone)."""
     b = wp.tid()
-    X = interp_pose(bone_pose_prev[b], bone_pose_next[b], alpha)
+    X = interp_pose(bone_pose_prev[b], bone_pose_next[b], bone_alpha[0])
     bone_X_out[b] = X
     bone_X_inv_out[b] = wp.transform_inverse(X)
 
@@ -85,8 +87,61 @@ def eval_bone_transforms(
 def launch_eval_bone_transforms(model, control, bone_X_out, bone_X_inv_out):
     """Bone poses of this step from ``control`` (pose_prev, pose_next, alpha) into ``bone_X_out``."""
     launch(eval_bone_transforms, model.bone_count, model.device,
-           bone_pose_prev=control.pose_prev, bone_pose_next=control.pose_next, alpha=float(control.alpha),
+           bone_pose_prev=control.pose_prev, bone_pose_next=control.pose_next, bone_alpha=control.bone_alpha,
            bone_X_out=bone_X_out, bone_X_inv_out=bone_X_inv_out)
+
+
+@wp.func
+def ramp_alpha(n: int, ramp: int):
+    """Bone interpolation parameter of substep n (0-based) of a frame whose bones arrive after
+    ``ramp`` substeps: smoothstep s = t^2 (3 - 2 t), t = min(1, (n + 1) / ramp), so the bones
+    start and stop without a jump in velocity."""
+    t = wp.min(1.0, float(n + 1) / float(ramp))
+    return t * t * (3.0 - 2.0 * t)
+
+
+@wp.kernel
+def count_substep(
+    # Out (read and written):
+    substep_out: wp.array(dtype=wp.int32),
+):
+    """One thread: one more substep, in the frame (``substep_out[0]``) and in all (``[1]``)."""
+    substep_out[0] = substep_out[0] + 1
+    substep_out[1] = substep_out[1] + 1
+
+
+@wp.kernel
+def eval_ramp_alpha(
+    # State in:
+    substep: wp.array(dtype=wp.int32),
+    # Control:
+    ramp: int,
+    # Out:
+    bone_alpha_out: wp.array(dtype=float),
+):
+    """One thread: the bones' alpha for the frame's next substep, :func:`ramp_alpha` (substep[0], ramp)."""
+    bone_alpha_out[0] = ramp_alpha(substep[0], ramp)
+
+
+@wp.kernel
+def begin_frame(
+    # Out (read and written):
+    substep_out: wp.array(dtype=wp.int32),
+):
+    """One thread: a new frame starts at substep 0."""
+    substep_out[0] = 0
+
+
+def launch_count_substep(model, substep_out):
+    launch(count_substep, 1, model.device, substep_out=substep_out)
+
+
+def launch_eval_ramp_alpha(model, substep, ramp, bone_alpha_out):
+    launch(eval_ramp_alpha, 1, model.device, substep=substep, ramp=int(ramp), bone_alpha_out=bone_alpha_out)
+
+
+def launch_begin_frame(model, substep_out):
+    launch(begin_frame, 1, model.device, substep_out=substep_out)
 
 
 # ----------------------------------------------------------------------------- forces
@@ -322,6 +377,7 @@ def solve_bone_contacts(
     particle_q_out: wp.array(dtype=wp.vec3),
     particle_qd_out: wp.array(dtype=wp.vec3),
     world_contact_count_out: wp.array(dtype=wp.int32),
+    particle_touched_out: wp.array(dtype=wp.int32),
 ):
     """Push a free particle that is inside, or closer than ``margin`` to, a bone its world may touch
     onto the bone surface plus margin (signed distance from ``wp.Mesh`` queries in the bone frame:
@@ -338,57 +394,67 @@ def solve_bone_contacts(
     for c in range(world_contact_start[w], world_contact_start[w + 1]):
         b = contact_bone[c]
         X = bone_X[b]
-        xl = wp.transform_point(bone_X_inv[b], x)
         mid = bone_mesh[b]
-        sign = float(1.0)
-        face = int(0)
-        u = float(0.0)
-        v = float(0.0)
-        found = bool(False)
-        if bone_watertight[b] != 0:
-            qr = wp.mesh_query_point_sign_normal(mid, xl, margin + band)
-            found = qr.result
-            sign = qr.sign
-            face = qr.face
-            u = qr.u
-            v = qr.v
-        else:
-            qw = wp.mesh_query_point_sign_winding_number(mid, xl, margin + band, 2.0, 0.5)
-            found = qw.result
-            sign = qw.sign
-            face = qw.face
-            u = qw.u
-            v = qw.v
-        if found:
+        # a few projections per bone: in a concave fold, moving off one face can bring the particle
+        # within the margin of the next; one projection alone left it bouncing between the two
+        for it in range(CONTACT_PASSES):
+            xl = wp.transform_point(bone_X_inv[b], x)
+            sign = float(1.0)
+            face = int(0)
+            u = float(0.0)
+            v = float(0.0)
+            found = bool(False)
+            if bone_watertight[b] != 0:
+                qr = wp.mesh_query_point_sign_normal(mid, xl, margin + band)
+                found = qr.result
+                sign = qr.sign
+                face = qr.face
+                u = qr.u
+                v = qr.v
+            else:
+                qw = wp.mesh_query_point_sign_winding_number(mid, xl, margin + band, 2.0, 0.5)
+                found = qw.result
+                sign = qw.sign
+                face = qw.face
+                u = qw.u
+                v = qw.v
+            if not found:
+                break
             cp = wp.mesh_eval_position(mid, face, u, v)
             delta = xl - cp
             dist = wp.length(delta)
             sd = sign * dist
-            if sd < margin:
-                n = wp.vec3(0.0, 0.0, 0.0)
-                if dist > 1.0e-9:
-                    n = delta * (sign / dist)
-                else:
-                    n = wp.mesh_eval_face_normal(mid, face)
-                xl_new = cp + n * margin
-                x = wp.transform_point(X, xl_new)
-                nw = wp.transform_vector(X, n)
-                vn = wp.dot(particle_qd_out[i], nw)
-                if vn < 0.0:
-                    particle_qd_out[i] = particle_qd_out[i] - nw * vn
+            if sd >= margin * 0.999:
+                break
+            n = wp.vec3(0.0, 0.0, 0.0)
+            if dist > 1.0e-9:
+                n = delta * (sign / dist)
+            else:
+                n = wp.mesh_eval_face_normal(mid, face)
+            xl_new = cp + n * margin
+            x = wp.transform_point(X, xl_new)
+            nw = wp.transform_vector(X, n)
+            vn = wp.dot(particle_qd_out[i], nw)
+            if vn < 0.0:
+                particle_qd_out[i] = particle_qd_out[i] - nw * vn
+            if it == 0:
                 wp.atomic_add(world_contact_count_out, w, 1)
+            particle_touched_out[i] = 1
     particle_q_out[i] = x
 
 
-def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, world_contact_count_out):
-    """Resolve bone contacts of ``state`` in place (bone poses ``bone_X``), counting them per world."""
+def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, world_contact_count_out,
+                               particle_touched_out):
+    """Resolve bone contacts of ``state`` in place (bone poses ``bone_X``), counting them per world and
+    marking the particles moved (``particle_touched_out``, cleared by the settle test)."""
     m = model
     launch(solve_bone_contacts, m.particle_count, m.device,
            particle_world=m.particle_world, particle_bone=m.particle_bone, particle_collide=m.particle_collide,
            world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
            bone_watertight=m.bone_watertight, world_margin=m.world_margin, world_band=m.world_band,
            world_status=world_status, bone_X=bone_X, bone_X_inv=bone_X_inv, particle_q_out=state.particle_q,
-           particle_qd_out=state.particle_qd, world_contact_count_out=world_contact_count_out)
+           particle_qd_out=state.particle_qd, world_contact_count_out=world_contact_count_out,
+           particle_touched_out=particle_touched_out)
 
 
 @wp.kernel
@@ -400,14 +466,15 @@ def eval_divergence(
     particle_q: wp.array(dtype=wp.vec3),
     particle_qd: wp.array(dtype=wp.vec3),
     # Control:
-    step: int,
+    substep: wp.array(dtype=wp.int32),
     # Out (read and written):
     world_status_out: wp.array(dtype=wp.int32),
     world_status_step_out: wp.array(dtype=wp.int32),
     world_peak_speed_out: wp.array(dtype=float),
 ):
     """Flag a world diverged (1: NaN/inf, 2: a particle faster than ``world_max_speed`` [m/s]) at
-    ``step``; otherwise raise its measured peak speed ``world_peak_speed_out`` [m/s]."""
+    substep ``substep[1]`` (counted on the device); otherwise raise its measured peak speed
+    ``world_peak_speed_out`` [m/s]."""
     i = wp.tid()
     w = particle_world[i]
     if world_status_out[w] != 0:
@@ -423,17 +490,17 @@ def eval_divergence(
     if bad != 0:
         old = wp.atomic_max(world_status_out, w, bad)
         if old == 0:
-            world_status_step_out[w] = step
+            world_status_step_out[w] = substep[1]
     else:
         wp.atomic_max(world_peak_speed_out, w, sp)
 
 
-def launch_eval_divergence(model, state, step, world_status_out, world_status_step_out, world_peak_speed_out):
-    """Flag diverged worlds of ``state`` (at substep ``step``) and raise the peak speeds."""
+def launch_eval_divergence(model, state, substep, world_status_out, world_status_step_out, world_peak_speed_out):
+    """Flag diverged worlds of ``state`` (at the substep counted in ``substep[1]``) and raise the peak speeds."""
     m = model
     launch(eval_divergence, m.particle_count, m.device,
            particle_world=m.particle_world, world_max_speed=m.world_max_speed, particle_q=state.particle_q,
-           particle_qd=state.particle_qd, step=int(step), world_status_out=world_status_out,
+           particle_qd=state.particle_qd, substep=substep, world_status_out=world_status_out,
            world_status_step_out=world_status_step_out, world_peak_speed_out=world_peak_speed_out)
 
 
@@ -779,3 +846,211 @@ def launch_update_velocity_xpbd(model, particle_q_prev, state_out, world_status,
            world_node_damping=m.world_node_damping, particle_q_prev=particle_q_prev,
            particle_q=state_out.particle_q, world_status=world_status, dt=float(dt),
            particle_qd_out=state_out.particle_qd)
+
+
+# ----------------------------------------------------------------------------- settling
+
+
+@wp.kernel
+def eval_fibre_lengths(
+    # Model:
+    fibre_segment_indices: wp.array(dtype=wp.int32, ndim=2),
+    fibre_segment_fibre: wp.array(dtype=wp.int32),
+    # State in:
+    particle_q: wp.array(dtype=wp.vec3),
+    # Out:
+    fibre_length_out: wp.array(dtype=float),
+):
+    """L_f = sum of |x_(k+1) - x_k| over the fibre's segments [m] (accumulated: zero first)."""
+    s = wp.tid()
+    i = fibre_segment_indices[s, 0]
+    j = fibre_segment_indices[s, 1]
+    wp.atomic_add(fibre_length_out, fibre_segment_fibre[s], wp.length(particle_q[j] - particle_q[i]))
+
+
+def launch_eval_fibre_lengths(model, particle_q, fibre_length_out):
+    """Every fibre's polyline length into ``fibre_length_out`` (zeroed here)."""
+    m = model
+    fibre_length_out.zero_()
+    if m.fibre_segment_indices.shape[0]:
+        launch(eval_fibre_lengths, m.fibre_segment_indices.shape[0], m.device,
+               fibre_segment_indices=m.fibre_segment_indices, fibre_segment_fibre=m.fibre_segment_fibre,
+               particle_q=particle_q, fibre_length_out=fibre_length_out)
+
+
+@wp.kernel
+def eval_fibre_residual(
+    # Model:
+    fibre_world: wp.array(dtype=wp.int32),
+    # State in:
+    fibre_length: wp.array(dtype=float),
+    # Out (read and written):
+    fibre_length_ref_out: wp.array(dtype=float),
+    world_residual_out: wp.array(dtype=float),
+):
+    """r_w = max over the world's fibres of |L_f - L_f(window start)| [m]; the reference becomes L_f."""
+    f = wp.tid()
+    L = fibre_length[f]
+    wp.atomic_max(world_residual_out, fibre_world[f], wp.abs(L - fibre_length_ref_out[f]))
+    fibre_length_ref_out[f] = L
+
+
+@wp.kernel
+def eval_surface_residual(
+    # Model:
+    particle_world: wp.array(dtype=wp.int32),
+    particle_kind: wp.array(dtype=wp.int32),
+    # State in:
+    particle_q: wp.array(dtype=wp.vec3),
+    # Control:
+    window_time: float,
+    # Out (read and written):
+    particle_q_ref_out: wp.array(dtype=wp.vec3),
+    particle_touched_out: wp.array(dtype=wp.int32),
+    world_residual_surface_out: wp.array(dtype=float),
+    world_window_speed_out: wp.array(dtype=float),
+):
+    """Mean speeds over the window |x - x(window start)| / window_time [m/s]: the largest of the
+    world's surface vertices (``world_residual_surface_out``) and of its particles that no bone
+    contact moved in the window (``world_window_speed_out``: a particle pressed against a bone
+    jitters between two contact resolutions, and is held by the bone, not by settling); the
+    reference becomes x and the contact marks are cleared."""
+    i = wp.tid()
+    x = particle_q[i]
+    sp = wp.length(x - particle_q_ref_out[i]) / window_time
+    w = particle_world[i]
+    if particle_kind[i] == 0:
+        wp.atomic_max(world_residual_surface_out, w, sp)
+    if particle_touched_out[i] == 0:
+        wp.atomic_max(world_window_speed_out, w, sp)
+    particle_q_ref_out[i] = x
+    particle_touched_out[i] = 0
+
+
+@wp.kernel
+def eval_fibre_residual_rate(
+    # Control:
+    window_time: float,
+    # Out (read and written):
+    world_residual_out: wp.array(dtype=float),
+):
+    """Turn the window's largest fibre length change [m] into a rate [m/s]."""
+    w = wp.tid()
+    world_residual_out[w] = world_residual_out[w] / window_time
+
+
+@wp.kernel
+def copy_window_alpha(
+    # Control:
+    bone_alpha: wp.array(dtype=float),
+    # Out:
+    window_alpha_out: wp.array(dtype=float),
+):
+    """One thread: the alpha at which the next window begins."""
+    window_alpha_out[0] = bone_alpha[0]
+
+
+@wp.kernel
+def eval_settled(
+    # State in:
+    world_status: wp.array(dtype=wp.int32),
+    world_residual: wp.array(dtype=float),
+    world_window_speed: wp.array(dtype=float),
+    window_alpha: wp.array(dtype=float),
+    # Solver:
+    tol_length: float,
+    tol_speed: float,
+    # Out:
+    world_settled_out: wp.array(dtype=wp.int32),
+    unsettled_count_out: wp.array(dtype=wp.int32),
+):
+    """A live world is settled when its bones had arrived when the window began (alpha = 1 then, so
+    no part of the bones' move is in the window) and over the window no
+    fibre's length changed faster than ``tol_length`` [m/s] and no particle moved faster than
+    ``tol_speed`` [m/s] on average; live unsettled worlds are counted (zero the count first)."""
+    w = wp.tid()
+    ok = int(0)
+    if window_alpha[0] >= 1.0 and world_residual[w] < tol_length and world_window_speed[w] < tol_speed:
+        ok = 1
+    world_settled_out[w] = ok
+    if world_status[w] == 0 and ok == 0:
+        wp.atomic_add(unsettled_count_out, 0, 1)
+
+
+def launch_eval_settle_window(model, particle_q, particle_touched, world_status, bone_alpha, window_alpha, window_time,
+                              tol_length, tol_speed,
+                              fibre_length, fibre_length_ref, particle_q_ref, world_residual,
+                              world_residual_surface, world_window_speed, world_settled, unsettled_count):
+    """The settle test of one window of ``window_time`` [s]: residuals zeroed, measured and compared
+    with the tolerances [m/s]; the references move on to ``particle_q``."""
+    m = model
+    world_residual.zero_()
+    world_residual_surface.zero_()
+    world_window_speed.zero_()
+    if m.fibre_count:
+        launch_eval_fibre_lengths(m, particle_q, fibre_length)
+        launch(eval_fibre_residual, m.fibre_count, m.device, fibre_world=m.fibre_world, fibre_length=fibre_length,
+               fibre_length_ref_out=fibre_length_ref, world_residual_out=world_residual)
+        launch(eval_fibre_residual_rate, m.world_count, m.device, window_time=float(window_time),
+               world_residual_out=world_residual)
+    launch(eval_surface_residual, m.particle_count, m.device, particle_world=m.particle_world,
+           particle_kind=m.particle_kind, particle_q=particle_q, window_time=float(window_time),
+           particle_q_ref_out=particle_q_ref, particle_touched_out=particle_touched,
+           world_residual_surface_out=world_residual_surface,
+           world_window_speed_out=world_window_speed)
+    unsettled_count.zero_()
+    launch(eval_settled, m.world_count, m.device, world_status=world_status, world_residual=world_residual,
+           world_window_speed=world_window_speed, window_alpha=window_alpha, tol_length=float(tol_length),
+           tol_speed=float(tol_speed), world_settled_out=world_settled, unsettled_count_out=unsettled_count)
+    launch(copy_window_alpha, 1, m.device, bone_alpha=bone_alpha, window_alpha_out=window_alpha)
+
+
+# ----------------------------------------------------------------------------- clearance
+
+
+@wp.kernel
+def eval_clearance(
+    # Model:
+    particle_world: wp.array(dtype=wp.int32),
+    particle_kind: wp.array(dtype=wp.int32),
+    world_contact_start: wp.array(dtype=wp.int32),
+    contact_bone: wp.array(dtype=wp.int32),
+    bone_mesh: wp.array(dtype=wp.uint64),
+    # State in:
+    particle_q: wp.array(dtype=wp.vec3),
+    # Control:
+    bone_X_inv: wp.array(dtype=wp.transform),
+    max_dist: float,
+    # Out:
+    world_clearance_out: wp.array(dtype=float, ndim=2),
+):
+    """c_(w, kind) = min over the world's particles of that kind (0 surface, 1 fibre node) and the
+    bones it may touch of the signed distance to the bone [m] (negative inside; winding-number sign,
+    robust to open meshes); at most ``max_dist`` (fill ``world_clearance_out`` with it first)."""
+    i = wp.tid()
+    k = particle_kind[i]
+    if k > 1:
+        return
+    w = particle_world[i]
+    x = particle_q[i]
+    for c in range(world_contact_start[w], world_contact_start[w + 1]):
+        b = contact_bone[c]
+        xl = wp.transform_point(bone_X_inv[b], x)
+        mid = bone_mesh[b]
+        qw = wp.mesh_query_point_sign_winding_number(mid, xl, max_dist, 2.0, 0.5)
+        if qw.result:
+            cp = wp.mesh_eval_position(mid, qw.face, qw.u, qw.v)
+            wp.atomic_min(world_clearance_out, w, k, qw.sign * wp.length(xl - cp))
+
+
+def launch_eval_clearance(model, state, bone_X_inv, max_dist, world_clearance_out):
+    """(world_count, 2) deepest signed distance of surface vertices and fibre nodes into any bone
+    in reach, bones at ``bone_X_inv`` (inverse poses) [m]."""
+    m = model
+    world_clearance_out.fill_(float(max_dist))
+    if m.bone_count:
+        launch(eval_clearance, m.particle_count, m.device,
+               particle_world=m.particle_world, particle_kind=m.particle_kind,
+               world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
+               particle_q=state.particle_q, bone_X_inv=bone_X_inv, max_dist=float(max_dist),
+               world_clearance_out=world_clearance_out)

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["BoneSetup", "MuscleSetup", "resolve_bones", "resolve_muscle", "resolve_muscles",
+__all__ = ["BoneSetup", "MuscleSetup", "resolve_bones", "resolve_muscle", "resolve_muscles", "fibre_nodes_outside_bones",
            "build_scene_model"]
 
 
@@ -77,7 +77,7 @@ def resolve_muscle(scene, name: str) -> MuscleSetup:
             pw = rest[body].apply(np.asarray(pos)[None])[0, 0]
             ring = np.argsort(np.linalg.norm(mesh.vertices - pw, axis=1))[:k]
             holds.append((ring, body))
-    bodies = {spec.origin_body, spec.insertion_body} | {b for _, b in holds}
+    bodies = {spec.origin_body, spec.insertion_body} | {b for _, b in holds} | set(reach)
     setup = MuscleSetup(name=name, mesh=mesh, origin_body=spec.origin_body, insertion_body=spec.insertion_body,
                         origin_ids=np.asarray(o), insertion_ids=np.asarray(i), params=spec.params,
                         rest_poses={b: _rest(rest[b]) for b in bodies}, holds=tuple(holds),
@@ -116,6 +116,7 @@ def build_scene_model(bones, worlds: list, device=None):
     from .sim import ModelBuilder, SimParams, WorldSpec
 
     b = ModelBuilder()
+    surfaces = {}
     index = {}
     for bone in bones:
         index[bone.name] = b.add_bone(bone.name, bone.vertices, bone.faces,
@@ -130,9 +131,45 @@ def build_scene_model(bones, worlds: list, device=None):
             att += [(nv + np.arange(nf), index[setup.origin_body], po),
                     (nv + (ns - 1) * nf + np.arange(nf), index[setup.insertion_body], pi)]
         holds = [(ids, index[body], setup.rest_poses[body]) for ids, body in setup.holds]
+        params = params or SimParams()
+        nodes = None
+        if fibres is not None and params.collide_fibres:
+            nodes = fibre_nodes_outside_bones(fibres.network.nodes, setup, bones, params.contact_margin, surfaces)
         b.add_world(WorldSpec(name=label or setup.name, vertices=mesh.vertices, faces=mesh.faces, attachments=att,
-                              params=params or SimParams(), fibres=fibres,
+                              params=params, fibres=fibres, fibre_nodes=nodes,
                               contact_bones=[index[n] for n in setup.reachable_bones], holds=holds,
                               spring_damping_ratio=fibres.network.c_s if fibres is not None else 0.05,
                               node_damping_ratio=fibres.network.c_d if fibres is not None else 3e-5))
     return b.finalize(device), [bone.name for bone in bones]
+
+
+def fibre_nodes_outside_bones(nodes: np.ndarray, setup: MuscleSetup, bones, margin: float, surfaces=None,
+                              passes: int = 3) -> np.ndarray:
+    """The fibre nodes at rest with every node closer than ``margin`` to (or inside) a bone the muscle
+    can reach moved onto that bone's surface plus ``margin`` (segmentations overlap: up to a few mm of
+    a fibre's end slices lie inside the bone they attach to). The end slices follow their bones
+    rigidly, so without this they would stay inside through the whole sweep; the free nodes are also
+    kept out by the contacts during the sweep (``SimParams.collide_fibres``)."""
+    from .kernels.sdf import BoneSurface, signed_distance
+
+    surfaces = {} if surfaces is None else surfaces
+    by_name = {b.name: b for b in bones}
+    x = np.asarray(nodes, float).copy()
+    for _ in range(passes):
+        moved = False
+        for name in setup.reachable_bones:
+            if name not in surfaces:
+                R, t = setup.rest_poses[name]
+                bone = by_name[name]
+                surfaces[name] = BoneSurface(np.asarray(bone.vertices) @ np.asarray(R).T + t, bone.faces)
+            d, cp = signed_distance(surfaces[name], x, max_dist=0.05)
+            bad = d < margin * 0.999
+            if not bad.any():
+                continue
+            delta = x[bad] - cp[bad]
+            n = delta / np.maximum(np.linalg.norm(delta, axis=1, keepdims=True), 1e-12) * np.where(d[bad] < 0, -1.0, 1.0)[:, None]
+            x[bad] = cp[bad] + n * margin
+            moved = True
+        if not moved:
+            break
+    return x

@@ -36,11 +36,16 @@ class SweepFrames:
     volume: np.ndarray  #: (F,) [m^3]
     rest_volume: float
     steps: np.ndarray  #: (F,) substeps each frame took
-    settled: np.ndarray  #: (F,) bool
+    settled: np.ndarray  #: (F,) bool: settled at the frame's last window (see warpmuscle.sim.sweep)
     status: dict  #: {"status", "diverged", "step"}
     contact_bones: list  #: bones this muscle collided with (its swept bounding box meets them)
     wall_time: float = 0.0
     stats: dict = field(default_factory=dict)
+    residual: np.ndarray | None = None  #: (F,) [m/s] largest fibre length change rate over the frame's last window
+    residual_surface: np.ndarray | None = None  #: (F,) [m/s] largest surface vertex speed over that window
+    peak_speed: np.ndarray | None = None  #: (F,) [m/s] fastest particle at the frame's end
+    clearance_surface: np.ndarray | None = None  #: (F,) [m] deepest signed distance of a surface vertex into a bone (negative inside)
+    clearance_fibres: np.ndarray | None = None  #: (F,) [m] the same for fibre nodes
 
 
 def preprocess_scene(scene: Scene, muscles=None, cache_dir=".warpmuscle_cache", progress=None) -> dict:
@@ -102,10 +107,12 @@ def simulate_sweep(scene: Scene, sweep: str, fibres: dict, variants: dict | None
             fibre_nodes=nodes, contour_points=contours, template_centre=centre,
             origin_centroid=surf[:, fib.origin].mean(axis=1), insertion_centroid=surf[:, fib.insertion].mean(axis=1),
             surface=surf, volume=res.volume[:, w], rest_volume=float(res.rest_volume[w]), steps=res.steps,
-            settled=res.settled, status=res.status[w], contact_bones=list(setup.reachable_bones),
+            settled=res.settled[:, w], status=res.status[w], contact_bones=list(setup.reachable_bones),
             wall_time=time.perf_counter() - t0,
             stats={"particles": int(model.particle_world_start[w + 1] - model.particle_world_start[w]),
                    "springs": int(model.spring_world_start[w + 1] - model.spring_world_start[w]),
                    "worlds_in_batch": model.world_count, "batch_wall_time_s": res.wall_time,
-                   "stability_dt_max_s": float(res.stability.dt_max) if res.stability else None}))
+                   "stability_dt_max_s": float(res.stability.dt_max) if res.stability else None},
+            residual=res.residual[:, w], residual_surface=res.residual_surface[:, w], peak_speed=res.peak_speed[:, w],
+            clearance_surface=res.clearance[:, w, 0], clearance_fibres=res.clearance[:, w, 1]))
     return out

@@ -36,6 +36,7 @@ class WorldSpec:
     extra_stiffness: np.ndarray | None = None
     particle_mass: float | None = None  #: override: every particle this mass [kg] (tests)
     holds: list = field(default_factory=list)  #: [(vertex ids, bone, (R, t))] soft zero-length anchors to bones
+    fibre_nodes: np.ndarray | None = None  #: (S * F, 3) rest positions replacing the network's nodes (e.g. moved out of bones)
 
 
 def _bending_pairs(faces: np.ndarray) -> np.ndarray:
@@ -147,6 +148,11 @@ class ModelBuilder:
             return a[:1] if np.all(a == a[0]) else a
 
         node_damp = collapse([p["node_damping"] for p in parts])
+        # fibres: one polyline per fibre (its nodes slice after slice), numbered over all worlds
+        fstart = np.concatenate([[0], np.cumsum([p["fibre_count"] for p in parts])]).astype(np.int64)
+        seg = np.concatenate([p["fibre_segments"] + pstart[k] for k, p in enumerate(parts)]).astype(np.int32)
+        seg_fibre = np.concatenate([p["fibre_segment_fibre"] + fstart[k] for k, p in enumerate(parts)]).astype(np.int32)
+        fibre_world = np.repeat(np.arange(W), np.diff(fstart)).astype(np.int32)
         return Model(
             device=device, world_count=W, particle_count=len(q0),
             particle_q0=arr(q0.astype(np.float32), wp.vec3),
@@ -156,6 +162,7 @@ class ModelBuilder:
             particle_bone=arr(cat("bone").astype(np.int32), wp.int32),
             particle_local=arr(cat("local").astype(np.float32), wp.vec3),
             particle_collide=arr(cat("collide").astype(np.int32), wp.int32),
+            particle_kind=arr(cat("kind_p").astype(np.int32), wp.int32),
             particle_world_start=pstart,
             spring_indices=arr(springs.astype(np.int32), wp.int32),
             spring_rest=arr(cat("rest").astype(np.float32), float),
@@ -186,13 +193,18 @@ class ModelBuilder:
             bone_names=[b[0] for b in self.bones], params=[w.params for w in self.worlds],
             world_names=[w.name for w in self.worlds],
             surface_count=np.array([len(w.vertices) for w in self.worlds]), meshes=meshes,
-            particle_constraint_count=arr(counts, float))
+            particle_constraint_count=arr(counts, float),
+            fibre_count=int(fstart[-1]), fibre_world_start=fstart,
+            fibre_world=arr(fibre_world if len(fibre_world) else np.zeros(1, np.int32), wp.int32),
+            fibre_segment_indices=arr(seg.reshape(-1, 2), wp.int32),
+            fibre_segment_fibre=arr(seg_fibre, wp.int32))
 
     def _world_arrays(self, w: WorldSpec, index: int) -> dict:
         p = w.params
         V = np.asarray(w.vertices, float)
         F = np.asarray(w.faces, np.int64)
-        nodes = np.zeros((0, 3)) if w.fibres is None else np.asarray(w.fibres.network.nodes, float)
+        nodes = np.zeros((0, 3)) if w.fibres is None else np.asarray(
+            w.fibres.network.nodes if w.fibre_nodes is None else w.fibre_nodes, float)
         extra = np.zeros((0, 3)) if w.extra_particles is None else np.asarray(w.extra_particles, float)
         q0 = np.concatenate([V, nodes, extra])
         N = len(q0)
@@ -264,9 +276,24 @@ class ModelBuilder:
         anchor_p = np.concatenate(anchor_p) if anchor_p else np.zeros(0, np.int64)
         anchor_b = np.concatenate(anchor_b) if anchor_b else np.zeros(0, np.int64)
         anchor_l = np.concatenate(anchor_l) if anchor_l else np.zeros((0, 3))
+        if w.fibres is not None:
+            S, Fn = w.fibres.network.n_slices, w.fibres.network.n_fibres
+            k = np.arange((S - 1) * Fn)
+            fibre_segments = np.stack([len(V) + k, len(V) + k + Fn], axis=1)
+            fibre_segment_fibre = k % Fn
+        else:
+            Fn = 0
+            fibre_segments = np.zeros((0, 2), np.int64)
+            fibre_segment_fibre = np.zeros(0, np.int64)
+        collide = np.concatenate([np.ones(len(V)), np.full(len(nodes), 1 if p.collide_fibres else 0),
+                                  np.ones(len(extra))])
+        # anchored particles follow bone-fixed targets; where a target lies inside the bone (segmentation
+        # overlap) the contact and the anchor would push the particle to and fro, so they are not collided
+        collide[anchor_p] = 0
         return {
-            "collide": np.concatenate([np.ones(len(V)), np.full(len(nodes), 1 if p.collide_fibres else 0),
-                                       np.ones(len(extra))]),
+            "collide": collide,
+            "kind_p": np.concatenate([np.zeros(len(V)), np.ones(len(nodes)), np.full(len(extra), 2)]),
+            "fibre_count": Fn, "fibre_segments": fibre_segments, "fibre_segment_fibre": fibre_segment_fibre,
             "q0": q0, "mass": mass, "inv_mass": inv_mass, "bone": bone, "local": local,
             "springs": springs, "rest": rest, "k": k_n, "damping": damping, "kind": kind,
             "tris": F, "volume": max(vol, 1e-30),

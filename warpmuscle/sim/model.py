@@ -40,10 +40,10 @@ class SimParams:
     anchor_stiffness: float = 5.0  #: one-ring neighbours of attached vertices to their bone targets
     volume_stiffness: float = 5.0e5  #: pressure per relative volume change [Pa]
     gravity: tuple = (0.0, 0.0, -9.81)  #: [m/s^2]
-    global_damping: float = 20.0  #: viscous settling rate of the quasi-static sweep [1/s]
+    global_damping: float = 300.0  #: viscous settling rate of the quasi-static sweep [1/s] (dynamics only; see docs/simulator.md)
     contact_margin: float = 1.0e-3  #: particles are kept this far outside bones [m]
     contact_band: float = 5.0e-3  #: bone surfaces searched up to margin + band away [m]
-    collide_fibres: bool = False  #: resolve contacts of fibre nodes too (they follow the surface otherwise)
+    collide_fibres: bool = True  #: resolve contacts of fibre nodes too, and start them outside bones (issue 11: no fibre inside a bone)
     fibre_pretension: float = 0.3  #: fibre springs rest at (1 - this) x their preprocessed length (resting tension)
     dt_scale: float = 1.0  #: this world steps with dt x dt_scale (semi-implicit; stability studies)
     max_speed: float = 100.0  #: a world faster than this is flagged diverged [m/s]
@@ -68,6 +68,7 @@ class Model:
     particle_bone: wp.array  #: (particle_count,) int32, -1 free, else the bone it is fixed to
     particle_local: wp.array  #: (particle_count,) vec3 position in that bone's frame [m]
     particle_collide: wp.array  #: (particle_count,) int32, 1 where bone contacts are resolved
+    particle_kind: wp.array  #: (particle_count,) int32: 0 surface vertex, 1 fibre node, 2 other (tests)
     particle_world_start: np.ndarray  #: (world_count + 1,) host
     spring_indices: wp.array  #: (spring_count, 2) int32
     spring_rest: wp.array  #: (spring_count,) [m]
@@ -103,6 +104,11 @@ class Model:
     surface_count: np.ndarray  #: (world_count,) host: particles [start, start + n) are the surface
     meshes: list = field(default_factory=list, repr=False)  #: keeps wp.Mesh objects alive
     particle_constraint_count: wp.array | None = None  #: XPBD Jacobi averaging
+    fibre_count: int = 0  #: fibres of all worlds
+    fibre_world_start: np.ndarray | None = None  #: (world_count + 1,) host
+    fibre_world: wp.array | None = None  #: (fibre_count,) int32
+    fibre_segment_indices: wp.array | None = None  #: (segment_count, 2) int32 consecutive nodes of a fibre
+    fibre_segment_fibre: wp.array | None = None  #: (segment_count,) int32 the fibre of each segment
 
     @property
     def spring_count(self) -> int:
@@ -117,7 +123,8 @@ class Model:
         """Bone poses at rest (identity), with nothing moving."""
         ident = np.tile(np.array([0, 0, 0, 0, 0, 0, 1], np.float32), (max(self.bone_count, 1), 1))
         return Control(pose_prev=wp.array(ident, dtype=wp.transform, device=self.device),
-                       pose_next=wp.array(ident, dtype=wp.transform, device=self.device), alpha=1.0)
+                       pose_next=wp.array(ident, dtype=wp.transform, device=self.device),
+                       bone_alpha=wp.ones(1, dtype=float, device=self.device))
 
 
 @dataclass
@@ -131,11 +138,23 @@ class State:
 
 @dataclass
 class Control:
-    """Bone poses: inside a step the bones are at ``interp(pose_prev, pose_next, alpha)``."""
+    """Bone poses: inside a step the bones are at ``interp(pose_prev, pose_next, alpha)``.
+
+    ``alpha`` lives on the device (``bone_alpha``, shape (1,)), so a captured block of substeps can
+    advance it without the host (:func:`warpmuscle.kernels.softbody.advance_substep`); setting
+    ``control.alpha = a`` from the host writes it there."""
 
     pose_prev: wp.array  #: (bone_count,) transform in the world
     pose_next: wp.array
-    alpha: float = 1.0
+    bone_alpha: wp.array  #: (1,) float, the interpolation parameter in [0, 1]
+
+    @property
+    def alpha(self) -> float:
+        return float(self.bone_alpha.numpy()[0])
+
+    @alpha.setter
+    def alpha(self, value: float) -> None:
+        self.bone_alpha.fill_(float(value))
 
     def set_poses(self, prev: np.ndarray, nxt: np.ndarray) -> None:
         """Set (bone_count, 7) float poses ``(px, py, pz, qx, qy, qz, qw)`` (Warp's order)."""

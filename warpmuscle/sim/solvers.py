@@ -96,8 +96,22 @@ class _Solver:
         self.steps = 0
         self.bone_X = wp.zeros(max(m.bone_count, 1), dtype=wp.transform, device=m.device)
         self.bone_X_inv = wp.zeros(max(m.bone_count, 1), dtype=wp.transform, device=m.device)
+        self.substep = wp.zeros(2, dtype=wp.int32, device=m.device)  #: [in this frame, in all], on the device
         self._damp_dt = None
         self._damp = None
+        # settling (see begin_window / end_window): per-fibre lengths and references, per-world residuals
+        nf = max(m.fibre_count, 1)
+        self.fibre_length = wp.zeros(nf, dtype=float, device=m.device)
+        self.fibre_length_ref = wp.zeros(nf, dtype=float, device=m.device)
+        self.particle_q_ref = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
+        self.particle_touched = wp.zeros(m.particle_count, dtype=wp.int32, device=m.device)
+        self.world_residual = wp.zeros(m.world_count, dtype=float, device=m.device)
+        self.world_residual_surface = wp.zeros(m.world_count, dtype=float, device=m.device)
+        self.world_window_speed = wp.zeros(m.world_count, dtype=float, device=m.device)
+        self.world_settled = wp.zeros(m.world_count, dtype=wp.int32, device=m.device)
+        self.unsettled_count = wp.zeros(1, dtype=wp.int32, device=m.device)
+        self.window_alpha = wp.zeros(1, dtype=float, device=m.device)  #: alpha when the current window began
+        self.world_clearance = wp.zeros((m.world_count, 2), dtype=float, device=m.device)
 
     def check_stability(self, dt: float, warn: bool = True) -> StabilityReport:
         rep = stability_bound(self.model, dt)
@@ -137,11 +151,68 @@ class _Solver:
             return
         self.bones(control)
         K.launch_solve_bone_contacts(self.model, state, self.world_status, self.bone_X, self.bone_X_inv,
-                                     self.world_contact_count)
+                                     self.world_contact_count, self.particle_touched)
 
     def check_divergence(self, state: State) -> None:
-        K.launch_eval_divergence(self.model, state, self.steps, self.world_status, self.world_status_step,
+        K.launch_eval_divergence(self.model, state, self.substep, self.world_status, self.world_status_step,
                                  self.world_peak_speed)
+
+    def _count(self) -> None:
+        K.launch_count_substep(self.model, self.substep)
+        self.steps += 1
+
+    # -- frames, ramps and settling, all on the device (capturable)
+    def begin_frame(self) -> None:
+        """The frame's substep counter back to 0 (the total goes on)."""
+        K.launch_begin_frame(self.model, self.substep)
+
+    def ramp(self, control: Control, ramp: int) -> None:
+        """Set ``control``'s alpha for the frame's next substep from the device counter (bones
+        arrive after ``ramp`` substeps, smoothly)."""
+        K.launch_eval_ramp_alpha(self.model, self.substep, ramp, control.bone_alpha)
+
+    def begin_window(self, state: State) -> None:
+        """Start a settling window: fibre lengths and positions of ``state`` become the references."""
+        m = self.model
+        K.launch_eval_fibre_lengths(m, state.particle_q, self.fibre_length_ref)
+        wp.copy(self.particle_q_ref, state.particle_q)
+        self.window_alpha.zero_()  # a new frame's bones are about to move
+
+    def end_window(self, state: State, control: Control, window_time: float, tol_length: float,
+                   tol_speed: float) -> None:
+        """End a window of ``window_time`` [s]: flag diverged worlds, measure each world's residuals
+        over the window (largest change rate of a fibre's length, largest mean speed of a surface
+        vertex and of any particle [m/s]), decide which worlds are settled and count the live ones
+        that are not (:meth:`unsettled`); the references move to ``state``, so windows follow."""
+        self.world_peak_speed.zero_()
+        self.check_divergence(state)
+        K.launch_eval_settle_window(self.model, state.particle_q, self.particle_touched, self.world_status,
+                                    control.bone_alpha,
+                                    self.window_alpha, window_time, tol_length, tol_speed, self.fibre_length, self.fibre_length_ref,
+                                    self.particle_q_ref, self.world_residual, self.world_residual_surface,
+                                    self.world_window_speed, self.world_settled, self.unsettled_count)
+
+    def unsettled(self) -> int:
+        """Live worlds not settled at the last :meth:`end_window` (the host's one look per block)."""
+        return int(self.unsettled_count.numpy()[0])
+
+    def settle_report(self) -> dict:
+        """Per world at the last window [m/s]: settled (bool), residual (fibre length change rate),
+        residual_surface (surface vertex mean speed), window_speed (any particle's mean speed),
+        peak_speed (fastest particle at the window's end)."""
+        return {"settled": self.world_settled.numpy().astype(bool),
+                "residual": self.world_residual.numpy().astype(float),
+                "residual_surface": self.world_residual_surface.numpy().astype(float),
+                "window_speed": self.world_window_speed.numpy().astype(float),
+                "peak_speed": self.world_peak_speed.numpy().astype(float)}
+
+    def clearance(self, state: State, control: Control, max_dist: float = 0.01) -> np.ndarray:
+        """(world_count, 2) deepest signed distance [m] of any surface vertex (column 0) and any fibre
+        node (column 1) into a bone the world may touch, bones at ``control``'s poses; negative
+        inside, at most ``max_dist``."""
+        self.bones(control)
+        K.launch_eval_clearance(self.model, state, self.bone_X_inv, max_dist, self.world_clearance)
+        return self.world_clearance.numpy().astype(float)
 
     def damping_factor(self, dt: float) -> wp.array:
         """(1 or world_count,) exp(-rate dt) per row of ``Model.world_global_damping`` (made once per dt)."""
@@ -185,7 +256,7 @@ class SolverSemiImplicit(_Solver):
         self.bones(control)
         self._forces(state_in, control)
         K.launch_integrate_semi_implicit(self.model, state_in, state_out, self.world_status, self.bone_X, dt)
-        self.steps += 1
+        self._count()
 
 
 class SolverXPBD(_Solver):
@@ -225,7 +296,7 @@ class SolverXPBD(_Solver):
             if m.tri_indices.shape[0]:
                 self._volume_projection(state_out)
         K.launch_update_velocity_xpbd(m, self.particle_q_prev, state_out, self.world_status, dt)
-        self.steps += 1
+        self._count()
 
     def _volume_projection(self, state: State) -> None:
         m = self.model

@@ -1,10 +1,23 @@
 """Quasi-static joint sweeps: bones move frame by frame, the muscles settle at every frame.
 
 At each frame the bones move from the previous frame's pose to the next over the first
-``ramp_fraction`` of the substeps (smoothly, so attached vertices never jump), then the worlds
-settle until every world's fastest particle is under ``settle_speed`` (after ``min_substeps``) or
-``max_substeps`` are used; the steps each frame took are recorded. Before the first frame the
-scene is brought from its rest pose to the sweep's start in steps of at most ``approach_step``.
+``ramp_fraction x min_substeps`` substeps (smoothstep in time, so attached vertices start and stop
+without a jump in velocity), then the worlds step on until they are *settled*: tested at the end
+of every window of ``check_interval`` substeps from the first one, a world is settled when its
+bones have arrived and over the window no fibre's length changed faster than ``settle_length``
+[m/s] (the quantity the study measures) and no particle (surface vertex or fibre node) moved
+faster than ``settle_speed`` [m/s] on average (the surface the study also uses; averaged over the
+window, because a particle resting on a bone gains speed between two contact resolutions). The frame ends when every
+live world is settled, or after ``max_substeps`` (rounded up to whole windows). Stored per frame
+and world: substeps used, the final window's residuals, settled or not, and the clearance (deepest
+signed distance of surface vertices and fibre nodes into the bones). Before the first frame the
+scene is brought from its rest pose to the sweep's start in steps of at most ``approach_step_deg``.
+
+A window is one block of substeps without any host round trip (alpha, the substep counter, the
+divergence and settle tests all live on the device); the host looks once per block. With
+``capture`` (default) the block is captured once as a Warp graph (``wp.ScopedCapture``; CUDA
+graphs on a GPU, Warp's recorded launch stream on the CPU) and replayed; bit-identical to the
+uncaptured block (tested).
 """
 
 from __future__ import annotations
@@ -18,27 +31,38 @@ from ..errors import ParameterError
 from .model import Model
 from .solvers import make_solver
 
-__all__ = ["SweepSettings", "SweepResult", "run_sweep", "poses_array"]
+__all__ = ["SweepSettings", "SweepResult", "run_sweep", "poses_array", "SweepLoop"]
 
 
 @dataclass(frozen=True)
 class SweepSettings:
     integrator: str = "semi_implicit"  #: "semi_implicit" or "xpbd"
     dt: float = 1.0e-4  #: [s]
-    min_substeps: int = 200  #: per frame
-    max_substeps: int = 1500  #: per frame
-    settle_speed: float = 0.01  #: settled when every particle's mean speed over a check window is under this [m/s]
+    min_substeps: int = 100  #: the bones arrive after ramp_fraction x this many substeps of a frame
+    max_substeps: int = 1500  #: per frame (rounded up to whole check windows)
+    settle_length: float = 2.0e-3  #: [m/s] largest change rate of any fibre's length over a window (2e-5 m per 10 ms)
+    settle_speed: float = 0.05  #: [m/s] largest mean speed over a window of any particle no bone contact moved in it
     ramp_fraction: float = 1.0  #: fraction of min_substeps over which the bones move to the new frame
     contact_interval: int = 2  #: bone contacts are resolved every this many substeps
-    check_interval: int = 50  #: divergence and settling are checked every this many substeps
+    check_interval: int = 100  #: the settle window [substeps]: divergence and settling are tested after each
     xpbd_iterations: int = 8
     approach_step_deg: float = 10.0  #: rest pose -> first frame in steps of at most this
+    capture: bool = True  #: replay each window from a captured graph (False: launch it kernel by kernel)
+    clearance_max: float = 0.01  #: [m] clearances are measured up to this distance from a bone
 
     def __post_init__(self):
         if not self.dt > 0:
             raise ParameterError(f"dt must be positive, got {self.dt}")
         if not 1 <= self.min_substeps <= self.max_substeps:
             raise ParameterError(f"need 1 <= min_substeps ({self.min_substeps}) <= max_substeps ({self.max_substeps})")
+        if self.check_interval < 2 or self.check_interval % 2 or self.check_interval % self.contact_interval:
+            raise ParameterError(f"check_interval ({self.check_interval}) must be even and a multiple of "
+                                 f"contact_interval ({self.contact_interval}), e.g. 50")
+
+    @property
+    def ramp(self) -> int:
+        """Substeps over which the bones move to a new frame."""
+        return max(1, int(self.ramp_fraction * self.min_substeps))
 
 
 @dataclass
@@ -47,14 +71,19 @@ class SweepResult:
 
     angles: np.ndarray  #: (frames,) [rad]
     particle_q: np.ndarray  #: (frames, particle_count, 3) float32 [m]
-    steps: np.ndarray  #: (frames,) substeps each frame took
-    settled: np.ndarray  #: (frames,) bool, settled under the speed tolerance
+    steps: np.ndarray  #: (frames,) substeps each frame took (all worlds step together)
+    settled: np.ndarray  #: (frames, world_count) bool, settled at the frame's last window
     status: list  #: per world: {"world", "status", "diverged", "step"}
     volume: np.ndarray  #: (frames, world_count) enclosed volume [m^3]
     rest_volume: np.ndarray  #: (world_count,)
     wall_time: float = 0.0
     contacts: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: (world_count,) contact events
     stability: object = None
+    residual: np.ndarray | None = None  #: (frames, world_count) fibre length change rate over the last window [m/s]
+    residual_surface: np.ndarray | None = None  #: (frames, world_count) surface vertex speed over the last window [m/s]
+    peak_speed: np.ndarray | None = None  #: (frames, world_count) largest particle mean speed over the last window [m/s]
+    clearance: np.ndarray | None = None  #: (frames, world_count, 2) deepest signed distance into a bone of
+    #: a surface vertex [:, :, 0] and of a fibre node [:, :, 1] [m], negative inside
 
     def world(self, model: Model, w: int) -> np.ndarray:
         a, b = model.particle_world_start[w], model.particle_world_start[w + 1]
@@ -74,6 +103,69 @@ def poses_array(poses: dict, bodies: list) -> np.ndarray:
     return out
 
 
+class SweepLoop:
+    """The substep loop of a sweep, one settle window at a time: the loop ``warpmuscle run`` uses
+    (and the throughput benchmark times). :meth:`frame` runs one frame to settling."""
+
+    def __init__(self, model: Model, settings: SweepSettings, solver=None):
+        self.model = model
+        self.settings = settings
+        if solver is None:
+            kw = {"iterations": settings.xpbd_iterations} if settings.integrator == "xpbd" else {}
+            solver = make_solver(model, settings.integrator, **kw)
+        self.solver = solver
+        self.s0, self.s1 = model.state(), model.state()
+        self.control = model.control()
+        self.window = int(settings.check_interval)
+        self._tols = (self.window * settings.dt, settings.settle_length, settings.settle_speed)
+        self._graph = None
+        self.blocks = 0
+        solver.damping_factor(settings.dt)  # made before any capture
+
+    def _block(self) -> None:
+        """``window`` substeps (bones ramped on the device, contacts every ``contact_interval``), then
+        the window's divergence and settle tests; no host round trip."""
+        st, sol, c = self.settings, self.solver, self.control
+        a, b = self.s0, self.s1
+        for k in range(self.window):
+            sol.ramp(c, st.ramp)
+            sol.step(a, b, c, st.dt)
+            a, b = b, a
+            sol.damp(a, st.dt)
+            if (k + 1) % st.contact_interval == 0:
+                sol.collide(a, c)
+        sol.end_window(a, c, *self._tols)
+
+    def block(self) -> None:
+        """Run one window, from the captured graph where ``settings.capture`` (captured on first use)."""
+        import warp as wp
+
+        if self.settings.capture and self.blocks > 0:
+            if self._graph is None:
+                with wp.ScopedCapture(device=self.model.device) as cap:
+                    self._block()
+                self._graph = cap.graph
+            wp.capture_launch(self._graph)
+        else:
+            self._block()  # the first block loads the kernels; uncaptured when capture is off
+        self.blocks += 1
+
+    def frame(self, prev: np.ndarray, pose: np.ndarray) -> tuple[int, bool]:
+        """Move the bones from ``prev`` to ``pose`` (bones, 7) and step until every live world is
+        settled or ``max_substeps`` are used; returns (substeps, all settled)."""
+        sol = self.solver
+        self.control.set_poses(prev, pose)
+        sol.begin_frame()
+        sol.begin_window(self.s0)
+        n = 0
+        while n < self.settings.max_substeps:
+            self.block()
+            n += self.window
+            if sol.unsettled() == 0:  # the host's one look per block
+                return n, True
+        return n, False
+
+
 def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = SweepSettings(), *,
               approach_poses: np.ndarray | None = None, angles=None, progress=None, solver=None) -> SweepResult:
     """Run the quasi-static sweep through ``frame_poses`` (frames, bones, 7), after settling along
@@ -81,60 +173,37 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
     import warp as wp
 
     t0 = time.perf_counter()
-    if solver is None:
-        kw = {"iterations": settings.xpbd_iterations} if settings.integrator == "xpbd" else {}
-        solver = make_solver(model, settings.integrator, **kw)
+    loop = SweepLoop(model, settings, solver)
+    solver = loop.solver
     stab = solver.check_stability(settings.dt)
-    s0, s1 = model.state(), model.state()
-    control = model.control()
-    dt = settings.dt
-    frames = len(frame_poses)
+    frames, W = len(frame_poses), model.world_count
     q_out = np.zeros((frames, model.particle_count, 3), np.float32)
     steps = np.zeros(frames, np.int64)
-    settled = np.zeros(frames, bool)
-    vols = np.zeros((frames, model.world_count))
+    settled = np.zeros((frames, W), bool)
+    residual = np.zeros((frames, W))
+    residual_surface = np.zeros((frames, W))
+    peak = np.zeros((frames, W))
+    clearance = np.zeros((frames, W, 2))
+    vols = np.zeros((frames, W))
     seq = list(approach_poses) if approach_poses is not None else []
     n_approach = len(seq)
     seq += list(frame_poses)
-    ramp = max(1, int(settings.ramp_fraction * settings.min_substeps))
     prev = seq[0]
     for k, pose in enumerate(seq):
-        control.set_poses(prev, pose)
-        n = 0
-        ok = False
-        q_ref = s0.particle_q.numpy()
-        while n < settings.max_substeps:
-            control.alpha = min(1.0, (n + 1) / ramp)
-            solver.step(s0, s1, control, dt)
-            s0, s1 = s1, s0
-            solver.damp(s0, dt)
-            n += 1
-            if n % settings.contact_interval == 0:
-                solver.collide(s0, control)
-            if n % settings.check_interval == 0:
-                solver.reset_peak_speed()
-                solver.check_divergence(s0)
-                if n >= settings.min_substeps:
-                    # settled: the mean speed over the last check window (displacement / time) of
-                    # every live world's fastest particle is under the tolerance; this averages out
-                    # the jitter of particles resting on bones
-                    q_now = s0.particle_q.numpy()
-                    disp = np.linalg.norm(q_now - q_ref, axis=1) / (settings.check_interval * dt)
-                    speed = np.maximum.reduceat(disp, model.particle_world_start[:-1])
-                    alive = solver.alive()
-                    if not alive.any() or (speed[alive] < settings.settle_speed).all():
-                        ok = True
-                        break
-                    q_ref = q_now
-                else:
-                    q_ref = s0.particle_q.numpy()
-        solver.collide(s0, control)
+        n, _ = loop.frame(prev, pose)
+        s0 = loop.s0
+        solver.collide(s0, loop.control)
         prev = pose
         f = k - n_approach
         if f >= 0:
+            rep = solver.settle_report()
             q_out[f] = s0.particle_q.numpy()
             steps[f] = n
-            settled[f] = ok
+            settled[f] = rep["settled"] & solver.alive()
+            residual[f] = rep["residual"]
+            residual_surface[f] = rep["residual_surface"]
+            peak[f] = rep["window_speed"]
+            clearance[f] = solver.clearance(s0, loop.control, settings.clearance_max)
             vols[f] = solver.volume(s0)
             if progress is not None:
                 progress(f + 1, frames)
@@ -142,4 +211,5 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
     return SweepResult(angles=np.asarray(angles if angles is not None else np.arange(frames), float), particle_q=q_out,
                        steps=steps, settled=settled, status=solver.status(), volume=vols,
                        rest_volume=model.world_rest_volume.numpy().astype(float),
-                       wall_time=time.perf_counter() - t0, contacts=solver.contact_counts(), stability=stab)
+                       wall_time=time.perf_counter() - t0, contacts=solver.contact_counts(), stability=stab,
+                       residual=residual, residual_surface=residual_surface, peak_speed=peak, clearance=clearance)

@@ -1,0 +1,112 @@
+"""The sweep loop: settling measured on what the study uses, captured blocks, clearance per frame."""
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+import warpmuscle.kernels  # noqa: F401  (quiet Warp)
+from warpmuscle.sim import ModelBuilder, SimParams, WorldSpec
+from warpmuscle.sim.sweep import SweepLoop, SweepSettings, run_sweep
+
+from .test_solvers import _example_worlds
+
+
+def _model(params=None, extra_bone=None):
+    b, spec, _ = _example_worlds([])
+    spec.params = params or SimParams()
+    if extra_bone is not None:
+        v, f = extra_bone
+        spec.contact_bones = [b.add_bone("obstacle", v, f)]
+    b.add_world(spec)
+    return b.finalize("cpu")
+
+
+def _frames(model, degrees):
+    """(frames, bones, 7): the bottom bone turned about x through the origin, the others at rest."""
+    out = np.tile([0, 0, 0, 0, 0, 0, 1.0], (len(degrees), model.bone_count, 1))
+    out[:, 1, 3:] = Rotation.from_rotvec(np.outer(np.deg2rad(degrees), [1, 0, 0])).as_quat()
+    return out
+
+
+def _fibre_lengths(model, q):
+    nv = int(model.surface_count[0])
+    seg = model.fibre_segment_indices.numpy()
+    fib = model.fibre_segment_fibre.numpy()
+    return np.bincount(fib, weights=np.linalg.norm(q[seg[:, 1]] - q[seg[:, 0]], axis=1)), nv
+
+
+def test_settled_frames_have_small_residual_and_stay_put():
+    """A frame flagged settled has its last window's residuals under the tolerances, and stepping on
+    another 1000 substeps changes no fibre's length by more than 20 x the window tolerance."""
+    st = SweepSettings(max_substeps=3000)
+    model = _model()
+    r = run_sweep(model, _frames(model, [0, 5, 10]), st)
+    assert r.settled.all(), r.residual
+    assert (r.residual < st.settle_length).all() and (r.peak_speed < st.settle_speed).all()
+    assert (r.steps >= 2 * st.check_interval).all()  # never in the window that holds the bones' move
+    # independent check: keep stepping at the last pose and measure how much the fibres still move
+    loop = SweepLoop(model, st)
+    prev = _frames(model, [0])[0]
+    for pose in _frames(model, [0, 5, 10]):
+        loop.frame(prev, pose)
+        prev = pose
+    L0, _ = _fibre_lengths(model, loop.s0.particle_q.numpy())
+    for _ in range(10):
+        loop.block()
+    L1, _ = _fibre_lengths(model, loop.s0.particle_q.numpy())
+    window_tol = st.settle_length * st.check_interval * st.dt
+    assert np.abs(L1 - L0).max() < 20 * window_tol, np.abs(L1 - L0).max()
+
+
+def test_too_few_substeps_leave_frames_unsettled():
+    """With a budget of one window, the window holds the bones' move, so no frame can be settled,
+    and the residual says why (a fibre length changing faster than the tolerance)."""
+    st = SweepSettings(min_substeps=100, max_substeps=100, check_interval=100)
+    model = _model()
+    r = run_sweep(model, _frames(model, [0, 10, 20]), st)
+    assert not r.settled[1:].any()
+    assert (r.steps == 100).all()
+    assert (r.residual[1:] > st.settle_length).all()
+
+
+def test_captured_blocks_equal_uncaptured_bit_for_bit():
+    """Replaying each window from a captured graph gives exactly the positions, steps and residuals
+    of launching it kernel by kernel."""
+    model = _model()
+    frames = _frames(model, [0, 4, 8])
+    a = run_sweep(model, frames, SweepSettings(capture=True, max_substeps=800))
+    b = run_sweep(model, frames, SweepSettings(capture=False, max_substeps=800))
+    np.testing.assert_array_equal(a.particle_q, b.particle_q)
+    np.testing.assert_array_equal(a.steps, b.steps)
+    np.testing.assert_array_equal(a.residual, b.residual)
+
+
+def test_a_fibre_through_a_bone_is_caught_by_the_clearance():
+    """A sphere bone placed across the muscle's belly: without fibre contacts its fibre nodes are
+    found inside (clearance_fibres < -0.5 mm, as an independent signed distance also says); with them
+    the free nodes are pushed out."""
+    from warpmuscle.kernels.sdf import BoneSurface, signed_distance
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.006)
+    st = SweepSettings(max_substeps=400)
+    model0 = _model()
+    nv = int(model0.surface_count[0])
+    # where the middle slice's fibre nodes come to rest without the obstacle
+    q_end = run_sweep(model0, _frames(model0, [0, 2]), st).particle_q[-1][nv:]
+    S = len(q_end) // 16
+    centre = q_end.reshape(S, 16, 3)[S // 2].mean(axis=0)
+    bone = (sphere.vertices + centre, sphere.faces)
+    out = {}
+    for collide in (False, True):
+        model = _model(SimParams(collide_fibres=collide), extra_bone=bone)
+        r = run_sweep(model, _frames(model, [0, 2]), st)
+        out[collide] = r
+        if not collide:
+            q = r.particle_q[-1][nv:]
+            d, _ = signed_distance(BoneSurface(*bone), q, max_dist=0.05)
+            np.testing.assert_allclose(r.clearance[-1, 0, 1], min(d.min(), st.clearance_max), atol=1e-6)
+    assert out[False].clearance[:, 0, 1].min() < -5e-4
+    free = model.particle_bone.numpy()[nv:] < 0
+    assert free.all()
+    assert out[True].clearance[-1, 0, 1] > -5e-4
