@@ -200,6 +200,31 @@ def warp_step_times(model, dt: float, target_s: float, capture: bool = True) -> 
     return out
 
 
+def sweep_loop_times(model, dt: float, target_s: float) -> dict:
+    """Seconds per substep of the loop ``warpmuscle run`` uses (:class:`warpmuscle.sim.sweep.SweepLoop`:
+    one settle window of substeps, damping, contacts, the device-side settle test), replayed from
+    its captured graph and launched kernel by kernel, interleaved."""
+    from ..sim.sweep import SweepLoop, SweepSettings
+
+    out = {}
+    loops = {}
+    for captured in (True, False):
+        st = SweepSettings(dt=dt, capture=captured)
+        loop = SweepLoop(model, st)
+        pose = np.tile([0, 0, 0, 0, 0, 0, 1.0], (max(model.bone_count, 1), 1))
+        loop.control.set_poses(pose, pose)
+        loop.solver.begin_window(loop.s0)
+        loop.block()
+        loop.block()  # the first captured block records the graph
+        loops["captured_s" if captured else "uncaptured_s"] = loop
+    best = best_interleaved({k: v.block for k, v in loops.items()}, model.device, target_s)
+    window = SweepSettings().check_interval
+    for k, v in best.items():
+        out[k] = v / window
+    out["window_substeps"] = window
+    return out
+
+
 def warp_fixed_steps(model, dt: float, steps: int) -> float:
     """Seconds per step of exactly ``steps`` uncaptured Warp steps (after a warm-up step)."""
     solver = SolverSemiImplicit(model)
@@ -318,6 +343,7 @@ def run(quick: bool = False, device: str = "cpu", log=print, worlds: list | None
             r["numpy_s"] = numpy_step_time(model, dt, np_target)
             r["numpy_addat_s"] = numpy_step_time(model, dt, np_target / 2, accumulate="add.at")
             r["numpy_check"] = numpy_check(model, dt)
+            r["sweep_loop"] = sweep_loop_times(model, dt, target)
             rows_m.append(r)
             log(f"  mesh {name:12s} {variant:8s}: {r['best_s'] * 1e3:9.3f} ms/step, numpy {r['numpy_s'] * 1e3:8.2f} ms "
                 f"({time.perf_counter() - t_run:.0f} s)")
@@ -421,6 +447,10 @@ def report(res: dict) -> str:
     notes = {r["capture_note"] for r in res["worlds"] + res["mesh"] if r["capture_note"]}
     exact = all(r["capture_exact"] in (True, None) for r in res["worlds"] + res["mesh"])
     L.append(f"   captured graph == uncaptured steps bit for bit: {exact}" + (f"; notes: {'; '.join(notes)}" if notes else ""))
+    L.append("   the loop `warpmuscle run` uses (SweepLoop: a 100-substep settle window with damping, contacts and the "
+             "device-side settle test), per substep [ms]: " + ", ".join(
+                 f"{r['case']} {r['variant']} captured {_ms(r['sweep_loop']['captured_s']).strip()} / "
+                 f"uncaptured {_ms(r['sweep_loop']['uncaptured_s']).strip()}" for r in res["mesh"] if "sweep_loop" in r))
     L.append(f"   first step (module load / compile) {max(r['first_step_s'] for r in res['worlds']):.2f} s at most; "
              f"preprocessing (fibres) {', '.join(f'{k} {v:.2f} s' for k, v in res['preprocess_s'].items())}")
     L.append("")
@@ -511,8 +541,19 @@ class SimulatorSuite:
         self.control = self.model.control()
         self.solver.step(self.s0, self.s1, self.control, DT_MAX)
 
+        from ..sim.sweep import SweepLoop, SweepSettings
+
+        self.loop = SweepLoop(self.model, SweepSettings(dt=DT_MAX))
+        self.loop.solver.begin_window(self.loop.s0)
+        self.loop.block()
+        self.loop.block()
+
     def time_step(self, worlds):
         self.solver.step(self.s0, self.s1, self.control, DT_MAX)
+
+    def time_sweep_window(self, worlds):
+        """One captured settle window of the loop ``warpmuscle run`` uses (100 substeps)."""
+        self.loop.block()
 
 
 def main(argv=None):
