@@ -111,3 +111,117 @@ def volume_distance(bone: BoneVolume, points: np.ndarray):
     n = wp.empty(len(p), dtype=wp.vec3, device=bone.device)
     wp.launch(eval_volume_distance, dim=len(p), inputs=[bone.volume.id, p], outputs=[d, n], device=bone.device)
     return d.numpy().astype(np.float64), n.numpy().astype(np.float64)
+
+
+# ----------------------------------------------------------------------------- narrow-band SDF
+
+
+@wp.kernel
+def eval_fill_narrow_band(
+    # Model:
+    mesh: wp.uint64,
+    watertight: int,
+    band: float,
+    # State in:
+    voxels: wp.array(dtype=wp.vec3i),
+    # Out:
+    volume_out: wp.uint64,
+):
+    """Each active voxel of a sparse grid gets the exact signed distance of its centre to the mesh
+    [m] (normal sign if watertight, winding number otherwise), clamped to [-band, band]."""
+    t = wp.tid()
+    ijk = voxels[t]
+    p = wp.volume_index_to_world(volume_out, wp.vec3(float(ijk[0]), float(ijk[1]), float(ijk[2])))
+    d = band
+    if watertight != 0:
+        q = wp.mesh_query_point_sign_normal(mesh, p, band)
+        if q.result:
+            d = q.sign * wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
+    else:
+        qw = wp.mesh_query_point_sign_winding_number(mesh, p, band, 2.0, 0.5)
+        if qw.result:
+            d = qw.sign * wp.length(p - wp.mesh_eval_position(mesh, qw.face, qw.u, qw.v))
+    wp.volume_store_f(volume_out, ijk[0], ijk[1], ijk[2], wp.clamp(d, -band, band))
+
+
+class BoneSDF:
+    """A bone's signed distance sampled on a sparse grid (``wp.Volume``) only where contacts can
+    happen: within ``band`` [m] of the surface and inside the box ``region = (lo, hi)`` (bone frame,
+    the reach of the muscles that touch it), at ``voxel`` [m] spacing; trilinear in between.
+    Exact values (mesh queries) at the voxels; elsewhere the background value ``band`` (outside).
+
+    Built once and cached on disk (:meth:`cached`) keyed by the mesh, voxel, band and region.
+    """
+
+    def __init__(self, volume, voxel: float, band: float, voxels: int, build_s: float = 0.0):
+        self.volume = volume
+        self.voxel = float(voxel)
+        self.band = float(band)
+        self.voxel_count = int(voxels)
+        self.build_s = float(build_s)
+
+    @classmethod
+    def build(cls, vertices, faces, voxel: float = 5e-4, band: float = 6e-3, region=None, watertight=None,
+              device=None) -> "BoneSDF":
+        import time
+
+        import trimesh
+
+        t0 = time.perf_counter()
+        device = wp.get_device(device)
+        v = np.asarray(vertices, float)
+        f = np.asarray(faces, np.int64)
+        tm = trimesh.Trimesh(v, f, process=False)
+        if watertight is None:
+            watertight = bool(tm.is_watertight)
+        # surface samples no farther apart than a tile's half (4 voxels), then pushed along the
+        # normals through the band: every tile within ``band`` of the surface is allocated
+        vsub, fsub = trimesh.remesh.subdivide_to_size(v, f, max_edge=4.0 * voxel, max_iter=12)
+        sub = trimesh.Trimesh(vsub, fsub, process=False)
+        base = sub.vertices
+        nrm = sub.vertex_normals
+        if region is not None:
+            lo, hi = (np.asarray(region[0], float) - band, np.asarray(region[1], float) + band)
+            keep = np.all((base >= lo) & (base <= hi), axis=1)
+            base, nrm = base[keep], nrm[keep]
+        tile = 8.0 * voxel
+        steps = np.arange(-band, band + 1e-12, 0.5 * tile)
+        cloud = (base[None, :, :] + steps[:, None, None] * nrm[None, :, :]).reshape(-1, 3)
+        cloud = np.unique(np.floor(cloud / tile).astype(np.int64), axis=0) * tile + 0.5 * tile
+        points = wp.array(cloud.astype(np.float32), dtype=wp.vec3, device=device)
+        vol = wp.Volume.allocate_by_tiles(points, voxel_size=float(voxel), bg_value=float(band), device=device)
+        vox = vol.get_voxels()
+        if vox.dtype != wp.vec3i:  # (n, 3) int32
+            vox = wp.array(vox.numpy().reshape(-1, 3).astype(np.int32), dtype=wp.vec3i, device=device)
+        mesh = BoneSurface(v, f, device=device)
+        wp.launch(eval_fill_narrow_band, dim=vox.shape[0],
+                  inputs=[mesh.mesh.id, int(bool(watertight)), float(band), vox, vol.id], device=device)
+        wp.synchronize_device(device)
+        return cls(vol, voxel, band, vox.shape[0], time.perf_counter() - t0)
+
+    @classmethod
+    def cached(cls, vertices, faces, cache_dir=None, voxel: float = 5e-4, band: float = 6e-3, region=None,
+               watertight=None, device=None) -> "BoneSDF":
+        """:meth:`build`, or the NanoVDB file of an identical earlier build in ``cache_dir``."""
+        import hashlib
+        from pathlib import Path
+
+        if cache_dir is None:
+            return cls.build(vertices, faces, voxel, band, region, watertight, device)
+        h = hashlib.sha1()
+        h.update(np.ascontiguousarray(np.asarray(vertices, np.float64)).tobytes())
+        h.update(np.ascontiguousarray(np.asarray(faces, np.int64)).tobytes())
+        h.update(repr((round(voxel, 9), round(band, 9), watertight,
+                       None if region is None else np.round(np.asarray(region, float), 5).tolist())).encode())
+        path = Path(cache_dir) / f"bone_sdf_{h.hexdigest()[:20]}.nvdb"
+        device = wp.get_device(device)
+        if path.is_file():
+            with open(path, "rb") as fh:
+                vol = wp.Volume.load_from_nvdb(fh, device=device)
+            return cls(vol, voxel, band, vol.get_voxel_count())
+        out = cls.build(vertices, faces, voxel, band, region, watertight, device)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        out.volume.save_to_nvdb(str(tmp))
+        tmp.replace(path)
+        return out

@@ -366,6 +366,7 @@ def solve_bone_contacts(
     contact_bone: wp.array(dtype=wp.int32),
     bone_mesh: wp.array(dtype=wp.uint64),
     bone_watertight: wp.array(dtype=wp.int32),
+    bone_volume: wp.array(dtype=wp.uint64),
     world_margin: wp.array(dtype=float),
     world_band: wp.array(dtype=float),
     # State in:
@@ -383,7 +384,9 @@ def solve_bone_contacts(
     onto the bone surface plus margin (signed distance from ``wp.Mesh`` queries in the bone frame:
     normal sign for watertight bones, winding number otherwise); the inward velocity is removed.
     Only surfaces within ``margin + band`` are searched: contacts are resolved often enough that no
-    particle gets deeper than ``band`` between two resolutions."""
+    particle gets deeper than ``band`` between two resolutions. A bone with a narrow-band SDF
+    (``bone_volume`` != 0) is queried there instead: d and its gradient by trilinear sampling, the
+    particle moved by (margin - d) along the gradient."""
     i = wp.tid()
     w = particle_world[i]
     if world_status[w] != 0 or particle_bone[i] >= 0 or particle_collide[i] == 0:
@@ -397,8 +400,25 @@ def solve_bone_contacts(
         mid = bone_mesh[b]
         # a few projections per bone: in a concave fold, moving off one face can bring the particle
         # within the margin of the next; one projection alone left it bouncing between the two
+        vid = bone_volume[b]
         for it in range(CONTACT_PASSES):
             xl = wp.transform_point(bone_X_inv[b], x)
+            if vid != wp.uint64(0):
+                g = wp.vec3(0.0, 0.0, 0.0)
+                dv = wp.volume_sample_grad_f(vid, wp.volume_world_to_index(vid, xl), wp.Volume.LINEAR, g)
+                gl = wp.length(g)
+                if dv >= margin * 0.999 or gl < 1.0e-9:
+                    break
+                nv = g / gl
+                x = wp.transform_point(X, xl + nv * (margin - dv))
+                nwv = wp.transform_vector(X, nv)
+                vnv = wp.dot(particle_qd_out[i], nwv)
+                if vnv < 0.0:
+                    particle_qd_out[i] = particle_qd_out[i] - nwv * vnv
+                if it == 0:
+                    wp.atomic_add(world_contact_count_out, w, 1)
+                particle_touched_out[i] = 1
+                continue
             sign = float(1.0)
             face = int(0)
             u = float(0.0)
@@ -451,8 +471,9 @@ def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, w
     launch(solve_bone_contacts, m.particle_count, m.device,
            particle_world=m.particle_world, particle_bone=m.particle_bone, particle_collide=m.particle_collide,
            world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
-           bone_watertight=m.bone_watertight, world_margin=m.world_margin, world_band=m.world_band,
-           world_status=world_status, bone_X=bone_X, bone_X_inv=bone_X_inv, particle_q_out=state.particle_q,
+           bone_watertight=m.bone_watertight, bone_volume=m.bone_volume, world_margin=m.world_margin,
+           world_band=m.world_band, world_status=world_status, bone_X=bone_X, bone_X_inv=bone_X_inv,
+           particle_q_out=state.particle_q,
            particle_qd_out=state.particle_qd, world_contact_count_out=world_contact_count_out,
            particle_touched_out=particle_touched_out)
 

@@ -46,6 +46,7 @@ class MuscleSetup:
     holds: tuple = ()  #: ((vertex ids, body), ...) soft zero-length anchors to bones (via points)
     reachable_bones: tuple = ()  #: bodies (with meshes) the muscle may touch, in scene order
     reach_sweeps: dict = field(default_factory=dict)  #: {body: first sweep where it is in reach}
+    reach_boxes: dict = field(default_factory=dict)  #: {body: (lo (3,), hi (3,))} the muscle's swept box in that body's frame [m]
 
 
 _MUSCLES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -81,9 +82,31 @@ def resolve_muscle(scene, name: str) -> MuscleSetup:
     setup = MuscleSetup(name=name, mesh=mesh, origin_body=spec.origin_body, insertion_body=spec.insertion_body,
                         origin_ids=np.asarray(o), insertion_ids=np.asarray(i), params=spec.params,
                         rest_poses={b: _rest(rest[b]) for b in bodies}, holds=tuple(holds),
-                        reachable_bones=tuple(reach), reach_sweeps=dict(reach))
+                        reachable_bones=tuple(reach), reach_sweeps=dict(reach),
+                        reach_boxes=_reach_boxes(scene, spec, mesh.vertices, reach))
     memo[name] = setup
     return setup
+
+
+def _reach_boxes(scene, spec, vertices, bones, margin: float = 0.01) -> dict:
+    """The muscle's rest box (inflated by ``margin``) carried by its origin and insertion bodies
+    through every sweep it crosses, in each bone's own frame: where it can touch that bone."""
+    lo, hi = vertices.min(axis=0) - margin, vertices.max(axis=0) + margin
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    rest = scene.skeleton.poses()
+    sweeps = [sw for sw in scene.sweeps if scene.crosses(spec.name, sw)] or list(scene.sweeps)[:1]
+    out = {}
+    for sw in sweeps:
+        poses = scene.skeleton.poses(scene.sweep_q(sw))
+        world = np.concatenate([poses[b].apply(rest[b].inverse_apply(corners[None])[0])
+                                for b in (spec.origin_body, spec.insertion_body)], axis=1)  # (frames, 16, 3)
+        for bone in bones:
+            local = poses[bone].inverse_apply(world).reshape(-1, 3)
+            blo, bhi = local.min(axis=0), local.max(axis=0)
+            if bone in out:
+                blo, bhi = np.minimum(out[bone][0], blo), np.maximum(out[bone][1], bhi)
+            out[bone] = (blo, bhi)
+    return out
 
 
 def resolve_muscles(scene, names=None) -> dict:
@@ -106,21 +129,42 @@ def resolve_bones(scene) -> tuple:
     return _BONES[scene]
 
 
-def build_scene_model(bones, worlds: list, device=None):
+def build_scene_model(bones, worlds: list, device=None, collision: str = "mesh", sdf_voxel: float = 5e-4,
+                      sdf_band: float = 3e-3, cache_dir=None):
     """A Model of ``bones`` (a sequence of :class:`BoneSetup`, every one a rigid bone) and one world
     per ``(MuscleSetup, MuscleFibres or None, SimParams or None, label)`` in ``worlds``.
 
     Returns (model, body order). The first and last fibre slices' nodes (on the attachment areas'
-    outlines) follow the bones like the areas themselves.
+    outlines) follow the bones like the areas themselves. ``collision = "sdf"``: every bone some
+    world can touch gets a narrow-band sampled SDF (``sdf_voxel``, ``sdf_band`` [m]) over the union
+    of those worlds' reach boxes, cached in ``cache_dir`` (:class:`~warpmuscle.kernels.sdf.BoneSDF`);
+    the contacts query it, the clearance still the exact mesh. ``"mesh"``: exact mesh queries.
     """
+    from .errors import ParameterError
     from .sim import ModelBuilder, SimParams, WorldSpec
 
+    if collision not in ("mesh", "sdf"):
+        raise ParameterError(f"collision must be 'mesh' or 'sdf', got {collision!r}")
     b = ModelBuilder()
     surfaces = {}
     index = {}
+    regions = {}
+    if collision == "sdf":
+        for setup, *_ in worlds:
+            for name in setup.reachable_bones:
+                lo, hi = setup.reach_boxes[name]
+                if name in regions:
+                    lo, hi = np.minimum(regions[name][0], lo), np.maximum(regions[name][1], hi)
+                regions[name] = (lo, hi)
     for bone in bones:
+        sdf = None
+        if bone.name in regions:
+            from .kernels.sdf import BoneSDF
+
+            sdf = BoneSDF.cached(bone.vertices, bone.faces, cache_dir, voxel=sdf_voxel, band=sdf_band,
+                                 region=regions[bone.name], watertight=bone.watertight, device=device)
         index[bone.name] = b.add_bone(bone.name, bone.vertices, bone.faces,
-                                      watertight=bone.watertight if bone.vertices is not None else None)
+                                      watertight=bone.watertight if bone.vertices is not None else None, sdf=sdf)
     for setup, fibres, params, label in worlds:
         mesh = setup.mesh
         po = setup.rest_poses[setup.origin_body]

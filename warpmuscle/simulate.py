@@ -80,7 +80,8 @@ def simulate_sweep(scene: Scene, sweep: str, fibres: dict, variants: dict | None
     setups = {m: resolve_muscle(scene, m) for m in muscles}
     worlds = [(setups[m], fibres[m], p, f"{m}/{v}") for m in muscles for v, p in variants.items()]
     t0 = time.perf_counter()
-    model, order = build_scene_model(resolve_bones(scene), worlds, device=device)
+    model, order = build_scene_model(resolve_bones(scene), worlds, device=device, collision=settings.collision,
+                                     sdf_voxel=settings.sdf_voxel, cache_dir=settings.bone_cache)
     sw = scene.sweeps[sweep]
     frames = poses_array(scene.skeleton.poses({sw.joint: sw.angles}), order)
     app = approach_angles(float(sw.angles[0]), settings.approach_step_deg)

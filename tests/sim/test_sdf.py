@@ -85,3 +85,34 @@ def test_sampled_volume_matches_the_analytic_distance(shape):
     if normal is not None:
         ok = near & (np.linalg.norm(p, axis=1) > 0.2 * R)
         assert (np.einsum("ij,ij->i", n[ok], normal[ok]) > 0.95).all()
+
+
+def test_narrow_band_sdf_is_exact_near_the_surface_and_reloads_from_its_cache(tmp_path):
+    """The narrow-band SDF (0.5 mm voxels, 3 mm band) of an icosphere is within 0.02 mm of the
+    exact mesh distance up to 2 mm from the surface, holds the background (outside) value beyond
+    the band, and a second request loads the identical grid from the disk cache."""
+    from warpmuscle.kernels.sdf import BoneSDF
+
+    tm = trimesh.creation.icosphere(subdivisions=3, radius=0.02)
+    region = (np.array([0.0, -0.03, -0.03]), np.array([0.03, 0.03, 0.03]))  # the +x half only
+    a = BoneSDF.cached(tm.vertices, tm.faces, tmp_path, voxel=5e-4, band=3e-3, region=region)
+    assert len(list(tmp_path.glob("*.nvdb"))) == 1
+    b = BoneSDF.cached(tm.vertices, tm.faces, tmp_path, voxel=5e-4, band=3e-3, region=region)
+    rng = np.random.default_rng(4)
+    dirs = rng.normal(size=(500, 3))
+    dirs[:, 0] = np.abs(dirs[:, 0]) + 0.3
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    p = dirs * rng.uniform(0.018, 0.022, (500, 1))
+
+    class _V:
+        device = a.volume.device
+
+    va, vb = _V(), _V()
+    va.volume, vb.volume = a.volume, b.volume
+    da, _ = volume_distance(va, p)
+    db, _ = volume_distance(vb, p)
+    exact, _ = signed_distance(BoneSurface(tm.vertices, tm.faces), p, max_dist=1.0)
+    np.testing.assert_allclose(da, exact, atol=2e-5)
+    np.testing.assert_array_equal(da, db)
+    far, _ = volume_distance(va, np.array([[0.0, 0.0, 0.03], [-0.02, 0.0, 0.0]]))  # beyond the band / region
+    np.testing.assert_allclose(far, 3e-3)

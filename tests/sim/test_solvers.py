@@ -100,12 +100,17 @@ def test_hanging_chain_reaches_the_analytic_equilibrium(solver_cls, rtol):
     np.testing.assert_allclose(ext, expected, rtol=rtol)
 
 
-@pytest.mark.parametrize("solver_cls", [SolverSemiImplicit, SolverXPBD])
-@pytest.mark.parametrize("shape", ["sphere", "box"])
-def test_falling_particle_rests_on_the_bone_surface(shape, solver_cls):
+@pytest.mark.parametrize("shape, solver_cls, collision", [
+    ("sphere", SolverSemiImplicit, "mesh"), ("box", SolverSemiImplicit, "mesh"), ("sphere", SolverXPBD, "mesh"),
+    ("box", SolverXPBD, "mesh"), ("box", SolverSemiImplicit, "sdf")])
+def test_falling_particle_rests_on_the_bone_surface(shape, solver_cls, collision):
     """A particle dropped on a sphere- or box-shaped bone comes to rest on its surface, within the
     contact margin, and is never found inside the bone (contacts are frictionless, so it is dropped
-    on the top, where it can stay); with either solver."""
+    on the top, where it can stay); with either solver, and with the bone's narrow-band SDF (on the
+    box's flat top: on the sphere's top the SDF's trilinear gradient is not exactly vertical and the
+    frictionless particle slides off, as it would off any not perfectly symmetric sphere)."""
+    from warpmuscle.kernels.sdf import BoneSDF
+
     from warpmuscle.kernels.sdf import BoneSurface, signed_distance
 
     if shape == "sphere":
@@ -114,7 +119,9 @@ def test_falling_particle_rests_on_the_bone_surface(shape, solver_cls):
         tm = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
     margin = 1e-3
     b = ModelBuilder()
-    bone = b.add_bone(shape, tm.vertices, tm.faces)
+    sdf = BoneSDF.build(tm.vertices, tm.faces, voxel=5e-4, band=3e-3,
+                        region=(np.array([-0.06, -0.06, 0.03]), np.array([0.06, 0.06, 0.06]))) if collision == "sdf" else None
+    bone = b.add_bone(shape, tm.vertices, tm.faces, sdf=sdf)
     p = SimParams(gravity=(0, 0, -9.81), global_damping=5.0, contact_margin=margin)
     b.add_world(WorldSpec("drop", NO_VERTS, NO_FACES, attachments=[], params=p, contact_bones=[bone],
                           extra_particles=np.array([[0.0, 0.0, 0.09]]), particle_mass=1e-3))

@@ -58,9 +58,14 @@ class ModelBuilder:
         self.bones = []  # (name, vertices (body frame), faces, watertight)
         self.worlds: list[WorldSpec] = []
 
-    def add_bone(self, name: str, vertices, faces, watertight: bool | None = None) -> int:
+    def add_bone(self, name: str, vertices, faces, watertight: bool | None = None, sdf=None) -> int:
         """Add a rigid bone (mesh in its body frame, or None for a body without a mesh, which can
-        carry attachments but no contacts); returns its index."""
+        carry attachments but no contacts); returns its index. ``sdf``: a
+        :class:`~warpmuscle.kernels.sdf.BoneSDF` of the same mesh (body frame) that the contacts
+        then query instead of the mesh (the clearance is still measured on the mesh)."""
+        self.bone_sdf = getattr(self, "bone_sdf", {})
+        if sdf is not None:
+            self.bone_sdf[len(self.bones)] = sdf
         if vertices is None:
             self.bones.append((name, None, None, False))
             return len(self.bones) - 1
@@ -125,6 +130,7 @@ class ModelBuilder:
         cstart = np.concatenate([[0], np.cumsum([len(w.contact_bones) for w in self.worlds])]).astype(np.int32)
         contact = np.asarray([b for w in self.worlds for b in w.contact_bones] or [0], np.int32)
         meshes, ids, tight = [], [], []
+        sdfs = dict(getattr(self, "bone_sdf", {}))
         for name, v, f, wt in self.bones:
             if v is None:
                 ids.append(0)
@@ -189,6 +195,9 @@ class ModelBuilder:
             world_global_damping=arr(rows(lambda p: p.global_damping, np.float32), float),
             world_contact_start=arr(cstart, wp.int32), contact_bone=arr(contact, wp.int32),
             bone_count=len(self.bones), bone_mesh=arr(np.array(ids or [0], np.uint64), wp.uint64),
+            bone_volume=arr(np.array([sdfs[k].volume.id if k in sdfs else 0 for k in range(len(self.bones))] or [0],
+                                     np.uint64), wp.uint64),
+            bone_sdf=sdfs,
             bone_watertight=arr(np.array(tight or [0], np.int32), wp.int32),
             bone_names=[b[0] for b in self.bones], params=[w.params for w in self.worlds],
             world_names=[w.name for w in self.worlds],

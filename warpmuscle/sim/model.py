@@ -98,6 +98,8 @@ class Model:
     bone_count: int
     bone_mesh: wp.array  #: (bone_count,) uint64 wp.Mesh ids
     bone_watertight: wp.array  #: (bone_count,) int32
+    bone_volume: wp.array  #: (bone_count,) uint64 wp.Volume ids of the bones' narrow-band SDFs (0: contacts query the mesh)
+    bone_sdf: dict  #: {bone index: BoneSDF} (host; keeps the volumes alive)
     bone_names: list
     params: list  #: SimParams per world (host record only; kernels read the world_* arrays)
     world_names: list  #: host labels

@@ -49,6 +49,9 @@ class SweepSettings:
     approach_step_deg: float = 10.0  #: rest pose -> first frame in steps of at most this
     capture: bool = True  #: replay each window from a captured graph (False: launch it kernel by kernel)
     clearance_max: float = 0.01  #: [m] clearances are measured up to this distance from a bone
+    collision: str = "sdf"  #: bone contacts query "sdf" (narrow-band sampled, cached) or "mesh" (exact)
+    sdf_voxel: float = 5.0e-4  #: [m] voxel of the bones' narrow-band SDFs
+    bone_cache: str | None = ".warpmuscle_cache/bones"  #: where the bones' SDFs are cached (None: not on disk)
 
     def __post_init__(self):
         if not self.dt > 0:
