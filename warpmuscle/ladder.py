@@ -355,7 +355,7 @@ def _ok_status(label):
 def _sweep_poses(scene, sweep, angles=None):
     sw = scene.sweeps[sweep]
     a = sw.angles if angles is None else angles
-    return sw, a, scene.skeleton.poses({sw.joint: a}), scene.skeleton.poses()
+    return sw, a, scene.skeleton.poses(scene.sweep_q(sweep, a)), scene.skeleton.poses()
 
 
 def _frames(setup, fib, label, sweep, sw, angles, *, nodes, contours, centre, origin, insertion, surf, volume,
@@ -500,8 +500,9 @@ def surface_frames(scene, sweep, worlds, settings, device=None, progress=None, a
     model, order = build_scene_model(resolve_bones(scene), [(s, None, p, lab) for s, _, p, lab in worlds],
                                      device=device)
     frames = poses_array(poses, order)
-    app = approach_angles(float(angles[0]), settings.approach_step_deg)
-    approach = poses_array(scene.skeleton.poses({sw.joint: app}), order)
+    start = scene.mesh_pose.get(sw.joint, 0.0)
+    app = start + approach_angles(float(angles[0]) - start, settings.approach_step_deg)
+    approach = poses_array(scene.skeleton.poses(scene.sweep_q(sweep, app)), order)
     res = run_sweep(model, frames, settings, approach_poses=approach, angles=angles, progress=progress)
     out = []
     for w, (setup, fib, _, label) in enumerate(worlds):
