@@ -1,153 +1,516 @@
-"""Accuracy against speed: the moment arms of one muscle and sweep across settings of dt, substeps,
-integrator, n_fibres, n_slices and surface-mesh resolution, each against the finest setting.
+"""Convergence of the fibres, one factor at a time (``warpmuscle bench accuracy``).
 
-Every setting is a full study of that muscle and sweep (preprocess, simulate, lines) timed end to
-end. Errors (cm): ``fibres_vs_finest`` is the RMS over frames of the fibres' mean moment arm
-against the finest setting's; ``line_vs_own_fibres`` is the RMS error of the fibre_centroid line
-against the setting's own fibres (the study's metric); ``line_vs_finest`` the same line against the
-finest fibres. Moment arms by the virtual-work method (smooth, no finite-difference noise) and by
-the thesis's finite differences + polynomial (``*_fd`` keys).
+Each *factor* (time step, settle tolerance, fibre count, slice count, surface mesh resolution,
+stiffness scale) is varied alone over its values while every other setting stays at the default;
+each row is compared with the **finest value of that factor only** (smallest dt, tightest settle
+tolerance, most fibres, most slices, finest mesh, stiffest springs). The quantity is the fibres'
+mean moment arm: every simulated fibre's length along the sweep, its tendon-excursion moment arm
+``r = -dL/dq`` by finite differences smoothed with the thesis's 4th-degree polynomial
+(:func:`warpmuscle.lines.moment_arm_fd`, :func:`warpmuscle.lines.smooth_poly`), averaged over the
+fibres; a row's error is the RMS over the sweep's frames of its difference from the finest row [cm].
+A factor is *converged* at a value when every muscle's error there is under 0.1 cm.
+
+The moment arms are computed here from the fibre nodes themselves, so the study does not depend
+on the action-line code. Every cell (one scene at one setting) is a simulation of all the scene's
+chosen muscles through their sweeps; cells shared between factors (the all-defaults cell) run
+once. Cells are written to ``<output>/accuracy_cells.json`` as they finish, keyed by the setting
+and the code revision, so an interrupted study resumes where it stopped and a rerun at another
+revision starts afresh.
+
+What each factor changes:
+
+- ``dt``: the sweep's time step; the substep counts (minimum per frame, maximum, settle window)
+  are scaled so that the *physical* times stay those of the default.
+- ``settle``: a multiplier of every settle tolerance :class:`~warpmuscle.sim.sweep.SweepSettings`
+  has (``settle_speed``, and ``settle_length`` where it exists); ``0.1`` is issue 11's
+  "ten times tighter" check.
+- ``n_fibres`` / ``n_slices``: the preprocessing of every muscle (a muscle whose scene default is
+  not 20 slices gets the value scaled by its default / 20, at least 3).
+- ``mesh``: generated scenes (``[builder] n_around x n_along``); real meshes are decimated
+  (``fast_simplification``) or subdivided at the midpoints (``trimesh``), a face-count ratio.
+- ``stiffness``: a multiplier of every spring stiffness (``stiffness_frequency x sqrt(s)`` when the
+  stiffness is mass-normalised, else ``stiffness_scale x s``). Not a discretisation: its row shows
+  the sensitivity to a physical parameter, against the stiffest.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import tempfile
 import time
 
 import numpy as np
 
-from ..sim import SimParams
-from ..sim.sweep import SweepSettings
+__all__ = ["FACTORS", "factor_values", "cells_for", "fibre_moment_arms", "convergence_table", "summary", "run",
+           "figure", "format_table", "TOLERANCE_CM", "SETTLE_CHECK_CM"]
 
-__all__ = ["SETTINGS", "run", "figure"]
+TOLERANCE_CM = 0.1  #: a factor is converged where every muscle is within this of its finest value
+SETTLE_CHECK_CM = 0.05  #: issue 11 item 1: a 10x tighter settle tolerance moves no muscle more than this
 
-# one-at-a-time variations around the base setting; "finest" combines the finest of every axis
-BASE = {"dt": 1e-4, "min_substeps": 200, "integrator": "semi_implicit", "n_fibres": 100, "n_slices": 20,
-        "n_around": 24, "n_along": 48}
-AXES = {
-    "dt": [5e-5, 2e-4],
-    "min_substeps": [100, 400],
-    "integrator": ["xpbd"],
-    "n_fibres": [25, 49],
-    "n_slices": [10, 30],
-    "mesh": [(16, 32), (32, 64)],
+#: factor -> (values coarse to fine, index of the default); "mesh" depends on the scene (MESH_VALUES)
+FACTORS = {
+    "dt": ([2e-4, 1e-4, 5e-5, 2.5e-5], 1),
+    "settle": ([3.0, 1.0, 0.3, 0.1], 1),
+    "n_fibres": ([25, 50, 100, 200], 2),
+    "n_slices": ([10, 20, 30, 40], 1),
+    "mesh": (None, None),
+    "stiffness": ([0.5, 1.0, 2.0, 4.0], 1),
 }
-FINEST = {"dt": 5e-5, "min_substeps": 400, "integrator": "semi_implicit", "n_fibres": 100, "n_slices": 30,
-          "n_around": 32, "n_along": 64}
+#: generated scenes: (n_around, n_along); real meshes: face-count ratio to the original
+MESH_VALUES = {"generated": ([(16, 32), (24, 48), (32, 64), (48, 96)], 1), "real": ([0.25, 0.5, 1.0, 4.0], 2)}
+#: --quick keeps these value indices (coarsest, default, finest)
+QUICK_KEEP = {"dt": [0, 1, 3], "settle": [0, 1, 3], "n_fibres": [0, 2, 3], "n_slices": [0, 1, 3],
+              "mesh": [0, 1, 3], "stiffness": [0, 1, 3]}
+
+#: the scenes and muscles of the study; None = every muscle of the scene
+STUDY = {"lhdl_hip": None, "lower_limb": None}
+QUICK_STUDY = {"lhdl_hip": ("psoas", "iliacus"), "lower_limb": ("psoas_r", "iliacus_r", "recfem_r")}
 
 
-def SETTINGS(quick: bool = False) -> list[dict]:
-    out = [("base", dict(BASE)), ("finest", dict(FINEST))]
-    for axis, values in AXES.items():
-        for v in values[:1] if quick else values:
-            s = dict(BASE)
-            if axis == "mesh":
-                s["n_around"], s["n_along"] = v
-                label = f"mesh {v[0]}x{v[1]}"
-            else:
-                s[axis] = v
-                label = f"{axis}={v}"
-            if axis == "integrator":
-                s["dt"] = 1e-3  # XPBD's point: ten times the explicit step
-                label = "xpbd dt=1e-3"
-            out.append((label, s))
+def _generated(scene) -> bool:
+    return all(scene.muscle(m).generator is not None for m in scene.muscles)
+
+
+def factor_values(factor: str, scene=None, quick: bool = False) -> tuple[list, int]:
+    """(values coarse to fine, index of the default value) of ``factor`` (``scene`` for ``mesh``)."""
+    if factor == "mesh":
+        vals, d = MESH_VALUES["generated" if scene is None or _generated(scene) else "real"]
+    else:
+        vals, d = FACTORS[factor]
+    vals = list(vals)
+    if quick:
+        keep = QUICK_KEEP[factor]
+        d = keep.index(d) if d in keep else d
+        vals = [vals[k] for k in keep]
+    return vals, d
+
+
+def _default_setting(scene) -> dict:
+    vals, d = factor_values("mesh", scene)
+    return {"dt": None, "settle": 1.0, "n_fibres": None, "n_slices": None, "mesh": vals[d], "stiffness": 1.0}
+
+
+def cells_for(scene, quick: bool = False) -> list[tuple[str, object, dict]]:
+    """Every (factor, value, setting) of one scene; ``setting`` holds all six factors (None = the
+    scene's / package's default)."""
+    out = []
+    for factor in FACTORS:
+        vals, d = factor_values(factor, scene, quick)
+        for k, v in enumerate(vals):
+            s = _default_setting(scene)
+            if k != d:
+                s[factor] = v
+            out.append((factor, v, s))
     return out
 
 
-def _run_setting(setting: dict, muscle: str, sweep: str, step_deg: float, cache_dir: str):
+def _key(scene_name, setting, muscles, step_deg, revision) -> str:
+    return json.dumps({"scene": scene_name, "setting": {k: v for k, v in setting.items()}, "muscles": muscles,
+                       "step_deg": step_deg, "revision": revision}, sort_keys=True, default=str)
+
+
+# ----------------------------------------------------------------------------- the quantity
+
+
+def fibre_moment_arms(fibre_nodes, angles) -> np.ndarray:
+    """Mean over fibres of each fibre's tendon-excursion moment arm [m], (F,).
+
+    ``fibre_nodes`` (F, S, n_fibres, 3) [m]; each fibre's length is its polyline through its S
+    nodes; ``r = -dL/dq`` by finite differences, smoothed with a 4th-degree polynomial in the
+    angle (the thesis's "Poly"), then averaged over the fibres."""
+    from ..lines import moment_arm_fd, smooth_poly
+
+    nodes = np.asarray(fibre_nodes, float)
+    lengths = np.linalg.norm(np.diff(nodes, axis=1), axis=-1).sum(axis=1)  # (F, n_fibres)
+    return smooth_poly(moment_arm_fd(lengths, angles), angles).mean(axis=1)
+
+
+def _rms_cm(a, b) -> float:
+    return float(100 * np.sqrt(np.nanmean((np.asarray(a, float) - np.asarray(b, float)) ** 2)))
+
+
+# ----------------------------------------------------------------------------- one cell
+
+
+def sweep_settings(base, setting: dict):
+    """``base`` SweepSettings with the setting's dt (substep counts scaled to keep physical times)
+    and settle multiplier applied to every settle tolerance field it has."""
+    kw = {}
+    dt = setting.get("dt")
+    if dt is not None and dt != base.dt:
+        r = base.dt / dt
+        kw["dt"] = dt
+        kw["min_substeps"] = max(1, int(round(base.min_substeps * r)))
+        ci = getattr(base, "contact_interval", 1)
+        step = 2 * ci
+        window = max(step, int(round(base.check_interval * r / step)) * step)
+        kw["check_interval"] = window
+        kw["max_substeps"] = max(kw["min_substeps"], int(round(base.max_substeps * r)))
+    f = setting.get("settle", 1.0)
+    if f != 1.0:
+        for name in ("settle_speed", "settle_length", "settle_residual"):
+            if hasattr(base, name) and getattr(base, name) is not None:
+                kw[name] = getattr(base, name) * f
+    return dataclasses.replace(base, **kw)
+
+
+def sim_params(base, setting: dict):
+    """``base`` SimParams with every spring's stiffness multiplied by the setting's ``stiffness``."""
+    s = setting.get("stiffness", 1.0)
+    if s == 1.0:
+        return base
+    if getattr(base, "stiffness_frequency", None) is not None:
+        return dataclasses.replace(base, stiffness_frequency=base.stiffness_frequency * float(np.sqrt(s)))
+    return dataclasses.replace(base, stiffness_scale=base.stiffness_scale * s)
+
+
+class _Scenes:
+    """The scene at each mesh resolution (bones shared), loaded once."""
+
+    def __init__(self, name, step_deg, workdir):
+        self.name, self.step_deg, self.workdir = name, step_deg, workdir
+        self._cache = {}
+
+    def _overrides(self, scene0=None):
+        from ..scene import load_scene
+
+        base = scene0 or load_scene(self.name)
+        return {f"sweeps.{s}.step_deg": self.step_deg for s in base.sweeps} if self.step_deg else {}
+
+    def get(self, mesh):
+        from ..scene import load_scene
+
+        key = json.dumps(mesh)
+        if key in self._cache:
+            return self._cache[key]
+        over = self._overrides()
+        base = _load_base(self)
+        vals, d = factor_values("mesh", base)
+        if mesh == vals[d]:
+            sc = base
+        elif _generated(base):
+            sc = load_scene(self.name, {**over, "builder.n_around": int(mesh[0]), "builder.n_along": int(mesh[1])})
+        else:
+            extra = {}
+            for m in base.muscles:
+                path = os.path.join(self.workdir, f"{self.name}_{m}_mesh{mesh:g}.stl")
+                _write_resampled(base.muscle_mesh(m), float(mesh), path)
+                extra[f"muscles.{m}.mesh"] = path
+                extra[f"muscles.{m}.units"] = "m"
+            sc = load_scene(self.name, {**over, **extra})
+            # the bones are the same files: reuse the loaded ones
+            if hasattr(base, "_bone_cache") and hasattr(sc, "_bone_cache"):
+                sc._bone_cache.update(base._bone_cache)
+        self._cache[key] = sc
+        return sc
+
+
+def _write_resampled(mesh, ratio: float, path: str) -> None:
+    """Write ``mesh`` [m] with about ``ratio`` x its faces: decimated (ratio < 1) or midpoint-
+    subdivided (ratio 4, 16, ...) as STL."""
+    import trimesh
+
+    V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
+    if ratio < 1:
+        import fast_simplification
+
+        V, F = fast_simplification.simplify(V.astype(np.float32), F.astype(np.int32), target_reduction=1 - ratio)
+        V, F = np.asarray(V, float), np.asarray(F, np.int64)
+    else:
+        while ratio >= 4 - 1e-9:
+            V, F = trimesh.remesh.subdivide(V, F)
+            ratio /= 4
+    trimesh.Trimesh(V, F, process=True).export(path)
+
+
+def _fibres(scene, muscles, setting, cache_dir):
+    from ..preprocess import preprocess
+    from ..setup import resolve_muscle
+
+    out = {}
+    for m in muscles:
+        su = resolve_muscle(scene, m)
+        p = su.params
+        kw = {}
+        if setting.get("n_fibres") is not None:
+            kw["n_fibres"] = int(setting["n_fibres"])
+        if setting.get("n_slices") is not None:
+            kw["n_slices"] = max(3, int(round(setting["n_slices"] * p.n_slices / 20)))
+        out[m] = preprocess(su.mesh, {"ids": su.origin_ids}, {"ids": su.insertion_ids},
+                            dataclasses.replace(p, **kw) if kw else p, cache_dir=cache_dir)
+    return out
+
+
+def run_cell(scene, muscles, setting: dict, cache_dir: str, sweep_base=None, sim_base=None) -> dict:
+    """Simulate ``muscles`` of ``scene`` through every sweep they cross at ``setting``; returns
+    {"wall_s", "settings", "rows": {"muscle/sweep": {...}}} with the fibre mean moment arm [m] per frame."""
+    from ..sim import SimParams
+    from ..sim.sweep import SweepSettings
+    from ..simulate import simulate_sweep
+
+    t0 = time.perf_counter()
+    settings = sweep_settings(sweep_base or SweepSettings(), setting)
+    params = sim_params(sim_base or SimParams(), setting)
+    fibres = _fibres(scene, muscles, setting, cache_dir)
+    pre_s = time.perf_counter() - t0
+    rows = {}
+    for sw in scene.sweeps:
+        crossing = {m: f for m, f in fibres.items() if scene.crosses(m, sw)}
+        if not crossing:
+            continue
+        for fr in simulate_sweep(scene, sw, crossing, {"default": params}, settings):
+            f = fibres[fr.muscle]
+            row = {"angles_deg": np.rad2deg(fr.angles).tolist(), "diverged": bool(fr.status["diverged"]),
+                   "n_fibres": int(f.n_fibres), "n_slices": int(f.n_slices),
+                   "surface_vertices": int(fr.surface.shape[1]),
+                   "steps_per_frame": float(np.mean(fr.steps)), "settled_frames": int(np.sum(fr.settled)),
+                   "frames": int(len(fr.angles)),
+                   "volume_change": float(np.max(np.abs(fr.volume / fr.rest_volume - 1)))}
+            for name in ("residual", "clearance_fibres"):
+                v = getattr(fr, name, None)
+                if v is not None:
+                    row[f"max_{name}" if name == "residual" else f"min_{name}"] = \
+                        float(np.max(v) if name == "residual" else np.min(v))
+            row["fibre_moment_arm_m"] = (None if row["diverged"]
+                                         else fibre_moment_arms(fr.fibre_nodes, fr.angles).tolist())
+            rows[f"{fr.muscle}/{sw}"] = row
+    return {"wall_s": time.perf_counter() - t0, "preprocess_s": pre_s,
+            "settings": {"dt": settings.dt, "min_substeps": settings.min_substeps,
+                         "max_substeps": settings.max_substeps, "check_interval": settings.check_interval,
+                         **{k: getattr(settings, k) for k in ("settle_speed", "settle_length") if hasattr(settings, k)},
+                         "stiffness_frequency": params.stiffness_frequency, "stiffness_scale": params.stiffness_scale},
+            "rows": rows}
+
+
+# ----------------------------------------------------------------------------- the table
+
+
+def convergence_table(cells: list[dict]) -> list[dict]:
+    """One row per (scene, factor, value, muscle/sweep): the RMS difference [cm] of the fibre mean
+    moment arm from the same factor's finest value. ``cells``: dicts with scene, factor, value,
+    finest (bool), default (bool), result (from :func:`run_cell`)."""
+    out = []
+    groups = {}
+    for c in cells:
+        groups.setdefault((c["scene"], c["factor"]), []).append(c)
+    for (scene, factor), cs in groups.items():
+        fin = next(c for c in cs if c["finest"])
+        for c in cs:
+            for ms, r in c["result"]["rows"].items():
+                ref = fin["result"]["rows"].get(ms)
+                ok = (ref is not None and r["fibre_moment_arm_m"] is not None
+                      and ref["fibre_moment_arm_m"] is not None)
+                out.append({"scene": scene, "factor": factor, "value": c["value"], "default": c["default"],
+                            "finest": c["finest"], "muscle_sweep": ms,
+                            "vs_finest_cm": _rms_cm(r["fibre_moment_arm_m"], ref["fibre_moment_arm_m"]) if ok else None,
+                            "diverged": r["diverged"], "wall_s": c["result"]["wall_s"],
+                            "steps_per_frame": r["steps_per_frame"], "settled_frames": r["settled_frames"],
+                            "frames": r["frames"], "volume_change": r["volume_change"],
+                            "n_fibres": r["n_fibres"], "n_slices": r["n_slices"],
+                            "surface_vertices": r["surface_vertices"]})
+    return out
+
+
+def summary(rows: list[dict]) -> list[dict]:
+    """Per (scene, factor): the worst muscle's error at each value, whether the default is
+    converged, and the coarsest value from which every finer value is within TOLERANCE_CM."""
+    out = []
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["scene"], r["factor"]), []).append(r)
+    for (scene, factor), rs in groups.items():
+        values = []
+        for r in rs:
+            if not any(v == r["value"] for v in values):
+                values.append(r["value"])
+        worst = {}
+        for v in values:
+            errs = [r["vs_finest_cm"] for r in rs if r["value"] == v]
+            worst[json.dumps(v)] = (None if any(e is None for e in errs) else max(errs))
+        default = next(r["value"] for r in rs if r["default"])
+        wd = worst[json.dumps(default)]
+        supported = None
+        for k in range(len(values)):
+            tail = [worst[json.dumps(v)] for v in values[k:]]
+            if all(e is not None and e < TOLERANCE_CM for e in tail):
+                supported = values[k]
+                break
+        finer = [v for v in values if values.index(v) > values.index(default)]
+        out.append({"scene": scene, "factor": factor, "values": values, "worst_cm": worst, "default": default,
+                    "default_worst_cm": wd, "default_converged": wd is not None and wd < TOLERANCE_CM,
+                    "coarsest_converged": supported,
+                    "finest": values[-1], "converged_anywhere": supported is not None and supported != values[-1],
+                    "finer_than_default": finer})
+    return out
+
+
+def settle_check(rows: list[dict]) -> dict:
+    """Issue 11 item 1: the default settle tolerance against ten times tighter, per muscle [cm]."""
+    per = {f"{r['scene']}:{r['muscle_sweep']}": r["vs_finest_cm"] for r in rows
+           if r["factor"] == "settle" and r["default"]}
+    has_tight = any(r["factor"] == "settle" and r["finest"] and r["value"] == 0.1 for r in rows)
+    vals = [v for v in per.values() if v is not None]
+    return {"tighter_by": 10 if has_tight else None, "per_muscle_cm": per, "max_cm": max(vals) if vals else None,
+            "limit_cm": SETTLE_CHECK_CM, "passed": bool(vals) and has_tight and max(vals) <= SETTLE_CHECK_CM}
+
+
+def _fmt_value(factor, v):
+    if factor == "mesh":
+        return f"{v[0]}x{v[1]}" if isinstance(v, (list, tuple)) else f"x{v:g} faces"
+    if factor == "dt":
+        return f"{v:.3g} s"
+    if factor in ("settle", "stiffness"):
+        return f"x{v:g}"
+    return str(v)
+
+
+def format_table(res: dict) -> str:
+    """The convergence table as text: per scene and factor, each value's error per muscle and the worst."""
+    lines = []
+    for scene in res["scenes"]:
+        rows = [r for r in res["rows"] if r["scene"] == scene]
+        ms = sorted({r["muscle_sweep"] for r in rows})
+        lines.append(f"{scene} (fibre mean moment arm, RMS over the sweep vs the factor's finest value, cm; "
+                     f"step {res['step_deg'][scene]} deg)")
+        head = f"  {'factor':10s} {'value':>12s} {'wall s':>7s} {'steps':>6s}  " + " ".join(f"{m[:14]:>14s}" for m in ms) + "   worst"
+        lines.append(head)
+        for s in [s for s in res["summary"] if s["scene"] == scene]:
+            for v in s["values"]:
+                rv = [r for r in rows if r["factor"] == s["factor"] and r["value"] == v]
+                if not rv:
+                    continue
+                by = {r["muscle_sweep"]: r for r in rv}
+                errs = " ".join(f"{by[m]['vs_finest_cm']:14.3f}" if m in by and by[m]["vs_finest_cm"] is not None
+                                else f"{'DIVERGED' if m in by and by[m]['diverged'] else '-':>14s}" for m in ms)
+                w = s["worst_cm"][json.dumps(v)]
+                tag = (" default" if v == s["default"] else "") + (" finest" if v == s["finest"] else "")
+                lines.append(f"  {s['factor']:10s} {_fmt_value(s['factor'], v):>12s} {rv[0]['wall_s']:7.1f} "
+                             f"{np.mean([r['steps_per_frame'] for r in rv]):6.0f}  {errs}   "
+                             + ("-" if w is None else f"{w:.3f}") + tag)
+        lines.append("")
+    lines.append(f"converged within {TOLERANCE_CM} cm of the finest value (every muscle):")
+    for s in res["summary"]:
+        c = s["coarsest_converged"]
+        wd = "-" if s["default_worst_cm"] is None else f"{s['default_worst_cm']:.3f}"
+        verdict = "default converged" if s["default_converged"] else f"default NOT converged ({wd} cm)"
+        sup = (f"supports {_fmt_value(s['factor'], c)}" if c is not None and c != s["finest"] else
+               "no coarser value is converged (only the finest itself)")
+        lines.append(f"  {s['scene']:10s} {s['factor']:10s} {verdict}; {sup}")
+    sc = res["settle_check"]
+    if sc["max_cm"] is not None:
+        lines.append(f"settle tolerance 10x tighter moves the fibre mean moment arm by at most {sc['max_cm']:.3f} cm "
+                     f"(limit {SETTLE_CHECK_CM} cm): {'PASSED' if sc['passed'] else 'FAILED'}")
+    lines.append("defaults these numbers support: " + ", ".join(
+        f"{k}={_fmt_value(k.split(':')[1], v)}" for k, v in res["supported_defaults"].items()))
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float | None = None,
+        output: str = "bench", cache_dir: str = ".warpmuscle_cache", sweep_base=None, sim_base=None,
+        factors=None, log=print) -> dict:
+    """The convergence study. ``scenes`` {name: muscles or None}; ``step_deg`` the sweep step per
+    scene (default: 20 with ``quick``, else the scene's own); ``sweep_base`` / ``sim_base`` the
+    SweepSettings / SimParams every factor varies around (default: the package's). Cells are
+    saved to ``<output>/accuracy_cells.json`` as they finish and reused on a rerun at the same
+    code revision."""
+    from ..h5.common import git_revision
+
+    scenes = dict(scenes or (QUICK_STUDY if quick else STUDY))
+    if not isinstance(step_deg, dict):
+        step_deg = {s: (step_deg if step_deg is not None else (20.0 if quick else None)) for s in scenes}
+    rev = git_revision()
+    os.makedirs(output, exist_ok=True)
+    store_path = os.path.join(output, "accuracy_cells.json")
+    store = {}
+    if os.path.exists(store_path):
+        try:
+            with open(store_path) as fh:
+                store = json.load(fh)
+        except (OSError, ValueError):
+            store = {}
+    workdir = tempfile.mkdtemp(prefix="wm_accuracy_")
+    cells = []
+    t_run = time.perf_counter()
+    for name, muscles in scenes.items():
+        S = _Scenes(name, step_deg[name], workdir)
+        base = _load_base(S)
+        muscles = list(muscles or base.muscles)
+        step_deg[name] = step_deg[name] or {s: float(np.rad2deg(np.ptp(w.angles) / max(1, len(w.angles) - 1)))
+                                            for s, w in base.sweeps.items()}
+        plan = [c for c in cells_for(base, quick) if factors is None or c[0] in factors]
+        vals_of = {f: factor_values(f, base, quick) for f in FACTORS}
+        for factor, value, setting in plan:
+            key = _key(name, setting, muscles, step_deg[name], rev)
+            vals, d = vals_of[factor]
+            if key in store:
+                res = store[key]
+                how = "reused"
+            else:
+                sc = S.get(setting["mesh"])
+                res = run_cell(sc, muscles, setting, cache_dir, sweep_base, sim_base)
+                res["revision"] = rev
+                store[key] = res
+                _atomic_json(store, store_path)
+                how = f"{res['wall_s']:.0f} s"
+            cells.append({"scene": name, "factor": factor, "value": value, "finest": value == vals[-1],
+                          "default": value == vals[d], "result": res})
+            log(f"  {name} {factor}={_fmt_value(factor, value)}: {how} "
+                f"(total {time.perf_counter() - t_run:.0f} s)")
+    rows = convergence_table(cells)
+    summ = summary(rows)
+    supported = {}
+    for f in FACTORS:
+        ss = [s for s in summ if s["factor"] == f]
+        for s in ss:
+            supported[f"{s['scene']}:{f}"] = s["coarsest_converged"]
+    return {"quick": quick, "scenes": list(scenes), "muscles": {n: list(m or []) for n, m in scenes.items()},
+            "step_deg": step_deg, "revision": rev, "tolerance_cm": TOLERANCE_CM, "rows": rows, "summary": summ,
+            "settle_check": settle_check(rows), "supported_defaults": supported,
+            "cells": [{k: c[k] for k in ("scene", "factor", "value", "finest", "default")} | {
+                "settings": c["result"]["settings"], "wall_s": c["result"]["wall_s"]} for c in cells],
+            "cells_file": store_path}
+
+
+def _load_base(S: _Scenes):
     from ..scene import load_scene
-    from ..study import StudyConfig, run_study
 
-    over = {f"muscles.{muscle}.n_fibres": setting["n_fibres"], f"muscles.{muscle}.n_slices": setting["n_slices"],
-            "builder.n_around": setting["n_around"], "builder.n_along": setting["n_along"],
-            f"sweeps.{sweep}.step_deg": step_deg}
-    scene = load_scene("lower_limb", over)
-    cfg = StudyConfig(muscles=(muscle,), sweeps=(sweep,), thresholds_deg=(3,), cache_dir=cache_dir,
-                      sim=SimParams(),
-                      sweep=dataclasses.replace(SweepSettings(), dt=setting["dt"], integrator=setting["integrator"],
-                                                min_substeps=setting["min_substeps"],
-                                                max_substeps=max(1500, setting["min_substeps"])))
-    t = time.perf_counter()
-    res = run_study(scene, cfg)
-    wall = time.perf_counter() - t
-    a = res.analyses.get((muscle, sweep))
-    fr = res.frames[(muscle, sweep)]
-    if a is None:
-        return {"wall_s": wall, "diverged": True, "status": fr.status}
-    return {"wall_s": wall, "diverged": False, "angles": a.angles,
-            "fibres_vw": a.moment_arms["fibres"]["virtual_work"].mean(axis=1),
-            "fibres_fd": a.moment_arms["fibres"]["fd_poly"].mean(axis=1),
-            "line_vw": a.moment_arms["fibre_centroid"]["virtual_work"][:, 0],
-            "line_fd": a.moment_arms["fibre_centroid"]["fd_poly"][:, 0],
-            "volume_error": float(np.abs(fr.volume / fr.rest_volume - 1).max()),
-            "steps": int(fr.steps.sum())}
+    if "base" not in S._cache:
+        S._cache["base"] = load_scene(S.name, S._overrides())
+    return S._cache["base"]
 
 
-def _rms_cm(a, b):
-    return float(100 * np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
+def _atomic_json(obj, path):
+    from . import save_json
 
-
-def run(quick: bool = False, muscle: str = "psoas_r", sweep: str = "hip_flexion", step_deg: float = 10.0,
-        cache_dir: str = ".warpmuscle_cache", log=print) -> dict:
-    rows = []
-    results = {}
-    for label, s in SETTINGS(quick):
-        t0 = time.perf_counter()
-        r = _run_setting(s, muscle, sweep, step_deg, cache_dir)
-        # the first run of a setting includes preprocessing; rerun once for the time from the cache
-        r2 = _run_setting(s, muscle, sweep, step_deg, cache_dir)
-        r["wall_s"] = r2["wall_s"]
-        results[label] = r
-        log(f"  {label:18s} {r['wall_s']:6.1f} s {'DIVERGED' if r['diverged'] else ''} ({time.perf_counter() - t0:.0f} s)")
-    ref = results["finest"]
-    for label, s in SETTINGS(quick):
-        r = results[label]
-        row = {"setting": label, **s, "wall_s": r["wall_s"], "diverged": r["diverged"]}
-        if not r["diverged"] and not ref["diverged"]:
-            row.update({
-                "fibres_vs_finest_cm": _rms_cm(r["fibres_vw"], ref["fibres_vw"]),
-                "fibres_vs_finest_fd_cm": _rms_cm(r["fibres_fd"], ref["fibres_fd"]),
-                "line_vs_own_fibres_cm": _rms_cm(r["line_vw"], r["fibres_vw"]),
-                "line_vs_finest_cm": _rms_cm(r["line_vw"], ref["fibres_vw"]),
-                "volume_error": r["volume_error"], "steps": r["steps"]})
-        rows.append(row)
-    ok = [r for r in rows if "fibres_vs_finest_cm" in r and r["setting"] != "finest"]
-    within = [r for r in ok if r["fibres_vs_finest_cm"] < 0.1]
-    cheapest = min(within, key=lambda r: r["wall_s"]) if within else None
-    return {"muscle": muscle, "sweep": sweep, "step_deg": step_deg, "rows": rows,
-            "cheapest_within_0.1cm": cheapest["setting"] if cheapest else None,
-            "reference": "finest setting: " + ", ".join(f"{k}={v}" for k, v in FINEST.items())}
-
-
-def pareto(points) -> list[int]:
-    """Indices of the (time, error) points on the lower-left Pareto front."""
-    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
-    front, best = [], np.inf
-    for i in order:
-        if points[i][1] < best:
-            front.append(i)
-            best = points[i][1]
-    return front
+    tmp = path + ".tmp"
+    save_json(obj, tmp)
+    os.replace(tmp, path)
 
 
 def figure(res: dict):
+    """One panel per factor: the worst muscle's error against the factor's value, per scene, with
+    the 0.1 cm line."""
     from ..plots import _figure
 
-    fig = _figure(figsize=(9, 6), layout="constrained")
-    ax = fig.add_subplot(1, 1, 1)
-    rows = [r for r in res["rows"] if "fibres_vs_finest_cm" in r and r["setting"] != "finest"]
-    pts = [(r["wall_s"], max(r["fibres_vs_finest_cm"], 1e-4)) for r in rows]
-    for (t, e), r in zip(pts, rows):
-        ax.scatter(t, e, s=30)
-        ax.annotate(r["setting"], (t, e), fontsize=7, xytext=(3, 3), textcoords="offset points")
-    front = pareto(pts)
-    fp = sorted(pts[i] for i in front)
-    ax.plot([p[0] for p in fp], [p[1] for p in fp], "k--", lw=1, label="Pareto front")
-    ax.axhline(0.1, color="r", lw=0.8, ls=":", label="0.1 cm")
-    ax.set_yscale("log")
-    ax.set_xlabel("Wall time of the study of this muscle and sweep (s)")
-    ax.set_ylabel("Fibres' moment-arm error vs finest (cm, RMS)")
-    ax.set_title(f"Accuracy against speed: {res['muscle']}, {res['sweep']} "
-                 f"(cheapest within 0.1 cm: {res['cheapest_within_0.1cm']})", fontsize=10)
-    ax.legend(fontsize=8)
+    facs = list(FACTORS)
+    fig = _figure(figsize=(12, 7), layout="constrained")
+    axes = fig.subplots(2, 3).ravel()
+    for ax, f in zip(axes, facs):
+        for s in [s for s in res["summary"] if s["factor"] == f]:
+            xs = list(range(len(s["values"])))
+            ys = [s["worst_cm"][json.dumps(v)] for v in s["values"]]
+            ys = [np.nan if y is None else max(y, 1e-4) for y in ys]
+            ax.plot(xs, ys, "o-", label=s["scene"])
+            ax.set_xticks(xs, [_fmt_value(f, v) for v in s["values"]], fontsize=7)
+        ax.axhline(TOLERANCE_CM, color="r", lw=0.8, ls=":", label=f"{TOLERANCE_CM} cm")
+        ax.set_yscale("log")
+        ax.set_title(f, fontsize=10)
+        ax.set_ylabel("worst muscle vs finest (cm, RMS)", fontsize=8)
+        ax.legend(fontsize=7)
+    fig.suptitle("Convergence one factor at a time: fibres' mean moment arm", fontsize=11)
     return fig
