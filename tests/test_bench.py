@@ -3,12 +3,11 @@
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco")
-
 
 def test_stability_map_marks_divergence_above_the_explicit_bound():
     """On a 2 x 2 map, semi-implicit Euler diverges only where dt exceeds the explicit bound, and
     XPBD at the same dt does not."""
+    pytest.importorskip("mujoco")
     from warpmuscle.bench.stability import integrator_map
 
     res = integrator_map(steps=80, dts=[5e-5, 2e-3], freqs=[1000.0, 3000.0], n_fibres=9, log=lambda *a: None)
@@ -19,18 +18,11 @@ def test_stability_map_marks_divergence_above_the_explicit_bound():
     assert not np.array(res["xpbd"]).any()
 
 
-def test_pareto_front():
-    """The Pareto front keeps the points no other point beats in both time and error."""
-    from warpmuscle.bench.accuracy import pareto
-
-    pts = [(1, 5), (2, 3), (3, 4), (4, 1), (5, 2)]
-    assert sorted(pareto(pts)) == [0, 1, 3]
-
-
 def test_bench_command_writes_json_with_machine_facts(tmp_path):
     """`warpmuscle bench scaling --quick` writes its JSON (machine, versions, command) and chart."""
     import json
 
+    pytest.importorskip("mujoco")
     from warpmuscle.cli import main
 
     from warpmuscle.bench.scaling import figure
@@ -47,3 +39,143 @@ def test_bench_command_writes_json_with_machine_facts(tmp_path):
     np.testing.assert_allclose(curve.get_xdata(), [1, 2, 4])
     np.testing.assert_allclose(curve.get_ydata(), [r["per_muscle_s"] for r in data["muscles"]])
     assert len(a2.patches) == 2 * len(data["thresholds"])
+
+    assert data["peak_memory_mb"] > 0
+
+
+# ----------------------------------------------------------------------------- convergence study
+
+
+def _fake_cells(errs_by_value, factor="n_fibres", values=(25, 100, 200), default=100):
+    """Cells whose fibre moment arms differ from the finest by known constants [m]."""
+    base = np.linspace(0.01, 0.03, 5)
+    cells = []
+    for v in values:
+        off = errs_by_value[v]
+        rows = {m: {"fibre_moment_arm_m": (base + off).tolist(), "diverged": False, "steps_per_frame": 200.0,
+                    "settled_frames": 5, "frames": 5, "volume_change": 0.0, "n_fibres": 1, "n_slices": 1,
+                    "surface_vertices": 1} for m in ("a/hip", "b/hip")}
+        cells.append({"scene": "s", "factor": factor, "value": v, "finest": v == values[-1], "default": v == default,
+                      "result": {"rows": rows, "wall_s": 1.0}})
+    return cells
+
+
+def test_convergence_table_rows_against_the_finest_value_only():
+    """One row per value and muscle; the finest row has zero error, the others their constant
+    offset (RMS of a constant = the constant), and the summary names the coarsest converged value."""
+    from warpmuscle.bench.accuracy import convergence_table, summary
+
+    cells = _fake_cells({25: 0.004, 100: 0.0005, 200: 0.0})
+    rows = convergence_table(cells)
+    assert len(rows) == 3 * 2
+    got = {(r["value"], r["muscle_sweep"]): r["vs_finest_cm"] for r in rows}
+    np.testing.assert_allclose([got[(200, "a/hip")], got[(200, "b/hip")]], 0.0, atol=1e-12)
+    np.testing.assert_allclose(got[(25, "a/hip")], 0.4, rtol=1e-9)
+    np.testing.assert_allclose(got[(100, "b/hip")], 0.05, rtol=1e-9)
+    (s,) = summary(rows)
+    assert s["default_converged"] and s["coarsest_converged"] == 100 and s["converged_anywhere"]
+    # a factor converged nowhere but at its finest value says so
+    (s,) = summary(convergence_table(_fake_cells({25: 0.004, 100: 0.002, 200: 0.0})))
+    assert not s["default_converged"] and s["coarsest_converged"] == 200 and not s["converged_anywhere"]
+
+
+def test_fibre_moment_arm_is_the_tendon_excursion_of_each_fibre():
+    """Fibres wrapped on pulleys of radius R about the joint axis (S nodes on the circle, the last
+    turning with the joint): the mean moment arm equals -dL/dq of the analytic polyline length
+    (r = -dL/dq, OpenSim sign: lengthening with q gives a negative moment arm)."""
+    from warpmuscle.bench.accuracy import fibre_moment_arms
+
+    q = np.deg2rad(np.linspace(-30, 90, 26))
+    S, theta0 = 6, np.deg2rad(60)
+    radius = np.array([0.02, 0.05])
+    nodes = np.zeros((len(q), S, 2, 3))
+    want = []
+    for k, r in enumerate(radius):
+        phi = (theta0 + q)[:, None] * np.arange(S)[None] / (S - 1)  # nodes spread evenly along the wrap
+        nodes[:, :, k] = np.stack([r * np.cos(phi), r * np.sin(phi), 0 * phi], axis=-1)
+        want.append(-r * np.cos((theta0 + q) / (2 * (S - 1))))  # L = (S-1) 2 r sin((theta0+q)/(2(S-1)))
+    np.testing.assert_allclose(fibre_moment_arms(nodes, q), np.mean(want, axis=0), atol=2e-5)
+
+
+def test_factor_settings_keep_physical_times_and_scale_every_tolerance():
+    """Halving dt doubles the substep counts (same physical times); the settle multiplier scales
+    every settle tolerance; the stiffness multiplier scales every spring stiffness."""
+    import dataclasses
+
+    from warpmuscle.bench.accuracy import sim_params, sweep_settings
+    from warpmuscle.sim import SimParams
+    from warpmuscle.sim.sweep import SweepSettings
+
+    b = SweepSettings()
+    s = sweep_settings(b, {"dt": b.dt / 2})
+    assert s.dt == b.dt / 2 and s.min_substeps == 2 * b.min_substeps and s.max_substeps == 2 * b.max_substeps
+    assert s.check_interval * s.dt == pytest.approx(b.check_interval * b.dt)
+    t = sweep_settings(b, {"settle": 0.1})
+    for name in ("settle_speed", "settle_length"):
+        if hasattr(b, name):
+            assert getattr(t, name) == pytest.approx(0.1 * getattr(b, name))
+    assert t.dt == b.dt and t.min_substeps == b.min_substeps
+    p = sim_params(SimParams(), {"stiffness": 4.0})
+    assert p.stiffness_frequency == pytest.approx(2 * SimParams().stiffness_frequency)
+    q = sim_params(dataclasses.replace(SimParams(), stiffness_frequency=None), {"stiffness": 4.0})
+    assert q.stiffness_scale == pytest.approx(4 * SimParams().stiffness_scale)
+
+
+def test_accuracy_run_tiny_one_factor_resumes_from_its_cells(tmp_path):
+    """A real tiny study (one muscle, 3 frames, the stiffness factor): one row per value, the
+    finest (stiffest) row exactly zero, the others not; a rerun reuses every stored cell."""
+    pytest.importorskip("mujoco")
+    from warpmuscle.bench.accuracy import format_table, run
+
+    kw = dict(quick=True, scenes={"lower_limb": ("psoas_r",)}, step_deg=60.0, output=str(tmp_path),
+              cache_dir=str(tmp_path / "c"), factors=["stiffness"])
+    res = run(log=lambda *a: None, **kw)
+    rows = res["rows"]
+    assert [r["value"] for r in rows] == [0.5, 1.0, 4.0]
+    assert rows[-1]["finest"] and rows[-1]["vs_finest_cm"] == 0.0
+    assert all(r["vs_finest_cm"] > 0 for r in rows[:-1])
+    assert "stiffness" in format_table(res)
+    log = []
+    again = run(log=log.append, **kw)
+    assert all("reused" in line for line in log) and len(log) == 3
+    assert [r["vs_finest_cm"] for r in again["rows"]] == [r["vs_finest_cm"] for r in rows]
+
+
+# ----------------------------------------------------------------------------- peers
+
+
+def test_peers_warpmuscle_side_matches_its_own_model():
+    """The tiny peer job in warpmuscle: every frame done, volume kept, and the parameters handed
+    to PyBullet are the model's own spring stiffness and damping."""
+    from warpmuscle.bench.peers import matched_parameters, tiny_job, warp_sweep
+
+    job = tiny_job()
+    w = warp_sweep(job)
+    model = w.pop("model")
+    m = matched_parameters(model)
+    kind = np.asarray(model.spring_kind)
+    np.testing.assert_allclose(m["surface_stiffness_N_per_m"], model.spring_stiffness.numpy()[kind == 0], rtol=1e-6)
+    np.testing.assert_allclose(m["mass_kg"], model.particle_mass.numpy().sum(), rtol=1e-6)
+    assert w["frames"] == 2 and not w["exploded"] and w["volume_change_max"] < 0.01
+
+
+def test_peers_finds_a_stable_dt_below_an_exploding_one():
+    """On the tiny job PyBullet explodes at 1e-3 s and the search returns the next smaller dt,
+    whose sweep completes."""
+    pytest.importorskip("pybullet")
+    from warpmuscle.bench.peers import find_stable_dt, matched_parameters, tiny_job, warp_sweep
+
+    job = tiny_job()
+    m = matched_parameters(warp_sweep(job).pop("model"))
+    dt, tried = find_stable_dt(job, m, candidates=(1e-3, 5e-4), log=lambda *a: None)
+    assert [t["dt_s"] for t in tried] == [1e-3, 5e-4]
+    assert tried[0]["exploded"] and tried[0]["why"]
+    assert dt == 5e-4 and not tried[1]["exploded"] and tried[1]["complete"]
+    assert tried[1]["frames_done"] == 2 and tried[1]["volume_change_max"] is not None
+
+
+def test_bench_command_table_has_peers():
+    """`warpmuscle bench peers` is a row of the bench command table."""
+    from warpmuscle.cli.bench import BENCHMARKS
+
+    assert "peers" in BENCHMARKS and "accuracy" in BENCHMARKS

@@ -14,8 +14,9 @@ The moment arms are computed here from the fibre nodes themselves, so the study 
 on the action-line code. Every cell (one scene at one setting) is a simulation of all the scene's
 chosen muscles through their sweeps; cells shared between factors (the all-defaults cell) run
 once. Cells are written to ``<output>/accuracy_cells.json`` as they finish, keyed by the setting
-and the code revision, so an interrupted study resumes where it stopped and a rerun at another
-revision starts afresh.
+and a digest of the physics sources (:func:`physics_digest`; each cell also records the git
+revision it ran at), so an interrupted study resumes where it stopped and a rerun after the
+simulator, the preprocessing or a scene changed starts afresh.
 
 What each factor changes:
 
@@ -60,9 +61,6 @@ FACTORS = {
 }
 #: generated scenes: (n_around, n_along); real meshes: face-count ratio to the original
 MESH_VALUES = {"generated": ([(16, 32), (24, 48), (32, 64), (48, 96)], 1), "real": ([0.25, 0.5, 1.0, 4.0], 2)}
-#: --quick keeps these value indices (coarsest, default, finest)
-QUICK_KEEP = {"dt": [0, 1, 3], "settle": [0, 1, 3], "n_fibres": [0, 2, 3], "n_slices": [0, 1, 3],
-              "mesh": [0, 1, 3], "stiffness": [0, 1, 3]}
 
 #: the scenes and muscles of the study; None = every muscle of the scene
 STUDY = {"lhdl_hip": None, "lower_limb": None}
@@ -80,9 +78,9 @@ def factor_values(factor: str, scene=None, quick: bool = False) -> tuple[list, i
     else:
         vals, d = FACTORS[factor]
     vals = list(vals)
-    if quick:
-        keep = QUICK_KEEP[factor]
-        d = keep.index(d) if d in keep else d
+    if quick:  # the coarsest, the default and the finest value
+        keep = sorted({0, d, len(vals) - 1})
+        d = keep.index(d)
         vals = [vals[k] for k in keep]
     return vals, d
 
@@ -104,6 +102,30 @@ def cells_for(scene, quick: bool = False) -> list[tuple[str, object, dict]]:
                 s[factor] = v
             out.append((factor, v, s))
     return out
+
+
+#: the sources whose content decides the numbers of a cell (the benchmark's own code excluded, so
+#: that a cell is reused while only the harness changes)
+PHYSICS_SOURCES = ("warpmuscle/sim", "warpmuscle/preprocess", "warpmuscle/lines/moment_arms.py", "warpmuscle/setup.py",
+                   "warpmuscle/simulate.py", "warpmuscle/scene.py", "warpmuscle/anatomy.py", "warpmuscle/geometry.py",
+                   "warpmuscle/kinematics.py", "kernels", "scenes")
+
+
+def physics_digest() -> str:
+    """SHA-1 (12 hex digits) of the contents of :data:`PHYSICS_SOURCES` (``*.py``, ``*.toml``)."""
+    import hashlib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha1()
+    for src in PHYSICS_SOURCES:
+        p = root / src
+        files = sorted(p.rglob("*")) if p.is_dir() else [p]
+        for f in files:
+            if f.is_file() and f.suffix in (".py", ".toml") and "__pycache__" not in f.parts:
+                h.update(str(f.relative_to(root)).encode())
+                h.update(f.read_bytes())
+    return h.hexdigest()[:12]
 
 
 def _key(scene_name, setting, muscles, step_deg, revision) -> str:
@@ -416,14 +438,15 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
     """The convergence study. ``scenes`` {name: muscles or None}; ``step_deg`` the sweep step per
     scene (default: 20 with ``quick``, else the scene's own); ``sweep_base`` / ``sim_base`` the
     SweepSettings / SimParams every factor varies around (default: the package's). Cells are
-    saved to ``<output>/accuracy_cells.json`` as they finish and reused on a rerun at the same
-    code revision."""
+    saved to ``<output>/accuracy_cells.json`` as they finish and reused on a rerun while the
+    physics sources are unchanged."""
     from ..h5.common import git_revision
 
     scenes = dict(scenes or (QUICK_STUDY if quick else STUDY))
     if not isinstance(step_deg, dict):
         step_deg = {s: (step_deg if step_deg is not None else (20.0 if quick else None)) for s in scenes}
     rev = git_revision()
+    digest = physics_digest()
     os.makedirs(output, exist_ok=True)
     store_path = os.path.join(output, "accuracy_cells.json")
     store = {}
@@ -445,7 +468,7 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
         plan = [c for c in cells_for(base, quick) if factors is None or c[0] in factors]
         vals_of = {f: factor_values(f, base, quick) for f in FACTORS}
         for factor, value, setting in plan:
-            key = _key(name, setting, muscles, step_deg[name], rev)
+            key = _key(name, setting, muscles, step_deg[name], digest)
             vals, d = vals_of[factor]
             if key in store:
                 res = store[key]
@@ -454,6 +477,7 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
                 sc = S.get(setting["mesh"])
                 res = run_cell(sc, muscles, setting, cache_dir, sweep_base, sim_base)
                 res["revision"] = rev
+                res["physics_digest"] = digest
                 store[key] = res
                 _atomic_json(store, store_path)
                 how = f"{res['wall_s']:.0f} s"
@@ -469,7 +493,8 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
         for s in ss:
             supported[f"{s['scene']}:{f}"] = s["coarsest_converged"]
     return {"quick": quick, "scenes": list(scenes), "muscles": {n: list(m or []) for n, m in scenes.items()},
-            "step_deg": step_deg, "revision": rev, "tolerance_cm": TOLERANCE_CM, "rows": rows, "summary": summ,
+            "step_deg": step_deg, "revision": rev, "physics_digest": digest,
+            "cell_revisions": sorted({c["result"].get("revision", "?") for c in cells}), "tolerance_cm": TOLERANCE_CM, "rows": rows, "summary": summ,
             "settle_check": settle_check(rows), "supported_defaults": supported,
             "cells": [{k: c[k] for k in ("scene", "factor", "value", "finest", "default")} | {
                 "settings": c["result"]["settings"], "wall_s": c["result"]["wall_s"]} for c in cells],

@@ -23,13 +23,17 @@ def _throughput(args, log):
 def _accuracy(args, log):
     from ..bench import accuracy as A
 
-    res = A.run(quick=args.quick, cache_dir=args.cache_dir, log=log)
-    for r in res["rows"]:
-        print(f"  {r['setting']:18s} {r['wall_s']:6.1f} s  fibres vs finest "
-              f"{r.get('fibres_vs_finest_cm', float('nan')):7.3f} cm  line vs own fibres "
-              f"{r.get('line_vs_own_fibres_cm', float('nan')):7.3f} cm")
-    print(f"  cheapest setting within 0.1 cm of the finest: {res['cheapest_within_0.1cm']}")
-    A.figure(res).savefig(os.path.join(args.output, "accuracy_pareto.png"), dpi=110)
+    scenes = None
+    if args.scene:
+        scenes = {}
+        for item in args.scene:
+            name, _, muscles = item.partition(":")
+            scenes[name] = tuple(m for m in muscles.split(",") if m) or None
+    factors = args.factors.split(",") if args.factors else None
+    res = A.run(quick=args.quick, scenes=scenes, step_deg=args.step_deg, output=args.output,
+                cache_dir=args.cache_dir, factors=factors, log=log)
+    print(A.format_table(res))
+    A.figure(res).savefig(os.path.join(args.output, "accuracy_convergence.png"), dpi=110)
     return res
 
 
@@ -67,13 +71,30 @@ def _endtoend(args, log):
     return res
 
 
+def _peers(args, log):
+    from ..bench import peers as PE
+
+    res = PE.run(quick=args.quick, step_deg=args.step_deg, cache_dir=args.cache_dir, log=log)
+    print(PE.format_report(res))
+    return res
+
+
 #: name -> function(args, log) -> results dict; ``all`` runs them in this order
 BENCHMARKS = {"throughput": _throughput, "accuracy": _accuracy, "stability": _stability, "scaling": _scaling,
-              "endtoend": _endtoend}
+              "endtoend": _endtoend, "peers": _peers}
+
+
+def peak_memory_mb() -> float:
+    """Peak resident memory of this process so far [MB] (``getrusage`` ru_maxrss; Linux reports kB)."""
+    import resource
+    import sys
+
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / (1024 * 1024) if sys.platform == "darwin" else rss / 1024
 
 
 def add_parser(sub) -> None:
-    bp = sub.add_parser("bench", help="benchmarks: throughput, accuracy against speed, stability, scaling",
+    bp = sub.add_parser("bench", help="benchmarks: throughput, convergence, stability, scaling, end to end, peers",
                         description="Run benchmarks; writes JSON (with machine, device, versions, command) and "
                                     "PNG charts to --output and prints a summary.")
     bp.add_argument("what", nargs="?", default="all", choices=[*BENCHMARKS, "all"])
@@ -81,6 +102,14 @@ def add_parser(sub) -> None:
     bp.add_argument("--quick", action="store_true", help="fewer points, for a smoke run")
     bp.add_argument("--device", default="cpu")
     bp.add_argument("--cache-dir", default=".warpmuscle_cache")
+    bp.add_argument("--scene", action="append", metavar="NAME[:MUSCLE,...]",
+                    help="accuracy/peers: a scene (and its muscles) to study; repeatable "
+                         "(accuracy default: lhdl_hip and lower_limb, all muscles; --quick: a few)")
+    bp.add_argument("--step-deg", type=float, default=None,
+                    help="accuracy, peers: sweep step [deg] (default: accuracy 20 and peers 25 with --quick, "
+                         "else the scene's)")
+    bp.add_argument("--factors", default=None,
+                    help="accuracy: comma-separated subset of dt,settle,n_fibres,n_slices,mesh,stiffness")
     bp.set_defaults(func=handle)
 
 
@@ -93,7 +122,9 @@ def handle(args) -> int:
         t0 = time.perf_counter()
         print(f"== {kind}")
         res = BENCHMARKS[kind](args, print)
-        res = {"kind": kind, "machine": machine_info(args.device), "wall_s": time.perf_counter() - t0, **res}
+        res = {"kind": kind, "machine": machine_info(args.device), "wall_s": time.perf_counter() - t0,
+               "peak_memory_mb": peak_memory_mb(), **res}
         save_json(res, os.path.join(args.output, f"{kind}.json"))
-        print(f"   ({kind}: {res['wall_s']:.0f} s; wrote {args.output}/{kind}.json)")
+        print(f"   ({kind}: {res['wall_s']:.0f} s, peak memory of the process so far {res['peak_memory_mb']:.0f} MB; "
+              f"wrote {args.output}/{kind}.json)")
     return 0

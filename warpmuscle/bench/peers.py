@@ -1,0 +1,490 @@
+"""The same job in PyBullet and warpmuscle (``warpmuscle bench peers``), interleaved in one run.
+
+The job (issue 14): the LHDL psoas surface (no fibres), its origin vertices fixed to the pelvis
+and its insertion vertices to the femur (the scene's attachment areas, the same vertex ids in both
+engines), the femur turned through the hip sweep frame by frame (after the approach from the rest
+pose), each frame run to warpmuscle's settle rule; no collision in either engine (the bones carry
+no collision shapes), gravity on, spring stiffness and damping matched spring for spring from
+warpmuscle's model and printed.
+
+- **warpmuscle**: :func:`warpmuscle.sim.sweep.run_sweep` on a one-world model of the surface with
+  two mesh-less bones (the loop ``warpmuscle run`` uses), with the package's SweepSettings.
+- **PyBullet** (``loadSoftBody(useMassSpring=1, useBendingSprings=1)`` in a deformable world,
+  DIRECT mode): the attached vertices are anchored (``createSoftBodyAnchor``) to two bodies
+  without collision shapes; the femur body is moved kinematically every step (pose and velocity)
+  along the same ramp; after every settle window the same test is applied to the nodes (the
+  mean speed of the fastest node over the window under ``settle_speed``, after the minimum
+  physical time per frame, at most the same maximum physical time per frame as warpmuscle).
+  PyBullet runs at the largest time step of :data:`DT_CANDIDATES` whose sweep does not explode
+  (found by trying them from the largest down, not hard-coded) and at its default 1/240 s
+  (reported as exploding where it does). Exploding: a non-finite node, a node faster than
+  ``SimParams.max_speed``, or a node farther than :data:`EXPLODE_EXTENT` x the muscle's length
+  from the origin area.
+
+Not matched, and printed: warpmuscle's global (viscous) damping and its volume pressure have no
+PyBullet mass-spring counterpart, and warpmuscle's one-ring anchor springs are PyBullet's hard
+anchors. Reported per engine: wall per sweep, per settled frame, settled frames, steps per frame,
+largest volume change, centre-line length per frame (the polyline through the preprocessed
+slices' centres, evaluated on each engine's surface); and the time per step at warpmuscle's dt
+while the femur moves.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Job", "lhdl_psoas_job", "tiny_job", "matched_parameters", "warp_sweep", "pybullet_sweep",
+           "find_stable_dt", "run", "format_report", "DT_CANDIDATES", "EXPLODE_EXTENT"]
+
+#: PyBullet time steps tried, largest first (1/240 s is PyBullet's default)
+DT_CANDIDATES = (1.0 / 240.0, 2e-3, 1e-3, 5e-4, 2.5e-4, 1e-4)
+EXPLODE_EXTENT = 3.0  #: a node this many muscle lengths from the origin area means the body exploded
+
+
+@dataclass
+class Job:
+    """One muscle surface on two bodies through a sweep (world frame, metres)."""
+
+    name: str
+    vertices: np.ndarray  #: (V, 3) surface at rest [m]
+    faces: np.ndarray  #: (T, 3)
+    origin_ids: np.ndarray  #: vertices fixed to body 0
+    insertion_ids: np.ndarray  #: vertices fixed to body 1
+    rest_poses: np.ndarray  #: (2, 7) the bodies' rest transforms (p, q_xyzw)
+    approach: np.ndarray  #: (A, 2, 7) rest -> first frame
+    frames: np.ndarray  #: (F, 2, 7)
+    angles_deg: np.ndarray  #: (F,)
+    centre: object = None  #: callable (V, 3) -> (S, 3) slice centres, or None
+    info: dict = field(default_factory=dict)
+
+
+def _centre_fn(fib):
+    ids, w, off, cw = fib.contour_vertex_ids, fib.contour_vertex_weights, fib.contour_offsets, fib.centre_weights
+
+    def centre(surf):
+        out = np.zeros((len(off) - 1, 3))
+        for k in range(len(off) - 1):
+            a, b = off[k], off[k + 1]
+            pts = np.einsum("mc,mcd->md", w[a:b], surf[ids[a:b]])
+            out[k] = (cw[a:b, None] * pts).sum(axis=0) / cw[a:b].sum()
+        return out
+
+    return centre
+
+
+def lhdl_psoas_job(step_deg: float | None = None, cache_dir: str = ".warpmuscle_cache", muscle: str = "psoas",
+                   scene: str = "lhdl_hip") -> Job:
+    """The LHDL psoas on pelvis and femur through the scene's hip sweep (every ``step_deg``)."""
+    from ..preprocess import preprocess
+    from ..scene import load_scene
+    from ..setup import resolve_muscle
+    from ..sim.sweep import SweepSettings, poses_array
+    from ..simulate import approach_angles
+
+    sc = load_scene(scene)
+    sweep = next(s for s in sc.sweeps if sc.crosses(muscle, s))
+    if step_deg:
+        sc = load_scene(scene, {f"sweeps.{sweep}.step_deg": float(step_deg)})
+    su = resolve_muscle(sc, muscle)
+    sw = sc.sweeps[sweep]
+    bodies = [su.origin_body, su.insertion_body]
+    rest = poses_array(sc.skeleton.poses(), bodies)[0]
+    frames = poses_array(sc.skeleton.poses({sw.joint: sw.angles}), bodies)
+    app = approach_angles(float(sw.angles[0]), SweepSettings().approach_step_deg)
+    approach = poses_array(sc.skeleton.poses({sw.joint: app}), bodies)
+    fib = preprocess(su.mesh, {"ids": su.origin_ids}, {"ids": su.insertion_ids}, su.params, cache_dir=cache_dir)
+    # the muscle's rest frame is the world at the rest pose (bones' rest poses carry the offsets)
+    return Job(name=f"{scene}:{muscle}", vertices=np.asarray(su.mesh.vertices, float), faces=np.asarray(su.mesh.faces),
+               origin_ids=np.asarray(su.origin_ids), insertion_ids=np.asarray(su.insertion_ids), rest_poses=rest,
+               approach=approach, frames=frames, angles_deg=np.rad2deg(sw.angles), centre=_centre_fn(fib),
+               info={"scene": scene, "muscle": muscle, "sweep": sweep, "bodies": bodies,
+                     "origin_vertices": int(len(su.origin_ids)), "insertion_vertices": int(len(su.insertion_ids)),
+                     "surface_vertices": int(len(su.mesh.vertices)), "faces": int(len(su.mesh.faces))})
+
+
+def tiny_job(n_around: int = 8, n_along: int = 10, frames_deg=(0.0, 10.0)) -> Job:
+    """The generated example muscle, coarse, its top fixed to a body at rest and its bottom to a
+    body turned about the x axis through the muscle's lower end (for tests)."""
+    from scipy.spatial.transform import Rotation
+
+    from ..examples import EXAMPLE_ATTACHMENTS, example_muscle
+    from ..preprocess import attachment_areas
+
+    mesh = example_muscle(n_around, n_along)
+    o, i = attachment_areas(mesh, EXAMPLE_ATTACHMENTS["origin"], EXAMPLE_ATTACHMENTS["insertion"])
+    V = np.asarray(mesh.vertices, float)
+    pivot = V[i].mean(axis=0)
+
+    def pose(deg):
+        R = Rotation.from_rotvec([np.deg2rad(deg), 0, 0])
+        p = pivot - R.apply(pivot)  # rotation about the pivot
+        return np.concatenate([[0, 0, 0, 0, 0, 0, 1], np.concatenate([p, R.as_quat()])]).reshape(2, 7)
+
+    fr = np.stack([pose(d) for d in frames_deg])
+    return Job(name="tiny example", vertices=V, faces=np.asarray(mesh.faces), origin_ids=np.asarray(o),
+               insertion_ids=np.asarray(i), rest_poses=pose(0.0), approach=pose(0.0)[None], frames=fr,
+               angles_deg=np.asarray(frames_deg, float),
+               info={"surface_vertices": int(len(V)), "origin_vertices": int(len(o)), "insertion_vertices": int(len(i))})
+
+
+# ----------------------------------------------------------------------------- warpmuscle
+
+
+def _model(job: Job, params, device=None):
+    from ..sim import ModelBuilder, WorldSpec
+
+    b = ModelBuilder()
+    b.add_bone("origin_body", None, None)
+    b.add_bone("insertion_body", None, None)
+
+    def rt(p):
+        from scipy.spatial.transform import Rotation
+
+        return (Rotation.from_quat(p[3:]).as_matrix(), np.asarray(p[:3], float))
+
+    att = [(job.origin_ids, 0, rt(job.rest_poses[0])), (job.insertion_ids, 1, rt(job.rest_poses[1]))]
+    b.add_world(WorldSpec(name=job.name, vertices=job.vertices, faces=job.faces, attachments=att, params=params,
+                          fibres=None, contact_bones=[]))
+    return b.finalize(device)
+
+
+def matched_parameters(model) -> dict:
+    """The springs' stiffness and damping of warpmuscle's model, as PyBullet takes them (one value
+    per kind: they are uniform within a world), with the body mass and what cannot be matched."""
+    kind = np.asarray(model.spring_kind)
+    k = model.spring_stiffness.numpy()
+    c = model.spring_damping.numpy()
+    prm = model.params[0]
+
+    def one(a, what):
+        if not len(a):
+            return 0.0
+        if np.ptp(a) > 1e-6 * abs(a).max():
+            raise ValueError(f"{what} is not uniform ({a.min():.4g}..{a.max():.4g}); PyBullet takes one value")
+        return float(a[0])
+
+    return {"surface_stiffness_N_per_m": one(k[kind == 0], "surface spring stiffness"),
+            "bending_stiffness_N_per_m": one(k[kind == 1], "bending spring stiffness"),
+            "surface_damping_N_s_per_m": one(c[kind == 0], "surface spring damping"),
+            "bending_damping_N_s_per_m": one(c[kind == 1], "bending spring damping") if (kind == 1).any() else 0.0,
+            "mass_kg": float(model.particle_mass.numpy()[: int(model.surface_count[0])].sum()),
+            "gravity_m_per_s2": list(prm.gravity),
+            "not_matched": {"warpmuscle global_damping_per_s": prm.global_damping,
+                            "warpmuscle volume_stiffness_Pa": prm.volume_stiffness,
+                            "warpmuscle anchor_stiffness (one-ring springs; PyBullet: hard anchors)": prm.anchor_stiffness,
+                            "PyBullet bending springs damping": "PyBullet applies springDampingStiffness to every spring"}}
+
+
+def _volume(x, faces) -> float:
+    a, b, c = x[faces[:, 0]], x[faces[:, 1]], x[faces[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def _centre_lengths(job, surfaces) -> list | None:
+    if job.centre is None:
+        return None
+    return [float(np.linalg.norm(np.diff(job.centre(s), axis=0), axis=1).sum()) for s in surfaces]
+
+
+def warp_sweep(job: Job, params=None, settings=None, device=None) -> dict:
+    """warpmuscle's sweep of the job; wall, settled frames, steps, volume, centre-line lengths."""
+    from ..sim import SimParams
+    from ..sim.sweep import SweepSettings, run_sweep
+
+    params = params or SimParams()
+    settings = settings or SweepSettings()
+    t = time.perf_counter()
+    model = _model(job, params, device)
+    build = time.perf_counter() - t
+    res = run_sweep(model, job.frames, settings, approach_poses=job.approach, angles=np.deg2rad(job.angles_deg))
+    nv = int(model.surface_count[0])
+    surf = res.particle_q[:, :nv].astype(float)
+    settled = np.asarray(res.settled).reshape(len(job.frames), -1)[:, 0]
+    rest_v = _volume(job.vertices, job.faces)
+    vol = np.array([_volume(s, job.faces) for s in surf])
+    steps = np.asarray(res.steps)
+    return {"engine": "warpmuscle", "dt_s": settings.dt, "build_s": build, "wall_s": res.wall_time,
+            "frames": len(job.frames), "settled_frames": int(settled.sum()),
+            "wall_per_settled_frame_s": res.wall_time / settled.sum() if settled.sum() else None,
+            "steps_per_frame": steps.tolist(), "mean_steps_per_frame": float(steps.mean()),
+            "step_s": res.wall_time / max(1, int(steps.sum())),
+            "exploded": bool(res.status[0]["diverged"]), "volume_change_max": float(np.abs(vol / rest_v - 1).max()),
+            "volume_change": (vol / rest_v - 1).tolist(), "centre_line_m": _centre_lengths(job, surf),
+            "model": model}
+
+
+# ----------------------------------------------------------------------------- PyBullet
+
+
+def _lerp_pose(a, b, s):
+    from scipy.spatial.transform import Rotation, Slerp
+
+    p = (1 - s) * a[:3] + s * b[:3]
+    q = Slerp([0, 1], Rotation.from_quat([a[3:], b[3:]]))([s]).as_quat()[0]
+    return p, q
+
+
+def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed: float = 100.0,
+                   moving_steps_at: float | None = None, moving_steps: int = 0) -> dict:
+    """PyBullet's mass-spring body through the job at step ``dt`` under warpmuscle's settle rule
+    (physical times of ``settings`` kept). With ``moving_steps_at``, also times ``moving_steps``
+    steps at that dt while the femur moves (first frame of the sweep) and returns ``moving_step_s``."""
+    import pybullet as p
+    from scipy.spatial import cKDTree
+
+    from ..sim.sweep import SweepSettings
+
+    st = settings or SweepSettings()
+    scale = st.dt / dt
+    min_steps = max(1, int(round(st.min_substeps * scale)))
+    max_steps = max(min_steps, int(round(st.max_substeps * scale)))
+    window = max(1, int(round(st.check_interval * scale)))
+    ramp = max(1, int(getattr(st, "ramp_fraction", 1.0) * min_steps))
+    V, F = job.vertices, np.asarray(job.faces, np.int64)
+    length = float(np.linalg.norm(V[job.origin_ids].mean(0) - V[job.insertion_ids].mean(0)))
+    out = {"engine": "pybullet", "dt_s": dt, "frames": len(job.frames), "min_steps": min_steps,
+           "max_steps": max_steps, "window_steps": window}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "muscle.obj")
+        with open(path, "w") as fh:
+            fh.write("".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in V))
+            fh.write("".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in F))
+        cid = p.connect(p.DIRECT)
+        try:
+            kw = {"physicsClientId": cid}
+            p.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD, **kw)
+            p.setGravity(*matched["gravity_m_per_s2"], **kw)
+            p.setPhysicsEngineParameter(fixedTimeStep=dt, **kw)
+            t = time.perf_counter()
+            sb = p.loadSoftBody(path, basePosition=[0, 0, 0], scale=1.0, mass=matched["mass_kg"],
+                                useNeoHookean=0, useMassSpring=1, useBendingSprings=1,
+                                springElasticStiffness=matched["surface_stiffness_N_per_m"],
+                                springDampingStiffness=matched["surface_damping_N_s_per_m"],
+                                springDampingAllDirections=0,
+                                springBendingStiffness=matched["bending_stiffness_N_per_m"],
+                                useSelfCollision=0, useFaceContact=0, frictionCoeff=0.0, collisionMargin=1e-4, **kw)
+            bodies = [p.createMultiBody(baseMass=0, baseCollisionShapeIndex=-1, basePosition=list(job.rest_poses[k, :3]),
+                                        baseOrientation=list(job.rest_poses[k, 3:]), **kw) for k in range(2)]
+            out["load_s"] = time.perf_counter() - t
+
+            def nodes():
+                return np.asarray(p.getMeshData(sb, -1, flags=p.MESH_DATA_SIMULATION_MESH, **kw)[1], float)
+
+            n0 = nodes()
+            d, vmap = cKDTree(n0).query(V)  # PyBullet node of every mesh vertex
+            out["node_map_max_m"] = float(d.max())
+            out["nodes"] = int(len(n0))
+            for ids, body in ((job.origin_ids, bodies[0]), (job.insertion_ids, bodies[1])):
+                for k in np.unique(vmap[ids]):
+                    p.createSoftBodyAnchor(sb, int(k), body, -1, **kw)
+            origin = V[job.origin_ids].mean(axis=0)
+            seq = list(job.approach) + list(job.frames)
+            n_app = len(job.approach)
+            prev = seq[0]
+            steps, settled, surfaces = [], [], []
+            exploded, why = False, ""
+            moving = None
+            t_sweep = time.perf_counter()
+            for k, pose in enumerate(seq):
+                n, ok = 0, False
+                ref = nodes()
+                last = None
+                if moving_steps_at is not None and k == n_app + 1 and moving is None and moving_steps:
+                    p.setPhysicsEngineParameter(fixedTimeStep=moving_steps_at, **kw)
+                    tm = time.perf_counter()
+                    for j in range(moving_steps):
+                        pp, qq = _lerp_pose(prev[1], pose[1], min(1.0, (j + 1) / max(1, moving_steps)) * 0.1)
+                        p.resetBasePositionAndOrientation(bodies[1], list(pp), list(qq), **kw)
+                        p.stepSimulation(**kw)
+                    moving = (time.perf_counter() - tm) / moving_steps
+                    p.setPhysicsEngineParameter(fixedTimeStep=dt, **kw)
+                    ref = nodes()
+                while n < max_steps:
+                    s = min(1.0, (n + 1) / ramp)
+                    s_next = min(1.0, (n + 2) / ramp)
+                    pp, qq = _lerp_pose(prev[1], pose[1], s)
+                    p.resetBasePositionAndOrientation(bodies[1], list(pp), list(qq), **kw)
+                    if s < 1.0:
+                        pn, _ = _lerp_pose(prev[1], pose[1], s_next)
+                        p.resetBaseVelocity(bodies[1], list((pn - pp) / dt), [0, 0, 0], **kw)
+                    else:
+                        p.resetBaseVelocity(bodies[1], [0, 0, 0], [0, 0, 0], **kw)
+                    p.stepSimulation(**kw)
+                    n += 1
+                    if n % window == 0:
+                        now = nodes()
+                        speed = np.linalg.norm(now - ref, axis=1) / (window * dt)
+                        far = np.linalg.norm(now - origin, axis=1).max() if np.isfinite(now).all() else np.inf
+                        if not np.isfinite(now).all() or speed.max() > max_speed or far > EXPLODE_EXTENT * length:
+                            exploded = True
+                            why = ("non-finite node" if not np.isfinite(now).all() else
+                                   f"node speed {speed.max():.3g} m/s > {max_speed:g}" if speed.max() > max_speed else
+                                   f"node {far:.3g} m from the origin (> {EXPLODE_EXTENT:g} x muscle length)")
+                            break
+                        last = now
+                        if n >= min_steps and speed.max() < st.settle_speed:
+                            ok = True
+                            break
+                        ref = now
+                if exploded:
+                    out["exploded_at"] = {"frame": k - n_app, "step_in_frame": n}
+                    break
+                prev = pose
+                if k >= n_app:
+                    steps.append(n)
+                    settled.append(ok)
+                    surfaces.append((last if last is not None else nodes())[vmap])
+            wall = time.perf_counter() - t_sweep
+        finally:
+            p.disconnect(physicsClientId=cid)
+    rest_v = _volume(V, F)
+    vol = np.array([_volume(s, F) for s in surfaces]) if surfaces else np.zeros(0)
+    steps_arr = np.asarray(steps, int)
+    done = len(surfaces) == len(job.frames) and not exploded
+    out.update({"exploded": exploded, "why": why, "wall_s": wall, "frames_done": len(surfaces),
+                "settled_frames": int(np.sum(settled)),
+                "wall_per_settled_frame_s": wall / np.sum(settled) if np.sum(settled) else None,
+                "steps_per_frame": steps_arr.tolist(), "mean_steps_per_frame": float(steps_arr.mean()) if len(steps) else None,
+                "step_s": wall / max(1, int(steps_arr.sum())) if done else None,
+                "volume_change_max": float(np.abs(vol / rest_v - 1).max()) if len(vol) else None,
+                "volume_change": (vol / rest_v - 1).tolist(), "centre_line_m": _centre_lengths(job, surfaces),
+                "complete": done})
+    if moving is not None:
+        out["moving_step_s"] = moving
+        out["moving_step_dt_s"] = moving_steps_at
+    return out
+
+
+def find_stable_dt(job: Job, matched: dict, settings=None, candidates=DT_CANDIDATES, max_speed: float = 100.0,
+                   log=print, **kw) -> tuple[float | None, list]:
+    """Try the PyBullet sweep at each candidate dt, largest first; the first that completes
+    without exploding is the largest stable one. Returns (dt or None, every attempt)."""
+    tried = []
+    for dt in sorted(candidates, reverse=True):
+        r = pybullet_sweep(job, matched, dt, settings, max_speed, **kw)
+        tried.append(r)
+        log(f"  pybullet dt={dt:.3g} s: {'EXPLODED (' + r['why'] + ')' if r['exploded'] else 'stable'}, "
+            f"{r['frames_done']}/{r['frames']} frames, {r['settled_frames']} settled, {r['wall_s']:.1f} s")
+        if not r["exploded"]:
+            return dt, tried
+    return None, tried
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+def run(quick: bool = False, step_deg: float | None = None, cache_dir: str = ".warpmuscle_cache", job: Job | None = None,
+        candidates=DT_CANDIDATES, moving_steps: int = 200, log=print) -> dict:
+    """The whole comparison, interleaved: warpmuscle (warm-up), PyBullet at 1/240 s, PyBullet from
+    the largest candidate dt down to the first stable one, warpmuscle again; then per step at
+    warpmuscle's dt while the femur moves. ``quick``: the hip sweep every 25 deg."""
+    import tracemalloc  # noqa: F401  (peak memory below is the process's, from resource)
+
+    from ..sim import SimParams
+    from ..sim.sweep import SweepSettings
+    from .pybullet_ref import pybullet_available
+
+    ok, why = pybullet_available()
+    settings = SweepSettings()
+    params = SimParams()
+    job = job or lhdl_psoas_job(step_deg or (25.0 if quick else None), cache_dir)
+    log(f"  job: {job.name}, {job.info.get('surface_vertices')} vertices, "
+        f"{job.info.get('origin_vertices')} + {job.info.get('insertion_vertices')} attached, "
+        f"{len(job.frames)} frames ({len(job.approach)} approach)")
+    w1 = warp_sweep(job, params, settings)
+    matched = matched_parameters(w1.pop("model"))
+    log(f"  warpmuscle (1st): {w1['wall_s']:.2f} s, {w1['settled_frames']}/{w1['frames']} settled")
+    out = {"job": {"name": job.name, **job.info, "frames": len(job.frames), "approach_frames": len(job.approach),
+                   "angles_deg": job.angles_deg.tolist()},
+           "settle_rule": {k: getattr(settings, k) for k in ("dt", "min_substeps", "max_substeps", "check_interval",
+                                                           "settle_speed", "settle_length") if hasattr(settings, k)},
+           "matched": matched, "warpmuscle_first": w1, "pybullet_available": ok}
+    if not ok:
+        out["pybullet_note"] = why
+        out["warpmuscle"] = w1
+        return out
+    tried = []
+    default_dt = 1.0 / 240.0
+    r240 = pybullet_sweep(job, matched, default_dt, settings, params.max_speed)
+    log(f"  pybullet dt=1/240 s: {'EXPLODED (' + r240['why'] + ')' if r240['exploded'] else 'stable'}, "
+        f"{r240['frames_done']}/{r240['frames']} frames, {r240['wall_s']:.1f} s")
+    rest = [c for c in candidates if abs(c - default_dt) > 1e-12]
+    if not r240["exploded"]:
+        best_dt, tried = default_dt, [r240]
+    else:
+        best_dt, tried = find_stable_dt(job, matched, settings, rest, params.max_speed, log=log)
+        tried = [r240] + tried
+    w2 = warp_sweep(job, params, settings)
+    w2.pop("model")
+    log(f"  warpmuscle (2nd): {w2['wall_s']:.2f} s, {w2['settled_frames']}/{w2['frames']} settled")
+    warp = min((w1, w2), key=lambda r: r["wall_s"])
+    best = next((r for r in tried if r["dt_s"] == best_dt), None) if best_dt else None
+    # per step at warpmuscle's dt while the femur moves
+    mv = pybullet_sweep(_first_frames(job, 2), matched, settings.dt, settings, params.max_speed,
+                        moving_steps_at=settings.dt, moving_steps=moving_steps)
+    out.update({"warpmuscle": warp, "warpmuscle_second": w2, "pybullet_1_240": r240, "pybullet_tried": tried,
+                "pybullet_stable_dt_s": best_dt, "pybullet": best,
+                "pybullet_moving_step_s": mv.get("moving_step_s"),
+                "warpmuscle_moving_step_s": warp["step_s"]})
+    if best is not None:
+        ws, ps = warp["wall_per_settled_frame_s"], best["wall_per_settled_frame_s"]
+        out["ratio_per_sweep"] = best["wall_s"] / warp["wall_s"]
+        out["ratio_per_settled_frame"] = (ps / ws) if (ws and ps) else None
+    if out["pybullet_moving_step_s"]:
+        out["ratio_per_step_equal_dt"] = out["pybullet_moving_step_s"] / warp["step_s"]
+    return out
+
+
+def _first_frames(job: Job, n: int) -> Job:
+    import dataclasses
+
+    return dataclasses.replace(job, frames=job.frames[:n], angles_deg=job.angles_deg[:n])
+
+
+def _f(x, fmt="{:.3g}", none="-"):
+    return none if x is None else fmt.format(x)
+
+
+def format_report(res: dict) -> str:
+    m = res["matched"]
+    L = [f"job: {res['job']['name']}: {res['job'].get('surface_vertices')} surface vertices, "
+         f"{res['job'].get('origin_vertices')} + {res['job'].get('insertion_vertices')} attached vertices, "
+         f"{res['job']['frames']} frames after {res['job']['approach_frames']} approach frames; surface only, no collision",
+         f"matched: surface springs {m['surface_stiffness_N_per_m']:.4g} N/m, bending {m['bending_stiffness_N_per_m']:.4g} N/m, "
+         f"spring damping {m['surface_damping_N_s_per_m']:.4g} N s/m, mass {m['mass_kg']:.4g} kg, gravity {m['gravity_m_per_s2']}",
+         "not matched: " + "; ".join(f"{k} = {v}" for k, v in m["not_matched"].items()),
+         "settle rule (warpmuscle's, physical times kept in PyBullet): " + ", ".join(
+             f"{k}={v}" for k, v in res["settle_rule"].items())]
+    if not res.get("pybullet_available"):
+        L.append(f"PyBullet: {res.get('pybullet_note')}")
+        return "\n".join(L)
+    head = (f"  {'engine':22s} {'dt (s)':>9s} {'wall/sweep s':>12s} {'wall/settled fr s':>17s} {'settled':>8s} "
+            f"{'steps/frame':>11s} {'max |dV/V|':>10s} {'status':>10s}")
+    L.append(head)
+    rows = [("warpmuscle", res["warpmuscle"])] + [(f"pybullet", r) for r in res["pybullet_tried"]]
+    for name, r in rows:
+        L.append(f"  {name:22s} {r['dt_s']:9.3g} {r['wall_s']:12.2f} {_f(r['wall_per_settled_frame_s'], '{:17.3f}'):>17s} "
+                 f"{r['settled_frames']:>3d}/{r['frames']:<4d} {_f(r.get('mean_steps_per_frame'), '{:11.0f}'):>11s} "
+                 f"{_f(r['volume_change_max'], '{:10.1%}'):>10s} "
+                 f"{('EXPLODED' if r['exploded'] else 'stable'):>10s}")
+    L.append(f"PyBullet's largest stable dt among {', '.join(f'{c:.3g}' for c in DT_CANDIDATES)}: "
+             f"{_f(res['pybullet_stable_dt_s'])} s; at its default 1/240 s: "
+             f"{'EXPLODED (' + res['pybullet_1_240']['why'] + ')' if res['pybullet_1_240']['exploded'] else 'stable'}")
+    if res.get("ratio_per_sweep"):
+        L.append(f"warpmuscle faster per sweep: {res['ratio_per_sweep']:.1f}x; per settled frame: "
+                 f"{_f(res.get('ratio_per_settled_frame'), '{:.1f}x', 'n/a (an engine settled no frame)')}")
+    L.append(f"per step at dt {res['settle_rule']['dt']:g} s while the femur moves: PyBullet "
+             f"{_f(res['pybullet_moving_step_s'] and res['pybullet_moving_step_s'] * 1e3, '{:.2f}')} ms, warpmuscle "
+             f"{res['warpmuscle_moving_step_s'] * 1e3:.3f} ms (its sweep wall / substeps): "
+             f"{_f(res.get('ratio_per_step_equal_dt'), '{:.1f}x')}")
+    w, b = res["warpmuscle"], res.get("pybullet")
+    if b and w["centre_line_m"] and b["centre_line_m"]:
+        L.append("centre-line length per frame (cm), warpmuscle / PyBullet:")
+        for a, x, y in zip(res["job"]["angles_deg"], w["centre_line_m"], b["centre_line_m"]):
+            L.append(f"  {a:6.1f} deg  {100 * x:7.2f}  {100 * y:7.2f}")
+    return "\n".join(L)
