@@ -1,6 +1,8 @@
 """PyBullet's mass-spring soft body on the same mesh and step: the thesis's engine, timed per step
-(``bench throughput`` section 3). At rest, with PyBullet's own stiffness units: a per-step cost
-figure, not the per-sweep comparison of the real job."""
+(``bench throughput`` section 3). The body hangs AT REST (nothing moves, ends anchored to the
+world) with its spring stiffness and damping taken from warpmuscle's model: a per-step cost figure
+only, not the comparison of the real job, which is ``warpmuscle bench peers``
+(:mod:`warpmuscle.bench.peers`: the psoas on two bodies through the hip sweep, settled frames)."""
 
 from __future__ import annotations
 
@@ -23,14 +25,19 @@ def pybullet_available() -> tuple[bool, str]:
 
 def pybullet_time(muscle, model, dt: float, steps: int, ref_steps: int = 10) -> dict:
     """PyBullet's mass-spring soft body on the muscle's surface (the thesis's setup: surface and
-    bending springs, the end vertices anchored to the world), ``steps`` steps of ``dt`` timed."""
+    bending springs, the end vertices anchored to the world), at rest, its springs' stiffness and
+    damping those of world 0 of ``model``; ``steps`` steps of ``dt`` timed."""
     import pybullet as p
     from scipy.spatial import cKDTree
 
     V, F = np.asarray(muscle.mesh.vertices, float), np.asarray(muscle.mesh.faces, np.int64)
     prm = model.params[0]
-    kind = model.spring_kind
+    kind = np.asarray(model.spring_kind)
     damping = model.spring_damping.numpy()
+    stiffness = model.spring_stiffness.numpy()
+    w0 = np.asarray(model.spring_world.numpy()) == 0  # world 0's springs (the model may hold copies)
+    k_surface = float(stiffness[w0 & (kind == 0)][0])  # uniform within a world (mass-normalised)
+    k_bending = float(stiffness[w0 & (kind == 1)][0]) if (w0 & (kind == 1)).any() else 0.0
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "muscle.obj")
         with open(path, "w") as fh:
@@ -45,9 +52,9 @@ def pybullet_time(muscle, model, dt: float, steps: int, ref_steps: int = 10) -> 
             sb = p.loadSoftBody(path, basePosition=[0, 0, 0], scale=1.0,
                                 mass=float(model.particle_mass.numpy()[:model.surface_count[0]].sum()),
                                 useNeoHookean=0, useMassSpring=1, useBendingSprings=1,
-                                springElasticStiffness=prm.surface_stiffness * prm.stiffness_scale,
-                                springDampingStiffness=float(damping[kind == 0][0]),
-                                springBendingStiffness=prm.bending_stiffness * prm.stiffness_scale,
+                                springElasticStiffness=k_surface,
+                                springDampingStiffness=float(damping[w0 & (kind == 0)][0]),
+                                springBendingStiffness=k_bending,
                                 useSelfCollision=0, useFaceContact=0, frictionCoeff=0.5,
                                 collisionMargin=prm.contact_margin, physicsClientId=cid)
             load = time.perf_counter() - t
@@ -73,7 +80,8 @@ def pybullet_time(muscle, model, dt: float, steps: int, ref_steps: int = 10) -> 
             after_ref = np.asarray(p.getMeshData(sb, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
         finally:
             p.disconnect(physicsClientId=cid)
-    return {"load_s": load, "step_s": per, "steps": steps, "nodes": len(nodes), "anchors": int(len(np.unique(near))),
+    return {"load_s": load, "step_s": per, "at_rest": True, "surface_stiffness_N_per_m": k_surface,
+            "bending_stiffness_N_per_m": k_bending, "steps": steps, "nodes": len(nodes), "anchors": int(len(np.unique(near))),
             "finite": bool(np.isfinite(after).all()), "max_move_m": float(np.abs(after - nodes).max()),
             "step_s_dt_1_240": per_ref, "max_move_m_dt_1_240": float(np.abs(after_ref - nodes).max()),
             "engine": {k: eng.get(k) for k in ("fixedTimeStep", "numSubSteps", "numSolverIterations",

@@ -444,8 +444,10 @@ def report(res: dict) -> str:
                  f"{max(rat):.1f}x; target >= 10x: {'met' if min(rat) >= 10 else 'NOT met'} "
                  f"({sum(x >= 10 for x in rat)}/{len(rat)} rows reach it)")
     L.append("")
-    L.append("3. PyBullet 3.2.7 mass-spring soft body (useMassSpring=1, useBendingSprings=1, deformable world, DIRECT, "
-             "anchored ends, same dt and step count)")
+    L.append("3. PyBullet 3.2.7 mass-spring soft body AT REST (useMassSpring=1, useBendingSprings=1, deformable world, "
+             "DIRECT, ends anchored to the world, spring stiffness and damping from the Warp model, same dt and step "
+             "count): a per-step cost of a body that does not move, NOT the real job; the per-sweep comparison on the "
+             "moving psoas with settled frames is `warpmuscle bench peers`")
     if not res["pybullet"]:
         L.append(f"   skipped: {res['pybullet_note']}")
     else:
