@@ -77,6 +77,21 @@ def test_convergence_table_rows_against_the_finest_value_only():
     # a factor converged nowhere but at its finest value says so
     (s,) = summary(convergence_table(_fake_cells({25: 0.004, 100: 0.002, 200: 0.0})))
     assert not s["default_converged"] and s["coarsest_converged"] == 200 and not s["converged_anywhere"]
+    # a study stopped before the finest cell ran has no errors for that factor, and says so
+    part = convergence_table([c for c in _fake_cells({25: 0.004, 100: 0.0005, 200: 0.0}) if not c["finest"]])
+    assert len(part) == 4 and all(r["vs_finest_cm"] is None for r in part)
+    (s,) = summary(part)
+    assert not s["default_converged"] and s["coarsest_converged"] is None
+
+
+def test_quick_values_are_coarsest_default_finest():
+    """--quick keeps each factor's coarsest, default and finest value (the default stays marked)."""
+    from warpmuscle.bench.accuracy import FACTORS, factor_values
+
+    for f in FACTORS:
+        full, d = factor_values(f)
+        quick, dq = factor_values(f, quick=True)
+        assert quick == [full[0], full[d], full[-1]] and quick[dq] == full[d]
 
 
 def test_fibre_moment_arm_is_the_tendon_excursion_of_each_fibre():
@@ -163,7 +178,7 @@ def test_peers_finds_a_stable_dt_below_an_exploding_one():
     """On the tiny job PyBullet explodes at 1e-3 s and the search returns the next smaller dt,
     whose sweep completes."""
     pytest.importorskip("pybullet")
-    from warpmuscle.bench.peers import find_stable_dt, matched_parameters, tiny_job, warp_sweep
+    from warpmuscle.bench.peers import find_stable_dt, matched_parameters, pybullet_sweep, tiny_job, warp_sweep
 
     job = tiny_job()
     m = matched_parameters(warp_sweep(job).pop("model"))
@@ -172,6 +187,8 @@ def test_peers_finds_a_stable_dt_below_an_exploding_one():
     assert tried[0]["exploded"] and tried[0]["why"]
     assert dt == 5e-4 and not tried[1]["exploded"] and tried[1]["complete"]
     assert tried[1]["frames_done"] == 2 and tried[1]["volume_change_max"] is not None
+    mv = pybullet_sweep(job, m, 1e-4, moving_steps=10)
+    assert mv["moving_step_s"] > 0 and mv["moving_steps"] == 10 and mv["frames_done"] == 0
 
 
 def test_bench_command_table_has_peers():

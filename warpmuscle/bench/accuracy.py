@@ -318,10 +318,10 @@ def convergence_table(cells: list[dict]) -> list[dict]:
     for c in cells:
         groups.setdefault((c["scene"], c["factor"]), []).append(c)
     for (scene, factor), cs in groups.items():
-        fin = next(c for c in cs if c["finest"])
+        fin = next((c for c in cs if c["finest"]), None)
         for c in cs:
             for ms, r in c["result"]["rows"].items():
-                ref = fin["result"]["rows"].get(ms)
+                ref = fin["result"]["rows"].get(ms) if fin is not None else None
                 ok = (ref is not None and r["fibre_moment_arm_m"] is not None
                       and ref["fibre_moment_arm_m"] is not None)
                 out.append({"scene": scene, "factor": factor, "value": c["value"], "default": c["default"],
@@ -351,15 +351,15 @@ def summary(rows: list[dict]) -> list[dict]:
         for v in values:
             errs = [r["vs_finest_cm"] for r in rs if r["value"] == v]
             worst[json.dumps(v)] = (None if any(e is None for e in errs) else max(errs))
-        default = next(r["value"] for r in rs if r["default"])
-        wd = worst[json.dumps(default)]
+        default = next((r["value"] for r in rs if r["default"]), None)
+        wd = worst.get(json.dumps(default))
         supported = None
         for k in range(len(values)):
             tail = [worst[json.dumps(v)] for v in values[k:]]
             if all(e is not None and e < TOLERANCE_CM for e in tail):
                 supported = values[k]
                 break
-        finer = [v for v in values if values.index(v) > values.index(default)]
+        finer = [v for v in values if default in values and values.index(v) > values.index(default)]
         out.append({"scene": scene, "factor": factor, "values": values, "worst_cm": worst, "default": default,
                     "default_worst_cm": wd, "default_converged": wd is not None and wd < TOLERANCE_CM,
                     "coarsest_converged": supported,
@@ -424,6 +424,8 @@ def format_table(res: dict) -> str:
     if sc["max_cm"] is not None:
         lines.append(f"settle tolerance 10x tighter moves the fibre mean moment arm by at most {sc['max_cm']:.3f} cm "
                      f"(limit {SETTLE_CHECK_CM} cm): {'PASSED' if sc['passed'] else 'FAILED'}")
+    if res.get("not_run"):
+        lines.append(f"NOT RUN (time budget; rerun the same command to go on): {', '.join(res['not_run'])}")
     lines.append("defaults these numbers support: " + ", ".join(
         f"{k}={_fmt_value(k.split(':')[1], v)}" for k, v in res["supported_defaults"].items()))
     return "\n".join(lines)
@@ -434,7 +436,7 @@ def format_table(res: dict) -> str:
 
 def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float | None = None,
         output: str = "bench", cache_dir: str = ".warpmuscle_cache", sweep_base=None, sim_base=None,
-        factors=None, log=print) -> dict:
+        factors=None, max_minutes: float | None = None, log=print) -> dict:
     """The convergence study. ``scenes`` {name: muscles or None}; ``step_deg`` the sweep step per
     scene (default: 20 with ``quick``, else the scene's own); ``sweep_base`` / ``sim_base`` the
     SweepSettings / SimParams every factor varies around (default: the package's). Cells are
@@ -457,7 +459,7 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
         except (OSError, ValueError):
             store = {}
     workdir = tempfile.mkdtemp(prefix="wm_accuracy_")
-    cells = []
+    cells, skipped = [], []
     t_run = time.perf_counter()
     for name, muscles in scenes.items():
         S = _Scenes(name, step_deg[name], workdir)
@@ -473,6 +475,9 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
             if key in store:
                 res = store[key]
                 how = "reused"
+            elif max_minutes is not None and time.perf_counter() - t_run > 60 * max_minutes:
+                skipped.append(f"{name}:{factor}={_fmt_value(factor, value)}")
+                continue
             else:
                 sc = S.get(setting["mesh"])
                 res = run_cell(sc, muscles, setting, cache_dir, sweep_base, sim_base)
@@ -498,7 +503,7 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
             "settle_check": settle_check(rows), "supported_defaults": supported,
             "cells": [{k: c[k] for k in ("scene", "factor", "value", "finest", "default")} | {
                 "settings": c["result"]["settings"], "wall_s": c["result"]["wall_s"]} for c in cells],
-            "cells_file": store_path}
+            "cells_file": store_path, "not_run": skipped, "complete": not skipped}
 
 
 def _load_base(S: _Scenes):

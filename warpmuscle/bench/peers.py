@@ -230,10 +230,11 @@ def _lerp_pose(a, b, s):
 
 
 def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed: float = 100.0,
-                   moving_steps_at: float | None = None, moving_steps: int = 0) -> dict:
+                   moving_steps: int = 0) -> dict:
     """PyBullet's mass-spring body through the job at step ``dt`` under warpmuscle's settle rule
-    (physical times of ``settings`` kept). With ``moving_steps_at``, also times ``moving_steps``
-    steps at that dt while the femur moves (first frame of the sweep) and returns ``moving_step_s``."""
+    (physical times of ``settings`` kept). With ``moving_steps``, instead only times that many
+    steps of ``dt`` while the femur turns from the rest pose towards the first approach pose over
+    them, and returns ``moving_step_s``."""
     import pybullet as p
     from scipy.spatial import cKDTree
 
@@ -289,21 +290,22 @@ def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed:
             steps, settled, surfaces = [], [], []
             exploded, why = False, ""
             moving = None
+            if moving_steps:
+                target = seq[1] if len(seq) > 1 else seq[0]
+                tm = time.perf_counter()
+                for j in range(moving_steps):
+                    pp, qq = _lerp_pose(seq[0][1], target[1], (j + 1) / moving_steps)
+                    pn, _ = _lerp_pose(seq[0][1], target[1], min(1.0, (j + 2) / moving_steps))
+                    p.resetBasePositionAndOrientation(bodies[1], list(pp), list(qq), **kw)
+                    p.resetBaseVelocity(bodies[1], list((pn - pp) / dt), [0, 0, 0], **kw)
+                    p.stepSimulation(**kw)
+                moving = (time.perf_counter() - tm) / moving_steps
+                seq = []  # timing only
             t_sweep = time.perf_counter()
             for k, pose in enumerate(seq):
                 n, ok = 0, False
                 ref = nodes()
                 last = None
-                if moving_steps_at is not None and k == n_app + 1 and moving is None and moving_steps:
-                    p.setPhysicsEngineParameter(fixedTimeStep=moving_steps_at, **kw)
-                    tm = time.perf_counter()
-                    for j in range(moving_steps):
-                        pp, qq = _lerp_pose(prev[1], pose[1], min(1.0, (j + 1) / max(1, moving_steps)) * 0.1)
-                        p.resetBasePositionAndOrientation(bodies[1], list(pp), list(qq), **kw)
-                        p.stepSimulation(**kw)
-                    moving = (time.perf_counter() - tm) / moving_steps
-                    p.setPhysicsEngineParameter(fixedTimeStep=dt, **kw)
-                    ref = nodes()
                 while n < max_steps:
                     s = min(1.0, (n + 1) / ramp)
                     s_next = min(1.0, (n + 2) / ramp)
@@ -356,7 +358,7 @@ def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed:
                 "complete": done})
     if moving is not None:
         out["moving_step_s"] = moving
-        out["moving_step_dt_s"] = moving_steps_at
+        out["moving_steps"] = moving_steps
     return out
 
 
@@ -425,8 +427,7 @@ def run(quick: bool = False, step_deg: float | None = None, cache_dir: str = ".w
     warp = min((w1, w2), key=lambda r: r["wall_s"])
     best = next((r for r in tried if r["dt_s"] == best_dt), None) if best_dt else None
     # per step at warpmuscle's dt while the femur moves
-    mv = pybullet_sweep(_first_frames(job, 2), matched, settings.dt, settings, params.max_speed,
-                        moving_steps_at=settings.dt, moving_steps=moving_steps)
+    mv = pybullet_sweep(job, matched, settings.dt, settings, params.max_speed, moving_steps=moving_steps)
     out.update({"warpmuscle": warp, "warpmuscle_second": w2, "pybullet_1_240": r240, "pybullet_tried": tried,
                 "pybullet_stable_dt_s": best_dt, "pybullet": best,
                 "pybullet_moving_step_s": mv.get("moving_step_s"),
@@ -438,12 +439,6 @@ def run(quick: bool = False, step_deg: float | None = None, cache_dir: str = ".w
     if out["pybullet_moving_step_s"]:
         out["ratio_per_step_equal_dt"] = out["pybullet_moving_step_s"] / warp["step_s"]
     return out
-
-
-def _first_frames(job: Job, n: int) -> Job:
-    import dataclasses
-
-    return dataclasses.replace(job, frames=job.frames[:n], angles_deg=job.angles_deg[:n])
 
 
 def _f(x, fmt="{:.3g}", none="-"):

@@ -31,7 +31,7 @@ def _accuracy(args, log):
             scenes[name] = tuple(m for m in muscles.split(",") if m) or None
     factors = args.factors.split(",") if args.factors else None
     res = A.run(quick=args.quick, scenes=scenes, step_deg=args.step_deg, output=args.output,
-                cache_dir=args.cache_dir, factors=factors, log=log)
+                cache_dir=args.cache_dir, factors=factors, max_minutes=args.max_minutes, log=log)
     print(A.format_table(res))
     A.figure(res).savefig(os.path.join(args.output, "accuracy_convergence.png"), dpi=110)
     return res
@@ -108,6 +108,9 @@ def add_parser(sub) -> None:
     bp.add_argument("--step-deg", type=float, default=None,
                     help="accuracy, peers: sweep step [deg] (default: accuracy 20 and peers 25 with --quick, "
                          "else the scene's)")
+    bp.add_argument("--max-minutes", type=float, default=None,
+                    help="accuracy: start no new cell after this many minutes (done cells are kept in "
+                         "<output>/accuracy_cells.json; the same command goes on from there)")
     bp.add_argument("--factors", default=None,
                     help="accuracy: comma-separated subset of dt,settle,n_fibres,n_slices,mesh,stiffness")
     bp.set_defaults(func=handle)
