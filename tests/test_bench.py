@@ -196,3 +196,18 @@ def test_bench_command_table_has_peers():
     from warpmuscle.cli.bench import BENCHMARKS
 
     assert "peers" in BENCHMARKS and "accuracy" in BENCHMARKS
+
+
+def test_settle_check_is_not_passed_when_the_tolerance_changed_nothing():
+    """Issue 11's 10x-tighter check passes only if frames actually ran longer under the tighter
+    tolerance: equal substeps everywhere (the settle test never decided) is reported as vacuous."""
+    from warpmuscle.bench.accuracy import convergence_table, settle_check
+
+    cells = _fake_cells({3.0: 0.0, 1.0: 0.0001, 0.1: 0.0}, factor="settle", values=(3.0, 1.0, 0.1), default=1.0)
+    sc = settle_check(convergence_table(cells))
+    assert sc["vacuous"] and not sc["passed"] and sc["max_cm"] == pytest.approx(0.01)
+    for c in cells:
+        for r in c["result"]["rows"].values():
+            r["steps_per_frame"] = {3.0: 150.0, 1.0: 200.0, 0.1: 400.0}[c["value"]]
+    sc = settle_check(convergence_table(cells))
+    assert not sc["vacuous"] and sc["passed"]

@@ -374,8 +374,16 @@ def settle_check(rows: list[dict]) -> dict:
            if r["factor"] == "settle" and r["default"]}
     has_tight = any(r["factor"] == "settle" and r["finest"] and r["value"] == 0.1 for r in rows)
     vals = [v for v in per.values() if v is not None]
+    # the check means something only if the tolerance changed how long frames ran
+    steps = {}
+    for r in rows:
+        if r["factor"] == "settle":
+            steps.setdefault(r["value"], []).append(r["steps_per_frame"])
+    spans = {v: float(np.mean(s)) for v, s in steps.items()}
+    vacuous = len(spans) > 1 and np.ptp(list(spans.values())) == 0
     return {"tighter_by": 10 if has_tight else None, "per_muscle_cm": per, "max_cm": max(vals) if vals else None,
-            "limit_cm": SETTLE_CHECK_CM, "passed": bool(vals) and has_tight and max(vals) <= SETTLE_CHECK_CM}
+            "limit_cm": SETTLE_CHECK_CM, "steps_per_frame_by_value": spans, "vacuous": bool(vacuous),
+            "passed": bool(vals) and has_tight and not vacuous and max(vals) <= SETTLE_CHECK_CM}
 
 
 def _fmt_value(factor, v):
@@ -422,8 +430,12 @@ def format_table(res: dict) -> str:
         lines.append(f"  {s['scene']:10s} {s['factor']:10s} {verdict}; {sup}")
     sc = res["settle_check"]
     if sc["max_cm"] is not None:
+        verdict = ("NOT SHOWN: every settle tolerance ran the same substeps per frame "
+                   f"({', '.join(f'x{v:g}: {n:.0f}' for v, n in sc['steps_per_frame_by_value'].items())}), "
+                   "so the settle test never decided when a frame ended" if sc["vacuous"] else
+                   ("PASSED" if sc["passed"] else "FAILED"))
         lines.append(f"settle tolerance 10x tighter moves the fibre mean moment arm by at most {sc['max_cm']:.3f} cm "
-                     f"(limit {SETTLE_CHECK_CM} cm): {'PASSED' if sc['passed'] else 'FAILED'}")
+                     f"(limit {SETTLE_CHECK_CM} cm): {verdict}")
     if res.get("not_run"):
         lines.append(f"NOT RUN (time budget; rerun the same command to go on): {', '.join(res['not_run'])}")
     lines.append("defaults these numbers support: " + ", ".join(
@@ -523,24 +535,32 @@ def _atomic_json(obj, path):
 
 
 def figure(res: dict):
-    """One panel per factor: the worst muscle's error against the factor's value, per scene, with
-    the 0.1 cm line."""
+    """One panel per factor: the worst muscle's error against the factor's value (coarse to fine,
+    the finest itself left out: zero by definition), one curve per scene, with the 0.1 cm line."""
     from ..plots import _figure
 
-    facs = list(FACTORS)
     fig = _figure(figsize=(12, 7), layout="constrained")
     axes = fig.subplots(2, 3).ravel()
-    for ax, f in zip(axes, facs):
+    for ax, f in zip(axes, FACTORS):
+        labels = {}
         for s in [s for s in res["summary"] if s["factor"] == f]:
-            xs = list(range(len(s["values"])))
-            ys = [s["worst_cm"][json.dumps(v)] for v in s["values"]]
-            ys = [np.nan if y is None else max(y, 1e-4) for y in ys]
-            ax.plot(xs, ys, "o-", label=s["scene"])
-            ax.set_xticks(xs, [_fmt_value(f, v) for v in s["values"]], fontsize=7)
+            vals = s["values"][:-1]
+            ys = [s["worst_cm"][json.dumps(v)] for v in vals]
+            ax.plot(range(len(vals)), [np.nan if y is None or y <= 0 else y for y in ys], "o-",
+                    label=f"{s['scene']} (finest {_fmt_value(f, s['finest'])})")
+            if ys and all(y == 0 for y in ys):
+                ax.text(0.5, 0.6 - 0.1 * len(ax.texts), f"{s['scene']}: every value exactly 0",
+                        transform=ax.transAxes, ha="center", fontsize=8)
+            for k, v in enumerate(vals):
+                labels.setdefault(k, [])
+                if _fmt_value(f, v) not in labels[k]:
+                    labels[k].append(_fmt_value(f, v))
+        ax.set_xticks(list(labels), [" / ".join(v) for v in labels.values()], fontsize=7)
         ax.axhline(TOLERANCE_CM, color="r", lw=0.8, ls=":", label=f"{TOLERANCE_CM} cm")
         ax.set_yscale("log")
         ax.set_title(f, fontsize=10)
         ax.set_ylabel("worst muscle vs finest (cm, RMS)", fontsize=8)
         ax.legend(fontsize=7)
-    fig.suptitle("Convergence one factor at a time: fibres' mean moment arm", fontsize=11)
+    fig.suptitle("Convergence one factor at a time: the fibres' mean moment arm against the factor's finest value",
+                 fontsize=11)
     return fig
