@@ -427,6 +427,8 @@ def format_table(res: dict) -> str:
         verdict = "default converged" if s["default_converged"] else f"default NOT converged ({wd} cm)"
         sup = (f"supports {_fmt_value(s['factor'], c)}" if c is not None and c != s["finest"] else
                "no coarser value is converged (only the finest itself)")
+        if s.get("vacuous"):
+            verdict, sup = "zero errors only because no tolerance ever ended a frame", "NOT SHOWN"
         lines.append(f"  {s['scene']:10s} {s['factor']:10s} {verdict}; {sup}")
     sc = res["settle_check"]
     if sc["max_cm"] is not None:
@@ -438,8 +440,10 @@ def format_table(res: dict) -> str:
                      f"(limit {SETTLE_CHECK_CM} cm): {verdict}")
     if res.get("not_run"):
         lines.append(f"NOT RUN (time budget; rerun the same command to go on): {', '.join(res['not_run'])}")
-    lines.append("defaults these numbers support: " + ", ".join(
-        f"{k}={_fmt_value(k.split(':')[1], v)}" for k, v in res["supported_defaults"].items()))
+    lines.append("defaults these numbers support (coarsest value within the tolerance; '-' = none of the values "
+                 "tried but the finest itself): " + ", ".join(
+                     f"{k}={'-' if v is None else _fmt_value(k.split(':')[1], v)}"
+                     for k, v in res["supported_defaults"].items()))
     return "\n".join(lines)
 
 
@@ -504,15 +508,18 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
                 f"(total {time.perf_counter() - t_run:.0f} s)")
     rows = convergence_table(cells)
     summ = summary(rows)
+    sc = settle_check(rows)
     supported = {}
     for f in FACTORS:
-        ss = [s for s in summ if s["factor"] == f]
-        for s in ss:
-            supported[f"{s['scene']}:{f}"] = s["coarsest_converged"]
+        for s in [s for s in summ if s["factor"] == f]:
+            if f == "settle" and sc["vacuous"]:
+                s["vacuous"] = True  # zero errors because no tolerance ever ended a frame
+            ok = s["converged_anywhere"] and not s.get("vacuous")
+            supported[f"{s['scene']}:{f}"] = s["coarsest_converged"] if ok else None
     return {"quick": quick, "scenes": list(scenes), "muscles": {n: list(m or []) for n, m in scenes.items()},
             "step_deg": step_deg, "revision": rev, "physics_digest": digest,
             "cell_revisions": sorted({c["result"].get("revision", "?") for c in cells}), "tolerance_cm": TOLERANCE_CM, "rows": rows, "summary": summ,
-            "settle_check": settle_check(rows), "supported_defaults": supported,
+            "settle_check": sc, "supported_defaults": supported,
             "cells": [{k: c[k] for k in ("scene", "factor", "value", "finest", "default")} | {
                 "settings": c["result"]["settings"], "wall_s": c["result"]["wall_s"]} for c in cells],
             "cells_file": store_path, "not_run": skipped, "complete": not skipped}
