@@ -187,6 +187,7 @@ def test_peers_finds_a_stable_dt_below_an_exploding_one():
     assert tried[0]["exploded"] and tried[0]["why"]
     assert dt == 5e-4 and not tried[1]["exploded"] and tried[1]["complete"]
     assert tried[1]["frames_done"] == 2 and tried[1]["volume_change_max"] is not None
+    assert tried[1]["anchor_error_max_m"] < 1e-5  # the anchored vertices follow the turned body
     mv = pybullet_sweep(job, m, 1e-4, moving_steps=10)
     assert mv["moving_step_s"] > 0 and mv["moving_steps"] == 10 and mv["frames_done"] == 0
 

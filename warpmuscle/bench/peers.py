@@ -229,6 +229,21 @@ def _lerp_pose(a, b, s):
     return p, q
 
 
+def _move_body(p, body, a, b, s, s_next, dt, kw):
+    """Put ``body`` at the pose ``s`` of the way from ``a`` to ``b`` (7-vectors), with the linear
+    and angular velocity that bring it to ``s_next`` in ``dt`` (zero once it has arrived)."""
+    from scipy.spatial.transform import Rotation
+
+    pp, qq = _lerp_pose(a, b, s)
+    p.resetBasePositionAndOrientation(body, list(pp), list(qq), **kw)
+    if s_next > s:
+        pn, qn = _lerp_pose(a, b, s_next)
+        w = (Rotation.from_quat(qn) * Rotation.from_quat(qq).inv()).as_rotvec() / dt
+        p.resetBaseVelocity(body, list((pn - pp) / dt), list(w), **kw)
+    else:
+        p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], **kw)
+
+
 def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed: float = 100.0,
                    moving_steps: int = 0) -> dict:
     """PyBullet's mass-spring body through the job at step ``dt`` under warpmuscle's settle rule
@@ -287,17 +302,15 @@ def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed:
             seq = list(job.approach) + list(job.frames)
             n_app = len(job.approach)
             prev = seq[0]
-            steps, settled, surfaces = [], [], []
+            steps, settled, surfaces, anchor_err = [], [], [], []
             exploded, why = False, ""
             moving = None
             if moving_steps:
                 target = seq[1] if len(seq) > 1 else seq[0]
                 tm = time.perf_counter()
                 for j in range(moving_steps):
-                    pp, qq = _lerp_pose(seq[0][1], target[1], (j + 1) / moving_steps)
-                    pn, _ = _lerp_pose(seq[0][1], target[1], min(1.0, (j + 2) / moving_steps))
-                    p.resetBasePositionAndOrientation(bodies[1], list(pp), list(qq), **kw)
-                    p.resetBaseVelocity(bodies[1], list((pn - pp) / dt), [0, 0, 0], **kw)
+                    _move_body(p, bodies[1], seq[0][1], target[1], (j + 1) / moving_steps,
+                               min(1.0, (j + 2) / moving_steps), dt, kw)
                     p.stepSimulation(**kw)
                 moving = (time.perf_counter() - tm) / moving_steps
                 seq = []  # timing only
@@ -307,15 +320,8 @@ def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed:
                 ref = nodes()
                 last = None
                 while n < max_steps:
-                    s = min(1.0, (n + 1) / ramp)
-                    s_next = min(1.0, (n + 2) / ramp)
-                    pp, qq = _lerp_pose(prev[1], pose[1], s)
-                    p.resetBasePositionAndOrientation(bodies[1], list(pp), list(qq), **kw)
-                    if s < 1.0:
-                        pn, _ = _lerp_pose(prev[1], pose[1], s_next)
-                        p.resetBaseVelocity(bodies[1], list((pn - pp) / dt), [0, 0, 0], **kw)
-                    else:
-                        p.resetBaseVelocity(bodies[1], [0, 0, 0], [0, 0, 0], **kw)
+                    _move_body(p, bodies[1], prev[1], pose[1], min(1.0, (n + 1) / ramp), min(1.0, (n + 2) / ramp),
+                               dt, kw)
                     p.stepSimulation(**kw)
                     n += 1
                     if n % window == 0:
@@ -341,6 +347,12 @@ def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed:
                     steps.append(n)
                     settled.append(ok)
                     surfaces.append((last if last is not None else nodes())[vmap])
+                    # the anchored insertion vertices against where the femur carries them
+                    from scipy.spatial.transform import Rotation
+
+                    r0, r1 = Rotation.from_quat(job.rest_poses[1, 3:]), Rotation.from_quat(pose[1, 3:])
+                    want = r1.apply(r0.inv().apply(V[job.insertion_ids] - job.rest_poses[1, :3])) + pose[1, :3]
+                    anchor_err.append(float(np.linalg.norm(surfaces[-1][job.insertion_ids] - want, axis=1).max()))
             wall = time.perf_counter() - t_sweep
         finally:
             p.disconnect(physicsClientId=cid)
@@ -355,7 +367,7 @@ def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed:
                 "step_s": wall / max(1, int(steps_arr.sum())) if done else None,
                 "volume_change_max": float(np.abs(vol / rest_v - 1).max()) if len(vol) else None,
                 "volume_change": (vol / rest_v - 1).tolist(), "centre_line_m": _centre_lengths(job, surfaces),
-                "complete": done})
+                "complete": done, "anchor_error_max_m": max(anchor_err) if anchor_err else None})
     if moving is not None:
         out["moving_step_s"] = moving
         out["moving_steps"] = moving_steps
@@ -467,6 +479,10 @@ def format_report(res: dict) -> str:
                  f"{r['settled_frames']:>3d}/{r['frames']:<4d} {_f(r.get('mean_steps_per_frame'), '{:11.0f}'):>11s} "
                  f"{_f(r['volume_change_max'], '{:10.1%}'):>10s} "
                  f"{('EXPLODED' if r['exploded'] else 'stable'):>10s}")
+    errs = [r["anchor_error_max_m"] for r in res["pybullet_tried"] if r.get("anchor_error_max_m") is not None]
+    if errs:
+        L.append(f"PyBullet's anchored insertion vertices followed the femur within {1e3 * max(errs):.3g} mm "
+                 f"(every frame it completed)")
     L.append(f"PyBullet's largest stable dt among {', '.join(f'{c:.3g}' for c in DT_CANDIDATES)}: "
              f"{_f(res['pybullet_stable_dt_s'])} s; at its default 1/240 s: "
              f"{'EXPLODED (' + res['pybullet_1_240']['why'] + ')' if res['pybullet_1_240']['exploded'] else 'stable'}")
