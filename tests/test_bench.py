@@ -212,3 +212,16 @@ def test_settle_check_is_not_passed_when_the_tolerance_changed_nothing():
             r["steps_per_frame"] = {3.0: 150.0, 1.0: 200.0, 0.1: 400.0}[c["value"]]
     sc = settle_check(convergence_table(cells))
     assert not sc["vacuous"] and sc["passed"]
+
+
+def test_peers_run_and_report_on_the_tiny_job():
+    """The whole peers comparison on the tiny job: PyBullet's 1/240 s row, the search, the ratios
+    and the printed report (with the matched stiffness)."""
+    pytest.importorskip("pybullet")
+    from warpmuscle.bench.peers import format_report, run, tiny_job
+
+    res = run(job=tiny_job(), candidates=(1e-3, 5e-4), moving_steps=10, log=lambda *a: None)
+    assert res["pybullet_1_240"]["exploded"] and res["pybullet_stable_dt_s"] == 5e-4
+    assert res["ratio_per_sweep"] > 0 and res["ratio_per_step_equal_dt"] > 0 and res["warpmuscle_moving_steps"] > 0
+    text = format_report(res)
+    assert f"{res['matched']['surface_stiffness_N_per_m']:.4g} N/m" in text and "EXPLODED" in text

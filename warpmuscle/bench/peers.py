@@ -212,10 +212,23 @@ def warp_sweep(job: Job, params=None, settings=None, device=None) -> dict:
             "frames": len(job.frames), "settled_frames": int(settled.sum()),
             "wall_per_settled_frame_s": res.wall_time / settled.sum() if settled.sum() else None,
             "steps_per_frame": steps.tolist(), "mean_steps_per_frame": float(steps.mean()),
-            "step_s": res.wall_time / max(1, int(steps.sum())),
+            "step_s_upper_bound": res.wall_time / max(1, int(steps.sum())),  # approach substeps not counted
             "exploded": bool(res.status[0]["diverged"]), "volume_change_max": float(np.abs(vol / rest_v - 1).max()),
             "volume_change": (vol / rest_v - 1).tolist(), "centre_line_m": _centre_lengths(job, surf),
             "model": model}
+
+
+def warp_moving_step(job: Job, params=None, settings=None, device=None) -> dict:
+    """Seconds per substep of warpmuscle's sweep loop while the femur turns: one frame from the
+    rest pose to the first approach pose, no approach (so every substep is counted)."""
+    from ..sim import SimParams
+    from ..sim.sweep import SweepSettings, run_sweep
+
+    seq = list(job.approach) + list(job.frames)
+    model = _model(job, params or SimParams(), device)
+    res = run_sweep(model, np.stack([seq[0], seq[1]]), settings or SweepSettings())
+    steps = int(np.sum(res.steps))
+    return {"step_s": res.wall_time / steps, "steps": steps}
 
 
 # ----------------------------------------------------------------------------- PyBullet
@@ -303,6 +316,7 @@ def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed:
             n_app = len(job.approach)
             prev = seq[0]
             steps, settled, surfaces, anchor_err = [], [], [], []
+            total_steps = 0  # approach frames included
             exploded, why = False, ""
             moving = None
             if moving_steps:
@@ -324,6 +338,7 @@ def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed:
                                dt, kw)
                     p.stepSimulation(**kw)
                     n += 1
+                    total_steps += 1
                     if n % window == 0:
                         now = nodes()
                         speed = np.linalg.norm(now - ref, axis=1) / (window * dt)
@@ -364,7 +379,7 @@ def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed:
                 "settled_frames": int(np.sum(settled)),
                 "wall_per_settled_frame_s": wall / np.sum(settled) if np.sum(settled) else None,
                 "steps_per_frame": steps_arr.tolist(), "mean_steps_per_frame": float(steps_arr.mean()) if len(steps) else None,
-                "step_s": wall / max(1, int(steps_arr.sum())) if done else None,
+                "step_s": wall / max(1, total_steps) if done else None, "total_steps": total_steps,
                 "volume_change_max": float(np.abs(vol / rest_v - 1).max()) if len(vol) else None,
                 "volume_change": (vol / rest_v - 1).tolist(), "centre_line_m": _centre_lengths(job, surfaces),
                 "complete": done, "anchor_error_max_m": max(anchor_err) if anchor_err else None})
@@ -440,16 +455,17 @@ def run(quick: bool = False, step_deg: float | None = None, cache_dir: str = ".w
     best = next((r for r in tried if r["dt_s"] == best_dt), None) if best_dt else None
     # per step at warpmuscle's dt while the femur moves
     mv = pybullet_sweep(job, matched, settings.dt, settings, params.max_speed, moving_steps=moving_steps)
+    wm = warp_moving_step(job, params, settings)
     out.update({"warpmuscle": warp, "warpmuscle_second": w2, "pybullet_1_240": r240, "pybullet_tried": tried,
                 "pybullet_stable_dt_s": best_dt, "pybullet": best,
                 "pybullet_moving_step_s": mv.get("moving_step_s"),
-                "warpmuscle_moving_step_s": warp["step_s"]})
+                "warpmuscle_moving_step_s": wm["step_s"], "warpmuscle_moving_steps": wm["steps"]})
     if best is not None:
         ws, ps = warp["wall_per_settled_frame_s"], best["wall_per_settled_frame_s"]
         out["ratio_per_sweep"] = best["wall_s"] / warp["wall_s"]
         out["ratio_per_settled_frame"] = (ps / ws) if (ws and ps) else None
     if out["pybullet_moving_step_s"]:
-        out["ratio_per_step_equal_dt"] = out["pybullet_moving_step_s"] / warp["step_s"]
+        out["ratio_per_step_equal_dt"] = out["pybullet_moving_step_s"] / wm["step_s"]
     return out
 
 
@@ -473,7 +489,8 @@ def format_report(res: dict) -> str:
     head = (f"  {'engine':22s} {'dt (s)':>9s} {'wall/sweep s':>12s} {'wall/settled fr s':>17s} {'settled':>8s} "
             f"{'steps/frame':>11s} {'max |dV/V|':>10s} {'status':>10s}")
     L.append(head)
-    rows = [("warpmuscle", res["warpmuscle"])] + [(f"pybullet", r) for r in res["pybullet_tried"]]
+    rows = ([("warpmuscle (1st, cold)", res["warpmuscle_first"]), ("warpmuscle (2nd)", res["warpmuscle_second"])]
+            + [("pybullet", r) for r in res["pybullet_tried"]])
     for name, r in rows:
         L.append(f"  {name:22s} {r['dt_s']:9.3g} {r['wall_s']:12.2f} {_f(r['wall_per_settled_frame_s'], '{:17.3f}'):>17s} "
                  f"{r['settled_frames']:>3d}/{r['frames']:<4d} {_f(r.get('mean_steps_per_frame'), '{:11.0f}'):>11s} "
@@ -491,7 +508,8 @@ def format_report(res: dict) -> str:
                  f"{_f(res.get('ratio_per_settled_frame'), '{:.1f}x', 'n/a (an engine settled no frame)')}")
     L.append(f"per step at dt {res['settle_rule']['dt']:g} s while the femur moves: PyBullet "
              f"{_f(res['pybullet_moving_step_s'] and res['pybullet_moving_step_s'] * 1e3, '{:.2f}')} ms, warpmuscle "
-             f"{res['warpmuscle_moving_step_s'] * 1e3:.3f} ms (its sweep wall / substeps): "
+             f"{res['warpmuscle_moving_step_s'] * 1e3:.3f} ms (its sweep loop, one frame of "
+             f"{res.get('warpmuscle_moving_steps')} substeps): "
              f"{_f(res.get('ratio_per_step_equal_dt'), '{:.1f}x')}")
     w, b = res["warpmuscle"], res.get("pybullet")
     if b and w["centre_line_m"] and b["centre_line_m"]:
