@@ -536,7 +536,10 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
     joints = list(built["joints"])
     mesh_pose = {}
     skeleton_bodies = [Body(b.name, b.parent, b.pos, b.quat) for b in bodies.values()]
-    pre = Skeleton(skeleton_bodies, []) if bodies else None
+    try:
+        pre = Skeleton(skeleton_bodies, []) if bodies else None
+    except WarpMuscleError as exc:  # e.g. a parent cycle
+        raise ctx.err("bodies", str(exc)) from None
     for jname, jt in data.get("joints", {}).items():
         where = f"joints.{jname}"
         ctx.keys(jt, _JOINT_KEYS, where)
@@ -601,7 +604,12 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
         if np.deg2rad(lo) < jr[0] - 1e-9 or np.deg2rad(hi) > jr[1] + 1e-9:
             raise ctx.err(where + ".range_deg", f"[{lo}, {hi}] leaves joint '{j}' range "
                           f"[{np.rad2deg(jr[0]):g}, {np.rad2deg(jr[1]):g}] deg")
-        n = int(round((hi - lo) / step)) + 1
+        # frames every step_deg from lo, never past hi; the last frame is hi itself (a shorter last
+        # step where step_deg does not divide the range)
+        n = int(np.floor((hi - lo) / step + 1e-9)) + 1
+        frames_deg = lo + step * np.arange(n)
+        if frames_deg[-1] < hi - 1e-9 * max(1.0, abs(hi)):
+            frames_deg = np.append(frames_deg, hi)
         hold = {}
         for key, unit in (("hold_deg", np.pi / 180), ("hold", None)):
             table = st.get(key, {})
@@ -617,7 +625,7 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
                 jr_ = skel.joints[hj].range
                 if not jr_[0] - 1e-9 <= hold[hj] <= jr_[1] + 1e-9:
                     raise ctx.err(f"{where}.{key}.{hj}", "lies outside the joint's range")
-        sweeps[sname] = Sweep(sname, j, np.deg2rad(np.linspace(lo, lo + (n - 1) * step, n)), hold)
+        sweeps[sname] = Sweep(sname, j, np.deg2rad(frames_deg), hold)
 
     defaults = data.get("defaults", {})
     ctx.keys(defaults, _PARAM_KEYS, "[defaults]")

@@ -129,3 +129,20 @@ def test_scene_module_does_not_import_scene_definitions():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "myosuite_leg" in out.stdout
+
+
+def test_a_step_that_does_not_divide_the_range_ends_at_the_range(byo):
+    """range_deg [0, 45] in steps of 20: frames 0, 20, 40 and 45 deg, never past the range's end."""
+    path, text = byo
+    path.write_text(text.replace("range_deg = [0, 90]\n        step_deg = 10", "range_deg = [0, 45]\n        step_deg = 20")
+                    .replace("range_deg = [0, 90]\nstep_deg = 10", "range_deg = [0, 45]\nstep_deg = 20"))
+    s = load_scene(path)
+    np.testing.assert_allclose(np.rad2deg(s.sweeps["flexion"].angles), [0, 20, 40, 45], atol=1e-12)
+
+
+def test_a_parent_cycle_names_the_scene_file(byo):
+    """Two bodies that are each other's parent: the error names the file and the chain."""
+    path, text = byo
+    path.write_text(text.replace('[bodies.upper]\nmesh = "upper.stl"', '[bodies.upper]\nmesh = "upper.stl"\nparent = "lower"'))
+    with pytest.raises(SceneError, match=r"byo\.toml.*cycle"):
+        load_scene(path)
