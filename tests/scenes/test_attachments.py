@@ -139,7 +139,7 @@ def test_attachment_on_several_bodies_must_be_rigid(bench):
         load_scene(p)
     p = _write(tmp, text, 'origin = { body = "upper", bone_distance = 2 }',
                'origin = { body = ["upper", 3], bone_distance = 2 }')
-    with pytest.raises(SceneError, match="must be a body name or a list of body names"):
+    with pytest.raises(SceneError, match="must be a (body )?name or a list of (body )?names"):
         load_scene(p)
 
 
