@@ -95,6 +95,16 @@ def kinematics_for(scene: Scene, sweep: str) -> L.Kinematics:
                         joint=sw.joint, rest_poses={b: (p.R[0], p.t[0]) for b, p in rest.items()})
 
 
+def sweep_settings(config: StudyConfig):
+    """The run's sweep settings, the bones' SDF cache in the run's cache folder unless set."""
+    from .sim.sweep import SweepSettings
+
+    st = config.sweep
+    if st.bone_cache == SweepSettings().bone_cache and config.cache_dir:
+        st = dataclasses.replace(st, bone_cache=os.path.join(config.cache_dir, "bones"))
+    return st
+
+
 def line_bones(scene: Scene, muscle: str) -> dict:
     """``{bone: (vertices, faces)}`` in each bone's own frame: the bones the muscle can reach, with
     its origin and insertion bones (what the lines give their bone-fixed points to, by proximity)."""
@@ -188,7 +198,7 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
             t = time.perf_counter()
             cb, bar = P.callback(f"simulate {sw}", "frame", quiet=not progress)
             try:
-                frames = simulate_sweep(sc, sw, {m: fibres[m] for m in muscles}, variants, config.sweep,
+                frames = simulate_sweep(sc, sw, {m: fibres[m] for m in muscles}, variants, sweep_settings(config),
                                         device=config.device, progress=cb)
             finally:
                 bar.close()
