@@ -250,6 +250,9 @@ def test_unsettled_frames_are_named_and_set_the_exit_status(tmp_path, capsys, ca
     assert main(["report", str(out), "-o", str(tmp_path / "rep")]) == 1
     assert "UNSETTLED gem_r/hip_flexion" in capsys.readouterr().out
     assert "not clean" in (tmp_path / "rep" / "metrics.md").read_text()
+    # --allow-unsettled: still named, exit 0
+    assert main(["report", str(out), "-o", str(tmp_path / "rep2"), "--allow-unsettled"]) == 0
+    assert "UNSETTLED gem_r/hip_flexion" in capsys.readouterr().out
 
 
 def test_studies_that_would_be_empty_are_refused(tmp_path, capsys, cache):

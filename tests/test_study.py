@@ -77,7 +77,8 @@ def test_run_writes_the_documented_schema(small_run):
         g = h5["muscles/bfsh_r/knee_flexion"]
         F = len(g["angle"])
         assert F == 7 and g["angle"].attrs["unit"] == "rad"
-        for line in [t for t in L.LINE_TYPES if t != "fibres"] + ["adaptive_thesis_2deg", "adaptive_thesis_10deg"]:
+        for line in [t for t in L.LINE_TYPES if t != "fibres"] + ["adaptive_2deg", "adaptive_10deg",
+                                                                   "adaptive_thesis_2deg", "adaptive_thesis_10deg"]:
             for ds in ("length", "moment_arm", "moment_arm_smoothed", "moment_arm_fixed_topology"):
                 assert g[f"lines/{line}/{ds}"].shape == (F,), (line, ds)
                 assert g[f"lines/{line}/{ds}"].attrs["unit"] == "m"
@@ -90,7 +91,7 @@ def test_run_writes_the_documented_schema(small_run):
             assert c in m.dtype.names
         assert {(r["sweep"], r["joint"]) for r in m} == {(b"hip_flexion", b"hip_flexion_r"),
                                                          (b"knee_flexion", b"knee_angle_r")}
-        assert len(m) == 2 * 9 * 3  # 2 muscle-sweeps x 9 lines x 3 methods
+        assert len(m) == 2 * 11 * 3  # 2 muscle-sweeps x (7 lines + 2 thresholds x 2 adaptive lines) x 3 methods
         visit = []
         h5.visititems(lambda n, o: visit.append((n, o)) if isinstance(o, h5py.Dataset) else None)
         for n, o in visit:
@@ -115,7 +116,8 @@ def test_report_writes_tables_and_figures(small_run):
 
     _, out, tmp = small_run
     rep = tmp / "report"
-    assert main(["report", str(out), "--output", str(rep)]) == 0
+    # the coarse test run leaves frames unsettled: report says so and exits 1 unless allowed
+    assert main(["report", str(out), "--output", str(rep), "--allow-unsettled"]) == 0
     names = {p.name for p in rep.iterdir()}
     assert {"metrics.csv", "metrics.md", "rms_heatmap_fd_poly.png", "gem_r_hip_flexion.png",
             "bfsh_r_knee_flexion.png"} <= names
@@ -161,7 +163,8 @@ def test_cli_run_and_api_run_write_the_same_datasets(tmp_path):
     over = {"muscles.gem_r.n_fibres": 9, "sweeps.hip_flexion.step_deg": 25}
     cache = str(tmp_path / "c")
     cli_out, api_out = tmp_path / "cli.h5", tmp_path / "api.h5"
-    args = ["run", "--muscles", "gem_r", "--thresholds", "3,5", "--cache-dir", cache, "-o", str(cli_out), "-q"]
+    args = ["run", "--muscles", "gem_r", "--thresholds", "3,5", "--cache-dir", cache, "-o", str(cli_out), "-q",
+            "--allow-unsettled"]
     assert main(args + [f"--set=scene.{k}={v}" for k, v in over.items()]) == 0
     wm.run(wm.load_scene("lower_limb", over), output=str(api_out), muscles=("gem_r",), thresholds_deg=(3.0, 5.0),
            cache_dir=cache)
@@ -196,7 +199,7 @@ def test_run_on_one_or_two_workers_writes_the_same_datasets(tmp_path):
     from warpmuscle.cli import main
 
     cache = str(tmp_path / "c")
-    common = ["run", "--muscles", "gem_r,bfsh_r", "--thresholds", "5", "--cache-dir", cache, "-q",
+    common = ["run", "--muscles", "gem_r,bfsh_r", "--thresholds", "5", "--cache-dir", cache, "-q", "--allow-unsettled",
               "--set", "scene.muscles.gem_r.n_fibres=9", "--set", "scene.muscles.bfsh_r.n_fibres=9",
               "--set", "scene.muscles.bfsh_r.n_slices=6", "--set", "scene.sweeps.hip_flexion.step_deg=25",
               "--set", "scene.sweeps.knee_flexion.step_deg=30"]

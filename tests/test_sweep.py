@@ -286,7 +286,8 @@ def test_run_with_set_config_seed_resumes_per_sweep(work, capsys, monkeypatch):
     cfg = work / "run.toml"
     cfg.write_text(_base(work / "cache").replace('muscles = ["gem_r"]', 'muscles = ["gem_r"]\nsweeps = ["hip_flexion", "knee_flexion"]'))
     out = work / "run.h5"
-    args = ["run", "--config", str(cfg), "--set", "sim.stiffness_frequency=1200", "--seed", "7", "-o", str(out), "-q"]
+    args = ["run", "--config", str(cfg), "--set", "sim.stiffness_frequency=1200", "--seed", "7", "-o", str(out), "-q",
+            "--allow-unsettled"]
     real = study.simulate_sweep
     calls = []
 

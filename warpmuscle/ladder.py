@@ -359,11 +359,15 @@ def _sweep_poses(scene, sweep, angles=None):
 
 
 def _frames(setup, fib, label, sweep, sw, angles, *, nodes, contours, centre, origin, insertion, surf, volume,
-            rest_volume, steps, settled, status, t0, stats):
+            rest_volume, steps, settled, status, t0, stats, measured=None):
     from .simulate import SweepFrames
 
     F = len(angles)
-    return SweepFrames(
+    # the simulator's per-frame measures; a rung without dynamics has no residual or speed (zero),
+    # and its bone clearance is not measured here (NaN)
+    extra = {"residual": np.zeros(F), "residual_surface": np.zeros(F), "peak_speed": np.zeros(F),
+             "clearance_surface": np.full(F, np.nan), "clearance_fibres": np.full(F, np.nan), **(measured or {})}
+    return SweepFrames(**extra,
         muscle=setup.name, variant=label.split("/", 1)[1], sweep=sweep, joint=sw.joint, angles=np.asarray(angles),
         fibre_nodes=nodes, contour_points=contours, template_centre=centre, origin_centroid=origin,
         insertion_centroid=insertion, surface=surf, volume=volume, rest_volume=float(rest_volume),
@@ -512,8 +516,12 @@ def surface_frames(scene, sweep, worlds, settings, device=None, progress=None, a
         o, i = _attachment_centroids(setup, fib, poses, rest)
         out.append(_frames(setup, fib, label, sweep, sw, angles, nodes=nodes, contours=contours, centre=centre,
                            origin=o, insertion=i, surf=surf, volume=res.volume[:, w],
-                           rest_volume=float(res.rest_volume[w]), steps=res.steps, settled=res.settled,
+                           rest_volume=float(res.rest_volume[w]), steps=res.steps,
+                           settled=res.settled[:, w] if np.ndim(res.settled) == 2 else res.settled,
                            status=res.status[w], t0=t0,
+                           measured={"residual": res.residual[:, w], "residual_surface": res.residual_surface[:, w],
+                                     "peak_speed": res.peak_speed[:, w], "clearance_surface": res.clearance[:, w, 0],
+                                     "clearance_fibres": res.clearance[:, w, 1]},
                            stats={"model": "surface",
                                   "particles": int(model.particle_world_start[w + 1] - model.particle_world_start[w]),
                                   "springs": int(model.spring_world_start[w + 1] - model.spring_world_start[w]),

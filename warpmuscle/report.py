@@ -19,7 +19,7 @@ from .h5.run import muscle_sweeps, open_run, read_geometry, read_metrics, read_m
 from .plots import _fmt_value, pareto_front, plot_frame_3d, plot_metrics_heatmap, plot_muscle_sweep, plot_speed_accuracy, save_figure
 
 __all__ = ["write_report", "write_sweep_report", "speed_accuracy", "pareto_front", "run_status", "status_lines",
-           "write_text_file"]
+           "write_text_file", "exit_status"]
 
 
 def write_text_file(path, write) -> str:
@@ -49,6 +49,11 @@ def run_status(h5) -> dict:
             if not settled.all():
                 unsettled[f"{m}/{sw}"] = [int(k) for k in np.flatnonzero(~settled)]
     return {"diverged": diverged, "unsettled": unsettled, "frames": frames}
+
+
+def exit_status(status: dict, allow_unsettled: bool = False) -> int:
+    """1 when a world diverged, or (unless ``allow_unsettled``) a frame did not settle; else 0."""
+    return 1 if status["diverged"] or (status["unsettled"] and not allow_unsettled) else 0
 
 
 def status_lines(status: dict) -> list[str]:

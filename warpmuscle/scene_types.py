@@ -72,6 +72,10 @@ def _tables(v):
     return None if isinstance(v, list) and all(isinstance(x, dict) for x in v) else "a list of tables"
 
 
+def _tables_or_auto(v):
+    return None if v == "auto" or _tables(v) is None else 'a list of tables or "auto"'
+
+
 def _names(v):
     ok = isinstance(v, str) and v or (isinstance(v, list) and v and all(isinstance(x, str) and x for x in v))
     return None if ok else "a name or a list of names"
@@ -112,7 +116,7 @@ def _schema() -> dict:
                      "range_deg": _vec(2), "range": _vec(2), "coupled_to": _name, "polynomial": _nums},
         "sweeps.*": {"joint": _name, "range_deg": _vec(2), "step_deg": _pos},
         "muscles.*": {"mesh": _str, "units": _units, "keep_largest": _bool, "repair": _bool, "generator": _table,
-                      "origin": _table, "insertion": _table, "via_points": _tables, "path": _tables, **params},
+                      "origin": _table, "insertion": _table, "via_points": _tables_or_auto, "path": _tables, **params},
         "muscles.*.origin": _ATTACH,
         "muscles.*.insertion": _ATTACH,
         "defaults": params,

@@ -171,9 +171,9 @@ def test_bone_path_form_and_ids_file(bench):
 
 @pytest.mark.parametrize("new, message", [
     ('origin = { body = "upper", bone_distance = 2, end_fraction = 1.5 }', "must be a fraction in (0, 1]"),
-    ('origin = { body = "upper", bone_distance = 2, end_fraction = "no" }', "must be a fraction in (0, 1]"),
+    ('origin = { body = "upper", bone_distance = 2, end_fraction = "no" }', "must be a positive finite number, got 'no'"),
     ('origin = { body = "upper", end = "max", distance = 5, end_fraction = 0.2 }', "applies to the bone_distance rule"),
-    ('origin = { body = "upper", bone_distance = -1 }', "must be a positive length"),
+    ('origin = { body = "upper", bone_distance = -1 }', "must be a positive finite number, got -1"),
     ('origin = { body = "upper", bone_distance = 2, ids = [1, 2] }', "has 2 selection rules"),
     ('origin = { body = "upper", landmark = "lesser_trochanter" }', "needs a positive radius"),
 ])
@@ -183,7 +183,7 @@ def test_attachment_mistakes_are_clear(bench, new, message):
     p = _write(tmp, text, 'origin = { body = "upper", bone_distance = 2 }', new)
     with pytest.raises(SceneError) as e:
         load_scene(p)
-    assert message in str(e.value) and "muscles.m.origin" in str(e.value)
+    assert message in str(e.value) and ("muscles.m.origin" in str(e.value) or "[muscles.m].origin" in str(e.value))
 
 
 def test_unknown_landmark_lists_the_known_ones(bench):

@@ -15,6 +15,8 @@ def add_parser(sub) -> None:
     rp.add_argument("file", help="an HDF5 file written by `warpmuscle run` or `warpmuscle sweep`")
     rp.add_argument("--output", "-o", default="report", help="output folder")
     rp.add_argument("--method", default="fd_poly", help="moment-arm method of the heatmap")
+    rp.add_argument("--allow-unsettled", action="store_true",
+                    help="exit 0 when the only problem is frames that did not settle within the substep budget (they are still named on stdout and in the file); diverged worlds still exit 1")
     rp.add_argument("--frame", type=int,
                     help="with a run stored by `run --store-geometry`: the frame drawn in 3D with bones and "
                          "fibres (negative counts from the end; default the middle frame)")
@@ -22,10 +24,11 @@ def add_parser(sub) -> None:
 
 
 def handle(args) -> int:
-    """Exit status 0; 1 when the run it reports diverged or has unsettled frames (said on stdout)."""
+    """Exit status 0; 1 when the run it reports diverged or has unsettled frames (said on stdout; unsettled
+    frames alone exit 0 with --allow-unsettled)."""
     from ..h5.grid import is_grid_file
     from ..h5.run import open_run
-    from ..report import run_status, status_lines, write_report
+    from ..report import exit_status, run_status, status_lines, write_report
 
     files = write_report(args.file, args.output, method=args.method, frame=args.frame)
     print(f"wrote {len(files)} files to {args.output}/: " + ", ".join(os.path.basename(f) for f in files[:6])
@@ -33,7 +36,7 @@ def handle(args) -> int:
     if is_grid_file(args.file):
         return 0
     with open_run(args.file) as h5:
-        problems = status_lines(run_status(h5))
-    for line in problems:
+        status = run_status(h5)
+    for line in status_lines(status):
         print(line)
-    return 1 if problems else 0
+    return exit_status(status, allow_unsettled=args.allow_unsettled)

@@ -43,6 +43,8 @@ def add_parser(sub) -> None:
     pr.add_argument("--workers", "-j", type=positive_int, default=None,
                     help="processes the sweeps are spread over (default: the cores this process may use; each "
                          "sweep is one batch either way, so the numbers do not depend on it)")
+    pr.add_argument("--allow-unsettled", action="store_true",
+                    help="exit 0 when the only problem is frames that did not settle within the substep budget (they are still named on stdout and in the file); diverged worlds still exit 1")
     pr.add_argument("--store-geometry", action="store_true",
                     help="also store every frame's fibre nodes, muscle surface and bone poses (float32, "
                          "compressed), for `warpmuscle report --frame`")
@@ -80,7 +82,7 @@ def handle(args) -> int:
     import json
 
     from ..config import check_scenes, resolve
-    from ..report import status_lines
+    from ..report import exit_status, status_lines
     from ..workers import default_workers
     from ..paths import check_output_path
     from ..study import format_table, run_to_file
@@ -108,7 +110,7 @@ def handle(args) -> int:
           + (f"; resumed {', '.join(res.resumed)} from an interrupted run" if res.resumed else ""))
     for note in res.notes:
         print(f"note: {note}")
-    problems = status_lines(res.status())
-    for line in problems:
+    status = res.status()
+    for line in status_lines(status):
         print(line)
-    return 1 if problems else 0
+    return exit_status(status, allow_unsettled=args.allow_unsettled)
