@@ -489,7 +489,7 @@ def format_report(res: dict) -> str:
     head = (f"  {'engine':22s} {'dt (s)':>9s} {'wall/sweep s':>12s} {'wall/settled fr s':>17s} {'settled':>8s} "
             f"{'steps/frame':>11s} {'max |dV/V|':>10s} {'status':>10s}")
     L.append(head)
-    rows = ([("warpmuscle (1st, cold)", res["warpmuscle_first"]), ("warpmuscle (2nd)", res["warpmuscle_second"])]
+    rows = ([("warpmuscle (1st)", res["warpmuscle_first"]), ("warpmuscle (2nd)", res["warpmuscle_second"])]
             + [("pybullet", r) for r in res["pybullet_tried"]])
     for name, r in rows:
         L.append(f"  {name:22s} {r['dt_s']:9.3g} {r['wall_s']:12.2f} {_f(r['wall_per_settled_frame_s'], '{:17.3f}'):>17s} "
