@@ -24,7 +24,7 @@ from warpmuscle.simulate import preprocess_scene, simulate_sweep
 from warpmuscle.study import StudyConfig, run_study
 
 SETTINGS = SweepSettings(min_substeps=150, max_substeps=1500)
-SLOW = SweepSettings(min_substeps=1000, max_substeps=3000, settle_speed=2e-3)
+SLOW = SweepSettings(min_substeps=1000, max_substeps=3000)  # the default settle tolerances
 CALM = SimParams(gravity=(0.0, 0.0, 0.0), fibre_pretension=0.0)  # the rest shape is an equilibrium
 
 

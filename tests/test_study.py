@@ -121,7 +121,7 @@ def test_report_writes_tables_and_figures(small_run):
     names = {p.name for p in rep.iterdir()}
     assert {"metrics.csv", "metrics.md", "rms_heatmap_fd_poly.png", "gem_r_hip_flexion.png",
             "bfsh_r_knee_flexion.png"} <= names
-    assert len((rep / "metrics.csv").read_text().splitlines()) == 1 + 54  # 2 x 9 lines x 3 methods
+    assert len((rep / "metrics.csv").read_text().splitlines()) == 1 + 66  # 2 x 11 lines x 3 methods
     assert main(["report", str(tmp / "nope.h5"), "--output", str(rep)]) == 2
 
 
