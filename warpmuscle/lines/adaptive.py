@@ -92,6 +92,21 @@ class AdaptiveSettings:
             raise ParameterError(f"approach_step_deg must be positive, got {self.approach_step_deg}")
 
 
+def padded_carriers(points, bodies):
+    """Per-frame point lists of varying length as one (F, 1, C, 3) carrier array and (F, 1, C) body
+    array, each frame padded with its last point (on the insertion body, 1): zero-length segments
+    that change neither length nor moment arm."""
+    F = len(points)
+    C = max(len(x) for x in points)
+    car = np.empty((F, 1, C, 3))
+    cb = np.empty((F, 1, C), int)
+    for f in range(F):
+        n = len(points[f])
+        car[f, 0, :n], car[f, 0, n:] = points[f], points[f][-1]
+        cb[f, 0, :n], cb[f, 0, n:] = bodies[f], 1
+    return car, cb
+
+
 def via_point_angles(origin, vias, insertion) -> np.ndarray:
     """Angle [rad] at each via point between its two segments (pi = straight, 0 = folded back).
 
@@ -359,13 +374,7 @@ def adaptive_lines_thesis(kin: Kinematics, muscle: MuscleFrames, settings: Adapt
 
     lines = {}
     for k in range(nT):
-        C = max(len(x) for x in rec_w[k])
-        car = np.empty((F, 1, C, 3))
-        cb = np.empty((F, 1, C), int)
-        for f in range(F):
-            n = len(rec_w[k][f])
-            car[f, 0, :n], car[f, 0, n:] = rec_w[k][f], rec_w[k][f][-1]
-            cb[f, 0, :n], cb[f, 0, n:] = rec_b[k][f], 1
+        car, cb = padded_carriers(rec_w[k], rec_b[k])
         name = adaptive_line_name(T[k], thesis=True)
         lines[name] = ActionLine(name, car, cb, list(names),
                                  info={"threshold_deg": float(T[k]), "thesis": True, "via_point_count": count[k].copy(),

@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ParameterError
-from .adaptive import AdaptiveResult, AdaptiveSettings, via_point_angles
+from .adaptive import AdaptiveResult, AdaptiveSettings, padded_carriers, via_point_angles
 from .constants import adaptive_line_name
 from .curves import ActionLine
 from .geometry import closest_points_on_polyline, polyline_lengths, project_in_order
@@ -299,13 +299,7 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
 
     lines = {}
     for j in range(nT):
-        C = max(len(x) for x in rec_w[j])
-        car = np.empty((F, 1, C, 3))
-        cb = np.empty((F, 1, C), int)
-        for f in range(F):
-            n = len(rec_w[j][f])
-            car[f, 0, :n], car[f, 0, n:] = rec_w[j][f], rec_w[j][f][-1]
-            cb[f, 0, :n], cb[f, 0, n:] = rec_b[j][f], 1
+        car, cb = padded_carriers(rec_w[j], rec_b[j])
         name = adaptive_line_name(T[j])
         ln = ActionLine(name, car, cb, list(names),
                         info={"threshold_deg": float(T[j]), "thesis": False, "via_point_count": count[j].copy(),
