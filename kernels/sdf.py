@@ -12,7 +12,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["BoneSurface", "BoneVolume", "eval_signed_distance", "eval_volume_distance", "signed_distance",
+__all__ = ["BoneSurface", "BoneVolume", "eval_signed_distance", "eval_signed_distance_normal", "eval_volume_distance", "signed_distance",
            "volume_distance"]
 
 
@@ -40,6 +40,32 @@ def eval_signed_distance(
         closest_out[i] = p
 
 
+@wp.kernel
+def eval_signed_distance_normal(
+    # Model:
+    mesh: wp.uint64,
+    max_dist: float,
+    # State in:
+    points: wp.array(dtype=wp.vec3),
+    # State out:
+    dist_out: wp.array(dtype=float),
+    closest_out: wp.array(dtype=wp.vec3),
+):
+    """d = sign(n . (p - c)) * |p - c| [m] with c the closest surface point, n its face normal;
+    negative inside; ``max_dist`` where no face is within ``max_dist`` [m]. Cheaper than the
+    winding-number sign, exact only on a closed, consistently oriented mesh."""
+    i = wp.tid()
+    p = points[i]
+    q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
+    if q.result:
+        c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+        dist_out[i] = q.sign * wp.length(p - c)
+        closest_out[i] = c
+    else:
+        dist_out[i] = max_dist
+        closest_out[i] = p
+
+
 class BoneSurface:
     """A bone mesh on a Warp device, ready for signed-distance queries (positions in metres)."""
 
@@ -50,13 +76,17 @@ class BoneSurface:
         self.mesh = wp.Mesh(points=self.points, indices=self.indices, support_winding_number=True)
 
 
-def signed_distance(bone: BoneSurface, points: np.ndarray, max_dist: float = 1.0):
+def signed_distance(bone: BoneSurface, points: np.ndarray, max_dist: float = 1.0, sign: str = "winding"):
     """Signed distance [m] and closest surface point of each point (n, 3); launcher of
-    :func:`eval_signed_distance`."""
+    :func:`eval_signed_distance` (``sign="winding"``: robust to holes) and
+    :func:`eval_signed_distance_normal` (``sign="normal"``: watertight meshes only, cheaper)."""
+    kernels = {"winding": eval_signed_distance, "normal": eval_signed_distance_normal}
+    if sign not in kernels:
+        raise ValueError(f"sign must be one of {sorted(kernels)}, got {sign!r}")
     p = wp.array(np.asarray(points, np.float32), dtype=wp.vec3, device=bone.device)
     d = wp.empty(len(p), dtype=float, device=bone.device)
     c = wp.empty(len(p), dtype=wp.vec3, device=bone.device)
-    wp.launch(eval_signed_distance, dim=len(p), inputs=[bone.mesh.id, float(max_dist), p], outputs=[d, c],
+    wp.launch(kernels[sign], dim=len(p), inputs=[bone.mesh.id, float(max_dist), p], outputs=[d, c],
               device=bone.device)
     return d.numpy().astype(np.float64), c.numpy().astype(np.float64)
 

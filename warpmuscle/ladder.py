@@ -271,11 +271,10 @@ def _bone_surfaces(scene, names):
 def _distance(bone, points, max_dist):
     """Signed distance and closest point: the face-normal sign on a watertight bone (cheap), the
     winding-number sign otherwise (robust to holes)."""
-    from .kernels.ladder import signed_distance_normal
     from .kernels.sdf import signed_distance
 
     surf, watertight = bone
-    return (signed_distance_normal if watertight else signed_distance)(surf, points, max_dist=max_dist)
+    return signed_distance(surf, points, max_dist=max_dist, sign="normal" if watertight else "winding")
 
 
 def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, poses: dict, rest: dict, margin: float,

@@ -23,7 +23,8 @@ def _points(n, lo, hi, seed):
     return np.random.default_rng(seed).uniform(lo, hi, size=(n, 3))
 
 
-def test_sphere_distance_and_sign():
+@pytest.mark.parametrize("sign", ["winding", "normal"])
+def test_sphere_distance_and_sign(sign):
     """Points inside and outside an icosphere: d = |p| - R to the facets' sagitta (< 0.1 mm at
     subdivision 4), negative exactly inside, and the closest point lies on the sphere."""
     tm = trimesh.creation.icosphere(subdivisions=4, radius=R)
@@ -32,20 +33,21 @@ def test_sphere_distance_and_sign():
     p = _points(400, -2 * R, 2 * R, 0)
     r = np.linalg.norm(p, axis=1)
     p = p[np.abs(r - R) > 2 * sagitta]  # leave out the facets' own thickness
-    d, c = signed_distance(BoneSurface(tm.vertices, tm.faces), p, max_dist=1.0)
+    d, c = signed_distance(BoneSurface(tm.vertices, tm.faces), p, max_dist=1.0, sign=sign)
     np.testing.assert_allclose(d, np.linalg.norm(p, axis=1) - R, atol=sagitta)
     np.testing.assert_array_equal(d < 0, np.linalg.norm(p, axis=1) < R)
     np.testing.assert_allclose(np.linalg.norm(c, axis=1), R, atol=sagitta)
 
 
-def test_box_distance_and_sign_including_edges_and_corners():
+@pytest.mark.parametrize("sign", ["winding", "normal"])
+def test_box_distance_and_sign_including_edges_and_corners(sign):
     """Points around a box (faces, edges and corners nearest): d equals the exact box SDF to float32
     round-off, inside negative, outside positive."""
     tm = trimesh.creation.box(extents=(2 * H, 2 * H, 2 * H))
     p = _points(400, -2 * H, 2 * H, 1)
     want = _box_sdf(p, H)
     p, want = p[np.abs(want) > 1e-5], want[np.abs(want) > 1e-5]
-    d, _ = signed_distance(BoneSurface(tm.vertices, tm.faces), p, max_dist=1.0)
+    d, _ = signed_distance(BoneSurface(tm.vertices, tm.faces), p, max_dist=1.0, sign=sign)
     np.testing.assert_allclose(d, want, atol=1e-6)
     assert (d < 0).sum() > 20 and (d > 0).sum() > 20
 
