@@ -33,6 +33,9 @@ wp.set_module_options({"enable_backward": False})
 STATUS_OK = 0
 STATUS_NAN = 1
 STATUS_VELOCITY = 2
+#: a live world settled in this frame: frozen (every stepping kernel skips it, as it skips a diverged
+#: world) until the next frame begins (:func:`begin_frame` makes it STATUS_OK again)
+STATUS_SETTLED = 3
 CONTACT_PASSES = wp.constant(3)  #: projections per particle and bone in solve_bone_contacts
 
 
@@ -127,9 +130,15 @@ def eval_ramp_alpha(
 def begin_frame(
     # Out (read and written):
     substep_out: wp.array(dtype=wp.int32),
+    world_status_out: wp.array(dtype=wp.int32),
 ):
-    """One thread: a new frame starts at substep 0."""
-    substep_out[0] = 0
+    """A new frame starts at substep 0 (thread 0) and every world settled in the last frame steps
+    again (one thread per world)."""
+    w = wp.tid()
+    if w == 0:
+        substep_out[0] = 0
+    if world_status_out[w] == STATUS_SETTLED:
+        world_status_out[w] = STATUS_OK
 
 
 def launch_count_substep(model, substep_out):
@@ -140,8 +149,8 @@ def launch_eval_ramp_alpha(model, substep, ramp, bone_alpha_out):
     launch(eval_ramp_alpha, 1, model.device, substep=substep, ramp=int(ramp), bone_alpha_out=bone_alpha_out)
 
 
-def launch_begin_frame(model, substep_out):
-    launch(begin_frame, 1, model.device, substep_out=substep_out)
+def launch_begin_frame(model, substep_out, world_status_out):
+    launch(begin_frame, model.world_count, model.device, substep_out=substep_out, world_status_out=world_status_out)
 
 
 # ----------------------------------------------------------------------------- forces
@@ -154,17 +163,21 @@ def eval_spring_forces(
     spring_rest: wp.array(dtype=float),
     spring_stiffness: wp.array(dtype=float),
     spring_damping: wp.array(dtype=float),
+    particle_world: wp.array(dtype=wp.int32),
     # State in:
     particle_q: wp.array(dtype=wp.vec3),
     particle_qd: wp.array(dtype=wp.vec3),
+    world_status: wp.array(dtype=wp.int32),
     # Out:
     particle_f_out: wp.array(dtype=wp.vec3),
 ):
     """F = k (|l| - l0) l/|l| + c (v_j - v_i) on i, the opposite on j (eq. 7 and 10) [N]; ``k`` [N/m]
-    per spring (a diverged world's NaNs stay in its own particles, which are frozen)."""
+    per spring; springs of a world that is not stepping (diverged or settled) are skipped."""
     s = wp.tid()
     i = spring_indices[s, 0]
     j = spring_indices[s, 1]
+    if world_status[particle_world[i]] != 0:
+        return
     d = particle_q[j] - particle_q[i]
     l = wp.length(d)
     if l < 1.0e-12:
@@ -175,13 +188,13 @@ def eval_spring_forces(
     wp.atomic_sub(particle_f_out, j, fs)
 
 
-def launch_eval_spring_forces(model, state, particle_f_out):
-    """Add every spring's force to ``particle_f_out`` [N]."""
+def launch_eval_spring_forces(model, state, particle_f_out, world_status):
+    """Add the force of every spring of a stepping world to ``particle_f_out`` [N]."""
     m = model
     launch(eval_spring_forces, m.spring_count, m.device,
            spring_indices=m.spring_indices, spring_rest=m.spring_rest, spring_stiffness=m.spring_stiffness,
-           spring_damping=m.spring_damping, particle_q=state.particle_q, particle_qd=state.particle_qd,
-           particle_f_out=particle_f_out)
+           spring_damping=m.spring_damping, particle_world=m.particle_world, particle_q=state.particle_q,
+           particle_qd=state.particle_qd, world_status=world_status, particle_f_out=particle_f_out)
 
 
 @wp.kernel
@@ -974,55 +987,80 @@ def copy_window_alpha(
 @wp.kernel
 def eval_settled(
     # State in:
-    world_status: wp.array(dtype=wp.int32),
-    world_residual: wp.array(dtype=float),
-    world_window_speed: wp.array(dtype=float),
+    window_residual: wp.array(dtype=float),
+    window_residual_surface: wp.array(dtype=float),
+    window_speed: wp.array(dtype=float),
     window_alpha: wp.array(dtype=float),
+    substep: wp.array(dtype=wp.int32),
     # Solver:
     tol_length: float,
     tol_speed: float,
-    # Out:
+    freeze: int,
+    # Out (read and written):
+    world_status_out: wp.array(dtype=wp.int32),
+    world_residual_out: wp.array(dtype=float),
+    world_residual_surface_out: wp.array(dtype=float),
+    world_window_speed_out: wp.array(dtype=float),
+    world_frame_substeps_out: wp.array(dtype=wp.int32),
     world_settled_out: wp.array(dtype=wp.int32),
     unsettled_count_out: wp.array(dtype=wp.int32),
 ):
     """A live world is settled when its bones had arrived when the window began (alpha = 1 then, so
-    no part of the bones' move is in the window) and over the window no
-    fibre's length changed faster than ``tol_length`` [m/s] and no particle moved faster than
-    ``tol_speed`` [m/s] on average; live unsettled worlds are counted (zero the count first)."""
+    no part of the bones' move is in the window) and over the window no fibre's length changed
+    faster than ``tol_length`` [m/s] and no particle moved faster than ``tol_speed`` [m/s] on
+    average. A world that steps records the window's residuals and the frame's substeps so far; one
+    that settles is frozen (``freeze``: STATUS_SETTLED until the next frame, so it stops exactly
+    where it would stop alone); a frozen world keeps what it recorded. Live unsettled worlds are
+    counted (zero the count first)."""
     w = wp.tid()
+    st = world_status_out[w]
+    if st == STATUS_SETTLED:
+        return
     ok = int(0)
-    if window_alpha[0] >= 1.0 and world_residual[w] < tol_length and world_window_speed[w] < tol_speed:
+    if window_alpha[0] >= 1.0 and window_residual[w] < tol_length and window_speed[w] < tol_speed:
         ok = 1
     world_settled_out[w] = ok
-    if world_status[w] == 0 and ok == 0:
+    world_residual_out[w] = window_residual[w]
+    world_residual_surface_out[w] = window_residual_surface[w]
+    world_window_speed_out[w] = window_speed[w]
+    if st != STATUS_OK:
+        return
+    world_frame_substeps_out[w] = substep[0]
+    if ok == 0:
         wp.atomic_add(unsettled_count_out, 0, 1)
+    elif freeze != 0:
+        world_status_out[w] = STATUS_SETTLED
 
 
 def launch_eval_settle_window(model, particle_q, particle_touched, world_status, bone_alpha, window_alpha, window_time,
-                              tol_length, tol_speed,
-                              fibre_length, fibre_length_ref, particle_q_ref, world_residual,
-                              world_residual_surface, world_window_speed, world_settled, unsettled_count):
-    """The settle test of one window of ``window_time`` [s]: residuals zeroed, measured and compared
-    with the tolerances [m/s]; the references move on to ``particle_q``."""
+                              tol_length, tol_speed, freeze, substep, fibre_length, fibre_length_ref, particle_q_ref,
+                              window_residuals, world_residual, world_residual_surface, world_window_speed,
+                              world_frame_substeps, world_settled, unsettled_count):
+    """The settle test of one window of ``window_time`` [s]: the window's residuals measured into
+    ``window_residuals`` (3 scratch arrays), compared with the tolerances [m/s] and recorded per
+    stepping world; the references move on to ``particle_q``."""
     m = model
-    world_residual.zero_()
-    world_residual_surface.zero_()
-    world_window_speed.zero_()
+    win_res, win_surf, win_speed = window_residuals
+    win_res.zero_()
+    win_surf.zero_()
+    win_speed.zero_()
     if m.fibre_count:
         launch_eval_fibre_lengths(m, particle_q, fibre_length)
         launch(eval_fibre_residual, m.fibre_count, m.device, fibre_world=m.fibre_world, fibre_length=fibre_length,
-               fibre_length_ref_out=fibre_length_ref, world_residual_out=world_residual)
+               fibre_length_ref_out=fibre_length_ref, world_residual_out=win_res)
         launch(eval_fibre_residual_rate, m.world_count, m.device, window_time=float(window_time),
-               world_residual_out=world_residual)
+               world_residual_out=win_res)
     launch(eval_surface_residual, m.particle_count, m.device, particle_world=m.particle_world,
            particle_kind=m.particle_kind, particle_q=particle_q, window_time=float(window_time),
            particle_q_ref_out=particle_q_ref, particle_touched_out=particle_touched,
-           world_residual_surface_out=world_residual_surface,
-           world_window_speed_out=world_window_speed)
+           world_residual_surface_out=win_surf, world_window_speed_out=win_speed)
     unsettled_count.zero_()
-    launch(eval_settled, m.world_count, m.device, world_status=world_status, world_residual=world_residual,
-           world_window_speed=world_window_speed, window_alpha=window_alpha, tol_length=float(tol_length),
-           tol_speed=float(tol_speed), world_settled_out=world_settled, unsettled_count_out=unsettled_count)
+    launch(eval_settled, m.world_count, m.device, window_residual=win_res, window_residual_surface=win_surf,
+           window_speed=win_speed, window_alpha=window_alpha, substep=substep, tol_length=float(tol_length),
+           tol_speed=float(tol_speed), freeze=int(bool(freeze)), world_status_out=world_status,
+           world_residual_out=world_residual, world_residual_surface_out=world_residual_surface,
+           world_window_speed_out=world_window_speed, world_frame_substeps_out=world_frame_substeps,
+           world_settled_out=world_settled, unsettled_count_out=unsettled_count)
     launch(copy_window_alpha, 1, m.device, bone_alpha=bone_alpha, window_alpha_out=window_alpha)
 
 

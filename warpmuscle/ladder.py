@@ -515,7 +515,7 @@ def surface_frames(scene, sweep, worlds, settings, device=None, progress=None, a
         o, i = _attachment_centroids(setup, fib, poses, rest)
         out.append(_frames(setup, fib, label, sweep, sw, angles, nodes=nodes, contours=contours, centre=centre,
                            origin=o, insertion=i, surf=surf, volume=res.volume[:, w],
-                           rest_volume=float(res.rest_volume[w]), steps=res.steps,
+                           rest_volume=float(res.rest_volume[w]), steps=res.world_steps[:, w],
                            settled=res.settled[:, w] if np.ndim(res.settled) == 2 else res.settled,
                            status=res.status[w], t0=t0,
                            measured={"residual": res.residual[:, w], "residual_surface": res.residual_surface[:, w],

@@ -118,7 +118,7 @@ def simulate_sweep(scene: Scene, sweep: str, fibres: dict, variants: dict | None
             muscle=m, variant=label.split("/", 1)[1], sweep=sweep, joint=sw.joint, angles=sw.angles,
             fibre_nodes=nodes, contour_points=contours, template_centre=centre,
             origin_centroid=surf[:, fib.origin].mean(axis=1), insertion_centroid=surf[:, fib.insertion].mean(axis=1),
-            surface=surf, volume=res.volume[:, w], rest_volume=float(res.rest_volume[w]), steps=res.steps,
+            surface=surf, volume=res.volume[:, w], rest_volume=float(res.rest_volume[w]), steps=res.world_steps[:, w],
             settled=res.settled[:, w], status=res.status[w], contact_bones=list(setup.reachable_bones),
             wall_time=time.perf_counter() - t0,
             stats={"particles": int(model.particle_world_start[w + 1] - model.particle_world_start[w]),

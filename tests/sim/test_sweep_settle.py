@@ -110,3 +110,27 @@ def test_a_fibre_through_a_bone_is_caught_by_the_clearance():
     free = model.particle_bone.numpy()[nv:] < 0
     assert free.all()
     assert out[True].clearance[-1, 0, 1] > -5e-4
+
+
+def test_a_world_stops_where_it_would_stop_alone():
+    """A settled world is frozen for the rest of its frame: in a batch with a slow-settling world
+    (global damping 10/s), the default world's positions, substeps and residuals equal those of the
+    default world run alone, bit for bit, and it used fewer substeps than the batch."""
+    from .test_solvers import _example_worlds
+
+    frames_deg = [0, 5, 10]
+    st = SweepSettings(max_substeps=2000)
+    alone = _model()
+    r1 = run_sweep(alone, _frames(alone, frames_deg), st)
+    b, spec, _ = _example_worlds([])
+    b.replicate(spec, [SimParams(), SimParams(global_damping=10.0)])
+    batch = b.finalize("cpu")
+    r2 = run_sweep(batch, _frames(batch, frames_deg), st)
+    np.testing.assert_array_equal(r2.world(batch, 0), r1.world(alone, 0))
+    np.testing.assert_array_equal(r2.world_steps[:, 0], r1.world_steps[:, 0])
+    np.testing.assert_array_equal(r2.residual[:, 0], r1.residual[:, 0])
+    assert (r2.world_steps[:, 0] < r2.world_steps[:, 1]).any(), r2.world_steps
+    # without freezing the fast world steps on with the slow one, and ends elsewhere
+    r3 = run_sweep(batch, _frames(batch, frames_deg), SweepSettings(max_substeps=2000, freeze_settled=False))
+    assert (r3.world_steps[:, 0] == r3.world_steps[:, 1]).all()
+    assert not np.array_equal(r3.world(batch, 0), r1.world(alone, 0))

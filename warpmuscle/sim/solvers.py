@@ -19,7 +19,9 @@ from .model import Control, Model, State
 __all__ = ["SolverSemiImplicit", "SolverXPBD", "stability_bound", "StabilityReport", "make_solver",
            "STATUS_NAMES"]
 
-STATUS_NAMES = {K.STATUS_OK: "ok", K.STATUS_NAN: "NaN or inf", K.STATUS_VELOCITY: "runaway velocity"}
+STATUS_NAMES = {K.STATUS_OK: "ok", K.STATUS_NAN: "NaN or inf", K.STATUS_VELOCITY: "runaway velocity",
+                K.STATUS_SETTLED: "ok"}
+DIVERGED = (K.STATUS_NAN, K.STATUS_VELOCITY)
 
 
 @dataclass
@@ -109,6 +111,8 @@ class _Solver:
         self.world_residual_surface = wp.zeros(m.world_count, dtype=float, device=m.device)
         self.world_window_speed = wp.zeros(m.world_count, dtype=float, device=m.device)
         self.world_settled = wp.zeros(m.world_count, dtype=wp.int32, device=m.device)
+        self.world_frame_substeps = wp.zeros(m.world_count, dtype=wp.int32, device=m.device)
+        self._window_residuals = tuple(wp.zeros(m.world_count, dtype=float, device=m.device) for _ in range(3))
         self.unsettled_count = wp.zeros(1, dtype=wp.int32, device=m.device)
         self.window_alpha = wp.zeros(1, dtype=float, device=m.device)  #: alpha when the current window began
         self.world_clearance = wp.zeros((m.world_count, 2), dtype=float, device=m.device)
@@ -122,7 +126,7 @@ class _Solver:
     # -- what the sweep asks
     def alive(self) -> np.ndarray:
         """(world_count,) bool: worlds not flagged diverged."""
-        return self.world_status.numpy() == 0
+        return ~np.isin(self.world_status.numpy(), DIVERGED)
 
     def reset_peak_speed(self) -> None:
         """Start a new window of :meth:`peak_speed` (raised by :meth:`check_divergence`)."""
@@ -164,7 +168,7 @@ class _Solver:
     # -- frames, ramps and settling, all on the device (capturable)
     def begin_frame(self) -> None:
         """The frame's substep counter back to 0 (the total goes on)."""
-        K.launch_begin_frame(self.model, self.substep)
+        K.launch_begin_frame(self.model, self.substep, self.world_status)
 
     def ramp(self, control: Control, ramp: int) -> None:
         """Set ``control``'s alpha for the frame's next substep from the device counter (bones
@@ -179,18 +183,21 @@ class _Solver:
         self.window_alpha.zero_()  # a new frame's bones are about to move
 
     def end_window(self, state: State, control: Control, window_time: float, tol_length: float,
-                   tol_speed: float) -> None:
+                   tol_speed: float, freeze: bool = True) -> None:
         """End a window of ``window_time`` [s]: flag diverged worlds, measure each world's residuals
         over the window (largest change rate of a fibre's length, largest mean speed of a surface
         vertex and of any particle [m/s]), decide which worlds are settled and count the live ones
-        that are not (:meth:`unsettled`); the references move to ``state``, so windows follow."""
+        that are not (:meth:`unsettled`); the references move to ``state``, so windows follow. With
+        ``freeze`` a settled world stops stepping until the next :meth:`begin_frame`."""
         self.world_peak_speed.zero_()
         self.check_divergence(state)
         K.launch_eval_settle_window(self.model, state.particle_q, self.particle_touched, self.world_status,
                                     control.bone_alpha,
-                                    self.window_alpha, window_time, tol_length, tol_speed, self.fibre_length, self.fibre_length_ref,
-                                    self.particle_q_ref, self.world_residual, self.world_residual_surface,
-                                    self.world_window_speed, self.world_settled, self.unsettled_count)
+                                    self.window_alpha, window_time, tol_length, tol_speed, freeze, self.substep,
+                                    self.fibre_length, self.fibre_length_ref, self.particle_q_ref,
+                                    self._window_residuals, self.world_residual, self.world_residual_surface,
+                                    self.world_window_speed, self.world_frame_substeps, self.world_settled,
+                                    self.unsettled_count)
 
     def unsettled(self) -> int:
         """Live worlds not settled at the last :meth:`end_window` (the host's one look per block)."""
@@ -201,6 +208,7 @@ class _Solver:
         residual_surface (surface vertex mean speed), window_speed (any particle's mean speed),
         peak_speed (fastest particle at the window's end)."""
         return {"settled": self.world_settled.numpy().astype(bool),
+                "substeps": self.world_frame_substeps.numpy().astype(np.int64),
                 "residual": self.world_residual.numpy().astype(float),
                 "residual_surface": self.world_residual_surface.numpy().astype(float),
                 "window_speed": self.world_window_speed.numpy().astype(float),
@@ -231,7 +239,7 @@ class _Solver:
         """Accumulate spring, anchor and pressure forces into ``state.particle_f``."""
         m = self.model
         state.particle_f.zero_()
-        K.launch_eval_spring_forces(m, state, state.particle_f)
+        K.launch_eval_spring_forces(m, state, state.particle_f, self.world_status)
         K.launch_eval_anchor_forces(m, state, self.world_status, self.bone_X, state.particle_f)
         if m.tri_indices.shape[0]:
             K.launch_eval_world_volume(m, state.particle_q, self.world_volume)
@@ -241,7 +249,7 @@ class _Solver:
         st = self.world_status.numpy()
         step = self.world_status_step.numpy()
         return [{"world": self.model.world_names[w], "status": STATUS_NAMES[int(st[w])],
-                 "diverged": bool(st[w] != 0), "step": int(step[w]) if st[w] else None}
+                 "diverged": bool(st[w] in DIVERGED), "step": int(step[w]) if st[w] in DIVERGED else None}
                 for w in range(self.model.world_count)]
 
 

@@ -8,7 +8,10 @@ bones have arrived and over the window no fibre's length changed faster than ``s
 [m/s] (the quantity the study measures) and no particle (surface vertex or fibre node) moved
 faster than ``settle_speed`` [m/s] on average (the surface the study also uses; averaged over the
 window, because a particle resting on a bone gains speed between two contact resolutions). The frame ends when every
-live world is settled, or after ``max_substeps`` (rounded up to whole windows). Stored per frame
+live world is settled, or after ``max_substeps`` (rounded up to whole windows); a world that has
+settled stops stepping for the rest of the frame (``freeze_settled``), so each world stops where it
+would stop alone, whatever else is in the batch, and settled worlds cost (almost) nothing while the
+others go on. Stored per frame
 and world: substeps used, the final window's residuals, settled or not, and the clearance (deepest
 signed distance of surface vertices and fibre nodes into the bones). Before the first frame the
 scene is brought from its rest pose to the sweep's start in steps of at most ``approach_step_deg``.
@@ -48,6 +51,7 @@ class SweepSettings:
     xpbd_iterations: int = 8
     approach_step_deg: float = 10.0  #: rest pose -> first frame in steps of at most this
     capture: bool = True  #: replay each window from a captured graph (False: launch it kernel by kernel)
+    freeze_settled: bool = True  #: a settled world stops stepping for the rest of its frame (as it would alone)
     clearance_max: float = 0.01  #: [m] clearances are measured up to this distance from a bone
     collision: str = "sdf"  #: bone contacts query "sdf" (narrow-band sampled, cached) or "mesh" (exact)
     sdf_voxel: float = 5.0e-4  #: [m] voxel of the bones' narrow-band SDFs
@@ -74,7 +78,7 @@ class SweepResult:
 
     angles: np.ndarray  #: (frames,) [rad]
     particle_q: np.ndarray  #: (frames, particle_count, 3) float32 [m]
-    steps: np.ndarray  #: (frames,) substeps each frame took (all worlds step together)
+    steps: np.ndarray  #: (frames,) substeps each frame took (until its last world settled)
     settled: np.ndarray  #: (frames, world_count) bool, settled at the frame's last window
     status: list  #: per world: {"world", "status", "diverged", "step"}
     volume: np.ndarray  #: (frames, world_count) enclosed volume [m^3]
@@ -85,6 +89,7 @@ class SweepResult:
     residual: np.ndarray | None = None  #: (frames, world_count) fibre length change rate over the last window [m/s]
     residual_surface: np.ndarray | None = None  #: (frames, world_count) surface vertex speed over the last window [m/s]
     peak_speed: np.ndarray | None = None  #: (frames, world_count) largest particle mean speed over the last window [m/s]
+    world_steps: np.ndarray | None = None  #: (frames, world_count) substeps each world stepped in each frame
     clearance: np.ndarray | None = None  #: (frames, world_count, 2) deepest signed distance into a bone of
     #: a surface vertex [:, :, 0] and of a fibre node [:, :, 1] [m], negative inside
 
@@ -120,7 +125,8 @@ class SweepLoop:
         self.s0, self.s1 = model.state(), model.state()
         self.control = model.control()
         self.window = int(settings.check_interval)
-        self._tols = (self.window * settings.dt, settings.settle_length, settings.settle_speed)
+        self._tols = (self.window * settings.dt, settings.settle_length, settings.settle_speed,
+                      settings.freeze_settled)
         self._graph = None
         self.blocks = 0
         solver.damping_factor(settings.dt)  # made before any capture
@@ -182,6 +188,7 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
     frames, W = len(frame_poses), model.world_count
     q_out = np.zeros((frames, model.particle_count, 3), np.float32)
     steps = np.zeros(frames, np.int64)
+    world_steps = np.zeros((frames, W), np.int64)
     settled = np.zeros((frames, W), bool)
     residual = np.zeros((frames, W))
     residual_surface = np.zeros((frames, W))
@@ -202,6 +209,7 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
             rep = solver.settle_report()
             q_out[f] = s0.particle_q.numpy()
             steps[f] = n
+            world_steps[f] = rep["substeps"]
             settled[f] = rep["settled"] & solver.alive()
             residual[f] = rep["residual"]
             residual_surface[f] = rep["residual_surface"]
@@ -215,4 +223,5 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
                        steps=steps, settled=settled, status=solver.status(), volume=vols,
                        rest_volume=model.world_rest_volume.numpy().astype(float),
                        wall_time=time.perf_counter() - t0, contacts=solver.contact_counts(), stability=stab,
-                       residual=residual, residual_surface=residual_surface, peak_speed=peak, clearance=clearance)
+                       residual=residual, residual_surface=residual_surface, peak_speed=peak, clearance=clearance,
+                       world_steps=world_steps)
