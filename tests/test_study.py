@@ -194,13 +194,14 @@ def test_real_mesh_scene_runs_end_to_end(tmp_path):
 
 
 def test_run_on_one_or_two_workers_writes_the_same_datasets(tmp_path):
-    """`warpmuscle run --workers 2` (the hip and knee sweeps in two processes) equals one process bit
-    for bit, and shares the preprocessing cache."""
+    """`warpmuscle run --workers 2` (the hip sweep's muscles split between two processes, the knee
+    sweep in one of them) equals one process bit for bit, and shares the preprocessing cache."""
     from warpmuscle.cli import main
 
     cache = str(tmp_path / "c")
-    common = ["run", "--muscles", "gem_r,bfsh_r", "--thresholds", "5", "--cache-dir", cache, "-q", "--allow-unsettled",
-              "--set", "scene.muscles.gem_r.n_fibres=9", "--set", "scene.muscles.bfsh_r.n_fibres=9",
+    common = ["run", "--muscles", "gem_r,quad_fem_r,bfsh_r", "--thresholds", "5", "--cache-dir", cache, "-q",
+              "--allow-unsettled", "--set", "scene.muscles.gem_r.n_fibres=9", "--set", "scene.muscles.bfsh_r.n_fibres=9",
+              "--set", "scene.muscles.quad_fem_r.n_fibres=9",
               "--set", "scene.muscles.bfsh_r.n_slices=6", "--set", "scene.sweeps.hip_flexion.step_deg=25",
               "--set", "scene.sweeps.knee_flexion.step_deg=30"]
     one, two = tmp_path / "one.h5", tmp_path / "two.h5"
@@ -210,4 +211,4 @@ def test_run_on_one_or_two_workers_writes_the_same_datasets(tmp_path):
     assert a.keys() == b.keys() and {"muscles/gem_r/hip_flexion/angle", "muscles/bfsh_r/knee_flexion/angle"} <= set(a)
     for name in a:
         assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
-    assert len(list((tmp_path / "c").glob("*.h5"))) == 2  # one cache file per muscle, shared by both runs
+    assert len(list((tmp_path / "c").glob("*.h5"))) == 3  # one cache file per muscle, shared by both runs

@@ -193,7 +193,8 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
                               surfaces=surfaces, notes=list(notes)) for label in variants}
     resumed = []
     for sw in sweeps:
-        got = checkpoint.load(sw) if checkpoint is not None else None
+        unit = sw if config.muscles is None else f"{sw}|{'+'.join(m for m in muscles if sc.crosses(m, sw))}"
+        got = checkpoint.load(unit) if checkpoint is not None else None
         if got is None:
             t = time.perf_counter()
             cb, bar = P.callback(f"simulate {sw}", "frame", quiet=not progress)
@@ -204,14 +205,14 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
                 bar.close()
             sim_t = {f"simulate_{sw}_s": time.perf_counter() - t}
             if checkpoint is not None:
-                checkpoint.save(sw, frames, sim_t)
+                checkpoint.save(unit, frames, sim_t)
         else:
             frames, sim_t = got
             resumed.append(sw)
         kin = kinematics_for(sc, sw)
         for label, res in out.items():
             t = time.perf_counter()
-            for fr in frames:
+            for fr in sorted(frames, key=lambda f: muscles.index(f.muscle)):  # muscle order, whatever the rungs
                 if fr.variant != label:
                     continue
                 res.frames[(fr.muscle, sw)] = fr
@@ -229,14 +230,30 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
     return out["default"] if single else out
 
 
-def _sweep_job(payload: dict) -> StudyResult:
-    """In a worker process: the study of one sweep (its checkpoint kept like the whole run's)."""
+def _bin_job(payload: dict) -> list:
+    """In a worker process: the study of each (sweep, muscles) unit of one bin, each checkpointed
+    like a whole run's sweep."""
     sc = load_scene(payload["scene"], payload["scene_overrides"] or None)
-    return run_study(sc, payload["config"], checkpoint=Checkpoint(payload["folder"], payload["key"]))
+    ck = Checkpoint(payload["folder"], payload["key"])
+    return [run_study(sc, dataclasses.replace(payload["config"], sweeps=(sw,), muscles=tuple(group)), checkpoint=ck)
+            for sw, group in payload["units"]]
+
+
+def _canonical(res: StudyResult, sc: Scene, muscles: list, sweeps: list) -> StudyResult:
+    """``res`` with frames, analyses and metric rows in sweep order, then muscle order: the order one
+    process gives, whatever the parts were."""
+    def key(k):
+        m, sw = k
+        return (sweeps.index(sw), muscles.index(m))
+
+    res.frames = {k: res.frames[k] for k in sorted(res.frames, key=key)}
+    res.analyses = {k: res.analyses[k] for k in sorted(res.analyses, key=key)}
+    res.metrics = sorted(res.metrics, key=lambda r: key((r["muscle"], r["sweep"])))  # stable: rows keep their order
+    return res
 
 
 def _merge(parts: list) -> StudyResult:
-    """Per-sweep results (in sweep order) as one: the same dicts, rows and order as one process gives."""
+    """Per-unit results as one (order: see :func:`_canonical`)."""
     first = parts[0]
     out = StudyResult(scene=first.scene, analyses={}, frames={}, metrics=[], timings={}, surfaces={})
     resumed = []
@@ -246,39 +263,69 @@ def _merge(parts: list) -> StudyResult:
         out.metrics += r.metrics
         out.surfaces.update(r.surfaces)
         out.notes += [n for n in r.notes if n not in out.notes]
-        resumed += list(r.resumed)
+        resumed += [s for s in r.resumed if s not in resumed]
         for k, v in r.timings.items():
-            out.timings[k] = out.timings.get(k, 0.0) + v if k in ("preprocess_s", "total_s") else v
+            out.timings[k] = out.timings.get(k, 0.0) + v if k in ("preprocess_s", "total_s") or k.startswith(
+                ("simulate_", "lines_")) else v
     out.resumed = tuple(resumed)
     return out
 
 
+def work_bins(sc: Scene, fibres: dict, muscles: list, sweeps: list, workers: int) -> list:
+    """The run's (sweep, muscle) units in ``workers`` bins of about equal cost (longest first onto
+    the lightest bin; cost = frames x particles), each bin a list of (sweep, muscles) groups. A
+    settled world is frozen until the next frame (warpmuscle.sim.sweep), so a muscle's numbers do
+    not depend on what it is batched with: any split gives the numbers of one process."""
+    units = []
+    for sw in sweeps:
+        frames = len(sc.sweeps[sw].angles)
+        for m in muscles:
+            if sc.crosses(m, sw):
+                f = fibres[m]
+                units.append((frames * (len(f.mesh.vertices) + f.n_slices * f.n_fibres), sw, m))
+    bins = [[0.0, []] for _ in range(max(1, min(workers, len(units))))]
+    for cost, sw, m in sorted(units, key=lambda u: (-u[0], sweeps.index(u[1]), muscles.index(u[2]))):
+        b = min(bins, key=lambda x: x[0])
+        b[0] += cost
+        b[1].append((sw, m))
+    out = []
+    for _, items in bins:
+        groups = {}
+        for sw, m in items:
+            groups.setdefault(sw, []).append(m)
+        out.append([(sw, sorted(g, key=muscles.index)) for sw, g in sorted(groups.items(), key=lambda x: sweeps.index(x[0]))])
+    return [b for b in out if b]
+
+
 def _run_parallel(sc: Scene, config: StudyConfig, source: tuple, checkpoint, workers: int, progress: bool):
-    """The study with its sweeps spread over ``workers`` processes: each sweep is one independent
-    batch (as in one process), so the numbers are identical; the preprocessing cache is filled here
-    first, then only read by the workers (and its files are written atomically anyway)."""
+    """The study spread over ``workers`` processes in bins of (sweep, muscles) units of about equal
+    cost (:func:`work_bins`): the numbers equal one process's (tested bit for bit); the
+    preprocessing cache is filled here first, then only read by the workers (and its files are
+    written atomically anyway)."""
     muscles = list(config.muscles or sc.muscles)
     sweeps = [s for s in (config.sweeps or sc.sweeps) if any(sc.crosses(m, s) for m in muscles)]
     t0 = time.perf_counter()
     cb, bar = P.callback("preprocess", "muscle", quiet=not progress)
     try:
-        preprocess_scene(sc, muscles, cache_dir=config.cache_dir, progress=cb)
+        fibres = preprocess_scene(sc, muscles, cache_dir=config.cache_dir, progress=cb)
     finally:
         bar.close()
+    bins = work_bins(sc, fibres, muscles, sweeps, workers)
     jobs = [{"scene": source[0], "scene_overrides": source[1], "key": checkpoint.key, "folder": str(checkpoint.folder),
-             "config": dataclasses.replace(config, sweeps=(s,))} for s in sweeps]
-    bar = P.bar(len(jobs), "sweeps", "sweep", quiet=not progress)
-    pool = process_pool(min(workers, len(jobs)))
+             "config": config, "units": units} for units in bins]
+    bar = P.bar(sum(len(j["units"]) for j in jobs), "parts", "part", quiet=not progress)
+    pool = process_pool(len(jobs))
     try:
-        futures = [pool.submit(_sweep_job, j) for j in jobs]
+        futures = [pool.submit(_bin_job, j) for j in jobs]
         parts = []
-        for f in futures:  # in sweep order
-            parts.append(f.result())
-            bar.update(1)
+        for f in futures:
+            got = f.result()
+            parts += got
+            bar.update(len(got))
     finally:
         bar.close()
         pool.shutdown(wait=True, cancel_futures=True)
-    res = _merge(parts)
+    res = _canonical(_merge(parts), sc, muscles, sweeps)
     res.timings["total_s"] = time.perf_counter() - t0
     return res
 
@@ -291,8 +338,9 @@ def run_to_file(scene, config: StudyConfig, output, *, scene_name=None, scene_ov
     checkpoints are removed once ``output`` is written. What ``warpmuscle run`` and
     :func:`warpmuscle.run` do. ``scene_name``/``scene_overrides``: how ``scene`` was loaded (part of
     the run's identity; default the scene's own name). ``store_geometry`` also writes every frame's
-    fibre nodes, surface and bone poses (docs/hdf5.md). ``workers`` > 1 simulates the sweeps in that
-    many processes (each sweep is one batch either way: identical numbers); it needs a scene that
+    fibre nodes, surface and bone poses (docs/hdf5.md). ``workers`` > 1 simulates the (sweep,
+    muscle) units in that many processes, in bins of about equal cost (identical numbers: a settled
+    world stops where it would stop alone); it needs a scene that
     the workers can load again (a name or path, or ``scene_name``), else the run stays in this
     process."""
     output = os.fspath(output)
@@ -311,8 +359,8 @@ def run_to_file(scene, config: StudyConfig, output, *, scene_name=None, scene_ov
             checkpoint.clear()
         source = (scene_name, scene_overrides) if scene_name else (scene, None) if isinstance(scene, str) else None
         check_study(sc, list(config.muscles or sc.muscles), list(config.sweeps or sc.sweeps))
-        n_sweeps = sum(any(sc.crosses(m, s) for m in (config.muscles or sc.muscles)) for s in (config.sweeps or sc.sweeps))
-        if workers > 1 and source is not None and n_sweeps > 1:
+        n_units = sum(sc.crosses(m, s) for m in (config.muscles or sc.muscles) for s in (config.sweeps or sc.sweeps))
+        if workers > 1 and source is not None and n_units > 1:
             res = _run_parallel(sc, config, source, checkpoint, workers, progress)
         else:
             res = run_study(sc, config, checkpoint=checkpoint, progress=progress)
