@@ -100,6 +100,7 @@ _CHECKS = {
     "sim.bending_stiffness": (_nonneg, "must be >= 0"),
     "sim.anchor_stiffness": (_nonneg, "must be >= 0"),
     "sim.volume_stiffness": (_nonneg, "must be >= 0"),
+    "sim.volume_frequency": (lambda v: v is None or v > 0, "must be positive (or none)"),
     "sim.global_damping": (_nonneg, "must be >= 0"),
     "sim.contact_margin": (_nonneg, "must be >= 0"),
     "sim.contact_band": (_nonneg, "must be >= 0"),

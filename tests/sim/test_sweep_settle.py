@@ -134,3 +134,51 @@ def test_a_world_stops_where_it_would_stop_alone():
     r3 = run_sweep(batch, _frames(batch, frames_deg), SweepSettings(max_substeps=2000, freeze_settled=False))
     assert (r3.world_steps[:, 0] == r3.world_steps[:, 1]).all()
     assert not np.array_equal(r3.world(batch, 0), r1.world(alone, 0))
+
+
+def _small_muscle_model(scale, params):
+    """The example muscle shrunk by ``scale`` (surface and fibre nodes), both ends on bones."""
+    import warpmuscle as wm
+    from warpmuscle.examples import EXAMPLE_ATTACHMENTS as A
+    from warpmuscle.preprocess import PreprocessParams, select_vertices
+
+    mesh = wm.example_muscle(16, 24)
+    res = wm.preprocess(mesh, A["origin"], A["insertion"], PreprocessParams(n_fibres=16, n_slices=6))
+    b = ModelBuilder()
+    top = b.add_bone("top", None, None)
+    bottom = b.add_bone("bottom", None, None)
+    ident = (np.eye(3), np.zeros(3))
+    att = [(select_vertices(mesh, A["origin"]), top, ident), (select_vertices(mesh, A["insertion"]), bottom, ident)]
+    b.add_world(WorldSpec("small", mesh.vertices * scale, mesh.faces, attachments=att, fibres=res, params=params,
+                          fibre_nodes=np.asarray(res.network.nodes) * scale))
+    return b.finalize("cpu")
+
+
+def test_the_volume_mode_of_a_small_muscle_is_capped_and_stays_stable():
+    """A small muscle (the example shrunk 7x) under 5e5 Pa has a volume mode faster than the explicit
+    step allows (omega_p > 2/dt): uncapped it diverges within 2000 substeps; with the default cap
+    (volume_frequency 1e4 rad/s) its stiffness is lowered to put omega_p exactly at the cap, the
+    stability bound includes it, and it stays healthy."""
+    from warpmuscle.sim.builder import volume_frequency
+    from warpmuscle.sim.solvers import stability_bound
+
+    def omega(model):
+        q = model.particle_q0.numpy().astype(float)
+        return volume_frequency(float(model.world_volume_stiffness.numpy()[0]), q, model.tri_indices.numpy(),
+                                model.particle_mass.numpy().astype(float), model.particle_inv_mass.numpy(),
+                                float(model.world_rest_volume.numpy()[0]))
+
+    free = _small_muscle_model(1 / 7, SimParams(volume_frequency=None))
+    capped = _small_muscle_model(1 / 7, SimParams())
+    assert omega(free) > 2 / 1e-4 and float(free.world_volume_stiffness.numpy()[0]) == 5e5
+    assert float(capped.world_volume_stiffness.numpy()[0]) < 5e5
+    assert omega(capped) == pytest.approx(1e4, rel=1e-4)
+    assert not stability_bound(free, 1e-4).stable and stability_bound(capped, 1e-4).stable
+    poses = np.tile([0, 0, 0, 0, 0, 0, 1.0], (2, 2, 1))
+    st = SweepSettings(max_substeps=2000)
+    with pytest.warns(RuntimeWarning, match="stability bound"):
+        r_free = run_sweep(free, poses, st)
+    r_cap = run_sweep(capped, poses, st)
+    assert r_free.status[0]["diverged"] and not r_cap.status[0]["diverged"], (r_free.status, r_cap.status)
+    # a muscle whose volume mode is under the cap keeps its stiffness exactly
+    assert float(_small_muscle_model(1.0, SimParams()).world_volume_stiffness.numpy()[0]) == 5e5

@@ -185,7 +185,7 @@ class ModelBuilder:
                           wp.int32),
             world_rest_volume=arr(np.array([p["volume"] for p in parts], np.float32), float),
             world_stiffness_scale=arr(collapse([p["scale"] for p in parts]), float),
-            world_volume_stiffness=arr(rows(lambda p: p.volume_stiffness, np.float32), float),
+            world_volume_stiffness=arr(collapse([p["volume_stiffness"] for p in parts]), float),
             world_gravity=arr(rows(lambda p: p.gravity, np.float32).reshape(-1, 3), wp.vec3),
             world_node_damping=arr(node_damp.astype(np.float32), float),
             world_dt_scale=arr(rows(lambda p: p.dt_scale, np.float32), float),
@@ -306,7 +306,36 @@ class ModelBuilder:
             "q0": q0, "mass": mass, "inv_mass": inv_mass, "bone": bone, "local": local,
             "springs": springs, "rest": rest, "k": k_n, "damping": damping, "kind": kind,
             "tris": F, "volume": max(vol, 1e-30),
+            "volume_stiffness": volume_stiffness(p, q0, F, mass, inv_mass, max(vol, 1e-30)),
             "anchor_particle": anchor_p, "anchor_bone": anchor_b, "anchor_local": anchor_l,
             "anchor_stiffness": np.full(len(anchor_p), p.anchor_stiffness * scale),
             "node_damping": w.node_damping_ratio * 2.0 * np.sqrt(scale * mass[0]), "scale": scale,
         }
+
+
+def volume_frequency(K: float, q0: np.ndarray, faces: np.ndarray, mass: np.ndarray, inv_mass: np.ndarray,
+                     volume: float) -> float:
+    """omega_p [rad/s] of the volume mode of a surface under pressure stiffness ``K`` [Pa]: the
+    pressure force f_i = K (V0 - V) / V0 dV/dx_i has the rank-one stiffness (K / V0) g g^T, whose
+    frequency is omega_p^2 = (K / V0) sum over free particles |g_i|^2 / m_i (g_i = dV/dx_i at rest)."""
+    F = np.asarray(faces, np.int64)
+    if K <= 0 or F.size == 0:
+        return 0.0
+    x0, x1, x2 = q0[F[:, 0]], q0[F[:, 1]], q0[F[:, 2]]
+    n = np.cross(x1 - x0, x2 - x0) / 6.0
+    g = np.zeros_like(q0, dtype=float)
+    for k in range(3):
+        np.add.at(g, F[:, k], n)
+    free = inv_mass > 0
+    return float(np.sqrt(K / volume * np.sum(np.sum(g[free] ** 2, axis=1) / mass[free])))
+
+
+def volume_stiffness(params, q0, faces, mass, inv_mass, volume) -> float:
+    """The world's volume stiffness [Pa]: ``params.volume_stiffness``, lowered where its volume mode
+    would be faster than ``params.volume_frequency`` (see :class:`~warpmuscle.sim.SimParams`)."""
+    K = float(params.volume_stiffness)
+    cap = getattr(params, "volume_frequency", None)
+    if cap is None or K <= 0:
+        return K
+    om = volume_frequency(K, np.asarray(q0, float), faces, np.asarray(mass, float), np.asarray(inv_mass), volume)
+    return K if om <= cap else K * (cap / om) ** 2

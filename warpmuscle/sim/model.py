@@ -39,6 +39,11 @@ class SimParams:
     bending_stiffness: float = 0.2  #: springs across each pair of adjacent triangles
     anchor_stiffness: float = 5.0  #: one-ring neighbours of attached vertices to their bone targets
     volume_stiffness: float = 5.0e5  #: pressure per relative volume change [Pa]
+    #: [rad/s] cap of the frequency of a muscle's volume mode, omega_p^2 = (K / V0) sum_i |dV/dx_i|^2 / m_i:
+    #: where volume_stiffness K would exceed it (small muscles: omega_p grows as area / volume) K is
+    #: lowered for that muscle to meet it, so the pressure cannot make the explicit step unstable
+    #: (bp3d_leg's gemellus, sartorius, quadratus femoris diverged at 5e5 Pa); None: no cap
+    volume_frequency: float | None = 1.0e4
     gravity: tuple = (0.0, 0.0, -9.81)  #: [m/s^2]
     global_damping: float = 300.0  #: viscous settling rate of the quasi-static sweep [1/s] (dynamics only; see docs/simulator.md)
     contact_margin: float = 1.0e-3  #: particles are kept this far outside bones [m]

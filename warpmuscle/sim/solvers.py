@@ -44,9 +44,9 @@ class StabilityReport:
 
 
 def stability_bound(model: Model, dt: float, world: int | None = None) -> StabilityReport:
-    """Gershgorin bound omega^2 <= 2 sum(k) / m per free particle, over springs and anchors, with
-    each world's own dt (``dt x dt_scale``). The volume pressure is left out (its stiffness per
-    particle is orders of magnitude below the springs')."""
+    """Gershgorin bound omega^2 <= 2 sum(k) / m per free particle, over springs and anchors, plus
+    its world's volume mode omega_p^2 (:func:`~warpmuscle.sim.builder.volume_frequency`; on small
+    muscles it is of the springs' order), with each world's own dt (``dt x dt_scale``)."""
     idx = model.spring_indices.numpy()
     k = model.spring_stiffness.numpy().astype(float)
     c = model.spring_damping.numpy().astype(float)
@@ -71,12 +71,35 @@ def stability_bound(model: Model, dt: float, world: int | None = None) -> Stabil
     dts = model.world_dt_scale.numpy()
     pw_all = model.particle_world.numpy()
     scale = dts[pw_all % len(dts)]
-    w2 = np.where(free, 2.0 * ksum / m, 0.0) * scale ** 2
+    w2 = np.where(free, 2.0 * ksum / m + _volume_omega2(model)[pw_all], 0.0) * scale ** 2
     node = int(np.argmax(w2))
     dt_max = 2.0 / np.sqrt(w2[node]) if w2[node] > 0 else np.inf
     with np.errstate(divide="ignore"):
         dmp = np.where(free & (csum > 0), m / np.maximum(csum, 1e-300), np.inf)
     return StabilityReport(dt, float(dt_max), float(dmp.min()), node)
+
+
+def _volume_omega2(model: Model) -> np.ndarray:
+    """(world_count,) omega_p^2 of each world's volume mode at rest [rad^2/s^2]."""
+    from .builder import volume_frequency
+
+    out = np.zeros(model.world_count)
+    if not model.tri_indices.shape[0]:
+        return out
+    q = model.particle_q0.numpy().astype(float)
+    tri = model.tri_indices.numpy()
+    tw = model.tri_world.numpy()
+    m = model.particle_mass.numpy().astype(float)
+    inv = model.particle_inv_mass.numpy()
+    K = model.world_volume_stiffness.numpy()
+    V0 = model.world_rest_volume.numpy()
+    pw = model.particle_world.numpy()
+    for w in range(model.world_count):
+        sel = pw == w
+        idx = np.flatnonzero(sel)
+        F = tri[tw == w] - idx[0] if len(idx) else tri[:0]
+        out[w] = volume_frequency(float(K[w % len(K)]), q[sel], F, m[sel], inv[sel], float(V0[w])) ** 2
+    return out
 
 
 class _Solver:

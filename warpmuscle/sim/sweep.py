@@ -42,7 +42,7 @@ class SweepSettings:
     integrator: str = "semi_implicit"  #: "semi_implicit" or "xpbd"
     dt: float = 1.0e-4  #: [s]
     min_substeps: int = 100  #: the bones arrive after ramp_fraction x this many substeps of a frame
-    max_substeps: int = 1500  #: per frame (rounded up to whole check windows)
+    max_substeps: int = 3000  #: per frame (rounded up to whole check windows)
     settle_length: float = 2.0e-3  #: [m/s] largest change rate of any fibre's length over a window (2e-5 m per 10 ms)
     settle_speed: float = 0.05  #: [m/s] largest mean speed over a window of any particle no bone contact moved in it
     ramp_fraction: float = 1.0  #: fraction of min_substeps over which the bones move to the new frame
