@@ -193,7 +193,8 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
                               surfaces=surfaces, notes=list(notes)) for label in variants}
     resumed = []
     for sw in sweeps:
-        unit = sw if config.muscles is None else f"{sw}|{'+'.join(m for m in muscles if sc.crosses(m, sw))}"
+        unit = f"{sw}|{'+'.join(m for m in muscles if sc.crosses(m, sw))}" if getattr(
+            checkpoint, "by_muscles", False) else sw
         got = checkpoint.load(unit) if checkpoint is not None else None
         if got is None:
             t = time.perf_counter()
@@ -234,7 +235,7 @@ def _bin_job(payload: dict) -> list:
     """In a worker process: the study of each (sweep, muscles) unit of one bin, each checkpointed
     like a whole run's sweep."""
     sc = load_scene(payload["scene"], payload["scene_overrides"] or None)
-    ck = Checkpoint(payload["folder"], payload["key"])
+    ck = Checkpoint(payload["folder"], payload["key"], by_muscles=True)
     return [run_study(sc, dataclasses.replace(payload["config"], sweeps=(sw,), muscles=tuple(group)), checkpoint=ck)
             for sw, group in payload["units"]]
 

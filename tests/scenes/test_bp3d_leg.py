@@ -161,25 +161,19 @@ def test_bp3d_leg_via_points_follow_a_rule(leg):
     assert [b for b, _ in leg.muscle("piriformis").via_points] == ["pelvis"]
 
 
-#: The simulator's volume stiffness is a pressure [Pa], not normalised by mass like the springs:
-#: the small real muscles (inferior gemellus 4 cm3, quadratus femoris 13 cm3) and the thin
-#: sartorius diverge at the default 5e5 Pa within 50 substeps; 5e4 Pa keeps every world healthy.
-VOLUME_STIFFNESS = 5.0e4
-
-
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     """All eleven muscles, 8 fibres, 6 slices (5 for quadratus femoris), hip flexion -30..95 deg in
-    25 deg steps, knee flexion 0..90 deg in 30 deg steps."""
-    from warpmuscle.sim.model import SimParams
+    25 deg steps, knee flexion 0..90 deg in 30 deg steps; the default physics (the volume mode of
+    the small muscles capped by sim.volume_frequency: at 5e5 Pa uncapped the inferior gemellus,
+    quadratus femoris and sartorius diverged within 50 substeps)."""
     from warpmuscle.study import StudyConfig, run_study
 
     tmp = tmp_path_factory.mktemp("bp3d")
     over = {"defaults.n_fibres": 8, "defaults.n_slices": 6, "muscles.quadratus_femoris.n_slices": 5,
             "sweeps.hip_flexion.step_deg": 25, "sweeps.knee_flexion.step_deg": 30}
     scene = load_scene("bp3d_leg", over)
-    cfg = StudyConfig(thresholds_deg=(5,), sim=SimParams(volume_stiffness=VOLUME_STIFFNESS),
-                      cache_dir=str(tmp / "cache"))
+    cfg = StudyConfig(thresholds_deg=(5,), cache_dir=str(tmp / "cache"))
     return run_study(scene, cfg)
 
 

@@ -40,9 +40,11 @@ class Checkpoint:
     """Per-sweep checkpoints under ``folder`` valid for ``key`` (see the module docstring); the object
     :func:`warpmuscle.study.run_study` takes as ``checkpoint``."""
 
-    def __init__(self, folder, key: str):
+    def __init__(self, folder, key: str, by_muscles: bool = False):
         self.folder = Path(folder)
         self.key = str(key)
+        #: units are (sweep, muscles) parts of a run spread over workers, named ``sweep|m1+m2``
+        self.by_muscles = bool(by_muscles)
 
     def path(self, sweep: str) -> Path:
         return self.folder / f"sweep-{hashlib.sha256(sweep.encode('utf-8', 'surrogatepass')).hexdigest()[:20]}.h5"
