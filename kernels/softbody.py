@@ -387,11 +387,15 @@ def solve_bone_contacts(
     # Control:
     bone_X: wp.array(dtype=wp.transform),
     bone_X_inv: wp.array(dtype=wp.transform),
+    bone_alpha: wp.array(dtype=float),
+    skip: int,
     # Out (read and written):
     particle_q_out: wp.array(dtype=wp.vec3),
     particle_qd_out: wp.array(dtype=wp.vec3),
     world_contact_count_out: wp.array(dtype=wp.int32),
     particle_touched_out: wp.array(dtype=wp.int32),
+    particle_contact_ref_out: wp.array(dtype=wp.vec3),
+    particle_contact_free_out: wp.array(dtype=float),
 ):
     """Push a free particle that is inside, or closer than ``margin`` to, a bone its world may touch
     onto the bone surface plus margin (signed distance from ``wp.Mesh`` queries in the bone frame:
@@ -399,7 +403,14 @@ def solve_bone_contacts(
     Only surfaces within ``margin + band`` are searched: contacts are resolved often enough that no
     particle gets deeper than ``band`` between two resolutions. A bone with a narrow-band SDF
     (``bone_volume`` != 0) is queried there instead: d and its gradient by trilinear sampling, the
-    particle moved by (margin - d) along the gradient."""
+    particle moved by (margin - d) along the gradient.
+
+    Skipped where it cannot change anything: once the bones have arrived (alpha = 1) a particle
+    remembers where it was queried and how far it then was from every bone (``free`` = the least
+    signed distance); while it has moved less than (free - margin) / 2 from there it cannot be
+    within the margin of a bone (the distance is 1-Lipschitz, its trilinear samples at most
+    sqrt(3)-Lipschitz), so the queries are skipped. The memory is cleared when a frame begins
+    (``free`` < 0), so moving bones are always queried."""
     i = wp.tid()
     w = particle_world[i]
     if world_status[w] != 0 or particle_bone[i] >= 0 or particle_collide[i] == 0:
@@ -407,6 +418,13 @@ def solve_bone_contacts(
     x = particle_q_out[i]
     margin = world_margin[w % world_margin.shape[0]]
     band = world_band[w % world_band.shape[0]]
+    static = bone_alpha[0] >= 1.0 and skip != 0
+    free = particle_contact_free_out[i]
+    if static and free > margin:
+        if 2.0 * wp.length(x - particle_contact_ref_out[i]) < free - margin:
+            return
+    dmin = margin + band
+    touched = int(0)
     for c in range(world_contact_start[w], world_contact_start[w + 1]):
         b = contact_bone[c]
         X = bone_X[b]
@@ -420,6 +438,8 @@ def solve_bone_contacts(
                 g = wp.vec3(0.0, 0.0, 0.0)
                 dv = wp.volume_sample_grad_f(vid, wp.volume_world_to_index(vid, xl), wp.Volume.LINEAR, g)
                 gl = wp.length(g)
+                if it == 0:
+                    dmin = wp.min(dmin, dv)
                 if dv >= margin * 0.999 or gl < 1.0e-9:
                     break
                 nv = g / gl
@@ -431,6 +451,7 @@ def solve_bone_contacts(
                 if it == 0:
                     wp.atomic_add(world_contact_count_out, w, 1)
                 particle_touched_out[i] = 1
+                touched = 1
                 continue
             sign = float(1.0)
             face = int(0)
@@ -457,6 +478,8 @@ def solve_bone_contacts(
             delta = xl - cp
             dist = wp.length(delta)
             sd = sign * dist
+            if it == 0:
+                dmin = wp.min(dmin, sd)
             if sd >= margin * 0.999:
                 break
             n = wp.vec3(0.0, 0.0, 0.0)
@@ -473,11 +496,19 @@ def solve_bone_contacts(
             if it == 0:
                 wp.atomic_add(world_contact_count_out, w, 1)
             particle_touched_out[i] = 1
+            touched = 1
     particle_q_out[i] = x
+    if static:
+        # where it was queried and how free it was (a moved particle sits at the margin: queried again)
+        particle_contact_ref_out[i] = x
+        if touched != 0:
+            dmin = -1.0
+        particle_contact_free_out[i] = dmin
 
 
-def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, world_contact_count_out,
-                               particle_touched_out):
+def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, bone_alpha, world_contact_count_out,
+                               particle_touched_out, particle_contact_ref_out, particle_contact_free_out,
+                               skip: bool = True):
     """Resolve bone contacts of ``state`` in place (bone poses ``bone_X``), counting them per world and
     marking the particles moved (``particle_touched_out``, cleared by the settle test)."""
     m = model
@@ -486,9 +517,10 @@ def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, w
            world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
            bone_watertight=m.bone_watertight, bone_volume=m.bone_volume, world_margin=m.world_margin,
            world_band=m.world_band, world_status=world_status, bone_X=bone_X, bone_X_inv=bone_X_inv,
-           particle_q_out=state.particle_q,
+           bone_alpha=bone_alpha, skip=int(bool(skip)), particle_q_out=state.particle_q,
            particle_qd_out=state.particle_qd, world_contact_count_out=world_contact_count_out,
-           particle_touched_out=particle_touched_out)
+           particle_touched_out=particle_touched_out, particle_contact_ref_out=particle_contact_ref_out,
+           particle_contact_free_out=particle_contact_free_out)
 
 
 @wp.kernel

@@ -182,3 +182,33 @@ def test_the_volume_mode_of_a_small_muscle_is_capped_and_stays_stable():
     assert r_free.status[0]["diverged"] and not r_cap.status[0]["diverged"], (r_free.status, r_cap.status)
     # a muscle whose volume mode is under the cap keeps its stiffness exactly
     assert float(_small_muscle_model(1.0, SimParams()).world_volume_stiffness.numpy()[0]) == 5e5
+
+
+def test_skipping_the_contact_queries_of_free_particles_changes_nothing():
+    """A sphere bone against the muscle's belly and a hip-like sweep: with the contact step skipping
+    particles that cannot have reached a bone since their last query (the default), positions,
+    substeps and residuals equal those of querying every particle every time, bit for bit; and the
+    skipping was used (particles remembered as free of the bone by more than the margin)."""
+    from warpmuscle.sim.solvers import make_solver
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.006)
+    model0 = _model()
+    nv = int(model0.surface_count[0])
+    q_end = run_sweep(model0, _frames(model0, [0, 2]), SweepSettings(max_substeps=400)).particle_q[-1][nv:]
+    centre = q_end.reshape(-1, 16, 3)[len(q_end) // 32].mean(axis=0)
+    bone = (sphere.vertices + centre + [0.004, 0, 0], sphere.faces)
+    st = SweepSettings(max_substeps=1500)
+    out = {}
+    for skip in (False, True):
+        model = _model(SimParams(), extra_bone=bone)
+        solver = make_solver(model, "semi_implicit")
+        solver.contact_skip = skip
+        out[skip] = (run_sweep(model, _frames(model, [0, 4, 8]), st, solver=solver), solver)
+    a, b = out[False][0], out[True][0]
+    assert a.contacts.sum() > 0  # the bone was touched
+    np.testing.assert_array_equal(a.particle_q, b.particle_q)
+    np.testing.assert_array_equal(a.world_steps, b.world_steps)
+    np.testing.assert_array_equal(a.residual, b.residual)
+    free = out[True][1].particle_contact_free.numpy()
+    margin = SimParams().contact_margin
+    assert (free > 2 * margin).sum() > 0.5 * len(free), np.percentile(free, [10, 50, 90])

@@ -139,6 +139,10 @@ class _Solver:
         self.unsettled_count = wp.zeros(1, dtype=wp.int32, device=m.device)
         self.window_alpha = wp.zeros(1, dtype=float, device=m.device)  #: alpha when the current window began
         self.world_clearance = wp.zeros((m.world_count, 2), dtype=float, device=m.device)
+        # contact skipping (solve_bone_contacts): where each particle was last queried, how free it was
+        self.particle_contact_ref = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
+        self.particle_contact_free = wp.full(m.particle_count, -1.0, dtype=float, device=m.device)
+        self.contact_skip = True  #: skip the queries of particles that cannot have reached a bone (exact)
 
     def check_stability(self, dt: float, warn: bool = True) -> StabilityReport:
         rep = stability_bound(self.model, dt)
@@ -178,7 +182,8 @@ class _Solver:
             return
         self.bones(control)
         K.launch_solve_bone_contacts(self.model, state, self.world_status, self.bone_X, self.bone_X_inv,
-                                     self.world_contact_count, self.particle_touched)
+                                     control.bone_alpha, self.world_contact_count, self.particle_touched,
+                                     self.particle_contact_ref, self.particle_contact_free, self.contact_skip)
 
     def check_divergence(self, state: State) -> None:
         K.launch_eval_divergence(self.model, state, self.substep, self.world_status, self.world_status_step,
@@ -192,6 +197,12 @@ class _Solver:
     def begin_frame(self) -> None:
         """The frame's substep counter back to 0 (the total goes on)."""
         K.launch_begin_frame(self.model, self.substep, self.world_status)
+        self.forget_contacts()
+
+    def forget_contacts(self) -> None:
+        """Clear what the contact step remembers of each particle's distance to the bones (so every
+        particle is queried again): at every frame, and whenever positions are set from outside."""
+        self.particle_contact_free.fill_(-1.0)
 
     def ramp(self, control: Control, ramp: int) -> None:
         """Set ``control``'s alpha for the frame's next substep from the device counter (bones
