@@ -1145,3 +1145,42 @@ def launch_eval_clearance(model, state, bone_X_inv, max_dist, world_clearance_ou
                world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
                particle_q=state.particle_q, bone_X_inv=bone_X_inv, max_dist=float(max_dist),
                world_clearance_out=world_clearance_out)
+
+
+# ----------------------------------------------------------------------------- warm start
+
+
+@wp.kernel
+def apply_carry(
+    # Model:
+    particle_world: wp.array(dtype=wp.int32),
+    particle_bone: wp.array(dtype=wp.int32),
+    # State in:
+    world_status: wp.array(dtype=wp.int32),
+    substep: wp.array(dtype=wp.int32),
+    # Control:
+    ramp: int,
+    particle_carry: wp.array(dtype=wp.vec3),
+    # Out (read and written):
+    particle_q_out: wp.array(dtype=wp.vec3),
+):
+    """Carry every free particle of a stepping world along its predicted displacement of the frame
+    (``particle_carry`` [m]) by the share of the bones' move made in the substep just taken
+    (alpha(s - 1) - alpha(s - 2), s the frame's substep count after it): the whole displacement
+    by the time the bones arrive, nothing after."""
+    i = wp.tid()
+    w = particle_world[i]
+    if world_status[w] != 0 or particle_bone[i] >= 0:
+        return
+    s = substep[0]
+    da = ramp_alpha(s - 1, ramp) - ramp_alpha(s - 2, ramp)
+    if da != 0.0:
+        particle_q_out[i] = particle_q_out[i] + particle_carry[i] * da
+
+
+def launch_apply_carry(model, state, world_status, substep, ramp, particle_carry):
+    """Move ``state``'s free particles by their share of ``particle_carry`` for this substep (in place)."""
+    m = model
+    launch(apply_carry, m.particle_count, m.device, particle_world=m.particle_world, particle_bone=m.particle_bone,
+           world_status=world_status, substep=substep, ramp=int(ramp), particle_carry=particle_carry,
+           particle_q_out=state.particle_q)

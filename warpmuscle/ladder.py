@@ -654,3 +654,57 @@ def summary(frames: dict) -> str:
         elif model != "full":
             out.append(f"  {m}/{sw}: {model}")
     return ("fibre models (docs/ladder.md):\n" + "\n".join(out)) if out else ""
+
+
+# ============================================================================ warm start of `full`
+
+def joint_controls(setup, fib, rest, skeleton, width: float | None = None):
+    """Blend controls [(field value, body)] that hand a muscle from one bone of its chain to the next
+    only near the joint between them: at the field value ``u_j`` of the surface point nearest the
+    joint, from ``u_j - width`` (the proximal body) to ``u_j + width`` (the distal one); away from
+    its joints a muscle moves with its bone (the warm start's prediction)."""
+    width = WARM_WIDTH if width is None else width
+    u = fib.field.values
+    u0, u1 = float(fib.slice_values[0]), float(fib.slice_values[-1])
+    if setup.origin_body == setup.insertion_body:
+        return [(u0, setup.origin_body), (u1, setup.insertion_body)]
+    chain = _chain(skeleton, setup.origin_body, setup.insertion_body)
+    v = fib.mesh.vertices
+    ctl = [(u0, chain[0])]
+    for x, y in zip(chain[:-1], chain[1:]):
+        uj = float(u[np.argmin(np.linalg.norm(v - _joint_point(skeleton, rest, x, y), axis=1))])
+        lo, hi = max(uj - width, ctl[-1][0] + 1e-6), min(uj + width, u1 - 1e-6)
+        if lo < hi:
+            ctl += [(lo, x), (hi, y)]
+    ctl.append((u1, chain[-1]))
+    return ctl
+
+
+WARM_WIDTH = 0.1  #: half-width (in field value, 0 at the origin, 1 at the insertion) of the hand-over at a joint
+
+
+def predicted_positions(scene, sweep: str, worlds: list, model, angles) -> np.ndarray:
+    """(len(angles), particle_count, 3) float32 [m]: where a kinematic blend (:func:`blend_points`
+    with the joint-local controls of :func:`joint_controls`; measured on the default scene it
+    predicts knee muscles better than the ``kinematic`` rung's controls: biceps short head 14.8k
+    substeps over its sweep against 22.6k) puts every particle of ``model`` at each of the sweep's ``angles``,
+    starting from the model's rest positions at ``angles[0]`` (the pose the model was built in).
+    ``worlds`` are the model's worlds in order, ``(MuscleSetup, MuscleFibres, params, label)``.
+    The full model's sweep carries its particles along the differences as the bones move (a warm
+    start; :func:`warpmuscle.sim.sweep.run_sweep`)."""
+    angles = np.asarray(angles, float)
+    poses = scene.skeleton.poses(scene.sweep_q(sweep, angles))
+    q0 = model.particle_q0.numpy().astype(np.float64)
+    out = np.broadcast_to(q0.astype(np.float32), (len(angles),) + q0.shape).copy()
+    for w, (setup, fib, _, _) in enumerate(worlds):
+        a = int(model.particle_world_start[w])
+        nv = int(model.surface_count[w])
+        ctl = joint_controls(setup, fib, poses, scene.skeleton)
+        motions = {b: body_motion(poses, poses, b) for b in {c[1] for c in ctl}}
+        values = [np.asarray(fib.field.values, float)]
+        n_nodes = fib.n_slices * fib.n_fibres if fib is not None else 0
+        if n_nodes:
+            values.append(np.repeat(np.asarray(fib.slice_values, float), fib.n_fibres))
+        u = np.concatenate(values)
+        out[:, a:a + nv + n_nodes] = blend_points(q0[a:a + nv + n_nodes], u, ctl, motions).astype(np.float32)
+    return out

@@ -96,6 +96,46 @@ def read_mesh(path, *, units: str, name: str | None = None, **kw) -> Mesh:
     return load_mesh(p, units=units, name=name, **kw)
 
 
+def cached_bone_intake(folder, key_parts: list, source, build):
+    """(Mesh, repair report or None) of ``build()``, kept in ``folder`` as ``bone-<key>.npz`` (arrays
+    and JSON only, never pickle) under a key of ``key_parts`` and the content of the file ``source``;
+    an unreadable or foreign cache file is rebuilt and replaced (written atomically)."""
+    import hashlib
+    import json
+
+    from .preprocess.mesh import IntakeReport
+
+    h = hashlib.sha256(json.dumps(key_parts).encode())
+    with open(source, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    key = h.hexdigest()
+    path = Path(folder) / f"bone-{key[:32]}.npz"
+    if path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["key"]) == key:
+                    d = json.loads(str(z["report"]))
+                    d.pop("genus", None)
+                    rep = json.loads(str(z["repair"]))
+                    m = Mesh(np.asarray(z["vertices"], np.float64), np.asarray(z["faces"], np.int64),
+                             str(z["name"]), IntakeReport(**d))
+                    return m, rep
+        except Exception:  # noqa: BLE001 - a damaged or foreign cache file is rebuilt, never trusted
+            pass
+    m, rep = build()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, key=key, vertices=m.vertices, faces=m.faces, name=m.name,
+                     report=json.dumps(m.report.as_dict()), repair=json.dumps(rep))
+        os.replace(tmp, path)
+    except OSError:  # a read-only or full cache folder: the run goes on without the cache
+        pass
+    return m, rep
+
+
 def shared_data_dir() -> Path | None:
     """The shared data folder: ``$WARPMUSCLE_SHARED_DATA``, else ``shared/data`` beside the working
     directory or beside the source checkout (``../shared/data`` from the repository root)."""
@@ -197,6 +237,7 @@ class Scene:
     _attach_cache: dict = field(default_factory=dict, repr=False)
     _landmark_cache: dict = field(default_factory=dict, repr=False)
     _muscle_cache: dict = field(default_factory=dict, repr=False)
+    _settings: dict = field(default_factory=dict, repr=False)
     _reach_cache: dict = field(default_factory=dict, repr=False)
 
     # -- meshes
@@ -218,11 +259,7 @@ class Scene:
                     m, self.repairs[body] = repair_mesh(m)
                 self._bone_cache[body] = m
                 return m
-            m = read_mesh(b.mesh, units=b.units, keep_largest=b.keep_largest, require_closed=False, name=body)
-            if b.repair and not m.report.watertight:
-                from .anatomy import repair_mesh
-
-                m, self.repairs[body] = repair_mesh(m)
+            m = self._bone_intake(body, b)
             v = m.vertices
             if b.mesh_transform is not None:
                 R, t = b.mesh_transform
@@ -233,6 +270,36 @@ class Scene:
             m = Mesh(v, m.faces, body, m.report)
             self._bone_cache[body] = m
         return self._bone_cache[body]
+
+    def use_mesh_cache(self, folder) -> None:
+        """Keep the bones' intake (cleaning and MeshFix repair of their files) in ``folder``, keyed
+        by each file's content and the intake settings, so a later run reads it instead of redoing
+        it (None: no cache)."""
+        self._settings["mesh_cache"] = None if folder is None else os.fspath(folder)
+
+    def _bone_intake(self, body: str, b) -> Mesh:
+        """The bone file of ``body`` read, cleaned and (where asked) repaired: from the mesh cache
+        when one is set and holds it (its repair report restored into :attr:`repairs`)."""
+        def build():
+            m = read_mesh(b.mesh, units=b.units, keep_largest=b.keep_largest, require_closed=False, name=body)
+            rep = None
+            if b.repair and not m.report.watertight:
+                from .anatomy import repair_mesh
+
+                m, rep = repair_mesh(m)
+            return m, rep
+
+        folder = self._settings.get("mesh_cache")
+        if folder is None:
+            m, rep = build()
+        else:
+            from .h5.common import code_version
+
+            m, rep = cached_bone_intake(folder, [os.fspath(b.mesh), b.units, bool(b.keep_largest), bool(b.repair),
+                                                 body, code_version()], b.mesh, build)
+        if rep is not None:
+            self.repairs[body] = rep
+        return m
 
     def bone_mesh_world(self, body: str, q: dict | None = None) -> np.ndarray:
         """(frames, n, 3) bone vertices in the world for coordinates ``q`` (rest pose if None)."""

@@ -96,8 +96,15 @@ def simulate_sweep(scene: Scene, sweep: str, fibres: dict, variants: dict | None
                                      sdf_voxel=settings.sdf_voxel, cache_dir=settings.bone_cache)
     sw = scene.sweeps[sweep]
     frames = poses_array(scene.skeleton.poses(scene.sweep_q(sweep)), order)
-    approach = poses_array(scene.skeleton.poses(scene.sweep_q(sweep, sweep_approach(scene, sweep, settings))), order)
-    res = run_sweep(model, frames, settings, approach_poses=approach, angles=sw.angles, progress=progress)
+    app_angles = sweep_approach(scene, sweep, settings)
+    approach = poses_array(scene.skeleton.poses(scene.sweep_q(sweep, app_angles)), order)
+    predicted = None
+    if settings.warm_start:
+        from .ladder import predicted_positions
+
+        predicted = predicted_positions(scene, sweep, worlds, model, np.concatenate([app_angles, sw.angles]))
+    res = run_sweep(model, frames, settings, approach_poses=approach, angles=sw.angles, progress=progress,
+                    predicted=predicted)
     out = []
     for w, (setup, fib, _, label) in enumerate(worlds):
         m = setup.name

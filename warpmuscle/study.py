@@ -178,6 +178,8 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
     check_study(sc, muscles, sweeps)
     single = variants is None
     variants = {"default": config.sim} if single else dict(variants)
+    if config.cache_dir:
+        sc.use_mesh_cache(os.path.join(config.cache_dir, "meshes"))
     cb, bar = P.callback("preprocess", "muscle", quiet=not progress)
     try:
         t = time.perf_counter()
@@ -306,6 +308,8 @@ def _run_parallel(sc: Scene, config: StudyConfig, source: tuple, checkpoint, wor
     muscles = list(config.muscles or sc.muscles)
     sweeps = [s for s in (config.sweeps or sc.sweeps) if any(sc.crosses(m, s) for m in muscles)]
     t0 = time.perf_counter()
+    if config.cache_dir:
+        sc.use_mesh_cache(os.path.join(config.cache_dir, "meshes"))
     cb, bar = P.callback("preprocess", "muscle", quiet=not progress)
     try:
         fibres = preprocess_scene(sc, muscles, cache_dir=config.cache_dir, progress=cb)

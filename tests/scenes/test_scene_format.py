@@ -146,3 +146,39 @@ def test_a_parent_cycle_names_the_scene_file(byo):
     path.write_text(text.replace('[bodies.upper]\nmesh = "upper.stl"', '[bodies.upper]\nmesh = "upper.stl"\nparent = "lower"'))
     with pytest.raises(SceneError, match=r"byo\.toml.*cycle"):
         load_scene(path)
+
+
+def test_bone_intake_is_cached_by_file_content(tmp_path):
+    """A bone's cleaned (and repaired) mesh is built once and read back from the mesh cache equal in
+    vertices, faces, intake report and repair report; a changed file or a damaged cache file is
+    rebuilt, never trusted."""
+    import trimesh
+
+    from warpmuscle.preprocess import clean_mesh
+    from warpmuscle.scene import cached_bone_intake
+
+    src = tmp_path / "bone.obj"
+    trimesh.creation.icosphere(subdivisions=2, radius=10.0).export(src)
+    calls = []
+
+    def build():
+        calls.append(1)
+        m = trimesh.load(src, force="mesh")
+        return clean_mesh(m.vertices, m.faces, units="mm", name="bone"), {"action": "none", "changed": False}
+
+    folder = tmp_path / "cache"
+    a, ra = cached_bone_intake(folder, ["k", 1], src, build)
+    b, rb = cached_bone_intake(folder, ["k", 1], src, build)
+    assert len(calls) == 1
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    np.testing.assert_array_equal(a.faces, b.faces)
+    assert a.report == b.report and ra == rb and b.name == "bone"
+    cached_bone_intake(folder, ["k", 2], src, build)  # other settings: another entry
+    assert len(calls) == 2
+    trimesh.creation.icosphere(subdivisions=1, radius=10.0).export(src)  # the file changed
+    c, _ = cached_bone_intake(folder, ["k", 1], src, build)
+    assert len(calls) == 3 and len(c.vertices) != len(a.vertices)
+    for f in folder.glob("bone-*.npz"):
+        f.write_bytes(b"not an npz")
+    cached_bone_intake(folder, ["k", 1], src, build)
+    assert len(calls) == 4

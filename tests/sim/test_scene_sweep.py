@@ -68,3 +68,44 @@ def test_surface_stays_outside_the_bones(psoas_sweep):
             assert d.min() > -5e-4, f"{body} frame {f}: {d.min()}"
             checked += 1
     assert checked >= 2 * len(range(0, len(sw.angles), 5))
+
+
+def test_the_warm_start_predicts_from_the_rest_state_and_saves_substeps():
+    """The warm start's prediction (the bones' joint-local blend) starts exactly at the model's rest
+    positions and keeps attached vertices on their bones; carried along it, the gracilis's hip sweep
+    settles in fewer substeps and its fibre mean moment arm stays within 0.1 cm of the cold start's
+    (the equilibrium is the simulation's; measured here at 20 deg steps 0.065 cm, on the full default
+    study at most 0.066 cm, both within what a 10x tighter settle tolerance moves)."""
+    from warpmuscle.ladder import predicted_positions
+    from warpmuscle.simulate import sweep_approach
+
+    s = load_scene("lower_limb", {"muscles.grac_r.n_fibres": 9, "muscles.grac_r.n_slices": 8})
+    m = resolve_muscle(s, "grac_r")
+    res = preprocess(m.mesh, {"ids": m.origin_ids}, {"ids": m.insertion_ids}, m.params)
+    worlds = [(m, res, SimParams(), "grac_r")]
+    model, order = build_scene_model(resolve_bones(s), worlds)
+    sw = s.sweeps["hip_flexion"]
+    angles = sw.angles[::4]
+    app = sweep_approach(s, "hip_flexion", SweepSettings())
+    seq = np.concatenate([app, angles])
+    pred = predicted_positions(s, "hip_flexion", worlds, model, seq)
+    q0 = model.particle_q0.numpy()
+    np.testing.assert_array_equal(pred[0], q0)
+    poses = s.skeleton.poses(s.sweep_q("hip_flexion", seq))
+    ins = np.asarray(m.insertion_ids)
+    R, t = poses[m.insertion_body].R, poses[m.insertion_body].t
+    R0, t0 = R[0], t[0]
+    rigid = np.einsum("fij,nj->fni", R @ R0.T, q0[ins] - t0) + t[:, None, :]
+    np.testing.assert_allclose(pred[:, ins], rigid, atol=2e-6)
+    frames = poses_array(s.skeleton.poses(s.sweep_q("hip_flexion", angles)), order)
+    approach = poses_array(s.skeleton.poses(s.sweep_q("hip_flexion", app)), order)
+    out = {}
+    for warm in (False, True):
+        r = run_sweep(model, frames, SweepSettings(), approach_poses=approach, angles=angles,
+                      predicted=pred if warm else None)
+        nv = int(model.surface_count[0])
+        q = r.particle_q[:, nv:nv + res.n_slices * res.n_fibres].reshape(len(angles), res.n_slices, res.n_fibres, 3)
+        L = np.linalg.norm(np.diff(q, axis=1), axis=3).sum(axis=1).mean(axis=1)
+        out[warm] = (r, np.gradient(L, angles))
+    assert out[True][0].world_steps.sum() < out[False][0].world_steps.sum()
+    assert np.sqrt(np.mean((out[True][1] - out[False][1]) ** 2)) < 1e-3

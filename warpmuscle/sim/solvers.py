@@ -143,6 +143,7 @@ class _Solver:
         self.particle_contact_ref = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
         self.particle_contact_free = wp.full(m.particle_count, -1.0, dtype=float, device=m.device)
         self.contact_skip = True  #: skip the queries of particles that cannot have reached a bone (exact)
+        self.particle_carry = None  #: (particle_count,) vec3: the frame's predicted displacement (see carry)
 
     def check_stability(self, dt: float, warn: bool = True) -> StabilityReport:
         rep = stability_bound(self.model, dt)
@@ -198,6 +199,21 @@ class _Solver:
         """The frame's substep counter back to 0 (the total goes on)."""
         K.launch_begin_frame(self.model, self.substep, self.world_status)
         self.forget_contacts()
+
+    def set_carry(self, displacement) -> None:
+        """The predicted displacement [m] (particle_count, 3) of every particle over the next frame,
+        which :meth:`carry` applies as the bones move (None or zeros: no warm start)."""
+        d = np.zeros((self.model.particle_count, 3), np.float32) if displacement is None else \
+            np.asarray(displacement, np.float32)
+        if self.particle_carry is None:
+            self.particle_carry = wp.zeros(self.model.particle_count, dtype=wp.vec3, device=self.model.device)
+        self.particle_carry.assign(d)
+
+    def carry(self, state: State, ramp: int) -> None:
+        """Move the free particles by the share of the frame's predicted displacement the bones made
+        in the substep just taken (nothing once the bones have arrived, or without :meth:`set_carry`)."""
+        if self.particle_carry is not None:
+            K.launch_apply_carry(self.model, state, self.world_status, self.substep, ramp, self.particle_carry)
 
     def forget_contacts(self) -> None:
         """Clear what the contact step remembers of each particle's distance to the bones (so every

@@ -52,6 +52,7 @@ class SweepSettings:
     approach_step_deg: float = 10.0  #: rest pose -> first frame in steps of at most this
     capture: bool = True  #: replay each window from a captured graph (False: launch it kernel by kernel)
     freeze_settled: bool = True  #: a settled world stops stepping for the rest of its frame (as it would alone)
+    warm_start: bool = True  #: carry the particles along the kinematic blend of their bones as the bones move
     clearance_max: float = 0.01  #: [m] clearances are measured up to this distance from a bone
     collision: str = "sdf"  #: bone contacts query "sdf" (narrow-band sampled, cached) or "mesh" (exact)
     sdf_voxel: float = 5.0e-4  #: [m] voxel of the bones' narrow-band SDFs
@@ -140,6 +141,7 @@ class SweepLoop:
             sol.ramp(c, st.ramp)
             sol.step(a, b, c, st.dt)
             a, b = b, a
+            sol.carry(a, st.ramp)
             sol.damp(a, st.dt)
             if (k + 1) % st.contact_interval == 0:
                 sol.collide(a, c)
@@ -176,9 +178,15 @@ class SweepLoop:
 
 
 def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = SweepSettings(), *,
-              approach_poses: np.ndarray | None = None, angles=None, progress=None, solver=None) -> SweepResult:
+              approach_poses: np.ndarray | None = None, angles=None, progress=None, solver=None,
+              predicted: np.ndarray | None = None) -> SweepResult:
     """Run the quasi-static sweep through ``frame_poses`` (frames, bones, 7), after settling along
-    ``approach_poses`` (which should start at the rest pose the model was built in)."""
+    ``approach_poses`` (which should start at the rest pose the model was built in).
+
+    ``predicted`` (approach + frames, particle_count, 3) [m], optional: where each particle is
+    expected at each pose (e.g. the kinematic blend of its bones, warpmuscle.ladder); each frame's
+    difference of predictions is then carried along as the bones move (a warm start: the frame
+    starts near its equilibrium and settles sooner; the equilibrium itself is the simulation's)."""
     import warp as wp
 
     t0 = time.perf_counter()
@@ -198,8 +206,12 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
     seq = list(approach_poses) if approach_poses is not None else []
     n_approach = len(seq)
     seq += list(frame_poses)
+    if predicted is not None and len(predicted) != len(seq):
+        raise ParameterError(f"predicted positions for {len(predicted)} poses, the sweep has {len(seq)}")
     prev = seq[0]
     for k, pose in enumerate(seq):
+        if predicted is not None:
+            solver.set_carry(predicted[k] - predicted[k - 1] if k > 0 else None)
         n, _ = loop.frame(prev, pose)
         s0 = loop.s0
         solver.collide(s0, loop.control)
