@@ -384,3 +384,25 @@ def test_sweep_refuses_a_foreign_output_and_set_on_a_varied_key(spec, work):
         G.sweep(spec, foreign, fresh=True)
     with pytest.raises(GridError, match="would win over --set"):
         G.load_spec(spec, {"sweep.dt": 1e-4})
+
+
+def test_report_on_a_sweep_over_the_fibre_model_compares_every_rung_with_full(tmp_path):
+    """`report` on a sweep over sim.model writes ladder.md: per muscle-sweep each rung's difference
+    from the full cell (full itself 0), the Pareto front of (wall time, difference) and the cheapest
+    rung within 0.1 and 0.5 cm, the numbers equal to the ones computed from the cells' moment arms."""
+    p = tmp_path / "ladder.toml"
+    p.write_text(_base(tmp_path / "cache") + '\n[grid]\n"sim.model" = ["path", "kinematic", "full"]\n')
+    out = tmp_path / "ladder.h5"
+    G.sweep(p, out, workers=1)
+    comp = R.ladder_comparison(out)
+    assert comp and {(c["muscle"], c["sweep"]) for c in comp} == {("gem_r", "hip_flexion")}
+    c = comp[0]
+    assert set(c["rungs"]) == {"path", "kinematic", "full"} and c["rungs"]["full"][1] == 0.0
+    assert c["rungs"]["path"][1] > 0 and c["rungs"]["kinematic"][1] > 0
+    cheap = c["cheapest_within_0.5_cm"]
+    assert cheap in c["rungs"] and c["rungs"][cheap][1] <= 0.5
+    assert all(c["rungs"][k][0] >= c["rungs"][cheap][0] for k in c["rungs"] if c["rungs"][k][1] <= 0.5)
+    assert "full" in c["pareto"] or c["rungs"]["full"][0] > min(v[0] for v in c["rungs"].values())
+    files = R.write_sweep_report(str(out), str(tmp_path / "rep"))
+    md = (tmp_path / "rep" / "ladder.md").read_text()
+    assert any(f.endswith("ladder.md") for f in files) and "| gem_r | hip_flexion |" in md and "0.000" in md

@@ -306,6 +306,66 @@ def write_sweep_report(sweep_file, out: str, method: str = "fd_poly") -> list[st
         raise
 
 
+def ladder_comparison(sweep_file, method: str = "fd_poly", tolerances=(0.1, 0.5)):
+    """For a sweep file that varies ``sim.model`` (the ladder of fibre models, docs/ladder.md): per
+    muscle and sweep, each rung's RMS difference [cm] of the fibres' mean moment arm from the
+    ``full`` cell's (cells whose other varied parameters equal the full cell's), the rungs on the
+    Pareto front of (cell wall time, difference) and the cheapest rung within each tolerance, as
+    ``bench ladder`` reports. None when the file does not vary ``sim.model`` or has no ``full`` cell."""
+    from .bench.ladder import pareto
+
+    h5, own = open_grid(sweep_file)
+    try:
+        rows = [r for r in read_cells(h5) if r["status"] == "ok" and r["id"] in h5["cell"]]
+        varied = _varied_keys([r["params"] for r in rows])
+        if "sim.model" not in varied:
+            return None
+        full = [r for r in rows if str(r["params"].get("sim.model", "full")) == "full"]
+        if not full:
+            return None
+        ref_row = full[0]
+        others = [k for k in varied if k != "sim.model"]
+        cells = [r for r in rows if all(r["params"].get(k) == ref_row["params"].get(k) for k in others)]
+        ref = cell_moment_arms(h5["cell"][ref_row["id"]], "fibres", method)
+        table = {}
+        for r in cells:
+            model = str(r["params"].get("sim.model", "full"))
+            ma = cell_moment_arms(h5["cell"][r["id"]], "fibres", method)
+            for key, (a_ref, m_ref) in ref.items():
+                if key not in ma:
+                    continue
+                a, m = ma[key]
+                v = m if (len(a) == len(a_ref) and np.allclose(a, a_ref)) else np.interp(a_ref, a, m)
+                err = float(np.sqrt(np.nanmean(np.square((v - m_ref) * 100.0))))
+                table.setdefault(key, {})[model] = (float(r["wall_time_s"]), err)
+    finally:
+        if own:
+            h5.close()
+    out = []
+    for (muscle, sweep), pts in table.items():
+        by_cost = sorted(pts, key=lambda k: pts[k][0])
+        out.append({"muscle": muscle, "sweep": sweep, "rungs": pts, "pareto": pareto(pts),
+                    **{f"cheapest_within_{t:g}_cm": next((k for k in by_cost if pts[k][1] <= t), None)
+                       for t in tolerances}})
+    return out
+
+
+def ladder_markdown(comparison, tolerances=(0.1, 0.5)) -> str:
+    """:func:`ladder_comparison` as a Markdown table."""
+    rungs = list(dict.fromkeys(k for c in comparison for k in c["rungs"]))
+    head = ["muscle", "sweep"] + [f"{k} cm (cell s)" for k in rungs] + ["Pareto front"] + \
+        [f"cheapest within {t:g} cm" for t in tolerances]
+    lines = ["# Ladder of fibre models: each rung against `full`", "",
+             "RMS over frames of the fibres' mean moment arm against the `full` cell's [cm], with each cell's "
+             "wall time [s] (all its muscles).", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in comparison:
+        cells = [f"{c['rungs'][k][1]:.3f} ({c['rungs'][k][0]:.1f})" if k in c["rungs"] else "" for k in rungs]
+        lines.append("| " + " | ".join([c["muscle"], c["sweep"], *cells, ", ".join(c["pareto"])]
+                                       + [str(c[f"cheapest_within_{t:g}_cm"] or "-") for t in tolerances]) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _write_sweep_files(rows, varied, fig, sweep_file, out) -> list[str]:
     files = []
     cols = ["index", "id", "status", "wall_time_s", "summary_rms_cm", "batch_size"] + varied + ["error"]
@@ -332,4 +392,14 @@ def _write_sweep_files(rows, varied, fig, sweep_file, out) -> list[str]:
     files.append(write_text_file(os.path.join(out, "cells.csv"), csv_file))
     files.append(write_text_file(os.path.join(out, "cells.md"), md_file))
     files.append(save_figure(fig, os.path.join(out, "speed_accuracy.png"), dpi=110))
+    if "sim.model" in varied:
+        comp = ladder_comparison(sweep_file)
+        if comp:
+            md = ladder_markdown(comp)
+
+            def ladder_file(p):
+                with open(p, "w") as fh:
+                    fh.write(md)
+
+            files.append(write_text_file(os.path.join(out, "ladder.md"), ladder_file))
     return files

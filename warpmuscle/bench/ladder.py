@@ -1,7 +1,7 @@
 """The ladder of fibre models on the speed-accuracy chart (``warpmuscle bench ladder``, issue 16).
 
-For every muscle and every sweep it crosses, in ``lower_limb`` and (when ../shared data is present)
-``lhdl_hip``, every rung of :mod:`warpmuscle.ladder` (``path``, ``kinematic``, ``surface``,
+For every muscle and every sweep it crosses, in ``lower_limb``, the real-anatomy ``bp3d_leg``
+(bundled) and (when ../shared data is present) ``lhdl_hip``, every rung of :mod:`warpmuscle.ladder` (``path``, ``kinematic``, ``surface``,
 ``full``) simulates that muscle alone (so each time is one muscle-sweep's), and is measured against
 ``full`` at the default settings: the error is the RMS over frames of the fibres' mean moment arm
 (finite differences + degree-4 polynomial, the study's ``fd_poly``; OpenSim sign) against full's
@@ -21,7 +21,7 @@ import numpy as np
 
 __all__ = ["SCENES", "TOLERANCES_CM", "run", "figure", "report", "pareto"]
 
-SCENES = ("lower_limb", "lhdl_hip")
+SCENES = ("lower_limb", "lhdl_hip", "bp3d_leg")
 TOLERANCES_CM = (0.1, 0.5)
 
 

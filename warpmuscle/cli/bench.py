@@ -24,15 +24,21 @@ def _throughput(args, log):
     return res
 
 
+def _scene_args(args):
+    """``--scene NAME[:MUSCLE,...]`` (repeatable) as {scene: muscles or None}, or None when not given."""
+    if not args.scene:
+        return None
+    scenes = {}
+    for item in args.scene:
+        name, _, muscles = item.partition(":")
+        scenes[name] = tuple(m for m in muscles.split(",") if m) or None
+    return scenes
+
+
 def _accuracy(args, log):
     from ..bench import accuracy as A
 
-    scenes = None
-    if args.scene:
-        scenes = {}
-        for item in args.scene:
-            name, _, muscles = item.partition(":")
-            scenes[name] = tuple(m for m in muscles.split(",") if m) or None
+    scenes = _scene_args(args)
     factors = args.factors.split(",") if args.factors else None
     res = A.run(quick=args.quick, scenes=scenes, step_deg=args.step_deg, output=args.output,
                 cache_dir=args.cache_dir, factors=factors, max_minutes=args.max_minutes, log=log)
@@ -77,7 +83,12 @@ def _endtoend(args, log):
 def _ladder(args, log):
     from ..bench import ladder as LB
 
-    res = LB.run(quick=args.quick, cache_dir=args.cache_dir, log=log)
+    chosen = _scene_args(args)
+    if chosen is None:
+        res = LB.run(quick=args.quick, cache_dir=args.cache_dir, log=log)
+    else:
+        muscles = [m for ms in chosen.values() if ms for m in ms] or None
+        res = LB.run(quick=args.quick, cache_dir=args.cache_dir, scenes=tuple(chosen), muscles=muscles, log=log)
     print(LB.report(res))
     save_figure(LB.figure(res), os.path.join(args.output, "ladder_pareto.png"), dpi=110)
     return res
@@ -115,7 +126,7 @@ def add_parser(sub) -> None:
     bp.add_argument("--device", default="cpu")
     bp.add_argument("--cache-dir", default=".warpmuscle_cache")
     bp.add_argument("--scene", action="append", metavar="NAME[:MUSCLE,...]",
-                    help="accuracy/peers: a scene (and its muscles) to study; repeatable "
+                    help="accuracy/ladder/peers: a scene (and its muscles) to study; repeatable "
                          "(accuracy default: lhdl_hip and lower_limb, all muscles; --quick: a few)")
     bp.add_argument("--step-deg", type=float, default=None,
                     help="accuracy, peers: sweep step [deg] (default: accuracy 20 and peers 25 with --quick, "
