@@ -218,6 +218,10 @@ class BoneSDF:
         steps = np.arange(-band, band + 1e-12, 0.5 * tile)
         cloud = (base[None, :, :] + steps[:, None, None] * nrm[None, :, :]).reshape(-1, 3)
         cloud = np.unique(np.floor(cloud / tile).astype(np.int64), axis=0) * tile + 0.5 * tile
+        if not len(cloud):
+            # no surface within the band of the region: one tile (its exact, clamped values say "far")
+            centre = 0.5 * (lo + hi) if region is not None else v.mean(axis=0)
+            cloud = (np.floor(centre / tile) * tile + 0.5 * tile)[None]
         points = wp.array(cloud.astype(np.float32), dtype=wp.vec3, device=device)
         vol = wp.Volume.allocate_by_tiles(points, voxel_size=float(voxel), bg_value=float(band), device=device)
         vox = vol.get_voxels()

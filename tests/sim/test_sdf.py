@@ -118,3 +118,22 @@ def test_narrow_band_sdf_is_exact_near_the_surface_and_reloads_from_its_cache(tm
     np.testing.assert_array_equal(da, db)
     far, _ = volume_distance(va, np.array([[0.0, 0.0, 0.03], [-0.02, 0.0, 0.0]]))  # beyond the band / region
     np.testing.assert_allclose(far, 3e-3)
+
+
+def test_a_region_that_meets_no_surface_gives_a_far_sdf_not_an_error():
+    """A muscle whose reach box holds none of a bone's surface (bp3d_leg's inferior gemellus alone
+    crashed `bench ladder` with "Failed to create volume"): the SDF is built, and everywhere in the
+    region it says "farther than the band"."""
+    from warpmuscle.kernels.sdf import BoneSDF
+
+    tm = trimesh.creation.icosphere(subdivisions=2, radius=0.02)
+    region = (np.array([0.1, 0.1, 0.1]), np.array([0.12, 0.12, 0.12]))  # 8 cm from the sphere
+    sdf = BoneSDF.build(tm.vertices, tm.faces, voxel=5e-4, band=3e-3, region=region)
+
+    class _V:
+        device = sdf.volume.device
+        volume = sdf.volume
+
+    p = np.random.default_rng(0).uniform(0.1, 0.12, (50, 3))
+    d, _ = volume_distance(_V(), p)
+    assert (d >= 3e-3 - 1e-9).all()
