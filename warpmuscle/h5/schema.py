@@ -84,7 +84,7 @@ def _run_entries():
     for ds, meaning in _METHOD_MEANING.items():
         out.append(Dataset(f"{_MJ}/fibres/{ds}", ("frame", "fibre"), "m", f"each fibre's moment arm ({ds})"))
     out += [
-        Dataset(f"{_MJ}/simulation/steps", ("frame",), "1", "substeps the frame took to settle"),
+        Dataset(f"{_MJ}/simulation/steps", ("frame",), "1", "substeps this muscle stepped in the frame (until it settled, or the budget)"),
         Dataset(f"{_MJ}/simulation/settled", ("frame",), "1", "1 if it settled under the speed tolerance within "
                                                                "the step budget"),
         Dataset(f"{_MJ}/simulation/volume", ("frame",), "m^3", "enclosed volume of the muscle surface"),
