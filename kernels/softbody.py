@@ -387,7 +387,7 @@ def solve_bone_contacts(
     # Control:
     bone_X: wp.array(dtype=wp.transform),
     bone_X_inv: wp.array(dtype=wp.transform),
-    bone_alpha: wp.array(dtype=float),
+    bones_moved: wp.array(dtype=wp.int32),
     skip: int,
     # Out (read and written):
     particle_q_out: wp.array(dtype=wp.vec3),
@@ -405,12 +405,12 @@ def solve_bone_contacts(
     (``bone_volume`` != 0) is queried there instead: d and its gradient by trilinear sampling, the
     particle moved by (margin - d) along the gradient.
 
-    Skipped where it cannot change anything: once the bones have arrived (alpha = 1) a particle
-    remembers where it was queried and how far it then was from every bone (``free`` = the least
-    signed distance); while it has moved less than (free - margin) / 2 from there it cannot be
-    within the margin of a bone (the distance is 1-Lipschitz, its trilinear samples at most
-    sqrt(3)-Lipschitz), so the queries are skipped. The memory is cleared when a frame begins
-    (``free`` < 0), so moving bones are always queried."""
+    Skipped where it cannot change anything: each particle remembers where it was last queried and
+    how far it then was from every bone (``free`` = the least signed distance); while no bone has
+    moved since the last contact step (``bones_moved[0] == 0``, :func:`eval_bones_moved`) and the
+    particle has moved less than (free - margin) / 2 from there, it cannot be within the margin of a
+    bone (the distance is 1-Lipschitz, its trilinear samples at most sqrt(3)-Lipschitz), so the
+    queries are skipped. Moving bones are always queried."""
     i = wp.tid()
     w = particle_world[i]
     if world_status[w] != 0 or particle_bone[i] >= 0 or particle_collide[i] == 0:
@@ -418,7 +418,7 @@ def solve_bone_contacts(
     x = particle_q_out[i]
     margin = world_margin[w % world_margin.shape[0]]
     band = world_band[w % world_band.shape[0]]
-    static = bone_alpha[0] >= 1.0 and skip != 0
+    static = bones_moved[0] == 0 and skip != 0
     free = particle_contact_free_out[i]
     if static and free > margin:
         if 2.0 * wp.length(x - particle_contact_ref_out[i]) < free - margin:
@@ -498,7 +498,7 @@ def solve_bone_contacts(
             particle_touched_out[i] = 1
             touched = 1
     particle_q_out[i] = x
-    if static:
+    if skip != 0:
         # where it was queried and how free it was (a moved particle sits at the margin: queried again)
         particle_contact_ref_out[i] = x
         if touched != 0:
@@ -506,18 +506,42 @@ def solve_bone_contacts(
         particle_contact_free_out[i] = dmin
 
 
-def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, bone_alpha, world_contact_count_out,
-                               particle_touched_out, particle_contact_ref_out, particle_contact_free_out,
-                               skip: bool = True):
+@wp.kernel
+def eval_bones_moved(
+    # Control:
+    bone_X: wp.array(dtype=wp.transform),
+    # Out (read and written):
+    bone_X_last_out: wp.array(dtype=wp.transform),
+    bones_moved_out: wp.array(dtype=wp.int32),
+):
+    """One thread per bone: flag (``bones_moved_out[0]`` = 1; zero it first) a bone whose pose differs
+    from the one of the last contact step, and remember this one."""
+    b = wp.tid()
+    X = bone_X[b]
+    L = bone_X_last_out[b]
+    p = wp.transform_get_translation(X) - wp.transform_get_translation(L)
+    q = wp.transform_get_rotation(X) - wp.transform_get_rotation(L)
+    if wp.length(p) != 0.0 or wp.length(q) != 0.0:
+        wp.atomic_max(bones_moved_out, 0, 1)
+    bone_X_last_out[b] = X
+
+
+def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, bone_X_last, bones_moved,
+                               world_contact_count_out, particle_touched_out, particle_contact_ref_out,
+                               particle_contact_free_out, skip: bool = True):
     """Resolve bone contacts of ``state`` in place (bone poses ``bone_X``), counting them per world and
-    marking the particles moved (``particle_touched_out``, cleared by the settle test)."""
+    marking the particles moved (``particle_touched_out``, cleared by the settle test); particles
+    that cannot have reached a bone since their last query are skipped (``skip``; exact)."""
     m = model
+    bones_moved.zero_()
+    launch(eval_bones_moved, m.bone_count, m.device, bone_X=bone_X, bone_X_last_out=bone_X_last,
+           bones_moved_out=bones_moved)
     launch(solve_bone_contacts, m.particle_count, m.device,
            particle_world=m.particle_world, particle_bone=m.particle_bone, particle_collide=m.particle_collide,
            world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
            bone_watertight=m.bone_watertight, bone_volume=m.bone_volume, world_margin=m.world_margin,
            world_band=m.world_band, world_status=world_status, bone_X=bone_X, bone_X_inv=bone_X_inv,
-           bone_alpha=bone_alpha, skip=int(bool(skip)), particle_q_out=state.particle_q,
+           bones_moved=bones_moved, skip=int(bool(skip)), particle_q_out=state.particle_q,
            particle_qd_out=state.particle_qd, world_contact_count_out=world_contact_count_out,
            particle_touched_out=particle_touched_out, particle_contact_ref_out=particle_contact_ref_out,
            particle_contact_free_out=particle_contact_free_out)

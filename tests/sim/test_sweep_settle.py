@@ -212,3 +212,35 @@ def test_skipping_the_contact_queries_of_free_particles_changes_nothing():
     free = out[True][1].particle_contact_free.numpy()
     margin = SimParams().contact_margin
     assert (free > 2 * margin).sum() > 0.5 * len(free), np.percentile(free, [10, 50, 90])
+
+
+def test_a_bone_moved_without_a_new_frame_is_still_queried():
+    """The contact step's memory is valid only while the bones stay put: a bone moved into the
+    particles by a new pose (alpha already 1, no begin_frame) pushes them out on the next contact
+    step exactly as with the skipping off."""
+    from warpmuscle.sim.solvers import make_solver
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.006)
+    model0 = _model()
+    nv = int(model0.surface_count[0])
+    centre = model0.particle_q0.numpy()[nv:].mean(axis=0)
+    bone = (sphere.vertices + centre + [0.03, 0, 0], sphere.faces)  # well clear of the muscle
+    out = {}
+    for skip in (False, True):
+        model = _model(SimParams(), extra_bone=bone)
+        solver = make_solver(model, "semi_implicit")
+        solver.contact_skip = skip
+        s, c = model.state(), model.control()
+        rest = np.tile([0, 0, 0, 0, 0, 0, 1.0], (model.bone_count, 1))
+        c.set_poses(rest, rest)
+        c.alpha = 1.0
+        solver.collide(s, c)
+        solver.collide(s, c)  # the particles are now remembered as free of the obstacle
+        moved = rest.copy()
+        moved[2, :3] = [-0.03, 0, 0]  # the obstacle onto the muscle's belly
+        c.set_poses(moved, moved)
+        solver.collide(s, c)
+        out[skip] = (s.particle_q.numpy().copy(), solver.contact_counts().sum())
+    assert out[False][1] > 0
+    np.testing.assert_array_equal(out[True][0], out[False][0])
+    assert out[True][1] == out[False][1]

@@ -142,6 +142,8 @@ class _Solver:
         # contact skipping (solve_bone_contacts): where each particle was last queried, how free it was
         self.particle_contact_ref = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
         self.particle_contact_free = wp.full(m.particle_count, -1.0, dtype=float, device=m.device)
+        self.bone_X_last = wp.zeros(max(m.bone_count, 1), dtype=wp.transform, device=m.device)  #: poses at the last contact step
+        self.bones_moved = wp.ones(1, dtype=wp.int32, device=m.device)
         self.contact_skip = True  #: skip the queries of particles that cannot have reached a bone (exact)
         self.particle_carry = None  #: (particle_count,) vec3: the frame's predicted displacement (see carry)
 
@@ -183,7 +185,7 @@ class _Solver:
             return
         self.bones(control)
         K.launch_solve_bone_contacts(self.model, state, self.world_status, self.bone_X, self.bone_X_inv,
-                                     control.bone_alpha, self.world_contact_count, self.particle_touched,
+                                     self.bone_X_last, self.bones_moved, self.world_contact_count, self.particle_touched,
                                      self.particle_contact_ref, self.particle_contact_free, self.contact_skip)
 
     def check_divergence(self, state: State) -> None:
@@ -198,7 +200,6 @@ class _Solver:
     def begin_frame(self) -> None:
         """The frame's substep counter back to 0 (the total goes on)."""
         K.launch_begin_frame(self.model, self.substep, self.world_status)
-        self.forget_contacts()
 
     def set_carry(self, displacement) -> None:
         """The predicted displacement [m] (particle_count, 3) of every particle over the next frame,
@@ -214,11 +215,6 @@ class _Solver:
         in the substep just taken (nothing once the bones have arrived, or without :meth:`set_carry`)."""
         if self.particle_carry is not None:
             K.launch_apply_carry(self.model, state, self.world_status, self.substep, ramp, self.particle_carry)
-
-    def forget_contacts(self) -> None:
-        """Clear what the contact step remembers of each particle's distance to the bones (so every
-        particle is queried again): at every frame, and whenever positions are set from outside."""
-        self.particle_contact_free.fill_(-1.0)
 
     def ramp(self, control: Control, ramp: int) -> None:
         """Set ``control``'s alpha for the frame's next substep from the device counter (bones
