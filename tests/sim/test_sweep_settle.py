@@ -62,12 +62,41 @@ def test_settled_frames_have_small_residual_and_stay_put():
 def test_too_few_substeps_leave_frames_unsettled():
     """With a budget of one window, the window holds the bones' move, so no frame can be settled,
     and the residual says why (a fibre length changing faster than the tolerance)."""
-    st = SweepSettings(min_substeps=100, max_substeps=100, check_interval=100)
+    st = SweepSettings(min_substeps=100, max_substeps=100, check_interval=100, refine_substeps=0)
     model = _model()
     r = run_sweep(model, _frames(model, [0, 10, 20]), st)
     assert not r.settled[1:].any()
     assert (r.steps == 100).all()
     assert (r.residual[1:] > st.settle_length).all()
+
+
+def test_unsettled_frames_go_on_at_half_dt_and_settle():
+    """A frame still unsettled when the budget is used goes on at dt/2 (windows of the same time):
+    the same too-small budget as above now ends settled, with substeps beyond the budget, residuals
+    under the tolerances, and captured and uncaptured refinement agree bit for bit."""
+    model = _model()
+    frames = _frames(model, [0, 10, 20])
+    st = SweepSettings(min_substeps=100, max_substeps=100, check_interval=100, refine_substeps=4000)
+    r = run_sweep(model, frames, st)
+    assert r.settled.all(), r.residual
+    assert (r.steps[1:] > st.max_substeps).all() and (r.steps <= st.max_substeps + st.refine_substeps).all()
+    assert (r.residual < st.settle_length).all() and (r.peak_speed < st.settle_speed).all()
+    u = run_sweep(model, frames, SweepSettings(min_substeps=100, max_substeps=100, check_interval=100,
+                                               refine_substeps=4000, capture=False))
+    np.testing.assert_array_equal(r.particle_q, u.particle_q)
+    np.testing.assert_array_equal(r.steps, u.steps)
+
+
+def test_refinement_leaves_frames_that_settle_in_budget_alone():
+    """Refinement only continues frames that did not settle: a sweep that settles within its budget
+    is bit for bit the same with refinement on or off."""
+    model = _model()
+    frames = _frames(model, [0, 5, 10])
+    on = run_sweep(model, frames, SweepSettings(max_substeps=3000))
+    off = run_sweep(model, frames, SweepSettings(max_substeps=3000, refine_substeps=0))
+    assert on.settled.all()
+    np.testing.assert_array_equal(on.particle_q, off.particle_q)
+    np.testing.assert_array_equal(on.steps, off.steps)
 
 
 def test_captured_blocks_equal_uncaptured_bit_for_bit():

@@ -122,8 +122,7 @@ class _Solver:
         self.bone_X = wp.zeros(max(m.bone_count, 1), dtype=wp.transform, device=m.device)
         self.bone_X_inv = wp.zeros(max(m.bone_count, 1), dtype=wp.transform, device=m.device)
         self.substep = wp.zeros(2, dtype=wp.int32, device=m.device)  #: [in this frame, in all], on the device
-        self._damp_dt = None
-        self._damp = None
+        self._damp = {}  #: dt -> damping factors (damping_factor)
         # settling (see begin_window / end_window): per-fibre lengths and references, per-world residuals
         nf = max(m.fibre_count, 1)
         self.fibre_length = wp.zeros(nf, dtype=float, device=m.device)
@@ -271,11 +270,10 @@ class _Solver:
     def damping_factor(self, dt: float) -> wp.array:
         """(1 or world_count,) exp(-rate dt) per row of ``Model.world_global_damping`` (made once per dt)."""
         key = float(dt)
-        if self._damp_dt != key:
+        if key not in self._damp:  # kept per dt: a captured block holds on to its array
             rates = self.model.world_global_damping.numpy().astype(np.float64)
-            self._damp = wp.array(np.exp(-rates * key).astype(np.float32), dtype=float, device=self.model.device)
-            self._damp_dt = key
-        return self._damp
+            self._damp[key] = wp.array(np.exp(-rates * key).astype(np.float32), dtype=float, device=self.model.device)
+        return self._damp[key]
 
     def damp(self, state: State, dt: float) -> None:
         """Global viscous damping over ``dt``: v <- v exp(-rate_w dt) with each world's rate."""

@@ -8,7 +8,9 @@ bones have arrived and over the window no fibre's length changed faster than ``s
 [m/s] (the quantity the study measures) and no particle (surface vertex or fibre node) moved
 faster than ``settle_speed`` [m/s] on average (the surface the study also uses; averaged over the
 window, because a particle resting on a bone gains speed between two contact resolutions). The frame ends when every
-live world is settled, or after ``max_substeps`` (rounded up to whole windows); a world that has
+live world is settled, or after ``max_substeps`` (rounded up to whole windows) and then up to
+``refine_substeps`` more at dt/2 (windows of the same time; contact jitter of nodes pressed against
+bones is set by the contact period, docs/simulator.md); a world that has
 settled stops stepping for the rest of the frame (``freeze_settled``), so each world stops where it
 would stop alone, whatever else is in the batch, and settled worlds cost (almost) nothing while the
 others go on. Stored per frame
@@ -43,6 +45,7 @@ class SweepSettings:
     dt: float = 1.0e-4  #: [s]
     min_substeps: int = 100  #: the bones arrive after ramp_fraction x this many substeps of a frame
     max_substeps: int = 3000  #: per frame (rounded up to whole check windows)
+    refine_substeps: int = 4000  #: a frame still unsettled after max_substeps goes on at dt/2 for up to this many (0: off)
     settle_length: float = 2.0e-3  #: [m/s] largest change rate of any fibre's length over a window (2e-5 m per 10 ms)
     settle_speed: float = 0.05  #: [m/s] largest mean speed over a window of any particle no bone contact moved in it
     ramp_fraction: float = 1.0  #: fraction of min_substeps over which the bones move to the new frame
@@ -63,6 +66,8 @@ class SweepSettings:
             raise ParameterError(f"dt must be positive, got {self.dt}")
         if not 1 <= self.min_substeps <= self.max_substeps:
             raise ParameterError(f"need 1 <= min_substeps ({self.min_substeps}) <= max_substeps ({self.max_substeps})")
+        if self.refine_substeps < 0:
+            raise ParameterError(f"refine_substeps must be >= 0, got {self.refine_substeps}")
         if self.check_interval < 2 or self.check_interval % 2 or self.check_interval % self.contact_interval:
             raise ParameterError(f"check_interval ({self.check_interval}) must be even and a multiple of "
                                  f"contact_interval ({self.contact_interval}), e.g. 50")
@@ -126,55 +131,71 @@ class SweepLoop:
         self.s0, self.s1 = model.state(), model.state()
         self.control = model.control()
         self.window = int(settings.check_interval)
-        self._tols = (self.window * settings.dt, settings.settle_length, settings.settle_speed,
-                      settings.freeze_settled)
-        self._graph = None
+        # (substeps per window, dt): the normal window, and the refined one (dt/2, the same window time)
+        self._modes = ((self.window, settings.dt), (2 * self.window, 0.5 * settings.dt))
+        self._graphs = [None, None]
         self.blocks = 0
-        solver.damping_factor(settings.dt)  # made before any capture
+        for _, dt in self._modes:
+            solver.damping_factor(dt)  # made before any capture
 
-    def _block(self) -> None:
-        """``window`` substeps (bones ramped on the device, contacts every ``contact_interval``), then
-        the window's divergence and settle tests; no host round trip."""
+    def _tols(self, fine: int) -> tuple:
+        st = self.settings
+        n, dt = self._modes[fine]
+        return n * dt, st.settle_length, st.settle_speed, st.freeze_settled
+
+    def _block(self, fine: int = 0) -> None:
+        """One window of substeps (bones ramped on the device, contacts every ``contact_interval``),
+        then the window's divergence and settle tests; no host round trip. ``fine``: the refined
+        window (twice the substeps at dt/2)."""
         st, sol, c = self.settings, self.solver, self.control
         a, b = self.s0, self.s1
-        for k in range(self.window):
+        window, dt = self._modes[fine]
+        for k in range(window):
             sol.ramp(c, st.ramp)
-            sol.step(a, b, c, st.dt)
+            sol.step(a, b, c, dt)
             a, b = b, a
             sol.carry(a, st.ramp)
-            sol.damp(a, st.dt)
+            sol.damp(a, dt)
             if (k + 1) % st.contact_interval == 0:
                 sol.collide(a, c)
-        sol.end_window(a, c, *self._tols)
+        sol.end_window(a, c, *self._tols(fine))
 
-    def block(self) -> None:
+    def block(self, fine: int = 0) -> None:
         """Run one window, from the captured graph where ``settings.capture`` (captured on first use)."""
         import warp as wp
 
         if self.settings.capture and self.blocks > 0:
-            if self._graph is None:
+            if self._graphs[fine] is None:
                 with wp.ScopedCapture(device=self.model.device) as cap:
-                    self._block()
-                self._graph = cap.graph
-            wp.capture_launch(self._graph)
+                    self._block(fine)
+                self._graphs[fine] = cap.graph
+            wp.capture_launch(self._graphs[fine])
         else:
-            self._block()  # the first block loads the kernels; uncaptured when capture is off
+            self._block(fine)  # the first block loads the kernels; uncaptured when capture is off
         self.blocks += 1
 
     def frame(self, prev: np.ndarray, pose: np.ndarray) -> tuple[int, bool]:
         """Move the bones from ``prev`` to ``pose`` (bones, 7) and step until every live world is
-        settled or ``max_substeps`` are used; returns (substeps, all settled)."""
-        sol = self.solver
+        settled or ``max_substeps`` are used; then, if some are not, the frame goes on at dt/2 for
+        up to ``refine_substeps`` (only the unsettled worlds step: the settled ones are frozen).
+        Returns (substeps, all settled)."""
+        sol, st = self.solver, self.settings
         self.control.set_poses(prev, pose)
         sol.begin_frame()
         sol.begin_window(self.s0)
         n = 0
-        while n < self.settings.max_substeps:
+        while n < st.max_substeps:
             self.block()
             n += self.window
             if sol.unsettled() == 0:  # the host's one look per block
                 return n, True
-        return n, False
+        m = 0
+        while m < st.refine_substeps:
+            self.block(1)
+            m += 2 * self.window
+            if sol.unsettled() == 0:
+                return n + m, True
+        return n + m, False
 
 
 def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = SweepSettings(), *,
