@@ -45,7 +45,7 @@ class SweepSettings:
     dt: float = 1.0e-4  #: [s]
     min_substeps: int = 100  #: the bones arrive after ramp_fraction x this many substeps of a frame
     max_substeps: int = 3000  #: per frame (rounded up to whole check windows)
-    refine_substeps: int = 4000  #: a frame still unsettled after max_substeps goes on at dt/2 for up to this many (0: off)
+    refine_substeps: int = 8000  #: a frame still unsettled after max_substeps goes on at dt/2 for up to this many (0: off)
     settle_length: float = 2.0e-3  #: [m/s] largest change rate of any fibre's length over a window (2e-5 m per 10 ms)
     settle_speed: float = 0.05  #: [m/s] largest mean speed over a window of any particle no bone contact moved in it
     ramp_fraction: float = 1.0  #: fraction of min_substeps over which the bones move to the new frame
