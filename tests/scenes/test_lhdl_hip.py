@@ -12,7 +12,10 @@ pytestmark = pytest.mark.realdata
 
 @pytest.fixture(scope="module")
 def lhdl_run(tmp_path_factory):
-    """psoas and iliacus with 16 fibres and 10 slices, hip flexion -10..60 deg in 10 deg steps."""
+    """psoas and iliacus with 16 fibres (the scene's 20 slices), hip flexion -10..60 deg in 10 deg
+    steps. Not fewer slices: with 10 the psoas's network cuts the corner over the pelvic brim and
+    its fibres turn extensors below 30 deg (measured 2026-12-16: -2.59 cm at -10 deg with 100
+    fibres, -0.38 with 16; with 20 slices +1.89 with 16 fibres, +1.80 with the default 100)."""
     from warpmuscle.scene import load_scene
     from warpmuscle.study import StudyConfig, run_study
 
@@ -21,7 +24,6 @@ def lhdl_run(tmp_path_factory):
     over = {"sweeps.hip_flexion.range_deg": [-10, 60], "sweeps.hip_flexion.step_deg": 10}
     for m in ("psoas", "iliacus"):
         over[f"muscles.{m}.n_fibres"] = 16
-        over[f"muscles.{m}.n_slices"] = 10
     scene = load_scene("lhdl_hip", over)
     return run_study(scene, StudyConfig(thresholds_deg=(5,), cache_dir=str(tmp / "cache")))
 
@@ -46,9 +48,6 @@ def test_psoas_fibres_are_hip_flexors_from_neutral(lhdl_run):
     assert (med[deg >= 0] > 0).all(), dict(zip(deg, med))
 
 
-@pytest.mark.xfail(strict=True, reason="measured -0.7 cm at -10 deg: in extension the psoas's free part "
-                   "between L5 and the pelvic brim straightens into space the absent L5 vertebra and the "
-                   "iliacus (no muscle-muscle contact) would fill")
 def test_psoas_fibres_are_hip_flexors_in_extension(lhdl_run):
     """The psoas's fibre median moment arm is > 0 at -10 deg (hip extension)."""
     deg, med = _median_fibre_moment_arm(lhdl_run, "psoas")
