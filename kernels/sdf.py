@@ -7,6 +7,8 @@ small holes and non-manifold edges of real bone meshes (the mesh must be built w
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import warp as wp
 
@@ -250,12 +252,17 @@ class BoneSDF:
         path = Path(cache_dir) / f"bone_sdf_{h.hexdigest()[:20]}.nvdb"
         device = wp.get_device(device)
         if path.is_file():
-            with open(path, "rb") as fh:
-                vol = wp.Volume.load_from_nvdb(fh, device=device)
-            return cls(vol, voxel, band, vol.get_voxel_count())
+            try:
+                with open(path, "rb") as fh:
+                    vol = wp.Volume.load_from_nvdb(fh, device=device)
+                return cls(vol, voxel, band, vol.get_voxel_count())
+            except Exception:  # a damaged or truncated file: build it again (and replace it)
+                pass
         out = cls.build(vertices, faces, voxel, band, region, watertight, device)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
+        # a name of this process's own: worker processes sharing the cache may build the same bone
+        # at once, and each renames only its own complete file into place
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         out.volume.save_to_nvdb(str(tmp))
-        tmp.replace(path)
+        os.replace(tmp, path)
         return out

@@ -137,3 +137,29 @@ def test_a_region_that_meets_no_surface_gives_a_far_sdf_not_an_error():
     p = np.random.default_rng(0).uniform(0.1, 0.12, (50, 3))
     d, _ = volume_distance(_V(), p)
     assert (d >= 3e-3 - 1e-9).all()
+
+
+def _build_cached(folder):
+    import trimesh as tr
+
+    from warpmuscle.kernels.sdf import BoneSDF
+
+    tm = tr.creation.icosphere(subdivisions=3, radius=0.02)
+    return int(BoneSDF.cached(tm.vertices, tm.faces, folder, voxel=5e-4, band=3e-3).voxel_count)
+
+
+def test_sdf_cache_is_safe_for_processes_building_the_same_bone_and_rebuilds_a_damaged_file(tmp_path):
+    """Worker processes sharing the cache may build the same bone at once (bp3d_knee's two sweeps
+    crashed on a shared temporary name): four processes at once all succeed with the same grid and
+    leave one file, no temporary; a damaged cache file is built again and replaced."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(4) as pool:
+        voxels = pool.map(_build_cached, [str(tmp_path)] * 4)
+    assert len(set(voxels)) == 1 and voxels[0] > 0
+    assert len(list(tmp_path.glob("*.nvdb"))) == 1 and not list(tmp_path.glob(".*.tmp"))
+    (path,) = tmp_path.glob("*.nvdb")
+    path.write_bytes(b"not a NanoVDB grid")
+    assert _build_cached(str(tmp_path)) == voxels[0]
+    assert path.stat().st_size > 100
