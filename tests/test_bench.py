@@ -85,13 +85,49 @@ def test_convergence_table_rows_against_the_finest_value_only():
 
 
 def test_quick_values_are_coarsest_default_finest():
-    """--quick keeps each factor's coarsest, default and finest value (the default stays marked)."""
+    """--quick keeps each factor's coarsest, default and finest value (the default stays marked);
+    of the model ladder it keeps every rung (the rungs are cheap, full is the shared default cell)."""
     from warpmuscle.bench.accuracy import FACTORS, factor_values
+    from warpmuscle.ladder import RUNGS
 
     for f in FACTORS:
         full, d = factor_values(f)
         quick, dq = factor_values(f, quick=True)
+        if f == "model":
+            assert quick == full == list(RUNGS) and quick[dq] == "full"
+            continue
         assert quick == [full[0], full[d], full[-1]] and quick[dq] == full[d]
+
+
+def test_model_factor_is_the_ladder_on_the_speed_accuracy_chart():
+    """The model factor's rows against full: per muscle the cheapest rung within 0.1 and 0.5 cm, per
+    scene the Pareto front of (cell wall time, worst error); a rung both slower and worse than
+    another is off the front. The setting hands the rung to SimParams.model."""
+    from warpmuscle.bench.accuracy import convergence_table, ladder_summary, sim_params
+    from warpmuscle.sim import SimParams
+
+    assert sim_params(SimParams(), {"model": "kinematic"}).model == "kinematic"
+    assert sim_params(SimParams(), {"model": None}).model == SimParams().model
+    # offsets [m] per rung and muscle: a needs full; b is within 0.5 cm from kinematic, 0.1 from surface
+    offs = {"path": {"a/hip": 0.02, "b/hip": 0.008}, "kinematic": {"a/hip": 0.01, "b/hip": 0.004},
+            "surface": {"a/hip": 0.03, "b/hip": 0.0005}, "full": {"a/hip": 0.0, "b/hip": 0.0}}
+    walls = {"path": 0.1, "kinematic": 0.5, "surface": 5.0, "full": 20.0}
+    base = np.linspace(0.01, 0.03, 5)
+    cells = []
+    for v in offs:
+        rows = {m: {"fibre_moment_arm_m": (base + offs[v][m]).tolist(), "diverged": False, "steps_per_frame": 1.0,
+                    "settled_frames": 5, "frames": 5, "volume_change": 0.0, "n_fibres": 1, "n_slices": 1,
+                    "surface_vertices": 1} for m in offs[v]}
+        cells.append({"scene": "s", "factor": "model", "value": v, "finest": v == "full", "default": v == "full",
+                      "result": {"rows": rows, "wall_s": walls[v]}})
+    lad = ladder_summary(convergence_table(cells))["s"]
+    assert lad["muscles"]["a/hip"]["cheapest_within_0.1_cm"] == "full"
+    assert lad["muscles"]["a/hip"]["cheapest_within_0.5_cm"] == "full"
+    assert lad["muscles"]["b/hip"]["cheapest_within_0.5_cm"] == "kinematic"
+    assert lad["muscles"]["b/hip"]["cheapest_within_0.1_cm"] == "surface"
+    # worst errors: path 2 cm, kinematic 1, surface 3 (slower and worse than kinematic), full 0
+    assert lad["points"]["surface"] == (5.0, pytest.approx(3.0))
+    assert lad["pareto"] == ["path", "kinematic", "full"]
 
 
 def test_fibre_moment_arm_is_the_tendon_excursion_of_each_fibre():

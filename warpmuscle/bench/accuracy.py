@@ -32,6 +32,10 @@ What each factor changes:
 - ``stiffness``: a multiplier of every spring stiffness (``stiffness_frequency x sqrt(s)`` when the
   stiffness is mass-normalised, else ``stiffness_scale x s``). Not a discretisation: its row shows
   the sensitivity to a physical parameter, against the stiffest.
+- ``model``: the ladder of fibre models (``sim.model`` = path, kinematic, surface, full; issue 16),
+  each rung against ``full`` at the default settings. Its rows put every rung on the speed-accuracy
+  chart (:func:`ladder_summary`: per scene the Pareto front of (cell wall time, worst muscle's
+  error), per muscle the cheapest rung within 0.1 and 0.5 cm; the rungs are ordered by cost).
 """
 
 from __future__ import annotations
@@ -45,10 +49,12 @@ import time
 import numpy as np
 
 __all__ = ["FACTORS", "factor_values", "cells_for", "fibre_moment_arms", "convergence_table", "summary", "run",
+           "ladder_summary", "LADDER_TOLERANCES_CM",
            "figure", "format_table", "TOLERANCE_CM", "SETTLE_CHECK_CM"]
 
 TOLERANCE_CM = 0.1  #: a factor is converged where every muscle is within this of its finest value
 SETTLE_CHECK_CM = 0.05  #: issue 11 item 1: a 10x tighter settle tolerance moves no muscle more than this
+LADDER_TOLERANCES_CM = (0.1, 0.5)  #: the model factor: the cheapest rung within each of these of full
 
 #: factor -> (values coarse to fine, index of the default); "mesh" depends on the scene (MESH_VALUES)
 FACTORS = {
@@ -58,12 +64,14 @@ FACTORS = {
     "n_slices": ([10, 20, 30, 40], 1),
     "mesh": (None, None),
     "stiffness": ([0.5, 1.0, 2.0, 4.0], 1),
+    # the ladder of fibre models (warpmuscle.ladder.RUNGS, cheapest first): each rung against full
+    "model": (["path", "kinematic", "surface", "full"], 3),
 }
 #: generated scenes: (n_around, n_along); real meshes: face-count ratio to the original
 MESH_VALUES = {"generated": ([(16, 32), (24, 48), (32, 64), (48, 96)], 1), "real": ([0.25, 0.5, 1.0, 4.0], 2)}
 
 #: the scenes and muscles of the study; None = every muscle of the scene
-STUDY = {"lhdl_hip": None, "lower_limb": None}
+STUDY = {"lhdl_hip": None, "lower_limb": None, "bp3d_leg": None}
 QUICK_STUDY = {"lhdl_hip": ("psoas", "iliacus"), "lower_limb": ("psoas_r", "iliacus_r", "recfem_r")}
 
 
@@ -78,7 +86,7 @@ def factor_values(factor: str, scene=None, quick: bool = False) -> tuple[list, i
     else:
         vals, d = FACTORS[factor]
     vals = list(vals)
-    if quick:  # the coarsest, the default and the finest value
+    if quick and factor != "model":  # the coarsest, the default and the finest value (every rung is kept)
         keep = sorted({0, d, len(vals) - 1})
         d = keep.index(d)
         vals = [vals[k] for k in keep]
@@ -87,7 +95,8 @@ def factor_values(factor: str, scene=None, quick: bool = False) -> tuple[list, i
 
 def _default_setting(scene) -> dict:
     vals, d = factor_values("mesh", scene)
-    return {"dt": None, "settle": 1.0, "n_fibres": None, "n_slices": None, "mesh": vals[d], "stiffness": 1.0}
+    return {"dt": None, "settle": 1.0, "n_fibres": None, "n_slices": None, "mesh": vals[d], "stiffness": 1.0,
+            "model": None}
 
 
 def cells_for(scene, quick: bool = False) -> list[tuple[str, object, dict]]:
@@ -179,7 +188,10 @@ def sweep_settings(base, setting: dict):
 
 
 def sim_params(base, setting: dict):
-    """``base`` SimParams with every spring's stiffness multiplied by the setting's ``stiffness``."""
+    """``base`` SimParams with every spring's stiffness multiplied by the setting's ``stiffness``,
+    and the setting's fibre model rung (``model``; None keeps ``base``'s)."""
+    if setting.get("model") is not None:
+        base = dataclasses.replace(base, model=setting["model"])
     s = setting.get("stiffness", 1.0)
     if s == 1.0:
         return base
@@ -386,6 +398,32 @@ def settle_check(rows: list[dict]) -> dict:
             "passed": bool(vals) and has_tight and not vacuous and max(vals) <= SETTLE_CHECK_CM}
 
 
+def ladder_summary(rows: list[dict]) -> dict:
+    """The ``model`` factor's rows as the speed-accuracy chart of the ladder, per scene: each rung's
+    cell wall time [s] and worst muscle's error against full [cm], the Pareto front (no rung both
+    cheaper and closer), and per muscle-sweep the cheapest rung within each of
+    :data:`LADDER_TOLERANCES_CM` (rungs ordered by cost, path first)."""
+    from .ladder import pareto
+
+    out = {}
+    for scene in sorted({r["scene"] for r in rows if r["factor"] == "model"}):
+        rs = [r for r in rows if r["factor"] == "model" and r["scene"] == scene]
+        rungs = [v for v in FACTORS["model"][0] if any(r["value"] == v for r in rs)]
+        points = {}
+        for v in rungs:
+            errs = [r["vs_finest_cm"] for r in rs if r["value"] == v]
+            if errs and all(e is not None for e in errs):
+                points[v] = (float(next(r["wall_s"] for r in rs if r["value"] == v)), float(max(errs)))
+        per = {}
+        for ms in sorted({r["muscle_sweep"] for r in rs}):
+            err = {r["value"]: r["vs_finest_cm"] for r in rs if r["muscle_sweep"] == ms}
+            per[ms] = {"errors_cm": err} | {
+                f"cheapest_within_{t:g}_cm": next((v for v in rungs if err.get(v) is not None and err[v] <= t), None)
+                for t in LADDER_TOLERANCES_CM}
+        out[scene] = {"rungs": rungs, "points": points, "pareto": pareto(points), "muscles": per}
+    return out
+
+
 def _fmt_value(factor, v):
     if factor == "mesh":
         return f"{v[0]}x{v[1]}" if isinstance(v, (list, tuple)) else f"x{v:g} faces"
@@ -420,6 +458,14 @@ def format_table(res: dict) -> str:
                              f"{np.mean([r['steps_per_frame'] for r in rv]):6.0f}  {errs}   "
                              + ("-" if w is None else f"{w:.3f}") + tag)
         lines.append("")
+    for scene, lad in res.get("ladder", {}).items():
+        lines.append(f"{scene}: the ladder of fibre models against full (cell wall s, worst muscle cm): "
+                     + ", ".join(f"{v} {c:.1f} s / {e:.3f} cm" for v, (c, e) in lad["points"].items())
+                     + f"; Pareto front: {', '.join(lad['pareto'])}")
+        for ms, p in lad["muscles"].items():
+            lines.append(f"  {ms:28s} cheapest rung " + ", ".join(
+                f"within {t:g} cm: {p[f'cheapest_within_{t:g}_cm'] or '-'}" for t in LADDER_TOLERANCES_CM))
+        lines.append("")
     lines.append(f"converged within {TOLERANCE_CM} cm of the finest value (every muscle):")
     for s in res["summary"]:
         c = s["coarsest_converged"]
@@ -438,6 +484,8 @@ def format_table(res: dict) -> str:
                    ("PASSED" if sc["passed"] else "FAILED"))
         lines.append(f"settle tolerance 10x tighter moves the fibre mean moment arm by at most {sc['max_cm']:.3f} cm "
                      f"(limit {SETTLE_CHECK_CM} cm): {verdict}")
+    for u in res.get("unavailable", []):
+        lines.append(f"SKIPPED scene {u}")
     if res.get("not_run"):
         lines.append(f"NOT RUN (time budget; rerun the same command to go on): {', '.join(res['not_run'])}")
     lines.append("defaults these numbers support (coarsest value within the tolerance; '-' = none of the values "
@@ -475,11 +523,18 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
         except (OSError, ValueError):
             store = {}
     workdir = tempfile.mkdtemp(prefix="wm_accuracy_")
-    cells, skipped = [], []
+    from ..scene import SceneUnavailable
+
+    cells, skipped, unavailable = [], [], []
     t_run = time.perf_counter()
     for name, muscles in scenes.items():
         S = _Scenes(name, step_deg[name], workdir)
-        base = _load_base(S)
+        try:
+            base = _load_base(S)
+        except SceneUnavailable as exc:  # e.g. lhdl_hip without ../shared/data
+            unavailable.append(f"{name}: {exc}")
+            log(f"  {name} skipped: {exc}")
+            continue
         muscles = list(muscles or base.muscles)
         step_deg[name] = step_deg[name] or {s: float(np.rad2deg(np.ptp(w.angles) / max(1, len(w.angles) - 1)))
                                             for s, w in base.sweeps.items()}
@@ -516,10 +571,12 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
                 s["vacuous"] = True  # zero errors because no tolerance ever ended a frame
             ok = s["converged_anywhere"] and not s.get("vacuous")
             supported[f"{s['scene']}:{f}"] = s["coarsest_converged"] if ok else None
-    return {"quick": quick, "scenes": list(scenes), "muscles": {n: list(m or []) for n, m in scenes.items()},
+    for name in [n for n in scenes if any(u.startswith(n + ":") for u in unavailable)]:
+        scenes.pop(name)
+    return {"quick": quick, "scenes": list(scenes), "unavailable": unavailable, "muscles": {n: list(m or []) for n, m in scenes.items()},
             "step_deg": step_deg, "revision": rev, "physics_digest": digest,
             "cell_revisions": sorted({c["result"].get("revision", "?") for c in cells}), "tolerance_cm": TOLERANCE_CM, "rows": rows, "summary": summ,
-            "settle_check": sc, "supported_defaults": supported,
+            "settle_check": sc, "supported_defaults": supported, "ladder": ladder_summary(rows),
             "cells": [{k: c[k] for k in ("scene", "factor", "value", "finest", "default")} | {
                 "settings": c["result"]["settings"], "wall_s": c["result"]["wall_s"]} for c in cells],
             "cells_file": store_path, "not_run": skipped, "complete": not skipped}
@@ -546,9 +603,14 @@ def figure(res: dict):
     the finest itself left out: zero by definition), one curve per scene, with the 0.1 cm line."""
     from ..plots import _figure
 
-    fig = _figure(figsize=(12, 7), layout="constrained")
-    axes = fig.subplots(2, 3).ravel()
+    fig = _figure(figsize=(16, 7), layout="constrained")
+    axes = fig.subplots(2, 4).ravel()
+    for ax in axes[len(FACTORS):]:
+        ax.set_visible(False)
     for ax, f in zip(axes, FACTORS):
+        if f == "model":
+            _ladder_panel(ax, res.get("ladder", {}))
+            continue
         labels = {}
         for s in [s for s in res["summary"] if s["factor"] == f]:
             vals = s["values"][:-1]
@@ -571,3 +633,25 @@ def figure(res: dict):
     fig.suptitle("Convergence one factor at a time: the fibres' mean moment arm against the factor's finest value",
                  fontsize=11)
     return fig
+
+
+def _ladder_panel(ax, ladder: dict) -> None:
+    """The model factor as a speed-accuracy chart: each rung at (cell wall time, worst muscle's error
+    against full), one curve per scene, the Pareto front drawn bold."""
+    for scene, lad in ladder.items():
+        pts = lad["points"]
+        xs = [pts[v][0] for v in pts]
+        ys = [max(pts[v][1], 1e-4) for v in pts]  # full itself is 0 against full: drawn at the floor
+        (h,) = ax.plot(xs, ys, "o:", label=scene)
+        front = lad["pareto"]
+        ax.plot([pts[v][0] for v in front], [max(pts[v][1], 1e-4) for v in front], "-", color=h.get_color(), lw=2)
+        for v, x, y in zip(pts, xs, ys):
+            ax.annotate(v, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.axhline(TOLERANCE_CM, color="r", lw=0.8, ls=":", label=f"{TOLERANCE_CM} cm")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("cell wall time (s)", fontsize=8)
+    ax.set_ylabel("worst muscle vs full (cm, RMS)", fontsize=8)
+    ax.set_title("model (ladder; bold: Pareto front)", fontsize=10)
+    if ladder:
+        ax.legend(fontsize=7)

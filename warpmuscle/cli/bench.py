@@ -127,7 +127,7 @@ def add_parser(sub) -> None:
     bp.add_argument("--cache-dir", default=".warpmuscle_cache")
     bp.add_argument("--scene", action="append", metavar="NAME[:MUSCLE,...]",
                     help="accuracy/ladder/peers: a scene (and its muscles) to study; repeatable "
-                         "(accuracy default: lhdl_hip and lower_limb, all muscles; --quick: a few)")
+                         "(accuracy default: lhdl_hip, lower_limb and bp3d_leg, all muscles; --quick: a few)")
     bp.add_argument("--step-deg", type=float, default=None,
                     help="accuracy, peers: sweep step [deg] (default: accuracy 20 and peers 25 with --quick, "
                          "else the scene's)")
