@@ -1128,6 +1128,7 @@ def eval_clearance(
     # Model:
     particle_world: wp.array(dtype=wp.int32),
     particle_kind: wp.array(dtype=wp.int32),
+    particle_bone: wp.array(dtype=wp.int32),
     world_contact_start: wp.array(dtype=wp.int32),
     contact_bone: wp.array(dtype=wp.int32),
     bone_mesh: wp.array(dtype=wp.uint64),
@@ -1141,15 +1142,20 @@ def eval_clearance(
 ):
     """c_(w, kind) = min over the world's particles of that kind (0 surface, 1 fibre node) and the
     bones it may touch of the signed distance to the bone [m] (negative inside; winding-number sign,
-    robust to open meshes); at most ``max_dist`` (fill ``world_clearance_out`` with it first)."""
+    robust to open meshes); at most ``max_dist`` (fill ``world_clearance_out`` with it first). A
+    particle of an attachment (fixed to a bone, or anchored to it) is not measured against that
+    bone (``particle_bone``): it moves with it and lies where the segmentation put the muscle's end."""
     i = wp.tid()
     k = particle_kind[i]
     if k > 1:
         return
     w = particle_world[i]
     x = particle_q[i]
+    own = particle_bone[i]
     for c in range(world_contact_start[w], world_contact_start[w + 1]):
         b = contact_bone[c]
+        if b == own:
+            continue
         xl = wp.transform_point(bone_X_inv[b], x)
         mid = bone_mesh[b]
         qw = wp.mesh_query_point_sign_winding_number(mid, xl, max_dist, 2.0, 0.5)
@@ -1158,14 +1164,16 @@ def eval_clearance(
             wp.atomic_min(world_clearance_out, w, k, qw.sign * wp.length(xl - cp))
 
 
-def launch_eval_clearance(model, state, bone_X_inv, max_dist, world_clearance_out):
+def launch_eval_clearance(model, state, bone_X_inv, max_dist, world_clearance_out, particle_own_bone=None):
     """(world_count, 2) deepest signed distance of surface vertices and fibre nodes into any bone
-    in reach, bones at ``bone_X_inv`` (inverse poses) [m]."""
+    in reach, bones at ``bone_X_inv`` (inverse poses) [m]. ``particle_own_bone``: the bone each
+    particle is not measured against (default ``particle_bone``: the one it is fixed to)."""
     m = model
     world_clearance_out.fill_(float(max_dist))
     if m.bone_count:
         launch(eval_clearance, m.particle_count, m.device,
                particle_world=m.particle_world, particle_kind=m.particle_kind,
+               particle_bone=m.particle_bone if particle_own_bone is None else particle_own_bone,
                world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
                particle_q=state.particle_q, bone_X_inv=bone_X_inv, max_dist=float(max_dist),
                world_clearance_out=world_clearance_out)

@@ -273,3 +273,46 @@ def test_a_bone_moved_without_a_new_frame_is_still_queried():
     assert out[False][1] > 0
     np.testing.assert_array_equal(out[True][0], out[False][0])
     assert out[True][1] == out[False][1]
+
+
+def test_clearance_does_not_count_an_attachment_inside_its_own_bone():
+    """Attached vertices lie where the segmentation put the muscle's end, often inside the bone they
+    are fixed (or anchored) to (bp3d_knee's rectus femoris: -5.3 mm): they move with it, so the
+    clearance measures them against the other bones only. A bone built as a ball around the insertion vertices: they
+    are 1.5 mm or more inside it, yet the stored clearance is what the free particles have."""
+    import warpmuscle as wm
+    from warpmuscle.examples import EXAMPLE_ATTACHMENTS as A
+    from warpmuscle.kernels.sdf import BoneSurface, signed_distance
+    from warpmuscle.preprocess import PreprocessParams, select_vertices
+
+    mesh = wm.example_muscle(16, 24)
+    res = wm.preprocess(mesh, A["origin"], A["insertion"], PreprocessParams(n_fibres=16, n_slices=6))
+    o = select_vertices(mesh, A["origin"])
+    i = select_vertices(mesh, A["insertion"])
+    c = mesh.vertices[i].mean(axis=0)
+    R = np.linalg.norm(mesh.vertices[i] - c, axis=1).max() + 2e-3
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=R)
+    bv, bf = ball.vertices + c, ball.faces
+    from warpmuscle.geometry import capsule
+
+    b = ModelBuilder()
+    v, f = capsule(0.05, 0.01, 12, 4)
+    b0 = b.add_bone("top", v + [0, 0, 0.3], f)
+    b1 = b.add_bone("ball", bv, bf)
+    ident = (np.eye(3), np.zeros(3))
+    spec = WorldSpec("example", mesh.vertices, mesh.faces, attachments=[(o, b0, ident), (i, b1, ident)], fibres=res)
+    spec.contact_bones = [b1]
+    b.add_world(spec)
+    model = b.finalize("cpu")
+    d_att, _ = signed_distance(BoneSurface(bv, bf), mesh.vertices[i], max_dist=0.05)
+    assert d_att.max() < -1.5e-3  # every attached vertex well inside its own bone
+    r = run_sweep(model, np.tile([0, 0, 0, 0, 0, 0, 1.0], (1, model.bone_count, 1)), SweepSettings(max_substeps=400))
+    q = r.particle_q[-1]
+    nv = int(model.surface_count[0])
+    # measured: the vertices neither fixed nor anchored (one-ring neighbours) to the ball
+    free = model.particle_bone.numpy()[:nv] < 0
+    ap, ab = model.anchor_particle.numpy(), model.anchor_bone.numpy()
+    free[ap[(ab == b1) & (ap < nv)]] = False
+    d_free, _ = signed_distance(BoneSurface(bv, bf), q[:nv][free], max_dist=SweepSettings().clearance_max)
+    np.testing.assert_allclose(r.clearance[-1, 0, 0], min(d_free.min(), SweepSettings().clearance_max), atol=1e-6)
+    assert r.clearance[-1, 0, 0] > d_att.max()

@@ -262,9 +262,18 @@ class _Solver:
     def clearance(self, state: State, control: Control, max_dist: float = 0.01) -> np.ndarray:
         """(world_count, 2) deepest signed distance [m] of any surface vertex (column 0) and any fibre
         node (column 1) into a bone the world may touch, bones at ``control``'s poses; negative
-        inside, at most ``max_dist``."""
+        inside, at most ``max_dist``. Particles of an attachment (fixed or anchored to a bone) are
+        not measured against their own bone."""
         self.bones(control)
-        K.launch_eval_clearance(self.model, state, self.bone_X_inv, max_dist, self.world_clearance)
+        if getattr(self, "_own_bone", None) is None:
+            # the attachment's bone of each particle: the one it is fixed to, or anchored to
+            m = self.model
+            own = m.particle_bone.numpy().copy()
+            ap = m.anchor_particle.numpy()
+            if len(ap):
+                own[ap] = m.anchor_bone.numpy()
+            self._own_bone = wp.array(own.astype(np.int32), dtype=wp.int32, device=m.device)
+        K.launch_eval_clearance(self.model, state, self.bone_X_inv, max_dist, self.world_clearance, self._own_bone)
         return self.world_clearance.numpy().astype(float)
 
     def damping_factor(self, dt: float) -> wp.array:
