@@ -241,10 +241,11 @@ def test_report_on_a_damaged_file_writes_nothing(tmp_path, capsys, cache):
 # ------------------------------------------------------------------------------------------ silent results
 
 def test_unsettled_frames_are_named_and_set_the_exit_status(tmp_path, capsys, cache):
-    """--set sweep.max_substeps=2: every frame unsettled, named by `run` and `report`, exit 1."""
+    """--set sweep.max_substeps=2 (no refinement at dt/2): every frame unsettled, named by `run` and
+    `report`, exit 1."""
     out = tmp_path / "u.h5"
     assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(out), "-q", "--set", "sweep.min_substeps=1",
-                 "--set", "sweep.max_substeps=2"]) == 1
+                 "--set", "sweep.max_substeps=2", "--set", "sweep.refine_substeps=0"]) == 1
     text = capsys.readouterr().out
     assert "UNSETTLED gem_r/hip_flexion: 6 of 6 frames" in text
     assert main(["report", str(out), "-o", str(tmp_path / "rep")]) == 1
