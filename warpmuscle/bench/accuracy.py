@@ -538,9 +538,15 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
         muscles = list(muscles or base.muscles)
         step_deg[name] = step_deg[name] or {s: float(np.rad2deg(np.ptp(w.angles) / max(1, len(w.angles) - 1)))
                                             for s, w in base.sweeps.items()}
-        plan = [c for c in cells_for(base, quick) if factors is None or c[0] in factors]
+        plan = list(enumerate(c for c in cells_for(base, quick) if factors is None or c[0] in factors))
+        # run the all-defaults cell first: it loads the scene's bones and fills the caches, so no
+        # other cell's wall time carries that one-time cost (the ladder's cheap rungs would look
+        # dear); the cells are listed in the plan's order (coarse to fine) all the same
+        default = _default_setting(base)
+        plan.sort(key=lambda kc: kc[1][2] != default)
         vals_of = {f: factor_values(f, base, quick) for f in FACTORS}
-        for factor, value, setting in plan:
+        first = len(cells)
+        for order, (factor, value, setting) in plan:
             key = _key(name, setting, muscles, step_deg[name], digest)
             vals, d = vals_of[factor]
             if key in store:
@@ -558,9 +564,10 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
                 _atomic_json(store, store_path)
                 how = f"{res['wall_s']:.0f} s"
             cells.append({"scene": name, "factor": factor, "value": value, "finest": value == vals[-1],
-                          "default": value == vals[d], "result": res})
+                          "default": value == vals[d], "result": res, "order": order})
             log(f"  {name} {factor}={_fmt_value(factor, value)}: {how} "
                 f"(total {time.perf_counter() - t_run:.0f} s)")
+        cells[first:] = sorted(cells[first:], key=lambda c: c.pop("order"))
     rows = convergence_table(cells)
     summ = summary(rows)
     sc = settle_check(rows)
