@@ -37,6 +37,10 @@ STATUS_VELOCITY = 2
 #: world) until the next frame begins (:func:`begin_frame` makes it STATUS_OK again)
 STATUS_SETTLED = 3
 CONTACT_PASSES = wp.constant(3)  #: projections per particle and bone in solve_bone_contacts
+#: rounds over the bones in solve_bone_contacts for a particle pushed by two or more bones (a crevice
+#: narrower than two margins: moving out of one bone took it into the other); round r aims at
+#: margin / 2**r, so the last round leaves it outside both wherever the gap is open at all
+CONTACT_ROUNDS = wp.constant(4)
 
 
 @wp.func
@@ -375,6 +379,7 @@ def solve_bone_contacts(
     particle_world: wp.array(dtype=wp.int32),
     particle_bone: wp.array(dtype=wp.int32),
     particle_collide: wp.array(dtype=wp.int32),
+    particle_attach_bone: wp.array(dtype=wp.int32),
     world_contact_start: wp.array(dtype=wp.int32),
     contact_bone: wp.array(dtype=wp.int32),
     bone_mesh: wp.array(dtype=wp.uint64),
@@ -425,78 +430,98 @@ def solve_bone_contacts(
             return
     dmin = margin + band
     touched = int(0)
-    for c in range(world_contact_start[w], world_contact_start[w + 1]):
-        b = contact_bone[c]
-        X = bone_X[b]
-        mid = bone_mesh[b]
-        # a few projections per bone: in a concave fold, moving off one face can bring the particle
-        # within the margin of the next; one projection alone left it bouncing between the two
-        vid = bone_volume[b]
-        for it in range(CONTACT_PASSES):
-            xl = wp.transform_point(bone_X_inv[b], x)
-            if vid != wp.uint64(0):
-                g = wp.vec3(0.0, 0.0, 0.0)
-                dv = wp.volume_sample_grad_f(vid, wp.volume_world_to_index(vid, xl), wp.Volume.LINEAR, g)
-                gl = wp.length(g)
-                if it == 0:
-                    dmin = wp.min(dmin, dv)
-                if dv >= margin * 0.999 or gl < 1.0e-9:
+    pushers = int(0)  # bones that moved the particle in round 0
+    target = margin
+    own = particle_attach_bone[i]
+    for rnd in range(CONTACT_ROUNDS):
+        if rnd > 0:
+            if pushers < 2:
+                break
+            target = target * 0.5
+        moved = int(0)
+        for c in range(world_contact_start[w], world_contact_start[w + 1]):
+            b = contact_bone[c]
+            if b == own:
+                continue
+            X = bone_X[b]
+            mid = bone_mesh[b]
+            # a few projections per bone: in a concave fold, moving off one face can bring the particle
+            # within the margin of the next; one projection alone left it bouncing between the two
+            vid = bone_volume[b]
+            pushed = int(0)
+            for it in range(CONTACT_PASSES):
+                xl = wp.transform_point(bone_X_inv[b], x)
+                if vid != wp.uint64(0):
+                    g = wp.vec3(0.0, 0.0, 0.0)
+                    dv = wp.volume_sample_grad_f(vid, wp.volume_world_to_index(vid, xl), wp.Volume.LINEAR, g)
+                    gl = wp.length(g)
+                    if it == 0 and rnd == 0:
+                        dmin = wp.min(dmin, dv)
+                    if dv >= target * 0.999 or gl < 1.0e-9:
+                        break
+                    nv = g / gl
+                    x = wp.transform_point(X, xl + nv * (target - dv))
+                    nwv = wp.transform_vector(X, nv)
+                    vnv = wp.dot(particle_qd_out[i], nwv)
+                    if vnv < 0.0:
+                        particle_qd_out[i] = particle_qd_out[i] - nwv * vnv
+                    if it == 0 and rnd == 0:
+                        wp.atomic_add(world_contact_count_out, w, 1)
+                    particle_touched_out[i] = 1
+                    touched = 1
+                    pushed = 1
+                    continue
+                sign = float(1.0)
+                face = int(0)
+                u = float(0.0)
+                v = float(0.0)
+                found = bool(False)
+                if bone_watertight[b] != 0:
+                    qr = wp.mesh_query_point_sign_normal(mid, xl, margin + band)
+                    found = qr.result
+                    sign = qr.sign
+                    face = qr.face
+                    u = qr.u
+                    v = qr.v
+                else:
+                    qw = wp.mesh_query_point_sign_winding_number(mid, xl, margin + band, 2.0, 0.5)
+                    found = qw.result
+                    sign = qw.sign
+                    face = qw.face
+                    u = qw.u
+                    v = qw.v
+                if not found:
                     break
-                nv = g / gl
-                x = wp.transform_point(X, xl + nv * (margin - dv))
-                nwv = wp.transform_vector(X, nv)
-                vnv = wp.dot(particle_qd_out[i], nwv)
-                if vnv < 0.0:
-                    particle_qd_out[i] = particle_qd_out[i] - nwv * vnv
-                if it == 0:
+                cp = wp.mesh_eval_position(mid, face, u, v)
+                delta = xl - cp
+                dist = wp.length(delta)
+                sd = sign * dist
+                if it == 0 and rnd == 0:
+                    dmin = wp.min(dmin, sd)
+                if sd >= target * 0.999:
+                    break
+                n = wp.vec3(0.0, 0.0, 0.0)
+                if dist > 1.0e-9:
+                    n = delta * (sign / dist)
+                else:
+                    n = wp.mesh_eval_face_normal(mid, face)
+                xl_new = cp + n * target
+                x = wp.transform_point(X, xl_new)
+                nw = wp.transform_vector(X, n)
+                vn = wp.dot(particle_qd_out[i], nw)
+                if vn < 0.0:
+                    particle_qd_out[i] = particle_qd_out[i] - nw * vn
+                if it == 0 and rnd == 0:
                     wp.atomic_add(world_contact_count_out, w, 1)
                 particle_touched_out[i] = 1
                 touched = 1
-                continue
-            sign = float(1.0)
-            face = int(0)
-            u = float(0.0)
-            v = float(0.0)
-            found = bool(False)
-            if bone_watertight[b] != 0:
-                qr = wp.mesh_query_point_sign_normal(mid, xl, margin + band)
-                found = qr.result
-                sign = qr.sign
-                face = qr.face
-                u = qr.u
-                v = qr.v
-            else:
-                qw = wp.mesh_query_point_sign_winding_number(mid, xl, margin + band, 2.0, 0.5)
-                found = qw.result
-                sign = qw.sign
-                face = qw.face
-                u = qw.u
-                v = qw.v
-            if not found:
-                break
-            cp = wp.mesh_eval_position(mid, face, u, v)
-            delta = xl - cp
-            dist = wp.length(delta)
-            sd = sign * dist
-            if it == 0:
-                dmin = wp.min(dmin, sd)
-            if sd >= margin * 0.999:
-                break
-            n = wp.vec3(0.0, 0.0, 0.0)
-            if dist > 1.0e-9:
-                n = delta * (sign / dist)
-            else:
-                n = wp.mesh_eval_face_normal(mid, face)
-            xl_new = cp + n * margin
-            x = wp.transform_point(X, xl_new)
-            nw = wp.transform_vector(X, n)
-            vn = wp.dot(particle_qd_out[i], nw)
-            if vn < 0.0:
-                particle_qd_out[i] = particle_qd_out[i] - nw * vn
-            if it == 0:
-                wp.atomic_add(world_contact_count_out, w, 1)
-            particle_touched_out[i] = 1
-            touched = 1
+                pushed = 1
+            if pushed != 0:
+                moved = 1
+                if rnd == 0:
+                    pushers += 1
+        if moved == 0:
+            break
     particle_q_out[i] = x
     if skip != 0:
         # where it was queried and how free it was (a moved particle sits at the margin: queried again)
@@ -538,6 +563,7 @@ def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, b
            bones_moved_out=bones_moved)
     launch(solve_bone_contacts, m.particle_count, m.device,
            particle_world=m.particle_world, particle_bone=m.particle_bone, particle_collide=m.particle_collide,
+           particle_attach_bone=m.particle_attach_bone,
            world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
            bone_watertight=m.bone_watertight, bone_volume=m.bone_volume, world_margin=m.world_margin,
            world_band=m.world_band, world_status=world_status, bone_X=bone_X, bone_X_inv=bone_X_inv,
@@ -1128,7 +1154,7 @@ def eval_clearance(
     # Model:
     particle_world: wp.array(dtype=wp.int32),
     particle_kind: wp.array(dtype=wp.int32),
-    particle_bone: wp.array(dtype=wp.int32),
+    particle_attach_bone: wp.array(dtype=wp.int32),
     world_contact_start: wp.array(dtype=wp.int32),
     contact_bone: wp.array(dtype=wp.int32),
     bone_mesh: wp.array(dtype=wp.uint64),
@@ -1144,14 +1170,14 @@ def eval_clearance(
     bones it may touch of the signed distance to the bone [m] (negative inside; winding-number sign,
     robust to open meshes); at most ``max_dist`` (fill ``world_clearance_out`` with it first). A
     particle of an attachment (fixed to a bone, or anchored to it) is not measured against that
-    bone (``particle_bone``): it moves with it and lies where the segmentation put the muscle's end."""
+    bone (``particle_attach_bone``): it lies where the segmentation put the muscle's end."""
     i = wp.tid()
     k = particle_kind[i]
     if k > 1:
         return
     w = particle_world[i]
     x = particle_q[i]
-    own = particle_bone[i]
+    own = particle_attach_bone[i]
     for c in range(world_contact_start[w], world_contact_start[w + 1]):
         b = contact_bone[c]
         if b == own:
@@ -1164,16 +1190,16 @@ def eval_clearance(
             wp.atomic_min(world_clearance_out, w, k, qw.sign * wp.length(xl - cp))
 
 
-def launch_eval_clearance(model, state, bone_X_inv, max_dist, world_clearance_out, particle_own_bone=None):
+def launch_eval_clearance(model, state, bone_X_inv, max_dist, world_clearance_out):
     """(world_count, 2) deepest signed distance of surface vertices and fibre nodes into any bone
-    in reach, bones at ``bone_X_inv`` (inverse poses) [m]. ``particle_own_bone``: the bone each
-    particle is not measured against (default ``particle_bone``: the one it is fixed to)."""
+    in reach, bones at ``bone_X_inv`` (inverse poses) [m]; a particle is not measured against the
+    bone it is fixed or anchored to (``particle_attach_bone``)."""
     m = model
     world_clearance_out.fill_(float(max_dist))
     if m.bone_count:
         launch(eval_clearance, m.particle_count, m.device,
                particle_world=m.particle_world, particle_kind=m.particle_kind,
-               particle_bone=m.particle_bone if particle_own_bone is None else particle_own_bone,
+               particle_attach_bone=m.particle_attach_bone,
                world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
                particle_q=state.particle_q, bone_X_inv=bone_X_inv, max_dist=float(max_dist),
                world_clearance_out=world_clearance_out)

@@ -176,7 +176,10 @@ def test_cli_run_and_api_run_write_the_same_datasets(tmp_path):
 
 def test_real_mesh_scene_runs_end_to_end(tmp_path):
     """The BodyParts3D knee scene (real meshes, a pelvis body without a mesh) runs through the
-    whole study with healthy worlds; skipped without ../shared/data."""
+    whole study with healthy worlds and no fibre node more than 0.5 mm inside a bone at any frame
+    (its rectus femoris overlaps the patella and lies in the crevice between patella and femur: -1.4
+    mm before the overlaps were cleared at rest and wedged particles resolved); skipped without
+    ../shared/data."""
     from warpmuscle.scene import SceneUnavailable
 
     over = {"muscles.rectus_femoris.n_fibres": 16, "muscles.rectus_femoris.n_slices": 8,
@@ -187,8 +190,9 @@ def test_real_mesh_scene_runs_end_to_end(tmp_path):
         pytest.skip(str(exc))
     res = run_study(scene, StudyConfig(thresholds_deg=(5,), cache_dir=str(tmp_path / "c")))
     assert set(res.analyses) == {("rectus_femoris", "knee_flexion"), ("rectus_femoris", "hip_flexion")}
-    for fr in res.frames.values():
+    for key, fr in res.frames.items():
         assert not fr.status["diverged"] and np.abs(fr.volume / fr.rest_volume - 1).max() < 0.05
+        assert fr.clearance_fibres.min() > -5e-4, (key, fr.clearance_fibres)
     _, knee = res.moment_arms("rectus_femoris", "knee_flexion", "fibres")
     assert (knee.mean(axis=1) < 0).all()  # a knee extensor: negative flexion moment arm (OpenSim sign)
 

@@ -24,6 +24,7 @@ __all__ = [
     "bone_surfaces",
     "clear_centre_line",
     "clear_bones",
+    "clear_wedged",
 ]
 
 
@@ -305,3 +306,47 @@ def clear_bones(surfaces, vertices, clearance: float, iterations: int = 4):
             break
     disp = np.linalg.norm(vertices - start, axis=1)
     return int(moved.sum()), float(disp.max()) if len(disp) else 0.0
+
+
+def clear_wedged(surfaces, vertices, clearance: float, tol: float = 1e-7, steps: int = 100) -> np.ndarray:
+    """Move vertices (in place) that :func:`clear_bones` could not clear: a point between two bones
+    is pushed out of one into the other, so projecting bone by bone never ends. First every point
+    still closer than ``clearance - tol`` to some bone moves along the sum of all bones' pushes,
+    half a step at a time (which takes it out of the gap sideways); what is still inside (a gap
+    narrower than two clearances, or bones that overlap each other) moves by the shortest of 26
+    directions x steps of 0.25 mm (up to 1 cm) that clears every bone. Points already clear are not
+    touched. Returns the deepest signed distance [m] to any bone afterwards (inf without bones)."""
+    from .kernels.sdf import signed_distance
+
+    if not surfaces or not len(vertices):
+        return np.inf
+    for _ in range(steps):
+        push = np.zeros_like(vertices)
+        for srf in surfaces:
+            d, c = signed_distance(srf, vertices, max_dist=0.05)
+            bad = d < clearance - tol
+            if bad.any():
+                out = vertices[bad] - c[bad]
+                out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+                out[d[bad] < 0] *= -1
+                push[bad] += (clearance - d[bad])[:, None] * out
+        if not push.any():
+            break
+        vertices += 0.5 * push
+
+    def depth(p):
+        return np.min([signed_distance(srf, p, max_dist=0.05)[0] for srf in surfaces], axis=0)
+
+    stuck = np.flatnonzero(depth(vertices) < clearance - tol)
+    if len(stuck):
+        dirs = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
+                         if (x, y, z) != (0, 0, 0)], float)
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        for k in stuck:
+            for step in np.arange(1, 41) * 2.5e-4:
+                cand = vertices[k] + step * dirs
+                ok = depth(cand) >= clearance
+                if ok.any():
+                    vertices[k] = cand[np.flatnonzero(ok)[0]]
+                    break
+    return float(depth(vertices).min())

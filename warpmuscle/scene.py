@@ -326,50 +326,16 @@ class Scene:
     def _clear_loaded(self, muscle: str, m: Mesh, clearance: float) -> Mesh:
         """Resolve segmentation overlaps at rest: vertices inside a bone (or closer than
         ``clearance``) move onto its surface plus ``clearance``; what moved is in :attr:`cleared`."""
-        from .geometry import bone_surfaces, clear_bones
+        from .geometry import bone_surfaces, clear_bones, clear_wedged
 
         v = m.vertices.copy()
         bones = _rest_bones(self)
         surfaces = bone_surfaces(bones, v.min(axis=0) - 0.05, v.max(axis=0) + 0.05)
         start = v.copy()
-        moved, largest = clear_bones(surfaces, v, clearance, iterations=20)
-        from .kernels.sdf import signed_distance
-
-        # vertices wedged between two bones (pushed out of one into the other): move them along the
-        # sum of both pushes, half a step at a time, which takes them out of the gap sideways
-        for _ in range(100):
-            push = np.zeros_like(v)
-            for srf in surfaces:
-                d, c = signed_distance(srf, v, max_dist=0.05)
-                bad = d < clearance - 1e-7
-                if bad.any():
-                    out = v[bad] - c[bad]
-                    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
-                    out[d[bad] < 0] *= -1
-                    push[bad] += (clearance - d[bad])[:, None] * out
-            if not push.any():
-                break
-            v += 0.5 * push
-        # what is still inside (a gap narrower than two clearances, or bones that overlap each
-        # other) moves by the shortest of 26 directions x steps of 0.25 mm that clears every bone
-        def depth(p):
-            return np.min([signed_distance(srf, p, max_dist=0.05)[0] for srf in surfaces], axis=0)
-
-        stuck = np.flatnonzero(depth(v) < clearance - 1e-7) if surfaces else np.zeros(0, int)
-        if len(stuck):
-            dirs = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
-                             if (x, y, z) != (0, 0, 0)], float)
-            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-            for k in stuck:
-                for step in np.arange(1, 41) * 2.5e-4:
-                    cand = v[k] + step * dirs
-                    ok = depth(cand) >= clearance
-                    if ok.any():
-                        v[k] = cand[np.flatnonzero(ok)[0]]
-                        break
+        clear_bones(surfaces, v, clearance, iterations=20)
+        deepest = clear_wedged(surfaces, v, clearance)
         disp = np.linalg.norm(v - start, axis=1)
         moved, largest = int((disp > 0).sum()), float(disp.max())
-        deepest = min((float(signed_distance(s, v, max_dist=0.05)[0].min()) for s in surfaces), default=np.inf)
         self.cleared[muscle] = {"clearance_m": float(clearance), "vertices_moved": int(moved),
                                 "largest_move_m": float(largest), "closest_after_m": deepest}
         return Mesh(v, m.faces, m.name, m.report)

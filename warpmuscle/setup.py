@@ -194,18 +194,20 @@ def fibre_nodes_outside_bones(nodes: np.ndarray, setup: MuscleSetup, bones, marg
     a fibre's end slices lie inside the bone they attach to). The end slices follow their bones
     rigidly, so without this they would stay inside through the whole sweep; the free nodes are also
     kept out by the contacts during the sweep (``SimParams.collide_fibres``)."""
+    from .geometry import clear_wedged
     from .kernels.sdf import BoneSurface, signed_distance
 
     surfaces = {} if surfaces is None else surfaces
     by_name = {b.name: b for b in bones}
     x = np.asarray(nodes, float).copy()
+    for name in setup.reachable_bones:
+        if name not in surfaces:
+            R, t = setup.rest_poses[name]
+            bone = by_name[name]
+            surfaces[name] = BoneSurface(np.asarray(bone.vertices) @ np.asarray(R).T + t, bone.faces)
     for _ in range(passes):
         moved = False
         for name in setup.reachable_bones:
-            if name not in surfaces:
-                R, t = setup.rest_poses[name]
-                bone = by_name[name]
-                surfaces[name] = BoneSurface(np.asarray(bone.vertices) @ np.asarray(R).T + t, bone.faces)
             d, cp = signed_distance(surfaces[name], x, max_dist=0.05)
             bad = d < margin * 0.999
             if not bad.any():
@@ -216,4 +218,7 @@ def fibre_nodes_outside_bones(nodes: np.ndarray, setup: MuscleSetup, bones, marg
             moved = True
         if not moved:
             break
+    # nodes between two bones (pushed out of one into the other: the rectus femoris over the
+    # patella and femur of bp3d_knee) are taken out sideways; nodes already clear are not touched
+    clear_wedged([surfaces[name] for name in setup.reachable_bones], x, margin, tol=margin * 1e-3)
     return x

@@ -72,3 +72,29 @@ def test_sim_package_does_not_import_the_scene():
                 assert "scene" not in mod and "setup" not in mod, f"{path.name} imports {mod}"
             elif isinstance(node, ast.Import):
                 assert not any("scene" in a.name for a in node.names), path.name
+
+
+def test_fibre_nodes_wedged_between_two_bones_are_taken_out_of_both():
+    """Nodes at rest inside two bones that nearly touch (bp3d_knee: the rectus femoris through the
+    patella, which lies 0.2 mm from the femur): projecting bone by bone pushes them out of one into
+    the other; the wedge step takes them out sideways, and nodes already clear are not moved."""
+    import trimesh
+
+    from warpmuscle.kernels.sdf import BoneSurface, signed_distance
+    from warpmuscle.setup import BoneSetup, MuscleSetup, fibre_nodes_outside_bones
+
+    box = trimesh.creation.box(extents=(0.02, 0.02, 0.02))
+    a = BoneSetup("a", box.vertices - [0.0101, 0, 0], box.faces, True)  # faces at x = -0.1 and +0.1 mm
+    b = BoneSetup("b", box.vertices + [0.0101, 0, 0], box.faces, True)
+    ident = (np.eye(3), np.zeros(3))
+    setup = MuscleSetup.__new__(MuscleSetup)
+    object.__setattr__(setup, "reachable_bones", ("a", "b"))
+    object.__setattr__(setup, "rest_poses", {"a": ident, "b": ident})
+    rng = np.random.default_rng(0)
+    wedged = np.c_[rng.uniform(-4e-4, 4e-4, 20), rng.uniform(-0.008, 0.008, (20, 2))]
+    clear = np.array([[0.0, 0.0, 0.02], [0.0, 0.015, 0.0]])
+    x = fibre_nodes_outside_bones(np.vstack([wedged, clear]), setup, [a, b], 1e-3)
+    for bone in (a, b):
+        d, _ = signed_distance(BoneSurface(bone.vertices, bone.faces), x, max_dist=0.05)
+        assert d.min() > 0.999e-3, d.min()
+    np.testing.assert_array_equal(x[-2:], clear)

@@ -321,3 +321,89 @@ def test_xpbd_world_over_its_speed_limit_is_flagged_alone():
         qs, _ = run(_build([variants[k]]))
         a, b = model.particle_world_start[k], model.particle_world_start[k + 1]
         np.testing.assert_array_equal(q[a:b], qs)
+
+
+@pytest.mark.parametrize("collision", ["mesh", "sdf"])
+def test_a_particle_in_a_crevice_between_two_bones_ends_outside_both(collision):
+    """Two boxes 0.6 mm apart (less than one 1 mm margin): a particle 0.2 mm inside the first is
+    pushed out of it to the margin, 0.4 mm inside the second; the second then pushed it 0.4 mm back
+    into the first (bp3d_knee's rectus femoris between patella and femur: -1.2 mm). The extra
+    rounds for a particle two bones pushed (aiming at 0.5, then 0.25 mm) end with it outside both."""
+    from warpmuscle.kernels.sdf import BoneSDF, BoneSurface, signed_distance
+
+    a = trimesh.creation.box(extents=(0.02, 0.02, 0.02))
+    va, vb = a.vertices - [0.0103, 0, 0], a.vertices + [0.0103, 0, 0]  # faces at x = -0.3 and +0.3 mm
+    b = ModelBuilder()
+    ids = []
+    for name, v in (("a", va), ("b", vb)):
+        sdf = None
+        if collision == "sdf":
+            sdf = BoneSDF.build(v, a.faces, voxel=2.5e-4, band=3e-3,
+                                region=(np.array([-0.005, -0.005, -0.005]), np.array([0.005, 0.005, 0.005])))
+        ids.append(b.add_bone(name, v, a.faces, sdf=sdf))
+    p = SimParams(contact_margin=1e-3)
+    b.add_world(WorldSpec("crevice", NO_VERTS, NO_FACES, attachments=[], params=p, contact_bones=ids,
+                          extra_particles=np.array([[-0.0005, 0.0, 0.0]]), particle_mass=1e-3))
+    model = b.finalize("cpu")
+    solver = SolverSemiImplicit(model)
+    s, c = model.state(), model.control()
+    solver.collide(s, c)
+    x = s.particle_q.numpy()
+    for v in (va, vb):
+        d, _ = signed_distance(BoneSurface(v, a.faces), x, max_dist=0.05)
+        assert d[0] > 1e-4, (collision, d[0])  # 0.25 and 0.35 mm
+
+
+def test_an_anchored_particle_is_collided_with_other_bones_not_with_its_own():
+    """An attachment's one-ring neighbours follow zero-length springs to their bone, and their targets
+    may lie inside it (segmentation overlap), so the contacts leave that bone to the anchor; every
+    other bone still pushes them out (bp3d_knee: a vertex anchored to the tibia was 0.9 mm inside the
+    patella). A muscle anchored on a ball it sits inside, with a second ball across one anchored
+    vertex: the contact moves that vertex out of the second ball and leaves the first alone."""
+    import warpmuscle as wm
+    from warpmuscle.examples import EXAMPLE_ATTACHMENTS as A
+    from warpmuscle.kernels.sdf import BoneSurface, signed_distance
+    from warpmuscle.preprocess import select_vertices
+
+    mesh = wm.example_muscle(16, 24)
+    o = select_vertices(mesh, A["origin"])
+    i = select_vertices(mesh, A["insertion"])
+    c = mesh.vertices[i].mean(axis=0)
+    other = trimesh.creation.icosphere(subdivisions=3, radius=2e-3)
+    ident = (np.eye(3), np.zeros(3))
+
+    def centre(k):  # the ball off the vertex (at a sphere's exact centre the normal sign is undefined)
+        return mesh.vertices[k] + [4e-4, 2e-4, -3e-4]
+
+    def build(radius, k=None):
+        b = ModelBuilder()
+        v, f = capsule(0.05, 0.01, 12, 4)
+        b0 = b.add_bone("top", v + [0, 0, 0.3], f)
+        ball = trimesh.creation.icosphere(subdivisions=3, radius=radius)
+        b1 = b.add_bone("own", ball.vertices + c, ball.faces)
+        spec = WorldSpec("m", mesh.vertices, mesh.faces, attachments=[(o, b0, ident), (i, b1, ident)])
+        if k is not None:
+            spec.contact_bones = [b1, b.add_bone("other", other.vertices + centre(k), other.faces)]
+        b.add_world(spec)
+        return b.finalize("cpu"), b1, (ball.vertices + c, ball.faces)
+
+    model, b1, _ = build(0.01)
+    ap, ab = model.anchor_particle.numpy(), model.anchor_bone.numpy()
+    anchored = ap[ab == b1]
+    k = int(anchored[0])  # one anchored vertex of the insertion
+    # the insertion's bone: a ball with every vertex anchored to it 2 mm or more inside
+    R = np.linalg.norm(mesh.vertices[anchored] - c, axis=1).max() + 2e-3
+    model, b1, own = build(R, k)
+    ov = other.vertices + centre(k)
+    assert model.particle_attach_bone.numpy()[k] == b1
+    solver = SolverSemiImplicit(model)
+    s, ctl = model.state(), model.control()
+    inside_own = signed_distance(BoneSurface(*own), s.particle_q.numpy()[:len(mesh.vertices)], max_dist=0.05)[0]
+    solver.collide(s, ctl)
+    x = s.particle_q.numpy()[:len(mesh.vertices)]
+    d_other = signed_distance(BoneSurface(ov, other.faces), x[k:k + 1], max_dist=0.05)[0]
+    assert d_other[0] > 5e-4, d_other
+    # its own bone does not push it (nor any attached or anchored vertex inside it)
+    far = anchored[np.linalg.norm(mesh.vertices[anchored] - centre(k), axis=1) > 4e-3]
+    assert (inside_own[far] < -1.5e-3).all()
+    np.testing.assert_array_equal(x[far], mesh.vertices[far].astype(np.float32))

@@ -168,6 +168,7 @@ class ModelBuilder:
             particle_bone=arr(cat("bone").astype(np.int32), wp.int32),
             particle_local=arr(cat("local").astype(np.float32), wp.vec3),
             particle_collide=arr(cat("collide").astype(np.int32), wp.int32),
+            particle_attach_bone=arr(cat("attach").astype(np.int32), wp.int32),
             particle_kind=arr(cat("kind_p").astype(np.int32), wp.int32),
             particle_world_start=pstart,
             spring_indices=arr(springs.astype(np.int32), wp.int32),
@@ -296,10 +297,13 @@ class ModelBuilder:
             fibre_segment_fibre = np.zeros(0, np.int64)
         collide = np.concatenate([np.ones(len(V)), np.full(len(nodes), 1 if p.collide_fibres else 0),
                                   np.ones(len(extra))])
-        # anchored particles follow bone-fixed targets; where a target lies inside the bone (segmentation
-        # overlap) the contact and the anchor would push the particle to and fro, so they are not collided
-        collide[anchor_p] = 0
+        # anchored particles follow bone-fixed targets; where a target lies inside its bone (segmentation
+        # overlap) the contact and the anchor would push the particle to and fro, so an anchored
+        # particle is not collided with its own bone (the contacts skip it), only with the others
+        attach = bone.copy()
+        attach[anchor_p] = anchor_b
         return {
+            "attach": attach,
             "collide": collide,
             "kind_p": np.concatenate([np.zeros(len(V)), np.ones(len(nodes)), np.full(len(extra), 2)]),
             "fibre_count": Fn, "fibre_segments": fibre_segments, "fibre_segment_fibre": fibre_segment_fibre,

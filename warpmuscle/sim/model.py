@@ -74,6 +74,9 @@ class Model:
     particle_bone: wp.array  #: (particle_count,) int32, -1 free, else the bone it is fixed to
     particle_local: wp.array  #: (particle_count,) vec3 position in that bone's frame [m]
     particle_collide: wp.array  #: (particle_count,) int32, 1 where bone contacts are resolved
+    #: (particle_count,) int32: the bone a particle is fixed or anchored to (-1 free); its contacts and
+    #: clearance skip that bone (an attachment lies where the segmentation put the muscle's end)
+    particle_attach_bone: wp.array
     particle_kind: wp.array  #: (particle_count,) int32: 0 surface vertex, 1 fibre node, 2 other (tests)
     particle_world_start: np.ndarray  #: (world_count + 1,) host
     spring_indices: wp.array  #: (spring_count, 2) int32

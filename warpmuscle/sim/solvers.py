@@ -123,7 +123,6 @@ class _Solver:
         self.bone_X_inv = wp.zeros(max(m.bone_count, 1), dtype=wp.transform, device=m.device)
         self.substep = wp.zeros(2, dtype=wp.int32, device=m.device)  #: [in this frame, in all], on the device
         self._damp = {}  #: dt -> damping factors (damping_factor)
-        self._own_bone = None  #: (particle_count,) the attachment's bone of each particle (clearance)
         # settling (see begin_window / end_window): per-fibre lengths and references, per-world residuals
         nf = max(m.fibre_count, 1)
         self.fibre_length = wp.zeros(nf, dtype=float, device=m.device)
@@ -266,15 +265,7 @@ class _Solver:
         inside, at most ``max_dist``. Particles of an attachment (fixed or anchored to a bone) are
         not measured against their own bone."""
         self.bones(control)
-        if self._own_bone is None:
-            # the attachment's bone of each particle: the one it is fixed to, or anchored to
-            m = self.model
-            own = m.particle_bone.numpy().copy()
-            ap = m.anchor_particle.numpy()
-            if len(ap):
-                own[ap] = m.anchor_bone.numpy()
-            self._own_bone = wp.array(own.astype(np.int32), dtype=wp.int32, device=m.device)
-        K.launch_eval_clearance(self.model, state, self.bone_X_inv, max_dist, self.world_clearance, self._own_bone)
+        K.launch_eval_clearance(self.model, state, self.bone_X_inv, max_dist, self.world_clearance)
         return self.world_clearance.numpy().astype(float)
 
     def damping_factor(self, dt: float) -> wp.array:
