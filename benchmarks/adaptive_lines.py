@@ -3,8 +3,9 @@ moment-arm jumps and the cost of thresholds (tables for docs/action_lines.md).
 
 Simulates every sweep of the scene once (or loads the frames from ``--frames``), gives each muscle its
 reachable bones (``scene.reachable_bones`` with ``scene.bone_mesh``), then analyses every muscle with
-the improved adaptive line re-projected onto the fibre-centroid line (the default) and without, and
-with the thesis's line.
+the improved adaptive line as by default (re-projected onto the fibre-centroid line, nearly straight
+within min(5 deg, T)), with the thesis's fixed 5 deg straight limit instead, and without
+re-projection, and with the thesis's line.
 
     python benchmarks/adaptive_lines.py [--scene lower_limb] [--threshold 2] [--frames /tmp/frames.pkl]
 """
@@ -66,39 +67,42 @@ def main():
         frames, sim_s = scene_frames(sc, args.cache_dir)
         if args.frames:
             pickle.dump({"scene": args.scene, "muscle_frames": frames, "simulation_s": sim_s}, open(args.frames, "wb"))
-    rows = {True: [], False: []}
-    lines_s = {True: 0.0, False: 0.0}
+    variants = {"default": L.AdaptiveSettings(),
+                "straight limit 5 deg (thesis)": L.AdaptiveSettings(straight_within_threshold=False),
+                "bones only (no re-projection)": L.AdaptiveSettings(reproject=False)}
+    rows = {v: [] for v in variants}
+    lines_s = {v: 0.0 for v in variants}
     frames = {k: with_bones(sc, k[0], mf) for k, mf in frames.items()}
     for (m, sw), mf in frames.items():
         kin = kinematics_for(sc, sw)
-        for rp in (True, False):
+        for v, settings in variants.items():
             t = time.perf_counter()
-            a = L.analyse_muscle(kin, mf, adaptive=L.AdaptiveSettings(reproject=rp))
-            lines_s[rp] += time.perf_counter() - t
-            rows[rp] += a.table()
+            a = L.analyse_muscle(kin, mf, adaptive=settings)
+            lines_s[v] += time.perf_counter() - t
+            rows[v] += a.table()
     T = args.threshold
     print(f"# scene {args.scene}: {len(frames)} muscle-joint pairs; simulation {sim_s:.1f} s; "
-          f"lines (all lines, 12 thresholds x 2 adaptive lines, 3 methods) {lines_s[True]:.1f} s\n")
-    for rp in (True, False):
-        c = L.goal_count(rows[rp])
-        print(f"pairs meeting the goal, improved line {'re-projected' if rp else 'bones only'}: "
+          f"lines (all lines, 12 thresholds x 2 adaptive lines, 3 methods) {lines_s['default']:.1f} s\n")
+    for v in variants:
+        c = L.goal_count(rows[v])
+        print(f"pairs meeting the goal, improved line, {v}: "
               + ", ".join(f"{t:g} deg {k}/{n}" for t, (k, n) in c.items()))
-    c = L.goal_count(rows[True], thesis=True)
+    c = L.goal_count(rows["default"], thesis=True)
     print("pairs meeting the goal, thesis line: " + ", ".join(f"{t:g} deg {k}/{n}" for t, (k, n) in c.items()))
-    g = L.goal_table(rows[True], T)
+    g = L.goal_table(rows["default"], T)
     print(f"\n## goal table at {T:g} deg (fd_poly RMS against the fibres, cm)\n")
     print(L.format_markdown(g))
     print(f"\n{sum(r['meets'] for r in g)} of {len(g)} pairs; median gap {np.median([r['gap_cm'] for r in g]):.3f} cm\n")
     cand = list(L.COMMON_LINES) + list(L.DEFORMABLE_LINES) + [L.adaptive_line_name(T), L.adaptive_line_name(T, True)]
     print(f"## best line per muscle and joint (fd_poly RMS, cm; candidates: {', '.join(cand)})\n")
-    muscles, joints, cells = L.best_line_grid(rows[True], lines=cand)
+    muscles, joints, cells = L.best_line_grid(rows["default"], lines=cand)
     grid = [{"muscle": m, **{j: (f"{cells[(m, j)][0]} {cells[(m, j)][1]:.3f}" if (m, j) in cells else "")
                              for j in joints}} for m in muscles]
     print(L.format_markdown(grid))
     print(f"\n## moment-arm jumps of adaptive_{T:g}deg (cm): largest frame-to-frame change, and of its error\n")
     name = L.adaptive_line_name(T)
     jr = {}
-    for r in rows[True]:
+    for r in rows["default"]:
         if r["line"] == name and r["method"] in ("fd", "fixed_topology"):
             d = jr.setdefault((r["muscle"], r["joint"]), {"muscle": r["muscle"], "joint": r["joint"]})
             d[f"{r['method']}_jump"] = r["max_jump_cm"]

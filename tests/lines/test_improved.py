@@ -124,3 +124,25 @@ def test_improved_line_needs_bones():
     lines, res = L.compute_action_lines(kin, m)
     assert res["adaptive"] is None and res["adaptive_thesis"] is not None
     assert not any(L.adaptive_threshold(n) and not L.adaptive_threshold(n)[1] for n in lines)
+
+
+def test_bends_larger_than_the_threshold_are_kept():
+    """An arc whose seven via points bend by 2 deg each: at a 1-deg threshold the improved line keeps
+    every one (a point is nearly straight only under min(5 deg, T)) and follows the arc, where the
+    thesis's fixed 5-deg straight limit merges them down (and a split of a point bent by between T
+    and 5 deg would be merged again at the next pose)."""
+    ang = np.arange(0.0, 10.01, 2.0) * DEG
+    kin = hinge_kin(ang)
+    turn = (np.arange(8) - 3.5) * 2.0 * DEG  # the directions of the 8 segments: 2 deg apart
+    steps = 0.025 * np.stack([np.cos(turn), np.sin(turn), 0 * turn], -1)
+    path = np.array([-0.1, 0.02, 0.0]) + np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
+    assert np.allclose(180 - np.degrees(L.via_point_angles(path[0], path[1:-1], path[-1])), 2.0)
+    m = bony_muscle(kin, path)
+    new = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(1,))).lines["adaptive_1deg"]
+    old = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(1,), straight_within_threshold=False)
+                           ).lines["adaptive_1deg"]
+    assert new.info["via_point_count"][0] == 7
+    assert old.info["via_point_count"].max() < 7
+    arc = L.polyline_lengths(np.concatenate([m.origin_centroid[0][None], m.fibre_nodes[0].mean(axis=1)[1:-1],
+                                             m.insertion_centroid[0][None]]))
+    assert abs(new.lengths[0, 0] - arc) < 0.1 * abs(old.lengths[0, 0] - arc)

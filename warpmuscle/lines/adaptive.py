@@ -67,6 +67,13 @@ class AdaptiveSettings:
     substep : bool
         Also run the merge rule at intermediate poses between consecutive frames (bones only, no
         re-projection, no splits there). Default False (measured: no better on the default scene).
+    straight_within_threshold : bool
+        A via point counts as nearly straight (and is merged) when its bend (180 deg minus its
+        angle) is under min(180 - ``merge_above_deg``, T) for threshold T, so the line keeps every
+        bend larger than T. Default True. With the thesis's fixed 5 deg, a threshold under 5 deg
+        splits a point whose angle moved by T and merges the children again as soon as they are
+        within 5 deg of straight: the rules undo each other, and the line cannot hold the bends
+        between T and 5 deg (the psoas over the pelvic brim: 1.63 against 0.90 cm at 2 deg).
     """
 
     thresholds_deg: tuple = DEFAULT_THRESHOLDS_DEG
@@ -80,6 +87,7 @@ class AdaptiveSettings:
     from_rest: bool = True
     approach_step_deg: float = 1.0
     substep: bool = False
+    straight_within_threshold: bool = True
 
     def __post_init__(self):
         if len(self.thresholds_deg) == 0 or min(self.thresholds_deg) <= 0:

@@ -25,6 +25,10 @@ pelvis and the line grows from 57 to 132 cm while the fibres shorten):
   its place in the topology (never before its predecessor along the line:
   :func:`~.geometry.project_in_order`); points made by a rule at a frame are placed on that line too
   (projected midpoints), so they do not slide onto it at the next frame.
+- **Straight within the threshold** (``AdaptiveSettings.straight_within_threshold``): a via point
+  is merged as nearly straight when it bends by less than min(5 deg, T), not the thesis's fixed 5
+  deg: under 5 deg the thesis's split and merge rules undo each other, and the line cannot keep the
+  bends between T and 5 deg.
 - **Continuous length for finite differences.** Each step's length change is taken with the
   topology before that step's rules (``ActionLine.fd_lengths``), so a merge or split adds no jump
   to the FD moment arm; the fixed-topology method uses each frame's post-rule points.
@@ -227,6 +231,8 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
     st = [dict(local=loc0.copy(), body=b0.copy(), start=ang0.copy(), world=None, frozen=False) for _ in range(nT)]
     lo, hi = np.deg2rad(settings.merge_below_deg), np.deg2rad(settings.merge_above_deg)
     thr = np.deg2rad(T)
+    # the nearly-straight limit of each threshold (straight_within_threshold: bends over T are kept)
+    his = np.maximum(hi, np.pi - thr) if settings.straight_within_threshold else np.full(nT, hi)
     count = np.zeros((nT, F), int)
     merges = np.zeros((nT, F), int)
     splits = np.zeros((nT, F), int)
@@ -269,14 +275,14 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
             start = np.concatenate([s["start"] for s in st]) if tot else np.zeros(0)
             owner = np.repeat(np.arange(nT), sizes)
             n_of = np.asarray(sizes)[owner]
-            fire = (((ang < lo) | (ang > hi)) & (n_of >= 2)) | ((np.abs(ang - start) > thr[owner]) & (f >= 0))
+            fire = (((ang < lo) | (ang > his[owner])) & (n_of >= 2)) | ((np.abs(ang - start) > thr[owner]) & (f >= 0))
             near = nearest_at(Rs[:, k], ts[:, k])
             for j in np.unique(owner[fire]):
                 s = st[j]
                 if s["frozen"]:
                     continue
                 out = apply_improved_rules(s["world"], s["body"], s["start"], O[k], I[k], thr[j], near,
-                                           merge_below=lo, merge_above=hi, max_via_points=settings.max_via_points,
+                                           merge_below=lo, merge_above=his[j], max_via_points=settings.max_via_points,
                                            max_ops=settings.max_ops_per_frame, project=project, split=f >= 0)
                 s["world"], s["body"], s["start"] = out["world"], out["body"], out["start"]
                 s["local"] = (np.einsum("nji,nj->ni", R[s["body"], k], s["world"] - t[s["body"], k])
