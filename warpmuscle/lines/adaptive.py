@@ -55,8 +55,8 @@ class AdaptiveSettings:
     reproject : bool
         Move every via point, each frame before the rules, to its nearest point on that frame's
         fibre-centroid line (keeping its bone and its place in the topology), and put new via points
-        on it. Default True: on the default scene it meets the goal of issue 12 on 11 of 15
-        muscle-joint pairs at 2 deg, against 1 without it (docs/action_lines.md).
+        on it. Default True: on the default scene it meets the goal of issue 12 on 10 of 15
+        muscle-joint pairs at 1 deg, against none without it (docs/action_lines.md).
     from_rest : bool
         Start at the rest pose (the via points are the rest fibre-centroid points) and run the merge
         rule through the approach from the rest angle to the first frame's angle in steps of at most
