@@ -4,8 +4,9 @@ moment-arm jumps and the cost of thresholds (tables for docs/action_lines.md).
 Simulates every sweep of the scene once (or loads the frames from ``--frames``), gives each muscle its
 reachable bones (``scene.reachable_bones`` with ``scene.bone_mesh``), then analyses every muscle with
 the improved adaptive line as by default (re-projected onto the fibre-centroid line, nearly straight
-within min(5 deg, T)), with the thesis's fixed 5 deg straight limit instead, and without
-re-projection, and with the thesis's line.
+within min(5 deg, T), a merge at the neighbour's place), with the thesis's fixed 5 deg straight limit
+instead, with the thesis's merge at the midpoint instead, and without re-projection, and with the
+thesis's line.
 
     python benchmarks/adaptive_lines.py [--scene lower_limb] [--threshold 2] [--frames /tmp/frames.pkl]
 """
@@ -69,6 +70,7 @@ def main():
             pickle.dump({"scene": args.scene, "muscle_frames": frames, "simulation_s": sim_s}, open(args.frames, "wb"))
     variants = {"default": L.AdaptiveSettings(),
                 "straight limit 5 deg (thesis)": L.AdaptiveSettings(straight_within_threshold=False),
+                "merge at the midpoint (thesis)": L.AdaptiveSettings(merge_to_neighbour=False),
                 "bones only (no re-projection)": L.AdaptiveSettings(reproject=False)}
     rows = {v: [] for v in variants}
     lines_s = {v: 0.0 for v in variants}

@@ -2,6 +2,7 @@
 the approach from rest, and moment arms that do not jump at a topology change."""
 
 import numpy as np
+import pytest
 
 from warpmuscle import lines as L
 
@@ -18,20 +19,22 @@ def bony_muscle(kin, path):
     return m
 
 
-def test_merge_gives_the_merged_point_the_nearer_bone_and_the_moment_arm_stays_continuous():
+@pytest.mark.parametrize("to_neighbour", [True, False])
+def test_merge_gives_the_merged_point_the_nearer_bone_and_the_moment_arm_stays_continuous(to_neighbour):
     """A ground via point becomes straight as the arm turns and merges with the arm via point: the thesis
-    puts the midpoint on the ground (origin side), the improved line on the arm, whose surface is nearer.
-    The improved line's moment arm (FD of the topology-continuous length, and fixed topology) changes by
-    under 2.5 mm at the merge (the two lines differ by the 5-deg bend the merge removes); the thesis
-    line's FD jumps by over 20 times that, and its midpoint on the wrong bone turns the moment arm's trend
-    (over 1 cm off by the end)."""
+    puts the midpoint on the ground (origin side), the improved line on the arm, whose surface is nearer
+    (at the arm point's place by default, at the midpoint with ``merge_to_neighbour=False``). The
+    improved line's moment arm (FD of the topology-continuous length, and fixed topology) changes by
+    under 4 mm at the merge (the two lines differ by the 5-deg bend the merge removes: measured 1.5-3.7
+    mm); the thesis line's FD jumps by over 20 times that, and its midpoint on the wrong bone turns the
+    moment arm's trend (over 1 cm off by the end)."""
     O, I = np.array([-0.1, 0.02, 0.0]), np.array([0.1, 0.02, 0.0])
     v2 = np.array([0.08, 0.03, 0.0])                   # on the arm
     v1 = 0.5 * (O + v2) + np.array([0.0, 0.008, 0.0])  # on the ground, above the line O -> v2
     ang = np.arange(0.0, 20.01, 0.5) * DEG
     kin = hinge_kin(ang)
     m = bony_muscle(kin, np.stack([O, v1, v2, I]))
-    s = L.AdaptiveSettings(thresholds_deg=(90,))      # no splits: merges only
+    s = L.AdaptiveSettings(thresholds_deg=(90,), merge_to_neighbour=to_neighbour)  # no splits: merges only
     imp = L.adaptive_lines(kin, m, s).lines["adaptive_90deg"]
     th = L.adaptive_lines_thesis(kin, m, s).lines["adaptive_thesis_90deg"]
     count = imp.info["via_point_count"]
@@ -46,8 +49,8 @@ def test_merge_gives_the_merged_point_the_nearer_bone_and_the_moment_arm_stays_c
     ma = L.compute_moment_arms({"i": imp, "t": th}, kin, methods=("fd", "fixed_topology"))
     smooth = lambda r: np.abs(np.diff(r[:, 0], 2)).max()  # second difference: jumps, not slopes
     for meth in ("fd", "fixed_topology"):
-        assert smooth(ma["i"][meth]) < 2.5e-3, meth
-    assert smooth(ma["t"]["fd"]) > 20 * smooth(ma["i"]["fd"])
+        assert smooth(ma["i"][meth]) < 4e-3, meth
+    assert smooth(ma["t"]["fd"]) > 20 * max(smooth(ma["i"]["fd"]), smooth(ma["i"]["fixed_topology"]))
     assert abs(ma["t"]["fixed_topology"][-1, 0] - ma["i"]["fixed_topology"][-1, 0]) > 0.01
     # the raw length does jump at the merge; the continuous length does not
     assert abs(np.diff(imp.lengths[:, 0])[f - 1]) > 10 * abs(np.diff(imp.fd_lengths[:, 0])[f - 1] -
@@ -146,3 +149,26 @@ def test_bends_larger_than_the_threshold_are_kept():
     arc = L.polyline_lengths(np.concatenate([m.origin_centroid[0][None], m.fibre_nodes[0].mean(axis=1)[1:-1],
                                              m.insertion_centroid[0][None]]))
     assert abs(new.lengths[0, 0] - arc) < 0.1 * abs(old.lengths[0, 0] - arc)
+
+
+def test_a_merge_keeps_the_neighbour_on_its_bend():
+    """Two via points: one nearly straight, one at a 20-deg bend near the insertion (a split's two
+    children on the biceps femoris at the knee). Merging them at their midpoint (the thesis) moves the
+    one point left off the bend; at the neighbour's place (default) it stays on it, and the line keeps
+    the bent path's length."""
+    O, I = np.array([-0.1, 0.0, 0.0]), np.array([0.1, 0.0, 0.0])
+    bend = np.array([0.06, 0.02, 0.0])
+    straight = O + 0.4 * (bend - O)  # on the segment O -> bend: angle 180 deg
+    W = np.stack([straight, bend])
+    start = L.via_point_angles(O, W, I)
+    near = lambda p: np.zeros(len(p), int)  # noqa: E731
+    out = {}
+    for mtn in (True, False):
+        out[mtn] = L.apply_improved_rules(W, np.zeros(2, int), start, O, I, 1 * DEG, near,
+                                          merge_above=np.pi - 1 * DEG, merge_to_neighbour=mtn)
+        assert out[mtn]["merges"] == 1 and len(out[mtn]["world"]) == 1
+    np.testing.assert_allclose(out[True]["world"][0], bend)
+    assert np.linalg.norm(out[False]["world"][0] - bend) > 0.02
+    path = L.polyline_lengths(np.stack([O, bend, I]))
+    length = lambda w: L.polyline_lengths(np.concatenate([O[None], w, I[None]]))  # noqa: E731
+    assert abs(length(out[True]["world"]) - path) < 1e-12 < abs(length(out[False]["world"]) - path)

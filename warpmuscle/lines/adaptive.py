@@ -55,7 +55,7 @@ class AdaptiveSettings:
     reproject : bool
         Move every via point, each frame before the rules, to its nearest point on that frame's
         fibre-centroid line (keeping its bone and its place in the topology), and put new via points
-        on it. Default True: on the default scene it meets the goal of issue 12 on 10 of 15
+        on it. Default True: on the default scene it meets the goal of issue 12 on 11 of 15
         muscle-joint pairs at 1 deg, against none without it (docs/action_lines.md).
     from_rest : bool
         Start at the rest pose (the via points are the rest fibre-centroid points) and run the merge
@@ -74,6 +74,12 @@ class AdaptiveSettings:
         splits a point whose angle moved by T and merges the children again as soon as they are
         within 5 deg of straight: the rules undo each other, and the line cannot hold the bends
         between T and 5 deg (the psoas over the pelvic brim: 1.63 against 0.90 cm at 2 deg).
+    merge_to_neighbour : bool
+        A merge puts the one point that replaces the pair at the place of the neighbour the nearly
+        straight point pairs with (which is made anew there: nearest bone, starting angle), instead
+        of the thesis's midpoint of the two. Default True. The midpoint moves the neighbour off the
+        bend it holds: the biceps femoris at the knee bends near its insertion only, and a split's
+        child there was merged back into the middle of the thigh (0.27 against 0.12 cm at 1 deg).
     """
 
     thresholds_deg: tuple = DEFAULT_THRESHOLDS_DEG
@@ -88,6 +94,7 @@ class AdaptiveSettings:
     approach_step_deg: float = 1.0
     substep: bool = False
     straight_within_threshold: bool = True
+    merge_to_neighbour: bool = True
 
     def __post_init__(self):
         if len(self.thresholds_deg) == 0 or min(self.thresholds_deg) <= 0:

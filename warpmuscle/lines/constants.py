@@ -34,7 +34,7 @@ REFERENCE = ("fibres", "fd_poly")
 REFERENCE_DESCRIPTION = ("the fibres' tendon-excursion moment arm: each simulated fibre's length differentiated "
                          "along the sweep (finite differences), smoothed by the degree-4 polynomial, mean over the fibres")
 #: the one adaptive threshold reported for every muscle (docs/action_lines.md: 1 deg meets the goal on
-#: the most pairs of the three scenes, 25 of 32 against 22 at 2 deg, with the lower error)
+#: the most pairs of the three scenes, 26 of 32 against 24 at 2 deg, with the lower error)
 GOAL_THRESHOLD_DEG = 1.0
 
 _EPS = 1e-15

@@ -29,6 +29,9 @@ pelvis and the line grows from 57 to 132 cm while the fibres shorten):
   is merged as nearly straight when it bends by less than min(5 deg, T), not the thesis's fixed 5
   deg: under 5 deg the thesis's split and merge rules undo each other, and the line cannot keep the
   bends between T and 5 deg.
+- **Merge at the neighbour** (``AdaptiveSettings.merge_to_neighbour``): the merged point goes to the
+  neighbour's place (the nearly straight point is dropped), not to the pair's midpoint, which moved
+  the neighbour off a bend it held (the biceps femoris's last via point near its insertion).
 - **Continuous length for finite differences.** Each step's length change is taken with the
   topology before that step's rules (``ActionLine.fd_lengths``), so a merge or split adds no jump
   to the FD moment arm; the fixed-topology method uses each frame's post-rule points.
@@ -50,7 +53,7 @@ __all__ = ["apply_improved_rules", "adaptive_lines"]
 
 def apply_improved_rules(world, body, start, origin, insertion, threshold, nearest, *,
                          merge_below=np.deg2rad(5.0), merge_above=np.deg2rad(175.0), max_via_points=1000,
-                         max_ops=10000, project=None, split=True):
+                         max_ops=10000, project=None, split=True, merge_to_neighbour=False):
     """Apply the improved adaptive line's rules at one pose until none applies.
 
     Each step recomputes all angles. If a via point is nearly straight or folded (angle over
@@ -82,6 +85,9 @@ def apply_improved_rules(world, body, start, origin, insertion, threshold, neare
     project : callable, optional
         ``(k, 3) -> (k, 3)``: where new via points go instead of the midpoints (the re-projection onto
         the fibre-centroid line, so that a new point does not slide onto it at the next frame).
+    merge_to_neighbour : bool
+        A merged pair becomes one point at the neighbour's place (the nearly straight point is
+        dropped) instead of at their midpoint; it is made anew there (nearest bone, starting angle).
 
     Returns
     -------
@@ -126,7 +132,7 @@ def apply_improved_rules(world, body, start, origin, insertion, threshold, neare
                     dp, dn = np.linalg.norm(world[i] - world[i - 1]), np.linalg.norm(world[i + 1] - world[i])
                     j = i - 1 if dp <= dn else i + 1
             a, b = min(i, j), max(i, j)
-            new = 0.5 * (world[a] + world[b])
+            new = world[j].copy() if merge_to_neighbour else 0.5 * (world[a] + world[b])
             if project is not None:
                 new = project(new[None])[0]
             nb = int(nearest(new[None])[0])
@@ -283,7 +289,8 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
                     continue
                 out = apply_improved_rules(s["world"], s["body"], s["start"], O[k], I[k], thr[j], near,
                                            merge_below=lo, merge_above=his[j], max_via_points=settings.max_via_points,
-                                           max_ops=settings.max_ops_per_frame, project=project, split=f >= 0)
+                                           max_ops=settings.max_ops_per_frame, project=project, split=f >= 0,
+                                           merge_to_neighbour=settings.merge_to_neighbour)
                 s["world"], s["body"], s["start"] = out["world"], out["body"], out["start"]
                 s["local"] = (np.einsum("nji,nj->ni", R[s["body"], k], s["world"] - t[s["body"], k])
                               if len(s["world"]) else np.zeros((0, 3)))
