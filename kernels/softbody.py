@@ -24,6 +24,7 @@ smoothly from ``pose_prev`` to ``pose_next`` (linear position, slerp rotation) b
 
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
 from .launch import launch
@@ -41,6 +42,77 @@ CONTACT_PASSES = wp.constant(3)  #: projections per particle and bone in solve_b
 #: narrower than two margins: moving out of one bone took it into the other); round r aims at
 #: margin / 2**r, so the last round leaves it outside both wherever the gap is open at all
 CONTACT_ROUNDS = wp.constant(4)
+
+
+# ----------------------------------------------------------------------------- active elements
+
+
+class ActiveSet:
+    """The elements (particles, springs, triangles, anchors) of the worlds that are stepping, as
+    index arrays the per-element kernels of a substep read (``i = active[tid]``, -1 = none).
+
+    A settled world is frozen until its next frame, but its elements would still be visited (and
+    skipped) by every kernel of every substep: with nine of ten worlds of a batch frozen a substep
+    cost twice the one world alone (measured on the default scene's hip batch). :meth:`select`
+    lists only the stepping worlds' elements, in their order (so every sum is taken in the same
+    order: results are bit for bit those of the full launch), padded with -1 up to a size from a
+    short geometric series (so a captured block is reused until the set shrinks past a size, not
+    re-captured at every change). :attr:`key` names the sizes (one captured graph per key)."""
+
+    KINDS = ("particle", "spring", "tri", "anchor")
+
+    def __init__(self, model):
+        m = model
+        pw = m.particle_world.numpy()
+        self.world_of = {"particle": pw,
+                         "spring": pw[m.spring_indices.numpy()[:, 0]] if m.spring_count else np.zeros(0, np.int32),
+                         "tri": m.tri_world.numpy() if m.tri_indices.shape[0] else np.zeros(0, np.int32),
+                         "anchor": pw[m.anchor_particle.numpy()] if m.anchor_particle.shape[0] else np.zeros(0, np.int32)}
+        self.total = {k: len(v) for k, v in self.world_of.items()}
+        self.index = {k: wp.array(np.arange(n, dtype=np.int32) if n else np.full(1, -1, np.int32),
+                                  dtype=wp.int32, device=m.device) for k, n in self.total.items()}
+        self.count = dict(self.total)
+        self.mask = np.ones(m.world_count, bool)
+
+    @staticmethod
+    def _size(n: int, total: int) -> int:
+        if n >= total:
+            return total
+        size = 64
+        while size < n:
+            size = int(np.ceil(size * 1.25))
+        return min(size, total)
+
+    def select(self, mask) -> bool:
+        """Make the stepping set the worlds of ``mask`` (world_count,) bool; True if it changed."""
+        mask = np.asarray(mask, bool)
+        if np.array_equal(mask, self.mask):
+            return False
+        self.mask = mask.copy()
+        for k in self.KINDS:
+            idx = np.flatnonzero(mask[self.world_of[k]]).astype(np.int32)
+            n = self._size(len(idx), self.total[k])
+            buf = np.full(max(self.total[k], 1), -1, np.int32)
+            buf[:len(idx)] = idx
+            self.index[k].assign(buf)
+            self.count[k] = n
+        return True
+
+    @property
+    def key(self) -> tuple:
+        return tuple(self.count[k] for k in self.KINDS)
+
+
+_FULL: dict = {}
+
+
+def full_set(model) -> ActiveSet:
+    """Every element of ``model`` (cached per model)."""
+    got = _FULL.get(id(model))
+    if got is None or got[0] is not model:
+        got = (model, ActiveSet(model))
+        _FULL[id(model)] = got
+    return got[1]
 
 
 @wp.func
@@ -162,6 +234,7 @@ def launch_begin_frame(model, substep_out, world_status_out):
 
 @wp.kernel
 def eval_spring_forces(
+    active: wp.array(dtype=wp.int32),
     # Model:
     spring_indices: wp.array(dtype=wp.int32, ndim=2),
     spring_rest: wp.array(dtype=float),
@@ -177,7 +250,9 @@ def eval_spring_forces(
 ):
     """F = k (|l| - l0) l/|l| + c (v_j - v_i) on i, the opposite on j (eq. 7 and 10) [N]; ``k`` [N/m]
     per spring; springs of a world that is not stepping (diverged or settled) are skipped."""
-    s = wp.tid()
+    s = active[wp.tid()]
+    if s < 0:
+        return
     i = spring_indices[s, 0]
     j = spring_indices[s, 1]
     if world_status[particle_world[i]] != 0:
@@ -192,10 +267,12 @@ def eval_spring_forces(
     wp.atomic_sub(particle_f_out, j, fs)
 
 
-def launch_eval_spring_forces(model, state, particle_f_out, world_status):
-    """Add the force of every spring of a stepping world to ``particle_f_out`` [N]."""
+def launch_eval_spring_forces(model, state, particle_f_out, world_status, active=None):
+    """Add the force of every spring of a stepping world to ``particle_f_out`` [N] (``active``: the
+    :class:`ActiveSet` to visit, default every element)."""
     m = model
-    launch(eval_spring_forces, m.spring_count, m.device,
+    act = active or full_set(m)
+    launch(eval_spring_forces, act.count["spring"], m.device, active=act.index["spring"],
            spring_indices=m.spring_indices, spring_rest=m.spring_rest, spring_stiffness=m.spring_stiffness,
            spring_damping=m.spring_damping, particle_world=m.particle_world, particle_q=state.particle_q,
            particle_qd=state.particle_qd, world_status=world_status, particle_f_out=particle_f_out)
@@ -203,6 +280,7 @@ def launch_eval_spring_forces(model, state, particle_f_out, world_status):
 
 @wp.kernel
 def eval_anchor_forces(
+    active: wp.array(dtype=wp.int32),
     # Model:
     anchor_particle: wp.array(dtype=wp.int32),
     anchor_bone: wp.array(dtype=wp.int32),
@@ -218,7 +296,9 @@ def eval_anchor_forces(
     particle_f_out: wp.array(dtype=wp.vec3),
 ):
     """Zero-length spring from a particle to its bone-fixed target: F = k (target - x) [N]."""
-    a = wp.tid()
+    a = active[wp.tid()]
+    if a < 0:
+        return
     i = anchor_particle[a]
     if world_status[particle_world[i]] != 0:
         return
@@ -228,12 +308,13 @@ def eval_anchor_forces(
     wp.atomic_add(particle_f_out, i, (target - particle_q[i]) * anchor_stiffness[a])
 
 
-def launch_eval_anchor_forces(model, state, world_status, bone_X, particle_f_out):
+def launch_eval_anchor_forces(model, state, world_status, bone_X, particle_f_out, active=None):
     """Add every anchor's force (towards its bone target at poses ``bone_X``) to ``particle_f_out``."""
     m = model
     if m.anchor_particle.shape[0] == 0:
         return
-    launch(eval_anchor_forces, m.anchor_particle.shape[0], m.device,
+    act = active or full_set(m)
+    launch(eval_anchor_forces, act.count["anchor"], m.device, active=act.index["anchor"],
            anchor_particle=m.anchor_particle, anchor_bone=m.anchor_bone, anchor_local=m.anchor_local,
            anchor_stiffness=m.anchor_stiffness, particle_world=m.particle_world, particle_q=state.particle_q,
            world_status=world_status, bone_X=bone_X, particle_f_out=particle_f_out)
@@ -241,6 +322,7 @@ def launch_eval_anchor_forces(model, state, world_status, bone_X, particle_f_out
 
 @wp.kernel
 def eval_world_volume(
+    active: wp.array(dtype=wp.int32),
     # Model:
     tri_indices: wp.array(dtype=wp.int32, ndim=2),
     tri_world: wp.array(dtype=wp.int32),
@@ -251,25 +333,31 @@ def eval_world_volume(
 ):
     """V_w = sum over the world's surface triangles of x0 . (x1 x x2) / 6 [m^3] (accumulated: zero
     ``world_volume_out`` first)."""
-    t = wp.tid()
+    t = active[wp.tid()]
+    if t < 0:
+        return
     x0 = particle_q[tri_indices[t, 0]]
     x1 = particle_q[tri_indices[t, 1]]
     x2 = particle_q[tri_indices[t, 2]]
     wp.atomic_add(world_volume_out, tri_world[t], tri_signed_volume(x0, x1, x2))
 
 
-def launch_eval_world_volume(model, particle_q, world_volume_out):
-    """(world_count,) enclosed volume of each world's surface into ``world_volume_out`` (zeroed here)."""
+def launch_eval_world_volume(model, particle_q, world_volume_out, active=None):
+    """(world_count,) enclosed volume of each world's surface into ``world_volume_out`` (zeroed here;
+    with ``active``, of its worlds only, the others 0)."""
     m = model
     world_volume_out.zero_()
     if m.tri_indices.shape[0] == 0:
         return
-    launch(eval_world_volume, m.tri_indices.shape[0], m.device, tri_indices=m.tri_indices, tri_world=m.tri_world,
+    act = active or full_set(m)
+    launch(eval_world_volume, act.count["tri"], m.device, active=act.index["tri"], tri_indices=m.tri_indices,
+           tri_world=m.tri_world,
            particle_q=particle_q, world_volume_out=world_volume_out)
 
 
 @wp.kernel
 def eval_pressure_forces(
+    active: wp.array(dtype=wp.int32),
     # Model:
     tri_indices: wp.array(dtype=wp.int32, ndim=2),
     tri_world: wp.array(dtype=wp.int32),
@@ -285,7 +373,9 @@ def eval_pressure_forces(
     """Pressure p = K (V0 - V) / V0 [Pa] pushing each triangle along its area normal, a third per
     vertex: f = p (x1 - x0) x (x2 - x0) / 6 [N] (the triangle's volume gradient, shared equally by
     its vertices; summed over the surface it is the gradient of the volume energy)."""
-    t = wp.tid()
+    t = active[wp.tid()]
+    if t < 0:
+        return
     w = tri_world[t]
     if world_status[w] != 0:
         return
@@ -300,12 +390,13 @@ def eval_pressure_forces(
     wp.atomic_add(particle_f_out, i2, n)
 
 
-def launch_eval_pressure_forces(model, state, world_volume, world_status, particle_f_out):
+def launch_eval_pressure_forces(model, state, world_volume, world_status, particle_f_out, active=None):
     """Add the volume pressure force (from the volumes ``world_volume``) to ``particle_f_out``."""
     m = model
     if m.tri_indices.shape[0] == 0:
         return
-    launch(eval_pressure_forces, m.tri_indices.shape[0], m.device,
+    act = active or full_set(m)
+    launch(eval_pressure_forces, act.count["tri"], m.device, active=act.index["tri"],
            tri_indices=m.tri_indices, tri_world=m.tri_world, world_rest_volume=m.world_rest_volume,
            world_volume_stiffness=m.world_volume_stiffness, particle_q=state.particle_q, world_volume=world_volume,
            world_status=world_status, particle_f_out=particle_f_out)
@@ -316,6 +407,7 @@ def launch_eval_pressure_forces(model, state, world_volume, world_status, partic
 
 @wp.kernel
 def integrate_semi_implicit(
+    active: wp.array(dtype=wp.int32),
     # Model:
     particle_inv_mass: wp.array(dtype=float),
     particle_world: wp.array(dtype=wp.int32),
@@ -339,7 +431,9 @@ def integrate_semi_implicit(
     """Symplectic Euler: v' = v + dt (f/m + g - c_d v / m) (eq. 8, 9, 11), x' = x + dt v'; bone-attached
     particles follow their bone rigidly, their velocity the finite difference. A world's step is
     dt x world_dt_scale [s]."""
-    i = wp.tid()
+    i = active[wp.tid()]
+    if i < 0:
+        return
     w = particle_world[i]
     if world_status[w] != 0:
         particle_q_out[i] = particle_q[i]
@@ -359,10 +453,12 @@ def integrate_semi_implicit(
     particle_q_out[i] = particle_q[i] + h * v
 
 
-def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bone_X, dt):
-    """One symplectic Euler step from ``state_in`` (forces in ``state_in.particle_f``) to ``state_out``."""
+def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bone_X, dt, active=None):
+    """One symplectic Euler step from ``state_in`` (forces in ``state_in.particle_f``) to ``state_out``
+    (with ``active``, of its worlds only: the others' particles in ``state_out`` are left as they are)."""
     m = model
-    launch(integrate_semi_implicit, m.particle_count, m.device,
+    act = active or full_set(m)
+    launch(integrate_semi_implicit, act.count["particle"], m.device, active=act.index["particle"],
            particle_inv_mass=m.particle_inv_mass, particle_world=m.particle_world, particle_bone=m.particle_bone,
            particle_local=m.particle_local, world_gravity=m.world_gravity, world_node_damping=m.world_node_damping,
            world_dt_scale=m.world_dt_scale, particle_q=state_in.particle_q, particle_qd=state_in.particle_qd,
@@ -375,6 +471,7 @@ def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bon
 
 @wp.kernel
 def solve_bone_contacts(
+    active: wp.array(dtype=wp.int32),
     # Model:
     particle_world: wp.array(dtype=wp.int32),
     particle_bone: wp.array(dtype=wp.int32),
@@ -416,7 +513,9 @@ def solve_bone_contacts(
     particle has moved less than (free - margin) / 2 from there, it cannot be within the margin of a
     bone (the distance is 1-Lipschitz, its trilinear samples at most sqrt(3)-Lipschitz), so the
     queries are skipped. Moving bones are always queried."""
-    i = wp.tid()
+    i = active[wp.tid()]
+    if i < 0:
+        return
     w = particle_world[i]
     if world_status[w] != 0 or particle_bone[i] >= 0 or particle_collide[i] == 0:
         return
@@ -553,7 +652,7 @@ def eval_bones_moved(
 
 def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, bone_X_last, bones_moved,
                                world_contact_count_out, particle_touched_out, particle_contact_ref_out,
-                               particle_contact_free_out, skip: bool = True):
+                               particle_contact_free_out, skip: bool = True, active=None):
     """Resolve bone contacts of ``state`` in place (bone poses ``bone_X``), counting them per world and
     marking the particles moved (``particle_touched_out``, cleared by the settle test); particles
     that cannot have reached a bone since their last query are skipped (``skip``; exact)."""
@@ -561,7 +660,8 @@ def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, b
     bones_moved.zero_()
     launch(eval_bones_moved, m.bone_count, m.device, bone_X=bone_X, bone_X_last_out=bone_X_last,
            bones_moved_out=bones_moved)
-    launch(solve_bone_contacts, m.particle_count, m.device,
+    act = active or full_set(m)
+    launch(solve_bone_contacts, act.count["particle"], m.device, active=act.index["particle"],
            particle_world=m.particle_world, particle_bone=m.particle_bone, particle_collide=m.particle_collide,
            particle_attach_bone=m.particle_attach_bone,
            world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
@@ -622,6 +722,7 @@ def launch_eval_divergence(model, state, substep, world_status_out, world_status
 
 @wp.kernel
 def apply_global_damping(
+    active: wp.array(dtype=wp.int32),
     # Model:
     particle_world: wp.array(dtype=wp.int32),
     # State in:
@@ -633,16 +734,20 @@ def apply_global_damping(
 ):
     """v <- v * factor_w (viscous settling of the quasi-static sweep; factor = exp(-rate dt), one
     value per row of ``world_global_damping`` and this dt)."""
-    i = wp.tid()
+    i = active[wp.tid()]
+    if i < 0:
+        return
     w = particle_world[i]
     if world_status[w] == 0:
         particle_qd_out[i] = particle_qd_out[i] * world_damping_factor[w % world_damping_factor.shape[0]]
 
 
-def launch_apply_global_damping(model, state, world_status, world_damping_factor):
+def launch_apply_global_damping(model, state, world_status, world_damping_factor, active=None):
     """Scale every live particle's velocity by its world's damping factor (in place)."""
     m = model
-    launch(apply_global_damping, m.particle_count, m.device, particle_world=m.particle_world,
+    act = active or full_set(m)
+    launch(apply_global_damping, act.count["particle"], m.device, active=act.index["particle"],
+           particle_world=m.particle_world,
            world_status=world_status, world_damping_factor=world_damping_factor, particle_qd_out=state.particle_qd)
 
 
@@ -1210,6 +1315,7 @@ def launch_eval_clearance(model, state, bone_X_inv, max_dist, world_clearance_ou
 
 @wp.kernel
 def apply_carry(
+    active: wp.array(dtype=wp.int32),
     # Model:
     particle_world: wp.array(dtype=wp.int32),
     particle_bone: wp.array(dtype=wp.int32),
@@ -1226,7 +1332,9 @@ def apply_carry(
     (``particle_carry`` [m]) by the share of the bones' move made in the substep just taken
     (alpha(s - 1) - alpha(s - 2), s the frame's substep count after it): the whole displacement
     by the time the bones arrive, nothing after."""
-    i = wp.tid()
+    i = active[wp.tid()]
+    if i < 0:
+        return
     w = particle_world[i]
     if world_status[w] != 0 or particle_bone[i] >= 0:
         return
@@ -1236,9 +1344,11 @@ def apply_carry(
         particle_q_out[i] = particle_q_out[i] + particle_carry[i] * da
 
 
-def launch_apply_carry(model, state, world_status, substep, ramp, particle_carry):
+def launch_apply_carry(model, state, world_status, substep, ramp, particle_carry, active=None):
     """Move ``state``'s free particles by their share of ``particle_carry`` for this substep (in place)."""
     m = model
-    launch(apply_carry, m.particle_count, m.device, particle_world=m.particle_world, particle_bone=m.particle_bone,
+    act = active or full_set(m)
+    launch(apply_carry, act.count["particle"], m.device, active=act.index["particle"],
+           particle_world=m.particle_world, particle_bone=m.particle_bone,
            world_status=world_status, substep=substep, ramp=int(ramp), particle_carry=particle_carry,
            particle_q_out=state.particle_q)

@@ -316,3 +316,22 @@ def test_clearance_does_not_count_an_attachment_inside_its_own_bone():
     d_free, _ = signed_distance(BoneSurface(bv, bf), q[:nv][free], max_dist=SweepSettings().clearance_max)
     np.testing.assert_allclose(r.clearance[-1, 0, 0], min(d_free.min(), SweepSettings().clearance_max), atol=1e-6)
     assert r.clearance[-1, 0, 0] > d_att.max()
+
+
+def test_visiting_only_the_stepping_worlds_changes_nothing():
+    """Worlds that settle at different substeps (three stiffnesses in one batch): with the frozen
+    worlds' elements left out of the substep kernels (``SweepSettings.compact``, the default) every
+    position, substep count and residual is bit for bit the one of visiting (and skipping) them."""
+    from .test_solvers import _build
+
+    model = _build([SimParams(stiffness_frequency=f) for f in (300.0, 600.0, 1200.0)])
+    frames = _frames(model, [0, 6, 12])
+    out = {}
+    for compact in (True, False):
+        out[compact] = run_sweep(model, frames, SweepSettings(compact=compact, max_substeps=2000))
+    a, b = out[True], out[False]
+    assert (a.world_steps.max(axis=1) > a.world_steps.min(axis=1)).any(), a.world_steps  # frozen at different times
+    np.testing.assert_array_equal(a.particle_q, b.particle_q)
+    np.testing.assert_array_equal(a.world_steps, b.world_steps)
+    np.testing.assert_array_equal(a.residual, b.residual)
+    np.testing.assert_array_equal(a.volume, b.volume)

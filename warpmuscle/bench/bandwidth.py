@@ -82,7 +82,8 @@ def warp_bandwidth(device, mbytes: float = 200.0, repeats: int = 5) -> dict:
 def spring_pass_time(model, target_s: float) -> float:
     """Seconds per launch of ``eval_spring_forces`` alone, on the rest state."""
     s = model.state()
-    return best_per_call(lambda: K.launch_eval_spring_forces(model, s, s.particle_f), model.device, target_s)[0]
+    ws = wp.zeros(model.world_count, dtype=wp.int32, device=model.device)  # every world stepping
+    return best_per_call(lambda: K.launch_eval_spring_forces(model, s, s.particle_f, ws), model.device, target_s)[0]
 
 
 def kernel_breakdown(model, dt: float, target_s: float) -> dict:
@@ -98,7 +99,7 @@ def kernel_breakdown(model, dt: float, target_s: float) -> dict:
     stages = {
         "f.zero_()": lambda: s.particle_f.zero_(),
         "eval_bone_transforms": lambda: solver.bones(c),
-        "eval_spring_forces": lambda: K.launch_eval_spring_forces(m, s, s.particle_f),
+        "eval_spring_forces": lambda: K.launch_eval_spring_forces(m, s, s.particle_f, ws),
         "eval_anchor_forces": lambda: K.launch_eval_anchor_forces(m, s, ws, bx, s.particle_f),
         "eval_world_volume": lambda: K.launch_eval_world_volume(m, s.particle_q, vol),
         "eval_pressure_forces": lambda: K.launch_eval_pressure_forces(m, s, vol, ws, s.particle_f),

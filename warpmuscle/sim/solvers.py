@@ -133,6 +133,8 @@ class _Solver:
         self.world_residual_surface = wp.zeros(m.world_count, dtype=float, device=m.device)
         self.world_window_speed = wp.zeros(m.world_count, dtype=float, device=m.device)
         self.world_settled = wp.zeros(m.world_count, dtype=wp.int32, device=m.device)
+        #: the stepping worlds' elements the substep kernels visit (:meth:`set_active`; all by default)
+        self.active = K.ActiveSet(m)
         self.world_frame_substeps = wp.zeros(m.world_count, dtype=wp.int32, device=m.device)
         self._window_residuals = tuple(wp.zeros(m.world_count, dtype=float, device=m.device) for _ in range(3))
         self.unsettled_count = wp.zeros(1, dtype=wp.int32, device=m.device)
@@ -185,7 +187,8 @@ class _Solver:
         self.bones(control)
         K.launch_solve_bone_contacts(self.model, state, self.world_status, self.bone_X, self.bone_X_inv,
                                      self.bone_X_last, self.bones_moved, self.world_contact_count, self.particle_touched,
-                                     self.particle_contact_ref, self.particle_contact_free, self.contact_skip)
+                                     self.particle_contact_ref, self.particle_contact_free, self.contact_skip,
+                                     active=self.active)
 
     def check_divergence(self, state: State) -> None:
         K.launch_eval_divergence(self.model, state, self.substep, self.world_status, self.world_status_step,
@@ -213,7 +216,8 @@ class _Solver:
         """Move the free particles by the share of the frame's predicted displacement the bones made
         in the substep just taken (nothing once the bones have arrived, or without :meth:`set_carry`)."""
         if self.particle_carry is not None:
-            K.launch_apply_carry(self.model, state, self.world_status, self.substep, ramp, self.particle_carry)
+            K.launch_apply_carry(self.model, state, self.world_status, self.substep, ramp, self.particle_carry,
+                                 active=self.active)
 
     def ramp(self, control: Control, ramp: int) -> None:
         """Set ``control``'s alpha for the frame's next substep from the device counter (bones
@@ -248,6 +252,24 @@ class _Solver:
         """Live worlds not settled at the last :meth:`end_window` (the host's one look per block)."""
         return int(self.unsettled_count.numpy()[0])
 
+    def set_active(self, states) -> bool:
+        """Visit only the worlds that are stepping now (status 0) in the substep kernels, the others'
+        particles copied from ``states[0]`` (the current state) into the other states (a substep no
+        longer copies them). Bit for bit the same results; True if the set changed (a block captured
+        for another set must not be replayed)."""
+        m = self.model
+        mask = self.world_status.numpy() == 0
+        leaving = np.flatnonzero(self.active.mask & ~mask)
+        if not self.active.select(mask):
+            return False
+        start = m.particle_world_start
+        for w in leaving:
+            a, n = int(start[w]), int(start[w + 1] - start[w])
+            for other in states[1:]:
+                wp.copy(other.particle_q, states[0].particle_q, a, a, n)
+                wp.copy(other.particle_qd, states[0].particle_qd, a, a, n)
+        return True
+
     def settle_report(self) -> dict:
         """Per world at the last window [m/s]: settled (bool), residual (fibre length change rate),
         residual_surface (surface vertex mean speed), window_speed (any particle's mean speed),
@@ -278,17 +300,19 @@ class _Solver:
 
     def damp(self, state: State, dt: float) -> None:
         """Global viscous damping over ``dt``: v <- v exp(-rate_w dt) with each world's rate."""
-        K.launch_apply_global_damping(self.model, state, self.world_status, self.damping_factor(dt))
+        K.launch_apply_global_damping(self.model, state, self.world_status, self.damping_factor(dt),
+                                      active=self.active)
 
     def _forces(self, state: State, control: Control) -> None:
         """Accumulate spring, anchor and pressure forces into ``state.particle_f``."""
         m = self.model
         state.particle_f.zero_()
-        K.launch_eval_spring_forces(m, state, state.particle_f, self.world_status)
-        K.launch_eval_anchor_forces(m, state, self.world_status, self.bone_X, state.particle_f)
+        act = self.active
+        K.launch_eval_spring_forces(m, state, state.particle_f, self.world_status, active=act)
+        K.launch_eval_anchor_forces(m, state, self.world_status, self.bone_X, state.particle_f, active=act)
         if m.tri_indices.shape[0]:
-            K.launch_eval_world_volume(m, state.particle_q, self.world_volume)
-            K.launch_eval_pressure_forces(m, state, self.world_volume, self.world_status, state.particle_f)
+            K.launch_eval_world_volume(m, state.particle_q, self.world_volume, active=act)
+            K.launch_eval_pressure_forces(m, state, self.world_volume, self.world_status, state.particle_f, active=act)
 
     def status(self) -> list[dict]:
         st = self.world_status.numpy()
@@ -308,7 +332,8 @@ class SolverSemiImplicit(_Solver):
     def step(self, state_in: State, state_out: State, control: Control, dt: float) -> None:
         self.bones(control)
         self._forces(state_in, control)
-        K.launch_integrate_semi_implicit(self.model, state_in, state_out, self.world_status, self.bone_X, dt)
+        K.launch_integrate_semi_implicit(self.model, state_in, state_out, self.world_status, self.bone_X, dt,
+                                         active=self.active)
         self._count()
 
 

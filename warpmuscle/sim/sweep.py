@@ -55,6 +55,8 @@ class SweepSettings:
     approach_step_deg: float = 10.0  #: rest pose -> first frame in steps of at most this
     capture: bool = True  #: replay each window from a captured graph (False: launch it kernel by kernel)
     freeze_settled: bool = True  #: a settled world stops stepping for the rest of its frame (as it would alone)
+    #: the substep kernels visit only the stepping worlds' elements (ActiveSet; bit for bit the same)
+    compact: bool = True
     warm_start: bool = True  #: carry the particles along the kinematic blend of their bones as the bones move
     clearance_max: float = 0.01  #: [m] clearances are measured up to this distance from a bone
     collision: str = "sdf"  #: bone contacts query "sdf" (narrow-band sampled, cached) or "mesh" (exact)
@@ -133,7 +135,7 @@ class SweepLoop:
         self.window = int(settings.check_interval)
         # (substeps per window, dt): the normal window, and the refined one (dt/2, the same window time)
         self._modes = ((self.window, settings.dt), (2 * self.window, 0.5 * settings.dt))
-        self._graphs = [None, None]
+        self._graphs = {}  #: (fine, the active set's sizes) -> captured block
         self.blocks = 0
         for _, dt in self._modes:
             solver.damping_factor(dt)  # made before any capture
@@ -165,11 +167,12 @@ class SweepLoop:
         import warp as wp
 
         if self.settings.capture and self.blocks > 0:
-            if self._graphs[fine] is None:
+            key = (fine, self.solver.active.key)
+            if key not in self._graphs:
                 with wp.ScopedCapture(device=self.model.device) as cap:
                     self._block(fine)
-                self._graphs[fine] = cap.graph
-            wp.capture_launch(self._graphs[fine])
+                self._graphs[key] = cap.graph
+            wp.capture_launch(self._graphs[key])
         else:
             self._block(fine)  # the first block loads the kernels; uncaptured when capture is off
         self.blocks += 1
@@ -183,17 +186,27 @@ class SweepLoop:
         self.control.set_poses(prev, pose)
         sol.begin_frame()
         sol.begin_window(self.s0)
+        states = (self.s0, self.s1)
+        compact = st.compact
+        if compact:
+            sol.set_active(states)  # every live world steps again
         n = 0
         while n < st.max_substeps:
             self.block()
             n += self.window
-            if sol.unsettled() == 0:  # the host's one look per block
+            done = sol.unsettled() == 0  # the host's one look per block
+            if compact:
+                sol.set_active(states)  # the frozen worlds' elements are no longer visited
+            if done:
                 return n, True
         m = 0
         while m < st.refine_substeps:
             self.block(1)
             m += 2 * self.window
-            if sol.unsettled() == 0:
+            done = sol.unsettled() == 0
+            if compact:
+                sol.set_active(states)
+            if done:
                 return n + m, True
         return n + m, False
 
