@@ -469,6 +469,15 @@ def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bon
 # ----------------------------------------------------------------------------- contacts, damping, divergence
 
 
+@wp.func
+def without_inward(v: wp.vec3, n: wp.vec3):
+    """The velocity ``v`` without its component into the surface of outward normal ``n``."""
+    vn = wp.dot(v, n)
+    if vn < 0.0:
+        return v - n * vn
+    return v
+
+
 @wp.kernel
 def solve_bone_contacts(
     active: wp.array(dtype=wp.int32),
@@ -550,6 +559,8 @@ def solve_bone_contacts(
             pushed = int(0)
             for it in range(CONTACT_PASSES):
                 xl = wp.transform_point(bone_X_inv[b], x)
+                n = wp.vec3(0.0, 0.0, 0.0)  # outward normal and new place, in the bone frame
+                xl_new = wp.vec3(0.0, 0.0, 0.0)
                 if vid != wp.uint64(0):
                     g = wp.vec3(0.0, 0.0, 0.0)
                     dv = wp.volume_sample_grad_f(vid, wp.volume_world_to_index(vid, xl), wp.Volume.LINEAR, g)
@@ -558,58 +569,45 @@ def solve_bone_contacts(
                         dmin = wp.min(dmin, dv)
                     if dv >= target * 0.999 or gl < 1.0e-9:
                         break
-                    nv = g / gl
-                    x = wp.transform_point(X, xl + nv * (target - dv))
-                    nwv = wp.transform_vector(X, nv)
-                    vnv = wp.dot(particle_qd_out[i], nwv)
-                    if vnv < 0.0:
-                        particle_qd_out[i] = particle_qd_out[i] - nwv * vnv
+                    n = g / gl
+                    xl_new = xl + n * (target - dv)
+                else:
+                    sign = float(1.0)
+                    face = int(0)
+                    u = float(0.0)
+                    v = float(0.0)
+                    found = bool(False)
+                    if bone_watertight[b] != 0:
+                        qr = wp.mesh_query_point_sign_normal(mid, xl, margin + band)
+                        found = qr.result
+                        sign = qr.sign
+                        face = qr.face
+                        u = qr.u
+                        v = qr.v
+                    else:
+                        qw = wp.mesh_query_point_sign_winding_number(mid, xl, margin + band, 2.0, 0.5)
+                        found = qw.result
+                        sign = qw.sign
+                        face = qw.face
+                        u = qw.u
+                        v = qw.v
+                    if not found:
+                        break
+                    cp = wp.mesh_eval_position(mid, face, u, v)
+                    delta = xl - cp
+                    dist = wp.length(delta)
+                    sd = sign * dist
                     if it == 0 and rnd == 0:
-                        wp.atomic_add(world_contact_count_out, w, 1)
-                    particle_touched_out[i] = 1
-                    touched = 1
-                    pushed = 1
-                    continue
-                sign = float(1.0)
-                face = int(0)
-                u = float(0.0)
-                v = float(0.0)
-                found = bool(False)
-                if bone_watertight[b] != 0:
-                    qr = wp.mesh_query_point_sign_normal(mid, xl, margin + band)
-                    found = qr.result
-                    sign = qr.sign
-                    face = qr.face
-                    u = qr.u
-                    v = qr.v
-                else:
-                    qw = wp.mesh_query_point_sign_winding_number(mid, xl, margin + band, 2.0, 0.5)
-                    found = qw.result
-                    sign = qw.sign
-                    face = qw.face
-                    u = qw.u
-                    v = qw.v
-                if not found:
-                    break
-                cp = wp.mesh_eval_position(mid, face, u, v)
-                delta = xl - cp
-                dist = wp.length(delta)
-                sd = sign * dist
-                if it == 0 and rnd == 0:
-                    dmin = wp.min(dmin, sd)
-                if sd >= target * 0.999:
-                    break
-                n = wp.vec3(0.0, 0.0, 0.0)
-                if dist > 1.0e-9:
-                    n = delta * (sign / dist)
-                else:
-                    n = wp.mesh_eval_face_normal(mid, face)
-                xl_new = cp + n * target
+                        dmin = wp.min(dmin, sd)
+                    if sd >= target * 0.999:
+                        break
+                    if dist > 1.0e-9:
+                        n = delta * (sign / dist)
+                    else:
+                        n = wp.mesh_eval_face_normal(mid, face)
+                    xl_new = cp + n * target
                 x = wp.transform_point(X, xl_new)
-                nw = wp.transform_vector(X, n)
-                vn = wp.dot(particle_qd_out[i], nw)
-                if vn < 0.0:
-                    particle_qd_out[i] = particle_qd_out[i] - nw * vn
+                particle_qd_out[i] = without_inward(particle_qd_out[i], wp.transform_vector(X, n))
                 if it == 0 and rnd == 0:
                     wp.atomic_add(world_contact_count_out, w, 1)
                 particle_touched_out[i] = 1
