@@ -94,8 +94,8 @@ def _run_entries():
                                                                         "window (when given)"),
         Dataset(f"{_MJ}/simulation/peak_speed", ("frame",), "m/s", "fastest particle at the frame's end (when given)"),
         Dataset(f"{_MJ}/simulation/clearance_surface", ("frame",), "m", "deepest signed distance of a surface vertex "
-                                                                       "into a bone, negative inside (an attached vertex is not "
-                                                                       "measured against the bone it is fixed to; when given)"),
+                                                                       "into a bone, negative inside (a vertex fixed or anchored to a "
+                                                                       "bone is not measured against that bone; when given)"),
         Dataset(f"{_MJ}/simulation/clearance_fibres", ("frame",), "m", "the same for the fibre nodes (when given)"),
         Dataset(f"{_MJ}/geometry/fibre_nodes", ("frame", "slice", "fibre", "xyz"), "m",
                 "`run --store-geometry`: every fibre node at every frame (float32, gzip)"),
