@@ -24,6 +24,8 @@ smoothly from ``pose_prev`` to ``pose_next`` (linear position, slerp rotation) b
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import warp as wp
 
@@ -103,15 +105,16 @@ class ActiveSet:
         return tuple(self.count[k] for k in self.KINDS)
 
 
-_FULL: dict = {}
+_FULL: dict = {}  #: id(model) -> (weak reference to the model, its full ActiveSet)
 
 
 def full_set(model) -> ActiveSet:
-    """Every element of ``model`` (cached per model)."""
+    """Every element of ``model`` (cached while the model lives: a sweep grid builds many models)."""
     got = _FULL.get(id(model))
-    if got is None or got[0] is not model:
-        got = (model, ActiveSet(model))
+    if got is None or got[0]() is not model:
+        got = (weakref.ref(model), ActiveSet(model))
         _FULL[id(model)] = got
+        weakref.finalize(model, _FULL.pop, id(model), None)
     return got[1]
 
 

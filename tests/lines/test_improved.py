@@ -57,8 +57,10 @@ def test_merge_gives_the_merged_point_the_nearer_bone_and_the_moment_arm_stays_c
                                                              np.diff(imp.fd_lengths[:, 0])[f - 2])
 
 
-def test_improved_rules_are_symmetric_under_reversing_the_line():
-    """Reversing the line (origin <-> insertion, via points reversed) gives the reversed result."""
+@pytest.mark.parametrize("to_neighbour", [False, True])
+def test_improved_rules_are_symmetric_under_reversing_the_line(to_neighbour):
+    """Reversing the line (origin <-> insertion, via points reversed) gives the reversed result, with
+    the merged point at the pair's midpoint or at the neighbour's place (the improved line's default)."""
     rng = np.random.default_rng(2)
     s = np.linspace(0, 1, 9)[1:-1]
     W = np.stack([-0.1 + 0.2 * s, 0.03 * np.sin(np.pi * s) + rng.normal(scale=0.003, size=7), 0 * s], -1)
@@ -66,8 +68,9 @@ def test_improved_rules_are_symmetric_under_reversing_the_line():
     O, I = np.array([-0.1, 0, 0.0]), np.array([0.1, 0, 0.0])
     start = L.via_point_angles(O, W, I) + rng.normal(scale=4 * DEG, size=7)
     near = lambda p: (np.asarray(p)[:, 0] > 0).astype(int)
-    a = L.apply_improved_rules(W, near(W), start, O, I, 3 * DEG, near)
-    b = L.apply_improved_rules(W[::-1], near(W[::-1]), start[::-1], I, O, 3 * DEG, near)
+    a = L.apply_improved_rules(W, near(W), start, O, I, 3 * DEG, near, merge_to_neighbour=to_neighbour)
+    b = L.apply_improved_rules(W[::-1], near(W[::-1]), start[::-1], I, O, 3 * DEG, near,
+                               merge_to_neighbour=to_neighbour)
     assert a["merges"] >= 1 and a["splits"] >= 1
     np.testing.assert_allclose(a["world"], b["world"][::-1], atol=1e-15)
     np.testing.assert_array_equal(a["body"], b["body"][::-1])

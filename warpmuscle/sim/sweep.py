@@ -187,28 +187,21 @@ class SweepLoop:
         sol.begin_frame()
         sol.begin_window(self.s0)
         states = (self.s0, self.s1)
-        compact = st.compact
-        if compact:
+        if st.compact:
             sol.set_active(states)  # every live world steps again
         n = 0
-        while n < st.max_substeps:
-            self.block()
-            n += self.window
-            done = sol.unsettled() == 0  # the host's one look per block
-            if compact:
-                sol.set_active(states)  # the frozen worlds' elements are no longer visited
-            if done:
-                return n, True
-        m = 0
-        while m < st.refine_substeps:
-            self.block(1)
-            m += 2 * self.window
-            done = sol.unsettled() == 0
-            if compact:
-                sol.set_active(states)
-            if done:
-                return n + m, True
-        return n + m, False
+        # the normal windows up to max_substeps, then the refined ones (dt/2) up to refine_substeps more
+        for fine, extra in ((0, st.max_substeps), (1, st.refine_substeps)):
+            budget = n + extra
+            while n < budget:
+                self.block(fine)
+                n += self._modes[fine][0]
+                done = sol.unsettled() == 0  # the host's one look per block
+                if st.compact:
+                    sol.set_active(states)  # the frozen worlds' elements are no longer visited
+                if done:
+                    return n, True
+        return n, False
 
 
 def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = SweepSettings(), *,
