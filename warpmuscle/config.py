@@ -110,6 +110,7 @@ _CHECKS = {
     "sim.gravity": (lambda v: len(v) == 3, "must be 3 numbers"),
     "sim.model": (_model_ok,
                   "must be path, kinematic, surface, full or auto[:tolerance_cm], or 'muscle=rung, ..., default'"),
+    "sim.network_scaling": (lambda v: v in ("continuum", "particle"), "must be 'continuum' or 'particle'"),
     "sweep.integrator": (lambda v: v in ("semi_implicit", "xpbd"), "must be 'semi_implicit' or 'xpbd'"),
     "sweep.dt": (_pos, "must be positive"),
     "sweep.min_substeps": (lambda v: v >= 1, "must be >= 1"),

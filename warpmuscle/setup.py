@@ -182,6 +182,7 @@ def build_scene_model(bones, worlds: list, device=None, collision: str = "mesh",
         b.add_world(WorldSpec(name=label or setup.name, vertices=mesh.vertices, faces=mesh.faces, attachments=att,
                               params=params, fibres=fibres, fibre_nodes=nodes,
                               contact_bones=[index[n] for n in setup.reachable_bones], holds=holds,
+                              reference_counts=(int(setup.params.n_fibres), int(setup.params.n_slices)),
                               spring_damping_ratio=fibres.network.c_s if fibres is not None else 0.05,
                               node_damping_ratio=fibres.network.c_d if fibres is not None else 3e-5))
     return b.finalize(device), [bone.name for bone in bones]

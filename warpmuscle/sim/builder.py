@@ -37,6 +37,9 @@ class WorldSpec:
     particle_mass: float | None = None  #: override: every particle this mass [kg] (tests)
     holds: list = field(default_factory=list)  #: [(vertex ids, bone, (R, t))] soft zero-length anchors to bones
     fibre_nodes: np.ndarray | None = None  #: (S * F, 3) rest positions replacing the network's nodes (e.g. moved out of bones)
+    #: (n_fibres, n_slices) at which the network's coefficients hold as given (the muscle's own
+    #: preprocessing parameters); None: the network's own counts. Used by ``network_scaling = "continuum"``
+    reference_counts: tuple | None = None
 
 
 def _bending_pairs(faces: np.ndarray) -> np.ndarray:
@@ -259,7 +262,10 @@ class ModelBuilder:
             fibre[:n_net] = kind[:n_net] == 2
             rest = np.where(fibre, rest * (1.0 - p.fibre_pretension), rest)
         # stiffness per unit coefficient [N/m]: mass-normalised (Bullet-like) or absolute
-        scale = float(mass[0] * p.stiffness_frequency ** 2) if p.stiffness_frequency else float(p.stiffness_scale)
+        factor, n_ref = network_scaling(p.network_scaling, w, kind, N)
+        m_ref = mass[0] if n_ref == N else mass[0] * N / n_ref  # the particle mass at the reference counts
+        scale = float(m_ref * p.stiffness_frequency ** 2) if p.stiffness_frequency else float(p.stiffness_scale)
+        stiff = stiff * factor
         # damping: a fraction of each spring's critical damping 2 sqrt(k m_eff), m_eff = m/2
         k_n = stiff * scale
         damping = w.spring_damping_ratio * 2.0 * np.sqrt(k_n * mass[0] / 2.0)
@@ -315,6 +321,44 @@ class ModelBuilder:
             "anchor_stiffness": np.full(len(anchor_p), p.anchor_stiffness * scale),
             "node_damping": w.node_damping_ratio * 2.0 * np.sqrt(scale * mass[0]), "scale": scale,
         }
+
+
+def network_scaling(mode: str, w: WorldSpec, kind: np.ndarray, n_particles: int) -> tuple[np.ndarray, int]:
+    """Per-spring factor on the coefficients and the particle count at the reference counts.
+
+    ``"particle"``: factor 1 and the actual count (each spring ``c m omega0^2``). ``"continuum"``:
+    with F fibres, S slices and reference counts (F0, S0) (:attr:`WorldSpec.reference_counts`), a
+    fibre's S - 1 springs in series and the F fibres in parallel keep the bundle's axial stiffness
+    (and its pretension force) of the reference: fibre springs x (S - 1) F0 / ((S0 - 1) F); the slice
+    springs, S parallel layers of a two-dimensional network, x S0 / S; the mesh springs, which tie the
+    template's outer layer (n0 nodes per slice at F0 fibres, n at F) to the surface, x S0 n0 / (S n),
+    so their total stays. The unit m omega0^2 is taken at the
+    reference particle count, so the surface keeps its stiffness too. At the reference counts the
+    factors are 1: the same model as ``"particle"``."""
+    one = np.ones(len(kind))
+    if mode == "particle" or w.fibres is None:
+        return one, n_particles
+    if mode != "continuum":
+        raise ParameterError(f"world '{w.name}': network_scaling must be 'continuum' or 'particle', got {mode!r}")
+    net = w.fibres.network
+    F, S = int(net.n_fibres), int(net.n_slices)
+    F0, S0 = (F, S) if w.reference_counts is None else (int(w.reference_counts[0]), int(w.reference_counts[1]))
+    if (F0, S0) == (F, S):
+        return one, n_particles
+    if F0 < 1 or S0 < 2:
+        raise ParameterError(f"world '{w.name}': reference counts need >= 1 fibre and >= 2 slices, got {F0} x {S0}")
+    factor = one.copy()
+    factor[kind == 2] = (S - 1) * F0 / ((S0 - 1) * F)
+    factor[kind == 3] = S0 / S
+    # the mesh springs tie the template's outer layer to the surface: their total is kept
+    outer = int(np.sum(np.asarray(net.node_depth) == 0))
+    outer0 = outer
+    if F0 != F:
+        from ..preprocess.templates import make_template
+
+        outer0 = int(np.sum(np.asarray(make_template(w.fibres.params.template, F0).depth()) == 0))
+    factor[kind == 4] = (S0 * outer0) / (S * outer)
+    return factor, n_particles - F * S + F0 * S0
 
 
 def volume_frequency(K: float, q0: np.ndarray, faces: np.ndarray, mass: np.ndarray, inv_mass: np.ndarray,

@@ -52,6 +52,12 @@ class SimParams:
     fibre_pretension: float = 0.3  #: fibre springs rest at (1 - this) x their preprocessed length (resting tension)
     dt_scale: float = 1.0  #: this world steps with dt x dt_scale (semi-implicit; stability studies)
     max_speed: float = 100.0  #: a world faster than this is flagged diverged [m/s]
+    #: how a network spring's coefficient becomes N/m as the fibre and slice counts change:
+    #: "continuum" (default) keeps the network's stiffness per fibre cross-section and per unit length
+    #: (a fibre's springs in series, the fibres in parallel; docs/simulator.md), equal to "particle"
+    #: at the muscle's own fibre and slice counts; "particle": every spring c m omega0^2 with the
+    #: actual particle mass m (the network stiffens or softens with the discretisation; issue 11)
+    network_scaling: str = "continuum"
     model: str = "full"  #: fibre model rung: path | kinematic | surface | full | auto[:tol_cm], or "muscle=rung, ..." (docs/ladder.md)
 
     def replace(self, **kw) -> "SimParams":

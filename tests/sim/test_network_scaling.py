@@ -1,0 +1,101 @@
+"""The fibre network's stiffness does not change with its discretisation (issue 11 item 2).
+
+``SimParams.network_scaling = "continuum"`` keeps the bundle's axial stiffness, its pretension force,
+the slices' and the mesh springs' totals and the surface's springs of the reference counts whatever
+the fibre and slice counts; ``"particle"`` (every spring c m omega0^2 with the actual particle mass)
+does not, which is what made `bench accuracy` find no fibre or slice count converged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import warpmuscle as wm
+import warpmuscle.kernels  # noqa: F401  (quiet Warp)
+from warpmuscle.errors import ParameterError
+from warpmuscle.examples import EXAMPLE_ATTACHMENTS as A
+from warpmuscle.preprocess import PreprocessParams, select_vertices
+from warpmuscle.sim import ModelBuilder, SimParams, WorldSpec
+
+REF = (36, 12)
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    return wm.example_muscle(16, 24)
+
+
+def _fibres(mesh, F, S):
+    # one stiffness for every depth, so the reference's coefficients are exactly comparable
+    p = PreprocessParams(n_fibres=F, n_slices=S, c_min=1.0, c_max=1.0)
+    return wm.preprocess(mesh, A["origin"], A["insertion"], p)
+
+
+def _model(mesh, fib, scaling, ref=REF):
+    b = ModelBuilder()
+    top, bottom = b.add_bone("top", None, None), b.add_bone("bottom", None, None)
+    ident = (np.eye(3), np.zeros(3))
+    att = [(select_vertices(mesh, A["origin"]), top, ident), (select_vertices(mesh, A["insertion"]), bottom, ident)]
+    b.add_world(WorldSpec("m", mesh.vertices, mesh.faces, attachments=att, fibres=fib,
+                          params=SimParams(network_scaling=scaling), reference_counts=ref))
+    return b.finalize("cpu")
+
+
+def _totals(model, fib):
+    """Bundle axial stiffness (fibres in parallel, each fibre's springs in series) [N/m], the
+    pretension force of all fibres per metre of fibre [N/m], and the slice, mesh and surface
+    springs' summed stiffness per slice / in all / per edge [N/m]."""
+    k = model.spring_stiffness.numpy().astype(float)
+    kind = model.spring_kind
+    rest = model.spring_rest.numpy().astype(float)
+    ij = model.spring_indices.numpy()
+    q0 = model.particle_q0.numpy().astype(float)
+    length = np.linalg.norm(q0[ij[:, 1]] - q0[ij[:, 0]], axis=1)
+    F, S = fib.n_fibres, fib.n_slices
+    kf = k[kind == 2].reshape(S - 1, F)
+    bundle = float(np.sum(1.0 / np.sum(1.0 / kf, axis=0)))
+    # the fibres' summed pretension force, averaged over the slice gaps, per metre of mean fibre length
+    tension = (k[kind == 2] * (length[kind == 2] - rest[kind == 2])).reshape(S - 1, F).sum(axis=1).mean()
+    fibre_length = length[kind == 2].reshape(S - 1, F).sum(axis=0).mean()
+    return {"bundle": bundle, "tension_per_length": float(tension / fibre_length),
+            "slice_per_slice": float(k[kind == 3].sum() / S), "mesh": float(k[kind == 4].sum()),
+            "surface_edge": float(np.mean(k[kind == 0]))}
+
+
+def test_at_the_reference_counts_both_scalings_are_the_same_model(mesh):
+    fib = _fibres(mesh, *REF)
+    a, b = _model(mesh, fib, "continuum"), _model(mesh, fib, "particle")
+    for name in ("spring_stiffness", "spring_damping", "anchor_stiffness", "spring_rest"):
+        np.testing.assert_array_equal(getattr(a, name).numpy(), getattr(b, name).numpy(), err_msg=name)
+
+
+@pytest.mark.parametrize("counts", [(16, 6), (100, 24)])
+def test_continuum_network_keeps_the_reference_stiffness_at_other_counts(mesh, counts):
+    ref = _totals(_model(mesh, _fibres(mesh, *REF), "continuum"), _fibres(mesh, *REF))
+    fib = _fibres(mesh, *counts)
+    cont = _totals(_model(mesh, fib, "continuum"), fib)
+    part = _totals(_model(mesh, fib, "particle"), fib)
+    # the bundle and its pretension: exact (series and parallel sums; float32 storage)
+    assert cont["bundle"] == pytest.approx(ref["bundle"], rel=1e-6)
+    assert cont["tension_per_length"] == pytest.approx(ref["tension_per_length"], rel=1e-5)
+    assert cont["mesh"] == pytest.approx(ref["mesh"], rel=1e-6)
+    assert cont["surface_edge"] == pytest.approx(ref["surface_edge"], rel=1e-6)
+    # slices: a two-dimensional network per slice whose total grows with its edge count (about
+    # 2.6 per fibre); per unit of muscle length it is the reference's S0 / S share
+    assert cont["slice_per_slice"] * fib.n_slices / REF[1] == pytest.approx(
+        ref["slice_per_slice"] * len(_edges(fib)) / len(_edges(_fibres(mesh, *REF))), rel=1e-6)
+    # the particle scaling, by contrast, changes the bundle by the discretisation (what the
+    # convergence study measured): by more than 30% at both counts
+    assert max(part["bundle"] / ref["bundle"], ref["bundle"] / part["bundle"]) > 1.3
+
+
+def _edges(fib):
+    from warpmuscle.preprocess.templates import make_template
+
+    return make_template(fib.params.template, fib.n_fibres).slice_edges()
+
+
+def test_an_unknown_scaling_is_refused_by_name(mesh):
+    with pytest.raises(ParameterError, match="network_scaling"):
+        _model(mesh, _fibres(mesh, 16, 6), "per_spring")
