@@ -53,6 +53,21 @@ def with_bones(sc, m, mf):
     return L.MuscleFrames(**kw)
 
 
+def jumps_beyond_fibres(a, T) -> dict:
+    """Largest frame-to-frame jump [cm] beyond the fibres' own raw finite differences
+    (``max_jump_beyond_fibres_cm`` of the metrics rows) of the improved adaptive line (fd and fixed
+    topology) and of the fibre-centroid line; and the jump of the fibres' raw mean against their
+    smoothed reference (how much the ground truth itself scatters from frame to frame)."""
+    rows = {(r["line"], r["method"]): r for r in a.table()}
+    name = L.adaptive_line_name(T)
+    ma = a.moment_arms["fibres"]
+    raw = L.line_metrics(np.asarray(ma["fd"]).mean(axis=1), ma["fd_poly"])
+    return {"fd_beyond_fibres": rows[(name, "fd")]["max_jump_beyond_fibres_cm"],
+            "fixed_topology_beyond_fibres": rows[(name, "fixed_topology")]["max_jump_beyond_fibres_cm"],
+            "centroid_beyond_fibres": rows[("fibre_centroid", "fd")]["max_jump_beyond_fibres_cm"],
+            "fibres_raw_excess": 100 * raw["max_jump_excess"]}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scene", default="lower_limb")
@@ -74,6 +89,7 @@ def main():
                 "bones only (no re-projection)": L.AdaptiveSettings(reproject=False)}
     rows = {v: [] for v in variants}
     lines_s = {v: 0.0 for v in variants}
+    beyond = {}  # (muscle, joint): jumps beyond the fibres' own frame-to-frame change
     frames = {k: with_bones(sc, k[0], mf) for k, mf in frames.items()}
     for (m, sw), mf in frames.items():
         kin = kinematics_for(sc, sw)
@@ -82,6 +98,8 @@ def main():
             a = L.analyse_muscle(kin, mf, adaptive=settings)
             lines_s[v] += time.perf_counter() - t
             rows[v] += a.table()
+            if v == "default":
+                beyond[(m, kin.joint)] = jumps_beyond_fibres(a, args.threshold)
     T = args.threshold
     print(f"# scene {args.scene}: {len(frames)} muscle-joint pairs; simulation {sim_s:.1f} s; "
           f"lines (all lines, 12 thresholds x 2 adaptive lines, 3 methods) {lines_s['default']:.1f} s\n")
@@ -109,7 +127,13 @@ def main():
             d = jr.setdefault((r["muscle"], r["joint"]), {"muscle": r["muscle"], "joint": r["joint"]})
             d[f"{r['method']}_jump"] = r["max_jump_cm"]
             d[f"{r['method']}_excess"] = r["max_jump_excess_cm"]
+    for key, d in jr.items():
+        d.update(beyond.get(key, {}))
     print(L.format_markdown(list(jr.values()), digits=2))
+    print("\n(beyond_fibres: largest frame-to-frame change of the line's moment arm minus the fibres' mean "
+          "finite-difference moment arm, i.e. beyond the fibres' own change, frame by frame; fibres_raw: "
+          "the same of the fibres' raw mean against their smoothed reference; centroid: the fibre-centroid "
+          "line's, which has no topology)")
     # the cost of thresholds, on one muscle
     (m, sw), mf = next(iter(frames.items()))
     kin = kinematics_for(sc, sw)

@@ -92,6 +92,14 @@ def test_metrics_on_synthetic_data():
     np.testing.assert_allclose(m["max_jump"], np.abs(np.diff(line)).max(), rtol=1e-12)
     np.testing.assert_allclose(m["max_jump"], (0.004 - 0.001) + (base[3] - base[2]), rtol=1e-12)
     np.testing.assert_allclose(m["max_jump_excess"], 0.004 - 0.001, rtol=1e-12)  # the error's own jump, no slope
+    assert np.isnan(m["max_jump_beyond_fibres"])  # no raw fibre moment arms given
+    # beyond the fibres' own raw change: scatter of the raw fibres that the line shares is no jump
+    scatter = np.array([0.0, 0.002] * 5)
+    m = L.line_metrics(base + scatter, fibres, raw_fibre_moment_arms=fibres + scatter[:, None])
+    assert m["max_jump_excess"] == pytest.approx(0.002, rel=1e-9)
+    assert m["max_jump_beyond_fibres"] == pytest.approx(0.0, abs=1e-15)
+    m = L.line_metrics(line, fibres, raw_fibre_moment_arms=fibres + scatter[:, None])
+    np.testing.assert_allclose(m["max_jump_beyond_fibres"], np.abs(np.diff(err - scatter)).max(), rtol=1e-12)
     # constant error: rms = offset, std = 0
     m = L.line_metrics(base + 0.003, fibres)
     np.testing.assert_allclose([m["rms"], m["std"], m["in_range"]], [0.003, 0.0, 0.0], atol=1e-15)
