@@ -75,7 +75,8 @@ def test_the_warm_start_predicts_from_the_rest_state_and_saves_substeps():
     positions and keeps attached vertices on their bones; carried along it, the gracilis's hip sweep
     settles in fewer substeps and its fibre mean moment arm stays within 0.1 cm of the cold start's
     (the equilibrium is the simulation's; measured here at 20 deg steps 0.065 cm, on the full default
-    study at most 0.066 cm, both within what a 10x tighter settle tolerance moves)."""
+    study at most 0.066 cm, both within what a 10x tighter settle tolerance moves); so does the
+    secant step on top of it (``warm_start_secant``)."""
     from warpmuscle.ladder import predicted_positions
     from warpmuscle.simulate import sweep_approach
 
@@ -100,12 +101,17 @@ def test_the_warm_start_predicts_from_the_rest_state_and_saves_substeps():
     frames = poses_array(s.skeleton.poses(s.sweep_q("hip_flexion", angles)), order)
     approach = poses_array(s.skeleton.poses(s.sweep_q("hip_flexion", app)), order)
     out = {}
-    for warm in (False, True):
-        r = run_sweep(model, frames, SweepSettings(), approach_poses=approach, angles=angles,
-                      predicted=pred if warm else None)
+    for warm, secant in ((False, 0.0), (True, 0.0), ("secant", 1.0)):
+        r = run_sweep(model, frames, SweepSettings(warm_start_secant=secant), approach_poses=approach,
+                      angles=angles, predicted=pred if warm else None)
         nv = int(model.surface_count[0])
         q = r.particle_q[:, nv:nv + res.n_slices * res.n_fibres].reshape(len(angles), res.n_slices, res.n_fibres, 3)
         L = np.linalg.norm(np.diff(q, axis=1), axis=3).sum(axis=1).mean(axis=1)
         out[warm] = (r, np.gradient(L, angles))
     assert out[True][0].world_steps.sum() < out[False][0].world_steps.sum()
     assert np.sqrt(np.mean((out[True][1] - out[False][1]) ** 2)) < 1e-3
+    # the secant step (each frame starts where the last two frames point) saves more substeps from
+    # the third frame on, and lands within the same 0.1 cm
+    assert out["secant"][0].world_steps[2:].sum() < out[True][0].world_steps[2:].sum()
+    np.testing.assert_array_equal(out["secant"][0].particle_q[:2], out[True][0].particle_q[:2])
+    assert np.sqrt(np.mean((out["secant"][1] - out[False][1]) ** 2)) < 1e-3

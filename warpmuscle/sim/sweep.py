@@ -58,6 +58,10 @@ class SweepSettings:
     #: the substep kernels visit only the stepping worlds' elements (ActiveSet; bit for bit the same)
     compact: bool = True
     warm_start: bool = True  #: carry the particles along the kinematic blend of their bones as the bones move
+    #: also carry on this fraction of the last frame's change of the simulation's departure from that
+    #: blend (1: a secant step, each frame starts where the last two frames point; 0: off), from the
+    #: sweep's third frame on
+    warm_start_secant: float = 0.0
     clearance_max: float = 0.01  #: [m] clearances are measured up to this distance from a bone
     collision: str = "sdf"  #: bone contacts query "sdf" (narrow-band sampled, cached) or "mesh" (exact)
     sdf_voxel: float = 5.0e-4  #: [m] voxel of the bones' narrow-band SDFs
@@ -236,9 +240,14 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
     if predicted is not None and len(predicted) != len(seq):
         raise ParameterError(f"predicted positions for {len(predicted)} poses, the sweep has {len(seq)}")
     prev = seq[0]
+    departure = []  # the last two sweep frames' (settled positions - predicted) [m]
     for k, pose in enumerate(seq):
         if predicted is not None:
-            solver.set_carry(predicted[k] - predicted[k - 1] if k > 0 else None)
+            carry = predicted[k] - predicted[k - 1] if k > 0 else None
+            if settings.warm_start_secant and len(departure) == 2 and carry is not None:
+                # (a diverged world's NaNs: no carry)
+                carry = carry + settings.warm_start_secant * np.nan_to_num(departure[1] - departure[0])
+            solver.set_carry(carry)
         n, _ = loop.frame(prev, pose)
         s0 = loop.s0
         solver.collide(s0, loop.control)
@@ -247,6 +256,8 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
         if f >= 0:
             rep = solver.settle_report()
             q_out[f] = s0.particle_q.numpy()
+            if predicted is not None and settings.warm_start_secant:
+                departure = (departure + [q_out[f].astype(np.float64) - predicted[k]])[-2:]
             steps[f] = n
             world_steps[f] = rep["substeps"]
             settled[f] = rep["settled"] & solver.alive()
