@@ -86,7 +86,8 @@ def main():
     variants = {"default": L.AdaptiveSettings(),
                 "straight limit 5 deg (thesis)": L.AdaptiveSettings(straight_within_threshold=False),
                 "merge at the midpoint (thesis)": L.AdaptiveSettings(merge_to_neighbour=False),
-                "bones only (no re-projection)": L.AdaptiveSettings(reproject=False)}
+                "bones only (no re-projection)": L.AdaptiveSettings(reproject=False),
+                "re-projection along the slices": L.AdaptiveSettings(reproject_along="slices")}
     rows = {v: [] for v in variants}
     lines_s = {v: 0.0 for v in variants}
     beyond = {}  # (muscle, joint): jumps beyond the fibres' own frame-to-frame change

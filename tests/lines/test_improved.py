@@ -117,6 +117,55 @@ def test_reprojection_keeps_via_points_on_the_centroid_line_with_their_bones():
     assert ln.info["reprojected"]
 
 
+def test_slice_parameters_put_a_point_between_the_same_two_points_of_a_moved_line():
+    """closest_parameters / points_at_parameters: a point found on a polyline keeps its place between
+    the same two vertices when the polyline moves (the "slices" re-projection), where the nearest
+    point of the moved line would slide along it."""
+    from warpmuscle.lines.geometry import closest_parameters, closest_points_on_polyline, points_at_parameters
+
+    line = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
+    q = np.array([[0.25, 0.1, 0], [1.5, -0.2, 0], [2.9, 0, 0]])
+    u = closest_parameters(line, q)
+    np.testing.assert_allclose(u, [0.25, 1.5, 2.9])
+    bent = line.copy()
+    bent[2] = [2.0, 1.0, 0.0]  # the third vertex lifted
+    p = points_at_parameters(bent, u)
+    np.testing.assert_allclose(p[1], 0.5 * (bent[1] + bent[2]))  # half way between vertices 1 and 2
+    assert np.linalg.norm(closest_points_on_polyline(bent, points_at_parameters(line, u))[1] - p[1]) > 0.1
+    # order is kept (running maximum) and the ends are clamped
+    np.testing.assert_allclose(closest_parameters(line, np.array([[2.0, 0, 0], [1.0, 0, 0]])), [2.0, 2.0])
+    np.testing.assert_allclose(points_at_parameters(line, [-1.0, 5.0]), line[[0, -1]])
+
+
+def test_slices_reprojection_follows_the_line_and_stays_on_it():
+    """reproject_along = "slices": every via point lies on each frame's fibre-centroid line too, and
+    an unknown choice is refused by name."""
+    ang = np.arange(0.0, 30.01, 2.0) * DEG
+    kin = hinge_kin(ang)
+    s = np.linspace(0, 1, 9)
+    m = bony_muscle(kin, np.stack([-0.1 + 0.2 * s, 0.02 + 0.02 * np.sin(np.pi * s), 0 * s], -1))
+    # the belly bulges and slides towards the arm as the joint turns (not rigid with either bone)
+    f = np.linspace(0, 1, kin.frames)[:, None, None]
+    bulge = np.sin(np.pi * s)[None, :, None] * f
+    m.fibre_nodes = m.fibre_nodes + (bulge * np.array([0.01, 0.008, 0.0]))[:, :, None, :]
+    res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,), reproject_along="slices"))
+    ln = res.lines["adaptive_4deg"]
+    from warpmuscle.lines.geometry import distance_to_polyline
+
+    for f in range(kin.frames):
+        n = res.via_point_count[0, f]
+        line = np.concatenate([m.origin_centroid[f][None], m.fibre_nodes[f].mean(axis=1)[1:-1],
+                               m.insertion_centroid[f][None]])
+        assert distance_to_polyline(line, ln.carriers[f, 0, 1:n + 1]).max() < 1e-12
+    # ...and is not the nearest-point re-projection: the points ride with the line's vertices
+    near = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,))).lines["adaptive_4deg"]
+    assert not np.allclose(near.carriers, ln.carriers, equal_nan=True)
+    from warpmuscle.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="reproject_along"):
+        L.AdaptiveSettings(reproject_along="closest")
+
+
 def test_improved_line_needs_bones():
     """Without MuscleFrames.bones the improved line is skipped by the analysis and refused when asked."""
     import pytest

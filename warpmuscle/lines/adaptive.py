@@ -57,6 +57,11 @@ class AdaptiveSettings:
         fibre-centroid line (keeping its bone and its place in the topology), and put new via points
         on it. Default True: on the default scene it meets the goal of issue 12 on 11 of 15
         muscle-joint pairs at 1 deg, against none without it (docs/action_lines.md).
+    reproject_along : str
+        How a re-projected via point finds its place on the next frame's fibre-centroid line:
+        ``"nearest"`` (default): the nearest point to where its bone carried it; ``"slices"``: the same
+        place between the same two fibre-centroid points (slice centroids) as on the last frame, so
+        it moves with the muscle, not along the line (measured both ways in docs/action_lines.md).
     from_rest : bool
         Start at the rest pose (the via points are the rest fibre-centroid points) and run the merge
         rule through the approach from the rest angle to the first frame's angle in steps of at most
@@ -90,6 +95,7 @@ class AdaptiveSettings:
     adapt_first_frame: bool = False
     merge_restores_split: bool = False
     reproject: bool = True
+    reproject_along: str = "nearest"
     from_rest: bool = True
     approach_step_deg: float = 1.0
     substep: bool = False
@@ -99,6 +105,8 @@ class AdaptiveSettings:
     def __post_init__(self):
         if len(self.thresholds_deg) == 0 or min(self.thresholds_deg) <= 0:
             raise ParameterError("thresholds_deg must be a non-empty list of positive angles [deg]")
+        if self.reproject_along not in ("nearest", "slices"):
+            raise ParameterError(f"reproject_along must be 'nearest' or 'slices', got {self.reproject_along!r}")
         if not 0 <= self.merge_below_deg < self.merge_above_deg <= 180:
             raise ParameterError("need 0 <= merge_below_deg < merge_above_deg <= 180")
         if self.max_via_points < 1 or self.max_ops_per_frame < 1:

@@ -101,6 +101,33 @@ def points_at_fractions(path, fractions) -> np.ndarray:
     return np.stack([np.interp(f, s, path[:, i]) for i in range(3)], axis=-1)
 
 
+def closest_parameters(path, q, ordered: bool = True) -> np.ndarray:
+    """Vertex parameter (k,) of the point of polyline ``path`` (P, 3) nearest each ``q`` (k, 3):
+    ``j + w`` for the point ``w`` of the way from vertex ``j`` to ``j + 1``; ``ordered``: a running
+    maximum, so the sequence never turns back along the path (as :func:`project_in_order`)."""
+    path = np.asarray(path, float)
+    q = np.asarray(q, float).reshape(-1, 3)
+    if len(q) == 0:
+        return np.zeros(0)
+    a, b = path[:-1], path[1:]
+    d = b - a
+    dd = np.maximum((d * d).sum(-1), _EPS)
+    w = np.clip(((q[:, None, :] - a) * d).sum(-1) / dd, 0.0, 1.0)  # (k, P-1)
+    j = np.linalg.norm(q[:, None, :] - (a + w[..., None] * d), axis=-1).argmin(axis=1)
+    u = j + w[np.arange(len(q)), j]
+    return np.maximum.accumulate(u) if ordered else u
+
+
+def points_at_parameters(path, u) -> np.ndarray:
+    """Points (k, 3) of polyline ``path`` (P, 3) at vertex parameters ``u`` (k,) (see
+    :func:`closest_parameters`): the same place between the same two vertices on any pose of it."""
+    path = np.asarray(path, float)
+    u = np.clip(np.asarray(u, float), 0.0, len(path) - 1.0)
+    j = np.minimum(np.floor(u).astype(int), len(path) - 2)
+    w = (u - j)[:, None]
+    return path[j] * (1.0 - w) + path[j + 1] * w
+
+
 def project_in_order(path, q) -> np.ndarray:
     """Project an ordered point sequence ``q`` (k, 3) onto polyline ``path`` (P, 3), keeping its order.
 

@@ -45,7 +45,8 @@ from ..errors import ParameterError
 from .adaptive import AdaptiveResult, AdaptiveSettings, padded_carriers, via_point_angles
 from .constants import adaptive_line_name
 from .curves import ActionLine
-from .geometry import closest_points_on_polyline, polyline_lengths, project_in_order
+from .geometry import (closest_parameters, closest_points_on_polyline, points_at_parameters, polyline_lengths,
+                       project_in_order)
 from .inputs import Kinematics, MuscleFrames
 
 __all__ = ["apply_improved_rules", "adaptive_lines"]
@@ -258,11 +259,14 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
         W = np.einsum("nij,nj->ni", R[bod, k], loc) + t[bod, k]
         project = None
         parts = np.split(W, np.cumsum(sizes)[:-1])
+        line = None
         if settings.reproject and f >= 0:
             line = np.concatenate([O[k][None], centroid[f, 1:-1], I[k][None]])
             project = lambda q, line=line: closest_points_on_polyline(line, q)
             if tot:
-                parts = [project_in_order(line, w) for w in parts]
+                along = settings.reproject_along == "slices"
+                parts = [points_at_parameters(line, s["u"]) if along and s.get("u") is not None and len(s["u"]) == len(w)
+                         else project_in_order(line, w) for s, w in zip(st, parts)]
                 W = np.concatenate(parts)
                 loc = np.einsum("nji,nj->ni", R[bod, k], W - t[bod, k])
         lparts = np.split(loc, np.cumsum(sizes)[:-1])
@@ -301,6 +305,9 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
                     s["frozen"], blown[j] = True, True
                     if blow_frame[j] < 0:
                         blow_frame[j] = max(f, 0)
+        if line is not None and settings.reproject_along == "slices":
+            for s in st:  # each point's place between two slice centroids, for the next frame
+                s["u"] = closest_parameters(line, s["world"])
         if f >= 0:
             for j, s in enumerate(st):
                 count[j, f] = len(s["world"])
