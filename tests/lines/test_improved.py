@@ -99,22 +99,30 @@ def test_rules_run_through_the_approach_from_rest():
     assert late.merges[0, 0] == 0 and late.merges[0, 1] >= 3
 
 
-def test_reprojection_keeps_via_points_on_the_centroid_line_with_their_bones():
-    """With reproject=True every via point, new ones included, lies on that frame's fibre-centroid line."""
-    ang = np.arange(0.0, 30.01, 2.0) * DEG
-    kin = hinge_kin(ang)
+def _hinged_arch():
+    """A hinge swept 0..30 deg and an arched muscle across it, (kin, muscle, slice parameter s)."""
+    kin = hinge_kin(np.arange(0.0, 30.01, 2.0) * DEG)
     s = np.linspace(0, 1, 9)
-    m = bony_muscle(kin, np.stack([-0.1 + 0.2 * s, 0.02 + 0.02 * np.sin(np.pi * s), 0 * s], -1))
-    res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,), reproject=True))
-    ln = res.lines["adaptive_4deg"]
+    return kin, bony_muscle(kin, np.stack([-0.1 + 0.2 * s, 0.02 + 0.02 * np.sin(np.pi * s), 0 * s], -1)), s
+
+
+def _assert_via_points_on_the_centroid_line(kin, m, res, name="adaptive_4deg"):
     from warpmuscle.lines.geometry import distance_to_polyline
 
+    ln = res.lines[name]
     for f in range(kin.frames):
         n = res.via_point_count[0, f]
         line = np.concatenate([m.origin_centroid[f][None], m.fibre_nodes[f].mean(axis=1)[1:-1],
                                m.insertion_centroid[f][None]])
         assert distance_to_polyline(line, ln.carriers[f, 0, 1:n + 1]).max() < 1e-12
-    assert ln.info["reprojected"]
+    return ln
+
+
+def test_reprojection_keeps_via_points_on_the_centroid_line_with_their_bones():
+    """With reproject=True every via point, new ones included, lies on that frame's fibre-centroid line."""
+    kin, m, _ = _hinged_arch()
+    res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,), reproject=True))
+    assert _assert_via_points_on_the_centroid_line(kin, m, res).info["reprojected"]
 
 
 def test_slice_parameters_put_a_point_between_the_same_two_points_of_a_moved_line():
@@ -140,23 +148,13 @@ def test_slice_parameters_put_a_point_between_the_same_two_points_of_a_moved_lin
 def test_slices_reprojection_follows_the_line_and_stays_on_it():
     """reproject_along = "slices": every via point lies on each frame's fibre-centroid line too, and
     an unknown choice is refused by name."""
-    ang = np.arange(0.0, 30.01, 2.0) * DEG
-    kin = hinge_kin(ang)
-    s = np.linspace(0, 1, 9)
-    m = bony_muscle(kin, np.stack([-0.1 + 0.2 * s, 0.02 + 0.02 * np.sin(np.pi * s), 0 * s], -1))
+    kin, m, s = _hinged_arch()
     # the belly bulges and slides towards the arm as the joint turns (not rigid with either bone)
     f = np.linspace(0, 1, kin.frames)[:, None, None]
     bulge = np.sin(np.pi * s)[None, :, None] * f
     m.fibre_nodes = m.fibre_nodes + (bulge * np.array([0.01, 0.008, 0.0]))[:, :, None, :]
     res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,), reproject_along="slices"))
-    ln = res.lines["adaptive_4deg"]
-    from warpmuscle.lines.geometry import distance_to_polyline
-
-    for f in range(kin.frames):
-        n = res.via_point_count[0, f]
-        line = np.concatenate([m.origin_centroid[f][None], m.fibre_nodes[f].mean(axis=1)[1:-1],
-                               m.insertion_centroid[f][None]])
-        assert distance_to_polyline(line, ln.carriers[f, 0, 1:n + 1]).max() < 1e-12
+    ln = _assert_via_points_on_the_centroid_line(kin, m, res)
     # ...and is not the nearest-point re-projection: the points ride with the line's vertices
     near = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,))).lines["adaptive_4deg"]
     assert not np.allclose(near.carriers, ln.carriers, equal_nan=True)
