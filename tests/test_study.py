@@ -87,8 +87,11 @@ def test_run_writes_the_documented_schema(small_run):
         assert g.attrs["joint"] == "knee_angle_r" and h5.attrs["format_version"] == "2"
         assert g["simulation/volume"].attrs["unit"] == "m^3"
         m = h5["metrics"][()]
-        for c in ("muscle", "sweep", "joint", "line", "rms_cm", "std_cm", "in_range", "max_jump_cm"):
+        for c in ("muscle", "sweep", "joint", "line", "rms_cm", "std_cm", "in_range", "max_jump_cm",
+                  "max_jump_beyond_fibres_cm"):
             assert c in m.dtype.names
+        # the jump beyond the fibres' own change is measured for every line and method of a run
+        assert np.isfinite(m["max_jump_beyond_fibres_cm"]).all()
         assert {(r["sweep"], r["joint"]) for r in m} == {(b"hip_flexion", b"hip_flexion_r"),
                                                          (b"knee_flexion", b"knee_angle_r")}
         assert len(m) == 2 * 11 * 3  # 2 muscle-sweeps x (7 lines + 2 thresholds x 2 adaptive lines) x 3 methods
@@ -123,6 +126,30 @@ def test_report_writes_tables_and_figures(small_run):
             "bfsh_r_knee_flexion.png"} <= names
     assert len((rep / "metrics.csv").read_text().splitlines()) == 1 + 66  # 2 x 11 lines x 3 methods
     assert main(["report", str(tmp / "nope.h5"), "--output", str(rep)]) == 2
+    assert "max_jump_beyond_fibres_cm" in (rep / "metrics.md").read_text()
+
+
+def test_report_reads_a_run_file_without_the_newer_metric_column(small_run, tmp_path):
+    """A run file written before `max_jump_beyond_fibres_cm` existed still reports (the column as NaN)."""
+    import shutil
+
+    from warpmuscle.cli import main
+    from warpmuscle.h5.run import read_metrics
+
+    _, out, _ = small_run
+    old = tmp_path / "old.h5"
+    shutil.copy(out, old)
+    with h5py.File(old, "r+") as h5:
+        m = h5["metrics"][()]
+        names = [n for n in m.dtype.names if n != "max_jump_beyond_fibres_cm"]
+        attrs = dict(h5["metrics"].attrs)
+        del h5["metrics"]
+        h5.create_dataset("metrics", data=m[names])
+        h5["metrics"].attrs.update(attrs)
+    with h5py.File(old) as h5:
+        rows = read_metrics(h5)
+    assert rows and all(np.isnan(r["max_jump_beyond_fibres_cm"]) for r in rows)
+    assert main(["report", str(old), "--output", str(tmp_path / "rep"), "--allow-unsettled"]) == 0
 
 
 def test_run_refuses_unknown_muscles_and_sweeps(capsys):

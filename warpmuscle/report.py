@@ -146,11 +146,15 @@ def _write_run_report(rows, per, meta, status, out, method) -> list[str]:
             fh.write(f"{meta['sign']}. Every line and method is scored against one reference: "
                      f"{L.REFERENCE_DESCRIPTION}; `rms_cm`: root mean square over the frames, `rms_sum_cm`: the "
                      "thesis's root of the summed squares; `in_range`: fraction of frames inside the fibres' "
-                     "range.\n\n")
-            show = ["muscle", "sweep", "line", "method", "rms_cm", "std_cm", "in_range", "max_jump_cm"]
+                     "range; `max_jump_cm`: the largest frame-to-frame change of the moment arm; "
+                     "`max_jump_beyond_fibres_cm`: the same beyond the fibres' own raw change (a topology jump "
+                     "shows here, a steep curve or the simulation's scatter does not).\n\n")
+            show = ["muscle", "sweep", "line", "method", "rms_cm", "std_cm", "in_range", "max_jump_cm",
+                    "max_jump_beyond_fibres_cm"]
             fh.write("| " + " | ".join(show) + " |\n|" + "---|" * len(show) + "\n")
             for r in rows:
-                fh.write("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in show) + " |\n")
+                cells = [r.get(c, float("nan")) for c in show]
+                fh.write("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in cells) + " |\n")
 
     files.append(write_text_file(os.path.join(out, "metrics.md"), md_file))
     if any(r["method"] == method for r in rows):

@@ -21,10 +21,10 @@ KIND = "run"
 _MJ = "muscles/<muscle>/<sweep>"
 
 METRIC_COLUMNS = ("muscle", "sweep", "joint", "line", "method", "rms_cm", "std_cm", "in_range", "max_jump_cm",
-                  "rms_sum_cm", "n_frames", "max_via_points", "blown_up")
+                  "max_jump_beyond_fibres_cm", "rms_sum_cm", "n_frames", "max_via_points", "blown_up")
 _METRIC_DTYPE = np.dtype([("muscle", "S32"), ("sweep", "S32"), ("joint", "S64"), ("line", "S32"), ("method", "S24"), ("rms_cm", "f8"),
-                          ("std_cm", "f8"), ("in_range", "f8"), ("max_jump_cm", "f8"), ("rms_sum_cm", "f8"),
-                          ("n_frames", "i4"), ("max_via_points", "i4"), ("blown_up", "i1")])
+                          ("std_cm", "f8"), ("in_range", "f8"), ("max_jump_cm", "f8"), ("max_jump_beyond_fibres_cm", "f8"),
+                          ("rms_sum_cm", "f8"), ("n_frames", "i4"), ("max_via_points", "i4"), ("blown_up", "i1")])
 
 
 def write_run(path, result, scene, config, command=None, *, run_key: str = "", geometry: bool = False) -> None:
@@ -181,7 +181,9 @@ def _write_metrics(h5, rows) -> None:
     ds.attrs["reference"] = ("every line and method against one reference, the fibres' tendon-excursion moment arm "
                              "(each fibre's finite differences smoothed by the degree-4 polynomial, mean over fibres); "
                              "rms_cm: root mean square over frames; rms_sum_cm: the thesis's root-sum-square; "
-                             "in_range: fraction of frames within the fibres' [min, max]")
+                             "in_range: fraction of frames within the fibres' [min, max]; max_jump_beyond_fibres_cm: "
+                             "largest frame-to-frame change of the line's moment arm minus the fibres' raw finite "
+                             "differences (beyond the fibres' own change)")
 
 
 @contextlib.contextmanager
@@ -206,7 +208,10 @@ def open_run(path):
 def read_metrics(h5) -> list[dict]:
     """The ``metrics`` table of a run file or cell group as dicts."""
     arr = h5["metrics"][()]
-    return [{n: (text(r[n]) if isinstance(r[n], bytes) else r[n].item()) for n in arr.dtype.names} for r in arr]
+    # files written before a column existed read it as missing (NaN), not as an error
+    missing = {c: np.nan for c in ("max_jump_beyond_fibres_cm",) if c not in arr.dtype.names}
+    return [{**missing, **{n: (text(r[n]) if isinstance(r[n], bytes) else r[n].item()) for n in arr.dtype.names}}
+            for r in arr]
 
 
 def muscle_sweeps(h5) -> list[tuple]:

@@ -117,7 +117,8 @@ def _run_entries():
               "JSON: with `sim.model = auto`, the tolerance [cm], probe angles [deg] and each rung's probe error "
               "[cm] against `full` (`{}` otherwise)"),
         Dataset("metrics", ("row",), "cm; fraction (in_range)",
-                "compound: muscle, sweep, joint (the swept joint), line, method, rms_cm, std_cm, in_range, max_jump_cm, rms_sum_cm, "
+                "compound: muscle, sweep, joint (the swept joint), line, method, rms_cm, std_cm, in_range, max_jump_cm, "
+                "max_jump_beyond_fibres_cm (the jump beyond the fibres' own raw change), rms_sum_cm, "
                 "n_frames, max_via_points (-1 if none), blown_up (-1 if none); attribute `reference` says what "
                 "they are measured against"),
     ]
