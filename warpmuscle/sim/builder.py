@@ -332,9 +332,9 @@ def network_scaling(mode: str, w: WorldSpec, kind: np.ndarray, n_particles: int)
     (and its pretension force) of the reference: fibre springs x (S - 1) F0 / ((S0 - 1) F); the slice
     springs, S parallel layers of a two-dimensional network, x S0 / S; the mesh springs, which tie the
     template's outer layer (n0 nodes per slice at F0 fibres, n at F) to the surface, x S0 n0 / (S n),
-    so their total stays. The unit m omega0^2 is taken at the
-    reference particle count, so the surface keeps its stiffness too. At the reference counts the
-    factors are 1: the same model as ``"particle"``."""
+    so their total stays. The unit m omega0^2 is taken at the reference particle count, so the
+    surface keeps its springs too. At the reference counts the factors are 1: the same model as
+    ``"particle"``."""
     one = np.ones(len(kind))
     if mode == "particle" or w.fibres is None:
         return one, n_particles
