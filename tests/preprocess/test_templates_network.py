@@ -56,6 +56,23 @@ def test_hull_layers_count_collinear_boundary_points():
     assert d[4] == 1 and (np.delete(d, 4) == 0).all()
 
 
+@pytest.mark.parametrize("make", [parallel_template, fanned_template])
+def test_the_outer_ring_is_hull_layer_0_on_a_grid_and_a_perimeter_share_otherwise(make):
+    """The fibres tied to the surface: on full grids (9, 25, 100, 400) exactly hull layer 0; at every
+    count the share falls with the count like a perimeter's (hull peeling's layer 0 jumped: 30% of 50
+    fibres, 36% of 100, 18% of 200), and the ring holds every fibre as near the boundary as its
+    outermost one."""
+    for n in (9, 25, 100, 400):
+        t = make(n)
+        np.testing.assert_array_equal(t.outer(), t.depth() == 0)
+    shares = [make(n).outer().mean() for n in (25, 50, 100, 200, 400)]
+    assert all(a > b for a, b in zip(shares, shares[1:])), shares
+    assert (make(200).depth() == 0).mean() < 0.2 < make(200).outer().mean()
+    L = make(200).layout
+    d = np.minimum(np.minimum(L[:, 0], 1 - L[:, 0]), np.minimum(L[:, 1], 1 - L[:, 1]))
+    assert make(200).outer()[np.isclose(d, d.min())].all()
+
+
 def test_network_springs_and_stiffness_interpolation():
     """Fibre and slice springs by the template, stiffness from c_min (outer) to c_max (centre),
     and k mesh springs per outermost node."""

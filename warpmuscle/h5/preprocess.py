@@ -19,7 +19,7 @@ from .schema import FORMATS, SCHEMA, Dataset, put
 __all__ = ["CACHE_FORMAT", "write_preprocess", "read_preprocess"]
 
 KIND = "preprocess"
-CACHE_FORMAT = "preprocess-1"
+CACHE_FORMAT = "preprocess-2"  #: 2: the mesh springs tie the template's outer ring (FibreTemplate.outer)
 
 _GROUP_SOURCE = {"contours": None, "fibres": None, "network": "network"}  # attribute of res holding the arrays
 

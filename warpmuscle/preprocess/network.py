@@ -10,8 +10,8 @@ Springs (node-node):
   springs reaching the centre ``c_max``). Fibre springs take their fibre's depth the same way (the
   thesis gives no value for them).
 
-Mesh springs tie each outermost node (depth 0) to its ``mesh_connections`` nearest mesh vertices with
-stiffness ``k_mesh``. Rest lengths are the preprocessed (rest-pose) distances. Stiffness and damping
+Mesh springs tie each outermost node (the template's outer ring, :meth:`FibreTemplate.outer`; hull
+layer 0 by default) to its ``mesh_connections`` nearest mesh vertices with stiffness ``k_mesh``. Rest lengths are the preprocessed (rest-pose) distances. Stiffness and damping
 are the thesis's dimensionless coefficients; the simulator maps them to physical units.
 """
 
@@ -77,8 +77,9 @@ class Network:
 
 def build_network(fibre_nodes: np.ndarray, slice_edges: np.ndarray, depth: np.ndarray,
                   mesh_vertices: np.ndarray, *, c_min: float, c_max: float, k_mesh: float,
-                  mesh_connections: int, c_d: float, c_s: float) -> Network:
-    """Build the network from morphed fibre nodes ``(n_slices, n_fibres, 3)``."""
+                  mesh_connections: int, c_d: float, c_s: float, outer=None) -> Network:
+    """Build the network from morphed fibre nodes ``(n_slices, n_fibres, 3)``; ``outer`` (n_fibres,)
+    bool: the fibres tied to the mesh (default: depth 0)."""
     if mesh_connections < 1:
         raise ParameterError(f"mesh_connections must be at least 1 (got {mesh_connections}): "
                              "otherwise the mesh cannot move the fibres")
@@ -108,7 +109,10 @@ def build_network(fibre_nodes: np.ndarray, slice_edges: np.ndarray, depth: np.nd
     kind = np.concatenate([np.full(len(along), SPRING_FIBRE), np.full(len(across), SPRING_SLICE)]).astype(np.int8)
     rest = np.linalg.norm(nodes[springs[:, 1]] - nodes[springs[:, 0]], axis=1)
 
-    outer = np.flatnonzero(np.tile(depth == 0, S))
+    tied = depth == 0 if outer is None else np.asarray(outer, bool)
+    if tied.shape != depth.shape or not tied.any():
+        raise ParameterError(f"outer must mark at least one of the {len(depth)} fibres, got {tied.sum()} of {tied.size}")
+    outer = np.flatnonzero(np.tile(tied, S))
     kq = min(int(mesh_connections), len(mesh_vertices))
     tree = cKDTree(mesh_vertices)
     dist, vid = tree.query(nodes[outer], k=kq)

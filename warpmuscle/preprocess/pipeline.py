@@ -66,7 +66,8 @@ def preprocess_ids(mesh: Mesh, origin: np.ndarray, insertion: np.ndarray,
     t = time.perf_counter()
     net = build_network(res["fibre_nodes"], template.slice_edges(), template.depth(), mesh.vertices,
                         c_min=params.c_min, c_max=params.c_max, k_mesh=params.k_mesh,
-                        mesh_connections=params.mesh_connections, c_d=params.c_d, c_s=params.c_s)
+                        mesh_connections=params.mesh_connections, c_d=params.c_d, c_s=params.c_s,
+                        outer=template.outer())
     timings["network"] = time.perf_counter() - t
 
     out = MuscleFibres(name=mesh.name, params=params, mesh=mesh, origin=origin, insertion=insertion,

@@ -139,6 +139,22 @@ class FibreTemplate:
         """(n_fibres,) depth layer of each fibre, 0 = outermost."""
         return hull_layers(self.layout)
 
+    def outer(self) -> np.ndarray:
+        """(n_fibres,) bool: the outer ring, the fibres the mesh springs tie to the surface: those
+        within half the mean spacing (0.5 / sqrt(n)) of the fibre nearest the slice boundary.
+
+        Where the layout is a full grid (9, 16, 25, 100, 400 fibres) this is hull layer 0. Where a few
+        extra points break the collinear hull edges (50, 200 fibres) hull peeling kept only 15 of 50
+        and 35 of 200 in layer 0, so the share of fibres tied to the surface jumped with the count
+        (64% at 25, 30% at 50, 36% at 100, 18% at 200; the ring: 64, 50, 36, 26%) and so did the
+        knee-wrapping muscles' moment arms (benchmarks/README.md "Convergence")."""
+        L = np.asarray(self.layout, float)
+        if len(L) <= 3:
+            return np.ones(len(L), bool)
+        lo, hi = SQUARE.min(axis=0), SQUARE.max(axis=0)
+        d = np.minimum(np.minimum(L[:, 0] - lo[0], hi[0] - L[:, 0]), np.minimum(L[:, 1] - lo[1], hi[1] - L[:, 1]))
+        return d <= d.min() + 0.5 / np.sqrt(len(L))
+
 
 def _straight(xy0, xy1):
     return [np.array([[a[0], a[1], 0.0], [b[0], b[1], 1.0]]) for a, b in zip(xy0, xy1)]

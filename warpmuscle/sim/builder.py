@@ -331,7 +331,7 @@ def network_scaling(mode: str, w: WorldSpec, kind: np.ndarray, n_particles: int)
     fibre's S - 1 springs in series and the F fibres in parallel keep the bundle's axial stiffness
     (and its pretension force) of the reference: fibre springs x (S - 1) F0 / ((S0 - 1) F); the slice
     springs, S parallel layers of a two-dimensional network, x S0 / S; the mesh springs, which tie the
-    template's outer layer (n0 nodes per slice at F0 fibres, n at F) to the surface, x S0 n0 / (S n),
+    template's outer ring (n0 fibres at F0, n at F) to the surface, x S0 n0 / (S n),
     so their total stays. The unit m omega0^2 is taken at the reference particle count, so the
     surface keeps its springs too. At the reference counts the factors are 1: the same model as
     ``"particle"``."""
@@ -350,13 +350,13 @@ def network_scaling(mode: str, w: WorldSpec, kind: np.ndarray, n_particles: int)
     factor = one.copy()
     factor[kind == 2] = (S - 1) * F0 / ((S0 - 1) * F)
     factor[kind == 3] = S0 / S
-    # the mesh springs tie the template's outer layer to the surface: their total is kept
-    outer = int(np.sum(np.asarray(net.node_depth) == 0))
+    # the mesh springs tie the template's outer ring to the surface: their total is kept
+    outer = len(np.unique(np.asarray(net.mesh_springs)[:, 0])) / S  # tied fibres per slice
     outer0 = outer
     if F0 != F:
         from ..preprocess.templates import make_template
 
-        outer0 = int(np.sum(np.asarray(make_template(w.fibres.params.template, F0).depth()) == 0))
+        outer0 = int(np.sum(make_template(w.fibres.params.template, F0).outer()))
     factor[kind == 4] = (S0 * outer0) / (S * outer)
     return factor, n_particles - F * S + F0 * S0
 
