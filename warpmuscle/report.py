@@ -143,7 +143,7 @@ def _write_run_report(rows, per, meta, status, out, method) -> list[str]:
             problems = status_lines(status)
             if problems:
                 fh.write("**The run is not clean:**\n\n" + "".join(f"- {line}\n" for line in problems) + "\n")
-            fh.write(f"{meta['sign']}. Every line and method is scored against one reference: "
+            fh.write(f"{meta['sign'].rstrip('.')}. Every line and method is scored against one reference: "
                      f"{L.REFERENCE_DESCRIPTION}; `rms_cm`: root mean square over the frames, `rms_sum_cm`: the "
                      "thesis's root of the summed squares; `in_range`: fraction of frames inside the fibres' "
                      "range; `max_jump_cm`: the largest frame-to-frame change of the moment arm; "

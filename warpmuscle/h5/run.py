@@ -60,7 +60,7 @@ def write_run_group(h5, result, scene, config, command=None, *, geometry: bool =
     h5.attrs["scene"] = scene.name
     h5.attrs["scene_text"] = scene.text
     h5.attrs["config"] = config.to_json()
-    h5.attrs["sign_convention"] = L.SIGN_CONVENTION + "; the thesis reported +dl/dtheta in cm"
+    h5.attrs["sign_convention"] = L.SIGN_CONVENTION  # (it says what the thesis reported, once)
     h5.attrs["timings"] = json.dumps(result.timings)
     h5.attrs["moment_arm_methods"] = json.dumps({
         "moment_arm": "thesis: finite differences dl/dq along the sweep (raw)",
