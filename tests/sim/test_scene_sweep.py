@@ -115,3 +115,7 @@ def test_the_warm_start_predicts_from_the_rest_state_and_saves_substeps():
     assert out["secant"][0].world_steps[2:].sum() < out[True][0].world_steps[2:].sum()
     np.testing.assert_array_equal(out["secant"][0].particle_q[:2], out[True][0].particle_q[:2])
     assert np.sqrt(np.mean((out["secant"][1] - out[False][1]) ** 2)) < 1e-3
+    from warpmuscle.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="warm_start_secant"):
+        SweepSettings(warm_start_secant=2.0)

@@ -72,6 +72,9 @@ class SweepSettings:
             raise ParameterError(f"dt must be positive, got {self.dt}")
         if not 1 <= self.min_substeps <= self.max_substeps:
             raise ParameterError(f"need 1 <= min_substeps ({self.min_substeps}) <= max_substeps ({self.max_substeps})")
+        if not 0 <= self.warm_start_secant <= 1:
+            raise ParameterError(f"warm_start_secant must be in [0, 1] (0: off, 1: the full secant step), "
+                                 f"got {self.warm_start_secant}")
         if self.refine_substeps < 0:
             raise ParameterError(f"refine_substeps must be >= 0, got {self.refine_substeps}")
         if self.check_interval < 2 or self.check_interval % 2 or self.check_interval % self.contact_interval:
