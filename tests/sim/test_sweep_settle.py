@@ -99,13 +99,17 @@ def test_refinement_leaves_frames_that_settle_in_budget_alone():
     np.testing.assert_array_equal(on.steps, off.steps)
 
 
-def test_captured_blocks_equal_uncaptured_bit_for_bit():
-    """Replaying each window from a captured graph gives exactly the positions, steps and residuals
-    of launching it kernel by kernel."""
+@pytest.mark.parametrize("contact_interval, check_interval", [(2, 100), (3, 60)])
+def test_captured_blocks_equal_uncaptured_bit_for_bit(contact_interval, check_interval):
+    """Replaying each window from captured graphs (a unit of substeps replayed window / unit times,
+    then the window's end) gives exactly the positions, steps and residuals of launching it kernel
+    by kernel, also where a contact interval is odd (the unit is then 6 substeps, so the state
+    buffers are back in place after each)."""
     model = _model()
     frames = _frames(model, [0, 4, 8])
-    a = run_sweep(model, frames, SweepSettings(capture=True, max_substeps=800))
-    b = run_sweep(model, frames, SweepSettings(capture=False, max_substeps=800))
+    kw = dict(max_substeps=800, contact_interval=contact_interval, check_interval=check_interval)
+    a = run_sweep(model, frames, SweepSettings(capture=True, **kw))
+    b = run_sweep(model, frames, SweepSettings(capture=False, **kw))
     np.testing.assert_array_equal(a.particle_q, b.particle_q)
     np.testing.assert_array_equal(a.steps, b.steps)
     np.testing.assert_array_equal(a.residual, b.residual)

@@ -20,9 +20,10 @@ scene is brought from its rest pose to the sweep's start in steps of at most ``a
 
 A window is one block of substeps without any host round trip (alpha, the substep counter, the
 divergence and settle tests all live on the device); the host looks once per block. With
-``capture`` (default) the block is captured once as a Warp graph (``wp.ScopedCapture``; CUDA
-graphs on a GPU, Warp's recorded launch stream on the CPU) and replayed; bit-identical to the
-uncaptured block (tested).
+``capture`` (default) the block is replayed from Warp graphs (``wp.ScopedCapture``; CUDA graphs on
+a GPU, Warp's recorded launch stream on the CPU): one unit of substeps (a contact interval and an
+even number of buffer swaps, 2 substeps by default) replayed window / unit times, then the
+window's end; recorded once per active set, bit-identical to the uncaptured block (tested).
 """
 
 from __future__ import annotations
@@ -142,7 +143,7 @@ class SweepLoop:
         self.window = int(settings.check_interval)
         # (substeps per window, dt): the normal window, and the refined one (dt/2, the same window time)
         self._modes = ((self.window, settings.dt), (2 * self.window, 0.5 * settings.dt))
-        self._graphs = {}  #: (fine, the active set's sizes) -> captured block
+        self._graphs = {}  #: (fine, the active set's sizes) -> captured (unit of substeps, window end)
         self.blocks = 0
         for _, dt in self._modes:
             solver.damping_factor(dt)  # made before any capture
@@ -152,14 +153,21 @@ class SweepLoop:
         n, dt = self._modes[fine]
         return n * dt, st.settle_length, st.settle_speed, st.freeze_settled
 
-    def _block(self, fine: int = 0) -> None:
-        """One window of substeps (bones ramped on the device, contacts every ``contact_interval``),
-        then the window's divergence and settle tests; no host round trip. ``fine``: the refined
-        window (twice the substeps at dt/2)."""
+    @property
+    def unit(self) -> int:
+        """Substeps of the smallest repeating piece of a window: a whole number of contact
+        intervals and of state-buffer swaps (so every repetition is the same launch sequence)."""
+        import math
+
+        return math.lcm(2, int(self.settings.contact_interval))
+
+    def _substeps(self, fine: int, count: int) -> None:
+        """``count`` (a multiple of :attr:`unit`) substeps: bones ramped on the device, contacts
+        every ``contact_interval``; no host round trip."""
         st, sol, c = self.settings, self.solver, self.control
         a, b = self.s0, self.s1
-        window, dt = self._modes[fine]
-        for k in range(window):
+        dt = self._modes[fine][1]
+        for k in range(count):
             sol.ramp(c, st.ramp)
             sol.step(a, b, c, dt)
             a, b = b, a
@@ -167,19 +175,37 @@ class SweepLoop:
             sol.damp(a, dt)
             if (k + 1) % st.contact_interval == 0:
                 sol.collide(a, c)
-        sol.end_window(a, c, *self._tols(fine))
+
+    def _end(self, fine: int) -> None:
+        """The window's divergence and settle tests (on the device)."""
+        self.solver.end_window(self.s0, self.control, *self._tols(fine))
+
+    def _block(self, fine: int = 0) -> None:
+        """One window of substeps, then the window's divergence and settle tests, launched kernel
+        by kernel (no host round trip). ``fine``: the refined window (twice the substeps at dt/2)."""
+        self._substeps(fine, self._modes[fine][0])
+        self._end(fine)
 
     def block(self, fine: int = 0) -> None:
-        """Run one window, from the captured graph where ``settings.capture`` (captured on first use)."""
+        """Run one window. With ``settings.capture`` it is replayed from two captured graphs, one
+        :attr:`unit` of substeps (replayed window / unit times) and the window's end, the same
+        launches in the same order as :meth:`_block` (bit for bit). Graphs are recorded on first
+        use per (mode, active set): recording costs about 0.1 ms per launch on the CPU, so a unit
+        of a few substeps (not the whole window) is recorded each time the active set changes."""
         import warp as wp
 
         if self.settings.capture and self.blocks > 0:
             key = (fine, self.solver.active.key)
             if key not in self._graphs:
                 with wp.ScopedCapture(device=self.model.device) as cap:
-                    self._block(fine)
-                self._graphs[key] = cap.graph
-            wp.capture_launch(self._graphs[key])
+                    self._substeps(fine, self.unit)
+                with wp.ScopedCapture(device=self.model.device) as end:
+                    self._end(fine)
+                self._graphs[key] = (cap.graph, end.graph)
+            unit, end = self._graphs[key]
+            for _ in range(self._modes[fine][0] // self.unit):
+                wp.capture_launch(unit)
+            wp.capture_launch(end)
         else:
             self._block(fine)  # the first block loads the kernels; uncaptured when capture is off
         self.blocks += 1
