@@ -22,23 +22,26 @@ __all__ = ["BoneSurface", "BoneVolume", "eval_signed_distance", "eval_signed_dis
 def eval_signed_distance(
     # Model:
     mesh: wp.uint64,
-    max_dist: float,
+    max_dist: wp.array(dtype=float),
     # State in:
     points: wp.array(dtype=wp.vec3),
     # State out:
     dist_out: wp.array(dtype=float),
     closest_out: wp.array(dtype=wp.vec3),
 ):
-    """d = sign * |p - closest(p)| [m]; negative inside (generalised winding number > 0.5)."""
+    """d = sign * |p - closest(p)| [m]; negative inside (generalised winding number > 0.5). The
+    surface is searched up to ``max_dist`` [m] (per point, or one value for all); ``max_dist``
+    where no face is that close."""
     i = wp.tid()
     p = points[i]
-    q = wp.mesh_query_point_sign_winding_number(mesh, p, max_dist, 2.0, 0.5)
+    r = max_dist[i % max_dist.shape[0]]
+    q = wp.mesh_query_point_sign_winding_number(mesh, p, r, 2.0, 0.5)
     if q.result:
         c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
         dist_out[i] = q.sign * wp.length(p - c)
         closest_out[i] = c
     else:
-        dist_out[i] = max_dist
+        dist_out[i] = r
         closest_out[i] = p
 
 
@@ -46,7 +49,7 @@ def eval_signed_distance(
 def eval_signed_distance_normal(
     # Model:
     mesh: wp.uint64,
-    max_dist: float,
+    max_dist: wp.array(dtype=float),
     # State in:
     points: wp.array(dtype=wp.vec3),
     # State out:
@@ -54,17 +57,19 @@ def eval_signed_distance_normal(
     closest_out: wp.array(dtype=wp.vec3),
 ):
     """d = sign(n . (p - c)) * |p - c| [m] with c the closest surface point, n its face normal;
-    negative inside; ``max_dist`` where no face is within ``max_dist`` [m]. Cheaper than the
-    winding-number sign, exact only on a closed, consistently oriented mesh."""
+    negative inside; ``max_dist`` where no face is within ``max_dist`` [m] (per point, or one value
+    for all). Cheaper than the winding-number sign, exact only on a closed, consistently oriented
+    mesh."""
     i = wp.tid()
     p = points[i]
-    q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
+    r = max_dist[i % max_dist.shape[0]]
+    q = wp.mesh_query_point_sign_normal(mesh, p, r)
     if q.result:
         c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
         dist_out[i] = q.sign * wp.length(p - c)
         closest_out[i] = c
     else:
-        dist_out[i] = max_dist
+        dist_out[i] = r
         closest_out[i] = p
 
 
@@ -78,18 +83,24 @@ class BoneSurface:
         self.mesh = wp.Mesh(points=self.points, indices=self.indices, support_winding_number=True)
 
 
-def signed_distance(bone: BoneSurface, points: np.ndarray, max_dist: float = 1.0, sign: str = "winding"):
+def signed_distance(bone: BoneSurface, points: np.ndarray, max_dist=1.0, sign: str = "winding"):
     """Signed distance [m] and closest surface point of each point (n, 3); launcher of
     :func:`eval_signed_distance` (``sign="winding"``: robust to holes) and
-    :func:`eval_signed_distance_normal` (``sign="normal"``: watertight meshes only, cheaper)."""
+    :func:`eval_signed_distance_normal` (``sign="normal"``: watertight meshes only, cheaper).
+    ``max_dist`` [m]: how far the surface is searched, one value or one per point (a point with no
+    face that close gets ``max_dist`` and itself as the closest point); a smaller search is cheaper."""
     kernels = {"winding": eval_signed_distance, "normal": eval_signed_distance_normal}
     if sign not in kernels:
         raise ValueError(f"sign must be one of {sorted(kernels)}, got {sign!r}")
     p = wp.array(np.asarray(points, np.float32), dtype=wp.vec3, device=bone.device)
+    r = np.atleast_1d(np.asarray(max_dist, np.float32))
+    if r.ndim != 1 or len(r) not in (1, len(p)):
+        raise ValueError(f"max_dist must be one value or one per point ({len(p)}), got shape {r.shape}")
+    r = wp.array(r, dtype=float, device=bone.device)
     d = wp.empty(len(p), dtype=float, device=bone.device)
     c = wp.empty(len(p), dtype=wp.vec3, device=bone.device)
-    wp.launch(kernels[sign], dim=len(p), inputs=[bone.mesh.id, float(max_dist), p], outputs=[d, c],
-              device=bone.device)
+    if len(p):
+        wp.launch(kernels[sign], dim=len(p), inputs=[bone.mesh.id, r, p], outputs=[d, c], device=bone.device)
     return d.numpy().astype(np.float64), c.numpy().astype(np.float64)
 
 

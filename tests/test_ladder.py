@@ -141,6 +141,57 @@ def test_kinematic_keeps_nodes_outside_bones(scene):
         assert _bone_distance(sc, b, inner_nodes).min() > 0.5 * margin
 
 
+def _project_every_point(points, surfaces, poses, margin, passes=6):
+    """The reference for project_out: each frame, every point queried against every bone (5 cm
+    search), then again the points just moved, until none moves."""
+    for f in range(points.shape[0]):
+        x, last = points[f], np.ones(points.shape[1], bool)
+        for _ in range(passes):
+            now = np.zeros_like(last)
+            for body, surf in surfaces.items():
+                R, t = poses[body].R[f], poses[body].t[f]
+                local = (x - t) @ R
+                idx = np.flatnonzero(last)
+                d, c = LD._distance(surf, local[idx], 0.05)
+                bad = d < margin - 1e-7
+                ni, c, d = idx[bad], c[bad], d[bad]
+                u = local[ni] - c
+                u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
+                u[d < 0] *= -1
+                x[ni] = (c + margin * u) @ R.T + t
+                now[ni] = True
+            if not now.any():
+                break
+            last = now
+
+
+def test_projection_skips_queries_but_moves_points_as_a_full_search(scene, monkeypatch):
+    """project_out queries only the points that can have come within the margin of a bone (known
+    distances carried frame to frame, searches no wider than needed) and moves exactly the points,
+    to exactly the places, that querying every point against every bone at every pass gives."""
+    sc, fibres, _ = scene
+    setup, fib = resolve_muscle(sc, "inner"), fibres["inner"]
+    sw = sc.sweeps["flexion"]
+    angles = np.linspace(0.0, sw.angles[-1], 10)
+    poses, rest = sc.skeleton.poses({sw.joint: angles}), sc.skeleton.poses()
+    ctl = LD._controls(setup, fib, rest, sc.skeleton)
+    motions = {b: LD.body_motion(poses, rest, b) for b in ("upper", "lower")}
+    raw = LD.blend_points(fib.mesh.vertices, fib.field.values, ctl, motions)
+    bones = LD._bone_surfaces(sc, ("upper", "lower"))
+    margin = SimParams().contact_margin
+    want = raw.copy()
+    _project_every_point(want, bones, poses, margin)
+    queried = []
+    real = LD._distance
+    monkeypatch.setattr(LD, "_distance", lambda b, p, r: queried.append(len(p)) or real(b, p, r))
+    got = raw.copy()
+    moved = LD.project_out(got, fib.mesh.vertices, bones, poses, rest, margin)
+    assert moved > 0 and not np.array_equal(got, raw)  # the case is real
+    np.testing.assert_array_equal(got, want)
+    # what a full search costs: every point against both bones in the first pass of every frame
+    assert sum(queried) < 0.5 * len(angles) * raw.shape[1] * 2
+
+
 def test_all_rungs_agree_for_a_muscle_that_does_not_cross(scene, monkeypatch):
     """A muscle whose ends ride on bodies the hinge moves together: path and kinematic move it
     exactly rigidly (zero fibre moment arm); the two simulated rungs agree with them up to how far a

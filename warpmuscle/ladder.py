@@ -278,51 +278,58 @@ def _distance(bone, points, max_dist):
 
 
 def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, poses: dict, rest: dict, margin: float,
-                iterations: int = 6) -> int:
+                iterations: int = 6, search: float | None = None) -> int:
     """Move world points (F, n, 3) (in place) that lie inside a bone, or closer than ``margin`` [m]
     to it, onto its surface plus ``margin`` outwards (the bone in the frame's pose). Returns how
-    many point-frames moved.
+    many point-frames moved. Each frame is projected on its own: each bone in turn, then again
+    for the points just moved, up to ``iterations`` passes.
 
-    Only points that may have come that close are queried: a point's distance to a bone changes by
-    at most how far it moved in the bone's frame since the rest pose (``rest_points`` (n, 3), world at
-    rest), so a point whose move is shorter than its rest distance minus the margin is skipped
-    (exactly; the distance is 1-Lipschitz), and so is a point that did not move against the bone
-    at all (it stays as it is at rest)."""
+    Only points that may have come that close are queried. A point's distance to a bone changes by
+    at most how far it moved in the bone's frame (the distance is 1-Lipschitz), so with a known
+    distance ``d_ref`` at a known place (``rest_points`` (n, 3), world at rest, to begin with; then
+    the last query, frames taken in order) a point that has moved less than ``d_ref - margin`` since
+    is skipped (exactly), and the others search the bone's surface only as far as it can matter:
+    a point inside is at most (move - d_ref) deep, so with no face within max(that, margin) the
+    point is outside by more than the margin (``search`` [m]: one fixed radius instead). The same
+    points move to the same places as querying every point at every pass (tested); the searches
+    are the kinematic rung's time, and frame to frame most points move little against a bone."""
     F, n, _ = points.shape
     moved = np.zeros((F, n), bool)
-    rest_d, rest_local = {}, {}
+    ref_d, ref_local = {}, {}
     for body, surf in surfaces.items():
         P0 = rest[body]
-        rest_local[body] = (np.asarray(rest_points, float) - P0.t[0]) @ P0.R[0]  # R0^T (x - t0)
-        rest_d[body], _ = _distance(surf, rest_local[body], 0.5)
-    last = np.ones((F, n), bool)  # after the first pass, only points just moved can change
-    for _ in range(iterations):
-        changed = False
-        now = np.zeros((F, n), bool)
-        for body, surf in surfaces.items():
-            P = poses[body]
-            local = (points - P.t[:, None, :]) @ P.R  # R^T (x - t), batched
-            shift = np.linalg.norm(local - rest_local[body][None], axis=2)
-            cand = (shift > np.maximum(rest_d[body][None] - margin, 0.0) + 1e-9) & last
-            if not cand.any():
-                continue
-            d, c = _distance(surf, local[cand], 0.05)
-            bad = d < margin - 1e-7
-            if not bad.any():
-                continue
-            fi, ni = np.nonzero(cand)
-            fi, ni, c, d = fi[bad], ni[bad], c[bad], d[bad]
-            direction = local[fi, ni] - c
-            norm = np.linalg.norm(direction, axis=1, keepdims=True)
-            direction = np.where(norm > 1e-12, direction / np.maximum(norm, 1e-300), 0.0)
-            direction[d < 0] *= -1  # inside: outwards is from the point to the surface
-            new_local = c + margin * direction
-            points[fi, ni] = np.einsum("fij,fj->fi", P.R[fi], new_local) + P.t[fi]
-            moved[fi, ni] = now[fi, ni] = True
-            changed = True
-        if not changed:
-            break
-        last = now
+        ref_local[body] = (np.asarray(rest_points, float) - P0.t[0]) @ P0.R[0]  # R0^T (x - t0)
+        ref_d[body], _ = _distance(surf, ref_local[body], 0.05)  # beyond 5 cm: a lower bound
+    for f in range(F):
+        x = points[f]
+        last = np.ones(n, bool)  # after the first pass, only points just moved can change
+        for _ in range(iterations):
+            now = np.zeros(n, bool)
+            for body, surf in surfaces.items():
+                P = poses[body]
+                R, t = P.R[f], P.t[f]
+                local = (x - t) @ R  # R^T (x - t)
+                shift = np.linalg.norm(local - ref_local[body], axis=1)
+                cand = np.flatnonzero((shift > np.maximum(ref_d[body] - margin, 0.0) + 1e-9) & last)
+                if not len(cand):
+                    continue
+                radius = np.maximum(shift[cand] - ref_d[body][cand], margin) + 1e-6
+                d, c = _distance(surf, local[cand], np.minimum(radius, 0.05) if search is None else search)
+                # the query's distance (or the radius searched, a lower bound) where it was made
+                ref_d[body][cand], ref_local[body][cand] = d, local[cand]
+                bad = d < margin - 1e-7
+                if not bad.any():
+                    continue
+                ni, c, d = cand[bad], c[bad], d[bad]
+                direction = local[ni] - c
+                norm = np.linalg.norm(direction, axis=1, keepdims=True)
+                direction = np.where(norm > 1e-12, direction / np.maximum(norm, 1e-300), 0.0)
+                direction[d < 0] *= -1  # inside: outwards is from the point to the surface
+                x[ni] = (c + margin * direction) @ R.T + t
+                moved[f, ni] = now[ni] = True
+            if not now.any():
+                break
+            last = now
     return int(moved.sum())
 
 
