@@ -100,7 +100,12 @@ def main():
             lines_s[v] += time.perf_counter() - t
             rows[v] += a.table()
             if v == "default":
-                beyond[(m, kin.joint)] = jumps_beyond_fibres(a, args.threshold)
+                beyond.setdefault((m, kin.joint), {}).update(jumps_beyond_fibres(a, args.threshold))
+            elif v == "re-projection along the slices":
+                j = jumps_beyond_fibres(a, args.threshold)
+                beyond.setdefault((m, kin.joint), {}).update(
+                    {"slices_fd_beyond_fibres": j["fd_beyond_fibres"],
+                     "slices_fixed_topology_beyond_fibres": j["fixed_topology_beyond_fibres"]})
     T = args.threshold
     print(f"# scene {args.scene}: {len(frames)} muscle-joint pairs; simulation {sim_s:.1f} s; "
           f"lines (all lines, 12 thresholds x 2 adaptive lines, 3 methods) {lines_s['default']:.1f} s\n")
@@ -134,7 +139,7 @@ def main():
     print("\n(beyond_fibres: largest frame-to-frame change of the line's moment arm minus the fibres' mean "
           "finite-difference moment arm, i.e. beyond the fibres' own change, frame by frame; fibres_raw: "
           "the same of the fibres' raw mean against their smoothed reference; centroid: the fibre-centroid "
-          "line's, which has no topology)")
+          "line's, which has no topology; slices_*: the same with re-projection along the slices)")
     # the cost of thresholds, on one muscle
     (m, sw), mf = next(iter(frames.items()))
     kin = kinematics_for(sc, sw)
