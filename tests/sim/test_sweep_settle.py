@@ -6,6 +6,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 import warpmuscle.kernels  # noqa: F401  (quiet Warp)
+from warpmuscle.errors import ParameterError
 from warpmuscle.sim import ModelBuilder, SimParams, WorldSpec
 from warpmuscle.sim.sweep import SweepLoop, SweepSettings, run_sweep
 
@@ -85,6 +86,24 @@ def test_unsettled_frames_go_on_at_half_dt_and_settle():
                                                refine_substeps=4000, capture=False))
     np.testing.assert_array_equal(r.particle_q, u.particle_q)
     np.testing.assert_array_equal(r.steps, u.steps)
+
+
+def test_frames_unsettled_at_half_dt_go_on_at_a_quarter():
+    """With a refinement budget of one dt/2 window the frames end unsettled after 300 substeps at one
+    level of refinement; with two levels (the default) they go on at dt/4 (windows of 400 substeps,
+    the same 10 ms) for up to the same budget again; out-of-range levels are refused."""
+    model = _model()
+    frames = _frames(model, [0, 10, 20])
+    kw = dict(min_substeps=100, max_substeps=100, check_interval=100, refine_substeps=200)
+    one = run_sweep(model, frames, SweepSettings(refine_levels=1, **kw))
+    two = run_sweep(model, frames, SweepSettings(**kw))
+    late = ~one.settled[:, 0]
+    assert late[1:].all() and (one.steps[late] == 300).all()
+    assert (two.steps[late] > 300).all() and ((two.steps[late] - 300) % 400 == 0).all()
+    assert (two.settled[late, 0] | (two.steps[late] == 700)).all()
+    for bad in (-1, 5, 1.5):
+        with pytest.raises(ParameterError, match="refine_levels"):
+            SweepSettings(refine_levels=bad)
 
 
 def test_refinement_leaves_frames_that_settle_in_budget_alone():

@@ -84,7 +84,7 @@ def _run_entries():
     for ds, meaning in _METHOD_MEANING.items():
         out.append(Dataset(f"{_MJ}/fibres/{ds}", ("frame", "fibre"), "m", f"each fibre's moment arm ({ds})"))
     out += [
-        Dataset(f"{_MJ}/simulation/steps", ("frame",), "1", "substeps this muscle stepped in the frame (until it settled, or the budget); more than `max_substeps` (3000) means the frame went on at dt/2 (`sweep.refine_substeps`, docs/simulator.md)"),
+        Dataset(f"{_MJ}/simulation/steps", ("frame",), "1", "substeps this muscle stepped in the frame (until it settled, or the budget); more than `max_substeps` (3000) means the frame went on at dt/2, more than `max_substeps + refine_substeps` (11000) at dt/4 (`sweep.refine_substeps`, `sweep.refine_levels`, docs/simulator.md)"),
         Dataset(f"{_MJ}/simulation/settled", ("frame",), "1", "1 if it settled under the fibre-length and speed "
                                                                "tolerances within the step budget (refinement included)"),
         Dataset(f"{_MJ}/simulation/volume", ("frame",), "m^3", "enclosed volume of the muscle surface"),

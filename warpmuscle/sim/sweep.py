@@ -9,8 +9,9 @@ bones have arrived and over the window no fibre's length changed faster than ``s
 faster than ``settle_speed`` [m/s] on average (the surface the study also uses; averaged over the
 window, because a particle resting on a bone gains speed between two contact resolutions). The frame ends when every
 live world is settled, or after ``max_substeps`` (rounded up to whole windows) and then up to
-``refine_substeps`` more at dt/2 (windows of the same time; contact jitter of nodes pressed against
-bones is set by the contact period, docs/simulator.md); a world that has
+``refine_substeps`` more at dt/2, then (``refine_levels`` 2) up to as many more at dt/4 (windows of
+the same time; contact jitter of nodes pressed against bones is set by the contact period,
+docs/simulator.md); a world that has
 settled stops stepping for the rest of the frame (``freeze_settled``), so each world stops where it
 would stop alone, whatever else is in the batch, and settled worlds cost (almost) nothing while the
 others go on. Stored per frame
@@ -47,6 +48,8 @@ class SweepSettings:
     min_substeps: int = 100  #: the bones arrive after ramp_fraction x this many substeps of a frame
     max_substeps: int = 3000  #: per frame (rounded up to whole check windows)
     refine_substeps: int = 8000  #: a frame still unsettled after max_substeps goes on at dt/2 for up to this many (0: off)
+    #: then, still unsettled, at dt/4 for up to refine_substeps more, ... (this many halvings of dt)
+    refine_levels: int = 2
     settle_length: float = 2.0e-3  #: [m/s] largest change rate of any fibre's length over a window (2e-5 m per 10 ms)
     settle_speed: float = 0.05  #: [m/s] largest mean speed over a window of any particle no bone contact moved in it
     ramp_fraction: float = 1.0  #: fraction of min_substeps over which the bones move to the new frame
@@ -78,6 +81,8 @@ class SweepSettings:
                                  f"got {self.warm_start_secant}")
         if self.refine_substeps < 0:
             raise ParameterError(f"refine_substeps must be >= 0, got {self.refine_substeps}")
+        if not (isinstance(self.refine_levels, int) and 0 <= self.refine_levels <= 4):
+            raise ParameterError(f"refine_levels must be an integer in 0..4 (halvings of dt), got {self.refine_levels!r}")
         if self.check_interval < 2 or self.check_interval % 2 or self.check_interval % self.contact_interval:
             raise ParameterError(f"check_interval ({self.check_interval}) must be even and a multiple of "
                                  f"contact_interval ({self.contact_interval}), e.g. 50")
@@ -141,8 +146,10 @@ class SweepLoop:
         self.s0, self.s1 = model.state(), model.state()
         self.control = model.control()
         self.window = int(settings.check_interval)
-        # (substeps per window, dt): the normal window, and the refined one (dt/2, the same window time)
-        self._modes = ((self.window, settings.dt), (2 * self.window, 0.5 * settings.dt))
+        # (substeps per window, dt): the normal window, then the refined ones (dt/2, dt/4, ...: the
+        # same window time)
+        levels = settings.refine_levels if settings.refine_substeps > 0 else 0
+        self._modes = tuple((self.window * 2 ** k, settings.dt / 2 ** k) for k in range(levels + 1))
         self._graphs = {}  #: (fine, the active set's sizes) -> captured (unit of substeps, window end)
         self.blocks = 0
         for _, dt in self._modes:
@@ -213,7 +220,8 @@ class SweepLoop:
     def frame(self, prev: np.ndarray, pose: np.ndarray) -> tuple[int, bool]:
         """Move the bones from ``prev`` to ``pose`` (bones, 7) and step until every live world is
         settled or ``max_substeps`` are used; then, if some are not, the frame goes on at dt/2 for
-        up to ``refine_substeps`` (only the unsettled worlds step: the settled ones are frozen).
+        up to ``refine_substeps``, then at dt/4 for as many more, ... (``refine_levels`` halvings;
+        only the unsettled worlds step: the settled ones are frozen).
         Returns (substeps, all settled)."""
         sol, st = self.solver, self.settings
         self.control.set_poses(prev, pose)
@@ -223,8 +231,10 @@ class SweepLoop:
         if st.compact:
             sol.set_active(states)  # every live world steps again
         n = 0
-        # the normal windows up to max_substeps, then the refined ones (dt/2) up to refine_substeps more
-        for fine, extra in ((0, st.max_substeps), (1, st.refine_substeps)):
+        # the normal windows up to max_substeps, then the refined ones (dt/2, dt/4, ...) up to
+        # refine_substeps more each
+        for fine in range(len(self._modes)):
+            extra = st.max_substeps if fine == 0 else st.refine_substeps
             budget = n + extra
             while n < budget:
                 self.block(fine)
