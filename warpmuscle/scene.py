@@ -21,6 +21,7 @@ one scanner frame). Muscle meshes are always in the rest frame.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import importlib
 import importlib.util
@@ -210,6 +211,10 @@ class MuscleSpec:
     source: str = ""  #: where the path came from (e.g. "myosuite", "gait2392")
     wrapping: list = field(default_factory=list)  #: wrapping geometry of the source model (not simulated)
     clear_bones: float | None = None  #: push loaded surface vertices this far [m] out of every bone at rest
+    #: (n_fibres, n_slices) of the scene as written, before any override: the counts at which the
+    #: fibre network's coefficients hold (sim.network_scaling "continuum"), so overriding n_fibres or
+    #: n_slices discretises the same muscle finer or coarser instead of making another one
+    network_reference: tuple | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -523,6 +528,7 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
         raise SceneError(f"{ctx.file}: not valid TOML: {exc}") from None
     except RecursionError:
         raise SceneError(f"{ctx.file}: not valid TOML for a scene: tables or arrays nested too deeply") from None
+    written = copy.deepcopy(data) if overrides else data  # the scene as written (network_reference)
     for key, val in (overrides or {}).items():
         _set_dotted(data, key, val, ctx)
     check_scene_types(data, ctx.err)  # wrong value types: one clear error before anything is read
@@ -684,6 +690,7 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
                     changes[f"{k}_body"], changes[k] = ob, sel
             if "generator" in mt:
                 changes["generator"] = {**(prev.generator or {}), **mt["generator"]}
+            changes["network_reference"] = _written_counts(written, mname, prev.params, params)
             muscles[mname] = dataclasses.replace(prev, **changes)
             continue
         for k in ("origin", "insertion"):
@@ -711,6 +718,7 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
                 raise ctx.err(where + ".clear_bones", "must be a length >= 0")
         muscles[mname] = MuscleSpec(
             name=mname, origin_body=ob, insertion_body=ib, origin=osel, insertion=isel, params=params,
+            network_reference=_written_counts(written, mname, PreprocessParams(), params),
             mesh=_mesh_path(mt["mesh"], base, ctx, where + ".mesh", name) if "mesh" in mt else None,
             units=munits, keep_largest=bool(mt.get("keep_largest", True)), repair=bool(mt.get("repair", False)),
             generator=mt.get("generator"), path=path_pts, via_points=vias, source="scene", clear_bones=clear)
@@ -777,6 +785,21 @@ def _read(name_or_path):
         raise SceneError(f"unknown scene '{name_or_path}'{suggest(str(name_or_path), list_scenes())}; "
                          f"bundled scenes: {', '.join(list_scenes())}; or give a path to a .toml file")
     return cand.read_text(), cand
+
+
+def _written_counts(written: dict, mname: str, base, params) -> tuple:
+    """(n_fibres, n_slices) of muscle ``mname`` in the scene as written (before overrides), by the
+    same rule as its parameters ([defaults], then its own table, over ``base``); ``params``' own
+    counts where the written value is not a usable count (an override repaired it)."""
+    defaults = written.get("defaults", {}) if isinstance(written.get("defaults"), dict) else {}
+    mt = written.get("muscles", {}).get(mname, {}) if isinstance(written.get("muscles"), dict) else {}
+    mt = mt if isinstance(mt, dict) else {}
+    out = []
+    for key, fallback in (("n_fibres", base.n_fibres), ("n_slices", base.n_slices)):
+        v = mt.get(key, defaults.get(key, fallback))
+        ok = isinstance(v, int) and not isinstance(v, bool) and v >= (1 if key == "n_fibres" else 2)
+        out.append(int(v) if ok else int(getattr(params, key)))
+    return tuple(out)
 
 
 def _set_dotted(data, key, val, ctx):

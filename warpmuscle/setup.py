@@ -47,6 +47,9 @@ class MuscleSetup:
     reachable_bones: tuple = ()  #: bodies (with meshes) the muscle may touch, in scene order
     reach_sweeps: dict = field(default_factory=dict)  #: {body: first sweep where it is in reach}
     reach_boxes: dict = field(default_factory=dict)  #: {body: (lo (3,), hi (3,))} the muscle's swept box in that body's frame [m]
+    #: (n_fibres, n_slices) at which the network's coefficients hold: the scene's counts as written
+    #: (an override of n_fibres / n_slices discretises the same muscle); None: ``params``' counts
+    network_reference: tuple | None = None
 
 
 _MUSCLES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -83,7 +86,8 @@ def resolve_muscle(scene, name: str) -> MuscleSetup:
                         origin_ids=np.asarray(o), insertion_ids=np.asarray(i), params=spec.params,
                         rest_poses={b: _rest(rest[b]) for b in bodies}, holds=tuple(holds),
                         reachable_bones=tuple(reach), reach_sweeps=dict(reach),
-                        reach_boxes=_reach_boxes(scene, spec, mesh.vertices, reach))
+                        reach_boxes=_reach_boxes(scene, spec, mesh.vertices, reach),
+                        network_reference=spec.network_reference)
     memo[name] = setup
     return setup
 
@@ -182,7 +186,8 @@ def build_scene_model(bones, worlds: list, device=None, collision: str = "mesh",
         b.add_world(WorldSpec(name=label or setup.name, vertices=mesh.vertices, faces=mesh.faces, attachments=att,
                               params=params, fibres=fibres, fibre_nodes=nodes,
                               contact_bones=[index[n] for n in setup.reachable_bones], holds=holds,
-                              reference_counts=(int(setup.params.n_fibres), int(setup.params.n_slices)),
+                              reference_counts=setup.network_reference or (int(setup.params.n_fibres),
+                                                                           int(setup.params.n_slices)),
                               spring_damping_ratio=fibres.network.c_s if fibres is not None else 0.05,
                               node_damping_ratio=fibres.network.c_d if fibres is not None else 3e-5))
     return b.finalize(device), [bone.name for bone in bones]

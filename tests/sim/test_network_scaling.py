@@ -8,6 +8,8 @@ does not, which is what made `bench accuracy` find no fibre or slice count conve
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -99,3 +101,29 @@ def _edges(fib):
 def test_an_unknown_scaling_is_refused_by_name(mesh):
     with pytest.raises(ParameterError, match="network_scaling"):
         _model(mesh, _fibres(mesh, 16, 6), "per_spring")
+
+
+def test_an_override_of_the_counts_discretises_the_same_muscle():
+    """``--set scene.muscles.<m>.n_fibres=...`` (or n_slices) re-discretises the muscle of the scene
+    as written: the network's coefficients keep holding at the written counts, so the model built
+    from the overridden scene is the one built from the written scene with the same finer or coarser
+    fibres (before, the override also moved the reference, which made a convergence check by
+    override compare two different muscles: sartorius at the knee 100 vs 200 fibres 1.04 cm instead
+    of 0.59)."""
+    from warpmuscle.scene import load_scene
+    from warpmuscle.setup import build_scene_model, resolve_bones, resolve_muscle
+
+    written = load_scene("lower_limb")
+    over = load_scene("lower_limb", {"muscles.gem_r.n_fibres": 9, "muscles.gem_r.n_slices": 6})
+    s0, s1 = resolve_muscle(written, "gem_r"), resolve_muscle(over, "gem_r")
+    assert (s1.params.n_fibres, s1.params.n_slices) == (9, 6)
+    assert s1.network_reference == (s0.params.n_fibres, s0.params.n_slices) != (9, 6)
+    fib = wm.preprocess(s1.mesh, {"ids": s1.origin_ids}, {"ids": s1.insertion_ids}, s1.params)
+    models = [build_scene_model(resolve_bones(sc), [(su, fib, SimParams(), "gem_r")])[0]
+              for sc, su in ((written, s0), (over, s1))]
+    k0, k1 = (m.spring_stiffness.numpy() for m in models)
+    np.testing.assert_array_equal(k0, k1)
+    # and the reference is what makes the difference: at its own counts the network is stiffer
+    own = dataclasses.replace(s1, network_reference=(9, 6))
+    k_own = build_scene_model(resolve_bones(over), [(own, fib, SimParams(), "gem_r")])[0].spring_stiffness.numpy()
+    assert not np.allclose(k_own, k1)
