@@ -670,8 +670,16 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
     ctx.keys(defaults, _PARAM_KEYS, "[defaults]")
     muscles = {}
     auto_via = []
+    tables = data.get("muscles", {})
     for mname, base_spec in built["muscles"].items():
         muscles[mname] = base_spec
+        if mname not in tables:  # a builder's muscle the scene file says nothing of: [defaults] still apply
+            try:
+                params = base_spec.params.replace(**defaults) if defaults else base_spec.params
+            except WarpMuscleError as exc:
+                raise ctx.err("[defaults]", str(exc)) from None
+            muscles[mname] = dataclasses.replace(
+                base_spec, params=params, network_reference=_written_counts(written, mname, base_spec.params, params))
     for mname, mt in data.get("muscles", {}).items():
         where = f"muscles.{mname}"
         ctx.keys(mt, _MUSCLE_KEYS, where)

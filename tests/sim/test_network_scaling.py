@@ -127,3 +127,19 @@ def test_an_override_of_the_counts_discretises_the_same_muscle():
     own = dataclasses.replace(s1, network_reference=(9, 6))
     k_own = build_scene_model(resolve_bones(over), [(own, fib, SimParams(), "gem_r")])[0].spring_stiffness.numpy()
     assert not np.allclose(k_own, k1)
+
+
+def test_scene_defaults_reach_every_muscle_and_keep_the_written_reference():
+    """``--set scene.defaults.n_fibres=50`` (docs/sweeps.md) sets every muscle of the default scene,
+    also those its builder makes and the scene file has no table for (before, only the muscles with
+    a table got it: psoas_r kept 100 silently); the reference counts stay the scene's as written."""
+    from warpmuscle.scene import load_scene
+    from warpmuscle.setup import resolve_muscle
+
+    written = load_scene("lower_limb")
+    over = load_scene("lower_limb", {"defaults.n_fibres": 50})
+    for m in written.muscles:
+        s0, s1 = resolve_muscle(written, m), resolve_muscle(over, m)
+        assert s1.params.n_fibres == 50, m
+        assert s1.params.n_slices == s0.params.n_slices, m
+        assert s1.network_reference == s0.network_reference == (s0.params.n_fibres, s0.params.n_slices), m
