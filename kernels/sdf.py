@@ -81,6 +81,17 @@ class BoneSurface:
         self.points = wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=self.device)
         self.indices = wp.array(np.asarray(faces, np.int32).reshape(-1), dtype=wp.int32, device=self.device)
         self.mesh = wp.Mesh(points=self.points, indices=self.indices, support_winding_number=True)
+        self._scratch = None  #: CPU query buffers (capacity, points, radii, distances, closest points)
+
+    def scratch(self, n: int) -> tuple:
+        """Query buffers of at least ``n`` entries, kept between queries (a query on the CPU then
+        costs no allocations: many small queries, as the kinematic rung makes, were mostly that)."""
+        if self._scratch is None or self._scratch[0] < n:
+            cap = max(n, 256, 2 * (self._scratch[0] if self._scratch else 0))
+            d = self.device
+            self._scratch = (cap, wp.empty(cap, dtype=wp.vec3, device=d), wp.empty(cap, dtype=float, device=d),
+                             wp.empty(cap, dtype=float, device=d), wp.empty(cap, dtype=wp.vec3, device=d))
+        return self._scratch
 
 
 def signed_distance(bone: BoneSurface, points: np.ndarray, max_dist=1.0, sign: str = "winding"):
@@ -92,16 +103,24 @@ def signed_distance(bone: BoneSurface, points: np.ndarray, max_dist=1.0, sign: s
     kernels = {"winding": eval_signed_distance, "normal": eval_signed_distance_normal}
     if sign not in kernels:
         raise ValueError(f"sign must be one of {sorted(kernels)}, got {sign!r}")
-    p = wp.array(np.asarray(points, np.float32), dtype=wp.vec3, device=bone.device)
+    pts = np.asarray(points, np.float32).reshape(-1, 3)
+    n = len(pts)
     r = np.atleast_1d(np.asarray(max_dist, np.float32))
-    if r.ndim != 1 or len(r) not in (1, len(p)):
-        raise ValueError(f"max_dist must be one value or one per point ({len(p)}), got shape {r.shape}")
-    r = wp.array(r, dtype=float, device=bone.device)
-    d = wp.empty(len(p), dtype=float, device=bone.device)
-    c = wp.empty(len(p), dtype=wp.vec3, device=bone.device)
-    if len(p):
-        wp.launch(kernels[sign], dim=len(p), inputs=[bone.mesh.id, r, p], outputs=[d, c], device=bone.device)
-    return d.numpy().astype(np.float64), c.numpy().astype(np.float64)
+    if r.ndim != 1 or len(r) not in (1, n):
+        raise ValueError(f"max_dist must be one value or one per point ({n}), got shape {r.shape}")
+    if not n:
+        return np.zeros(0), np.zeros((0, 3))
+    if bone.device.is_cpu:  # the kept buffers, filled through their numpy views
+        _, p, rb, d, c = bone.scratch(n)
+        p.numpy()[:n] = pts
+        rb.numpy()[:n] = r  # one value or one per point
+    else:
+        p = wp.array(pts, dtype=wp.vec3, device=bone.device)
+        rb = wp.array(r, dtype=float, device=bone.device)
+        d = wp.empty(n, dtype=float, device=bone.device)
+        c = wp.empty(n, dtype=wp.vec3, device=bone.device)
+    wp.launch(kernels[sign], dim=n, inputs=[bone.mesh.id, rb, p], outputs=[d, c], device=bone.device)
+    return d.numpy()[:n].astype(np.float64), c.numpy()[:n].astype(np.float64)
 
 
 @wp.kernel

@@ -163,3 +163,32 @@ def test_sdf_cache_is_safe_for_processes_building_the_same_bone_and_rebuilds_a_d
     path.write_bytes(b"not a NanoVDB grid")
     assert _build_cached(str(tmp_path)) == voxels[0]
     assert path.stat().st_size > 100
+
+
+def test_a_search_radius_per_point_and_kept_buffers():
+    """A per-point search radius finds the surface where it is that close and reports the radius
+    (and the point itself) where it is not; queries of growing and shrinking sizes through the
+    surface's kept buffers give exactly what a fresh surface gives, and the returned arrays are the
+    caller's own (a later query does not change them)."""
+    tm = trimesh.creation.icosphere(subdivisions=3, radius=R)
+    surf = BoneSurface(tm.vertices, tm.faces)
+    p = _points(300, -2 * R, 2 * R, 3)
+    full, _ = signed_distance(BoneSurface(tm.vertices, tm.faces), p, max_dist=1.0, sign="normal")
+    gap = np.abs(full)  # the mesh's own distance
+    radius = np.where(np.arange(len(p)) % 2 == 0, gap + 0.01, 0.5 * gap)
+    d, c = signed_distance(surf, p, max_dist=radius, sign="normal")
+    near = radius > gap
+    np.testing.assert_array_equal(d[near], full[near])
+    np.testing.assert_allclose(d[~near], radius[~near], rtol=1e-6)
+    np.testing.assert_allclose(c[~near], p[~near], atol=1e-7)
+    kept = d.copy()
+    for n in (1000, 7, 300):  # grows the buffers, then uses a part of them
+        q = _points(n, -2 * R, 2 * R, n)
+        got = signed_distance(surf, q, max_dist=0.2, sign="winding")
+        want = signed_distance(BoneSurface(tm.vertices, tm.faces), q, max_dist=0.2, sign="winding")
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(d, kept)
+    assert signed_distance(surf, np.zeros((0, 3)))[0].shape == (0,)
+    with pytest.raises(ValueError, match="max_dist"):
+        signed_distance(surf, p, max_dist=np.ones(3))
