@@ -29,6 +29,7 @@ window's end; recorded once per active set, bit-identical to the uncaptured bloc
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -81,7 +82,8 @@ class SweepSettings:
                                  f"got {self.warm_start_secant}")
         if self.refine_substeps < 0:
             raise ParameterError(f"refine_substeps must be >= 0, got {self.refine_substeps}")
-        if not (isinstance(self.refine_levels, int) and 0 <= self.refine_levels <= 4):
+        lv = self.refine_levels
+        if isinstance(lv, bool) or not (isinstance(lv, int) and 0 <= lv <= 4):
             raise ParameterError(f"refine_levels must be an integer in 0..4 (halvings of dt), got {self.refine_levels!r}")
         if self.check_interval < 2 or self.check_interval % 2 or self.check_interval % self.contact_interval:
             raise ParameterError(f"check_interval ({self.check_interval}) must be even and a multiple of "
@@ -150,6 +152,9 @@ class SweepLoop:
         # same window time)
         levels = settings.refine_levels if settings.refine_substeps > 0 else 0
         self._modes = tuple((self.window * 2 ** k, settings.dt / 2 ** k) for k in range(levels + 1))
+        #: substeps of the smallest repeating piece of a window: a whole number of contact intervals
+        #: and of state-buffer swaps (so every repetition is the same launch sequence)
+        self.unit = math.lcm(2, int(settings.contact_interval))
         self._graphs = {}  #: (fine, the active set's sizes) -> captured (unit of substeps, window end)
         self.blocks = 0
         for _, dt in self._modes:
@@ -159,14 +164,6 @@ class SweepLoop:
         st = self.settings
         n, dt = self._modes[fine]
         return n * dt, st.settle_length, st.settle_speed, st.freeze_settled
-
-    @property
-    def unit(self) -> int:
-        """Substeps of the smallest repeating piece of a window: a whole number of contact
-        intervals and of state-buffer swaps (so every repetition is the same launch sequence)."""
-        import math
-
-        return math.lcm(2, int(self.settings.contact_interval))
 
     def _substeps(self, fine: int, count: int) -> None:
         """``count`` (a multiple of :attr:`unit`) substeps: bones ramped on the device, contacts
@@ -189,7 +186,8 @@ class SweepLoop:
 
     def _block(self, fine: int = 0) -> None:
         """One window of substeps, then the window's divergence and settle tests, launched kernel
-        by kernel (no host round trip). ``fine``: the refined window (twice the substeps at dt/2)."""
+        by kernel (no host round trip). ``fine``: the refinement level (2**fine times the substeps
+        at dt / 2**fine, the same window time)."""
         self._substeps(fine, self._modes[fine][0])
         self._end(fine)
 
