@@ -243,3 +243,27 @@ def test_run_on_one_or_two_workers_writes_the_same_datasets(tmp_path):
     for name in a:
         assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
     assert len(list((tmp_path / "c").glob("*.h5"))) == 3  # one cache file per muscle, shared by both runs
+
+
+def test_parallel_units_are_every_sweep_muscle_pair_once_costliest_first(leg):
+    """The workers of a parallel run take (sweep, muscle) units one at a time in this order (list
+    scheduling, longest first): every pair the scene simulates exactly once, by falling estimated
+    cost (frames x particles), ties in sweep and muscle order."""
+    from types import SimpleNamespace
+
+    from warpmuscle.study import work_units
+
+    muscles = list(leg.muscles)
+    sizes = {m: 100 * (1 + (i * 3) % 4) for i, m in enumerate(muscles)}  # with ties
+    fib = {m: SimpleNamespace(mesh=SimpleNamespace(vertices=np.zeros((sizes[m], 3))), n_slices=2, n_fibres=3)
+           for m in muscles}
+    units = work_units(leg, fib, muscles, list(leg.sweeps))
+    expected = [(s, m) for s in leg.sweeps for m in muscles if leg.crosses(m, s)]
+    assert len(units) == len(set(units)) == len(expected) and set(units) == set(expected)
+    cost = [len(leg.sweeps[s].angles) * (sizes[m] + 6) for s, m in units]
+    assert cost == sorted(cost, reverse=True)
+    assert len(set(cost)) < len(cost)  # some ties, kept in sweep then muscle order:
+    for a, b in zip(units, units[1:]):
+        if cost[units.index(a)] == cost[units.index(b)]:
+            key = lambda u: (list(leg.sweeps).index(u[0]), muscles.index(u[1]))  # noqa: E731
+            assert key(a) < key(b)

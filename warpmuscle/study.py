@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from concurrent.futures import as_completed
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -233,13 +234,27 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
     return out["default"] if single else out
 
 
-def _bin_job(payload: dict) -> list:
-    """In a worker process: the study of each (sweep, muscles) unit of one bin, each checkpointed
-    like a whole run's sweep."""
-    sc = load_scene(payload["scene"], payload["scene_overrides"] or None)
+_WORKER_SCENE: dict = {}  #: in a worker process: the last scene loaded, by (source, overrides)
+
+
+def _worker_scene(source, overrides):
+    """The scene a worker runs units of, loaded once per process (a worker runs many units)."""
+    import json
+
+    key = json.dumps([source, overrides or {}], sort_keys=True, default=str)
+    if key not in _WORKER_SCENE:
+        _WORKER_SCENE.clear()
+        _WORKER_SCENE[key] = load_scene(source, overrides or None)
+    return _WORKER_SCENE[key]
+
+
+def _unit_job(payload: dict) -> StudyResult:
+    """In a worker process: the study of one (sweep, muscle) unit, checkpointed like a whole run's
+    sweep."""
+    sc = _worker_scene(payload["scene"], payload["scene_overrides"])
     ck = Checkpoint(payload["folder"], payload["key"], by_muscles=True)
-    return [run_study(sc, dataclasses.replace(payload["config"], sweeps=(sw,), muscles=tuple(group)), checkpoint=ck)
-            for sw, group in payload["units"]]
+    sw, m = payload["unit"]
+    return run_study(sc, dataclasses.replace(payload["config"], sweeps=(sw,), muscles=(m,)), checkpoint=ck)
 
 
 def _canonical(res: StudyResult, sc: Scene, muscles: list, sweeps: list) -> StudyResult:
@@ -274,11 +289,15 @@ def _merge(parts: list) -> StudyResult:
     return out
 
 
-def work_bins(sc: Scene, fibres: dict, muscles: list, sweeps: list, workers: int) -> list:
-    """The run's (sweep, muscle) units in ``workers`` bins of about equal cost (longest first onto
-    the lightest bin; cost = frames x particles), each bin a list of (sweep, muscles) groups. A
-    settled world is frozen until the next frame (warpmuscle.sim.sweep), so a muscle's numbers do
-    not depend on what it is batched with: any split gives the numbers of one process."""
+def work_units(sc: Scene, fibres: dict, muscles: list, sweeps: list) -> list:
+    """The run's (sweep, muscle) units, costliest first by the estimate frames x particles (ties in
+    sweep, then muscle order). The workers take them in this order, each the next one as soon as it
+    is free (list scheduling, longest first), so an estimate that is off (substeps per frame vary
+    by muscle: on bp3d_leg the rectus femoris at the hip costs 42 s, the biceps femoris long head
+    26 s, for about the same estimate) is made up by the short units at the end instead of leaving
+    one process idle. A settled world is frozen until the next frame (warpmuscle.sim.sweep), so a
+    muscle's numbers do not depend on what it is batched with: any split gives the numbers of one
+    process."""
     units = []
     for sw in sweeps:
         frames = len(sc.sweeps[sw].angles)
@@ -286,25 +305,14 @@ def work_bins(sc: Scene, fibres: dict, muscles: list, sweeps: list, workers: int
             if sc.crosses(m, sw):
                 f = fibres[m]
                 units.append((frames * (len(f.mesh.vertices) + f.n_slices * f.n_fibres), sw, m))
-    bins = [[0.0, []] for _ in range(max(1, min(workers, len(units))))]
-    for cost, sw, m in sorted(units, key=lambda u: (-u[0], sweeps.index(u[1]), muscles.index(u[2]))):
-        b = min(bins, key=lambda x: x[0])
-        b[0] += cost
-        b[1].append((sw, m))
-    out = []
-    for _, items in bins:
-        groups = {}
-        for sw, m in items:
-            groups.setdefault(sw, []).append(m)
-        out.append([(sw, sorted(g, key=muscles.index)) for sw, g in sorted(groups.items(), key=lambda x: sweeps.index(x[0]))])
-    return [b for b in out if b]
+    return [(sw, m) for _, sw, m in sorted(units, key=lambda u: (-u[0], sweeps.index(u[1]), muscles.index(u[2])))]
 
 
 def _run_parallel(sc: Scene, config: StudyConfig, source: tuple, checkpoint, workers: int, progress: bool):
-    """The study spread over ``workers`` processes in bins of (sweep, muscles) units of about equal
-    cost (:func:`work_bins`): the numbers equal one process's (tested bit for bit); the
-    preprocessing cache is filled here first, then only read by the workers (and its files are
-    written atomically anyway)."""
+    """The study spread over ``workers`` processes, one (sweep, muscle) unit at a time, costliest
+    first, each worker taking the next unit when it is free (:func:`work_units`): the numbers equal
+    one process's (tested bit for bit); the preprocessing cache is filled here first, then only read
+    by the workers (and its files are written atomically anyway)."""
     muscles = list(config.muscles or sc.muscles)
     sweeps = [s for s in (config.sweeps or sc.sweeps) if any(sc.crosses(m, s) for m in muscles)]
     t0 = time.perf_counter()
@@ -315,18 +323,17 @@ def _run_parallel(sc: Scene, config: StudyConfig, source: tuple, checkpoint, wor
         fibres = preprocess_scene(sc, muscles, cache_dir=config.cache_dir, progress=cb)
     finally:
         bar.close()
-    bins = work_bins(sc, fibres, muscles, sweeps, workers)
+    units = work_units(sc, fibres, muscles, sweeps)
     jobs = [{"scene": source[0], "scene_overrides": source[1], "key": checkpoint.key, "folder": str(checkpoint.folder),
-             "config": config, "units": units} for units in bins]
-    bar = P.bar(sum(len(j["units"]) for j in jobs), "parts", "part", quiet=not progress)
-    pool = process_pool(len(jobs))
+             "config": config, "unit": u} for u in units]
+    bar = P.bar(len(jobs), "parts", "part", quiet=not progress)
+    pool = process_pool(min(workers, len(jobs)))
     try:
-        futures = [pool.submit(_bin_job, j) for j in jobs]
-        parts = []
-        for f in futures:
-            got = f.result()
-            parts += got
-            bar.update(len(got))
+        futures = [pool.submit(_unit_job, j) for j in jobs]  # taken in this order by whichever worker is free
+        for f in as_completed(futures):  # the bar as they finish; the first failure raises here
+            f.result()
+            bar.update(1)
+        parts = [f.result() for f in futures]  # merged in one order, whichever worker ran what
     finally:
         bar.close()
         pool.shutdown(wait=True, cancel_futures=True)
@@ -344,8 +351,8 @@ def run_to_file(scene, config: StudyConfig, output, *, scene_name=None, scene_ov
     :func:`warpmuscle.run` do. ``scene_name``/``scene_overrides``: how ``scene`` was loaded (part of
     the run's identity; default the scene's own name). ``store_geometry`` also writes every frame's
     fibre nodes, surface and bone poses (docs/hdf5.md). ``workers`` > 1 simulates the (sweep,
-    muscle) units in that many processes, in bins of about equal cost (identical numbers: a settled
-    world stops where it would stop alone); it needs a scene that
+    muscle) units in that many processes, costliest first, each worker taking the next unit when
+    it is free (identical numbers: a settled world stops where it would stop alone); it needs a scene that
     the workers can load again (a name or path, or ``scene_name``), else the run stays in this
     process."""
     output = os.fspath(output)
