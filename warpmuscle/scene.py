@@ -484,7 +484,7 @@ _ATTACH_KEYS = {"body", "bone_distance", "end_fraction", "tip_fraction", "path_e
 _ANATOMY = ("femur", "hip_bone", "tibia", "fibula", "patella", "sacrum", "vertebra")
 _PARAM_KEYS = {f.name for f in dataclasses.fields(PreprocessParams)}
 _MUSCLE_KEYS = {"mesh", "units", "keep_largest", "repair", "generator", "origin", "insertion", "via_points",
-                "path", "clear_bones"} | _PARAM_KEYS
+                "path", "clear_bones", "network_reference"} | _PARAM_KEYS
 _TOP_KEYS = {"scene", "builder", "bodies", "joints", "sweeps", "muscles", "defaults"}
 
 
@@ -698,7 +698,8 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
                     changes[f"{k}_body"], changes[k] = ob, sel
             if "generator" in mt:
                 changes["generator"] = {**(prev.generator or {}), **mt["generator"]}
-            changes["network_reference"] = _written_counts(written, mname, prev.params, params)
+            changes["network_reference"] = _reference(mt, ctx, where) or _written_counts(written, mname, prev.params,
+                                                                                         params)
             muscles[mname] = dataclasses.replace(prev, **changes)
             continue
         for k in ("origin", "insertion"):
@@ -726,7 +727,7 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
                 raise ctx.err(where + ".clear_bones", "must be a length >= 0")
         muscles[mname] = MuscleSpec(
             name=mname, origin_body=ob, insertion_body=ib, origin=osel, insertion=isel, params=params,
-            network_reference=_written_counts(written, mname, PreprocessParams(), params),
+            network_reference=_reference(mt, ctx, where) or _written_counts(written, mname, PreprocessParams(), params),
             mesh=_mesh_path(mt["mesh"], base, ctx, where + ".mesh", name) if "mesh" in mt else None,
             units=munits, keep_largest=bool(mt.get("keep_largest", True)), repair=bool(mt.get("repair", False)),
             generator=mt.get("generator"), path=path_pts, via_points=vias, source="scene", clear_bones=clear)
@@ -793,6 +794,21 @@ def _read(name_or_path):
         raise SceneError(f"unknown scene '{name_or_path}'{suggest(str(name_or_path), list_scenes())}; "
                          f"bundled scenes: {', '.join(list_scenes())}; or give a path to a .toml file")
     return cand.read_text(), cand
+
+
+def _reference(mt: dict, ctx, where: str) -> tuple | None:
+    """A muscle table's ``network_reference = [n_fibres, n_slices]``: the counts at which its fibre
+    network's coefficients hold (sim.network_scaling "continuum"), when they are not the counts it
+    is simulated at (a muscle that needs a finer network than the one its parameters were set for,
+    e.g. lower_limb's sartorius: 200 fibres of the 100-fibre muscle). None where absent."""
+    if "network_reference" not in mt:
+        return None
+    v = mt["network_reference"]
+    ok = (isinstance(v, list) and len(v) == 2 and all(isinstance(x, int) and not isinstance(x, bool) for x in v)
+          and v[0] >= 1 and v[1] >= 2)
+    if not ok:
+        raise ctx.err(where + ".network_reference", f"must be [n_fibres, n_slices], integers >= 1 and >= 2, got {v!r}")
+    return int(v[0]), int(v[1])
 
 
 def _written_counts(written: dict, mname: str, base, params) -> tuple:

@@ -140,6 +140,35 @@ def test_scene_defaults_reach_every_muscle_and_keep_the_written_reference():
     over = load_scene("lower_limb", {"defaults.n_fibres": 50})
     for m in written.muscles:
         s0, s1 = resolve_muscle(written, m), resolve_muscle(over, m)
-        assert s1.params.n_fibres == 50, m
+        assert s1.params.n_fibres == (200 if m == "sart_r" else 50), m  # the sartorius's own table wins
         assert s1.params.n_slices == s0.params.n_slices, m
-        assert s1.network_reference == s0.network_reference == (s0.params.n_fibres, s0.params.n_slices), m
+        own = (100, 20) if m == "sart_r" else (s0.params.n_fibres, s0.params.n_slices)  # its network_reference
+        assert s1.network_reference == s0.network_reference == own, m
+
+
+def test_a_muscle_table_names_the_counts_its_network_holds_at():
+    """``network_reference = [n_fibres, n_slices]`` in a muscle's table: the muscle is simulated at
+    its own counts with the coefficients of the network at the reference counts (lower_limb's
+    sartorius: 200 fibres of the thesis's 100-fibre muscle), so the model equals the one an override
+    of the written 100-fibre muscle gives; bad values are refused by name."""
+    from warpmuscle.scene import SceneError, load_scene
+    from warpmuscle.setup import build_scene_model, resolve_bones, resolve_muscle
+
+    sart = resolve_muscle(load_scene("lower_limb"), "sart_r")
+    assert (sart.params.n_fibres, sart.network_reference) == (200, (100, 20))
+    named = load_scene("lower_limb", {"muscles.gem_r.n_fibres": 9, "muscles.gem_r.network_reference": [16, 6]})
+    s1 = resolve_muscle(named, "gem_r")
+    assert (s1.params.n_fibres, s1.network_reference) == (9, (16, 6))
+    # the model from a scene written with 16 fibres and overridden to 9 is the same model
+    via_override = load_scene("lower_limb", {"muscles.gem_r.n_fibres": 9})
+    s2 = dataclasses.replace(resolve_muscle(via_override, "gem_r"), network_reference=(16, 6))
+    fib = wm.preprocess(s1.mesh, {"ids": s1.origin_ids}, {"ids": s1.insertion_ids}, s1.params)
+    k1, k2 = (build_scene_model(resolve_bones(sc), [(su, fib, SimParams(), "gem_r")])[0].spring_stiffness.numpy()
+              for sc, su in ((named, s1), (via_override, s2)))
+    np.testing.assert_array_equal(k1, k2)
+    plain = dataclasses.replace(s1, network_reference=None)  # its own counts: another network
+    k0 = build_scene_model(resolve_bones(named), [(plain, fib, SimParams(), "gem_r")])[0].spring_stiffness.numpy()
+    assert not np.allclose(k0, k1)
+    for bad in ([9], [0, 6], [9, 1], [9.5, 6], "9x6", [True, 6]):
+        with pytest.raises(SceneError, match=r"muscles\.gem_r\.network_reference: must be \[n_fibres, n_slices\]"):
+            load_scene("lower_limb", {"muscles.gem_r.network_reference": bad})
