@@ -3,10 +3,11 @@ moment-arm jumps and the cost of thresholds (tables for docs/action_lines.md).
 
 Simulates every sweep of the scene once (or loads the frames from ``--frames``), gives each muscle its
 reachable bones (``scene.reachable_bones`` with ``scene.bone_mesh``), then analyses every muscle with
-the improved adaptive line as by default (re-projected onto the fibre-centroid line, nearly straight
-within min(5 deg, T), a merge at the neighbour's place), with the thesis's fixed 5 deg straight limit
-instead, with the thesis's merge at the midpoint instead, and without re-projection, and with the
-thesis's line.
+the improved adaptive line as by default (re-projected onto the fibre-centroid line along the
+slices, following it within 1 mm, nearly straight within min(5 deg, T), a merge at the neighbour's
+place), with the thesis's fixed 5 deg straight limit instead, with the thesis's merge at the midpoint
+instead, without re-projection, with the angle rules alone (no following), with the sixth session's
+default (re-projection to the nearest point, angle rules alone), and with the thesis's line.
 
     python benchmarks/adaptive_lines.py [--scene lower_limb] [--threshold 2] [--frames /tmp/frames.pkl]
 """
@@ -56,13 +57,18 @@ def with_bones(sc, m, mf):
 def jumps_beyond_fibres(a, T) -> dict:
     """Largest frame-to-frame jump [cm] beyond the fibres' own raw finite differences
     (``max_jump_beyond_fibres_cm`` of the metrics rows) of the improved adaptive line (fd and fixed
-    topology) and of the fibre-centroid line; and the jump of the fibres' raw mean against their
-    smoothed reference (how much the ground truth itself scatters from frame to frame)."""
+    topology) and of the fibre-centroid line; the improved line's (fd) beyond the fibre-centroid
+    line's own change (what its via points and topology add to a line without any); and the jump of
+    the fibres' raw mean against their smoothed reference (how much the ground truth itself scatters
+    from frame to frame)."""
     rows = {(r["line"], r["method"]): r for r in a.table()}
     name = L.adaptive_line_name(T)
     ma = a.moment_arms["fibres"]
     raw = L.line_metrics(np.asarray(ma["fd"]).mean(axis=1), ma["fd_poly"])
+    fd = np.asarray(a.moment_arms[name]["fd"]).reshape(-1)
+    centroid = np.asarray(a.moment_arms["fibre_centroid"]["fd"]).reshape(-1)
     return {"fd_beyond_fibres": rows[(name, "fd")]["max_jump_beyond_fibres_cm"],
+            "fd_beyond_centroid": float(100 * np.nanmax(np.abs(np.diff(fd - centroid)))),
             "fixed_topology_beyond_fibres": rows[(name, "fixed_topology")]["max_jump_beyond_fibres_cm"],
             "centroid_beyond_fibres": rows[("fibre_centroid", "fd")]["max_jump_beyond_fibres_cm"],
             "fibres_raw_excess": 100 * raw["max_jump_excess"]}
@@ -87,7 +93,9 @@ def main():
                 "straight limit 5 deg (thesis)": L.AdaptiveSettings(straight_within_threshold=False),
                 "merge at the midpoint (thesis)": L.AdaptiveSettings(merge_to_neighbour=False),
                 "bones only (no re-projection)": L.AdaptiveSettings(reproject=False),
-                "re-projection along the slices": L.AdaptiveSettings(reproject_along="slices")}
+                "angle rules alone (follow_within_mm 0)": L.AdaptiveSettings(follow_within_mm=0.0),
+                "re-projection to the nearest point, angle rules alone (sixth session's default)":
+                    L.AdaptiveSettings(reproject_along="nearest", follow_within_mm=0.0)}
     rows = {v: [] for v in variants}
     lines_s = {v: 0.0 for v in variants}
     beyond = {}  # (muscle, joint): jumps beyond the fibres' own frame-to-frame change
@@ -101,11 +109,11 @@ def main():
             rows[v] += a.table()
             if v == "default":
                 beyond.setdefault((m, kin.joint), {}).update(jumps_beyond_fibres(a, args.threshold))
-            elif v == "re-projection along the slices":
+            elif v.startswith("re-projection to the nearest point"):
                 j = jumps_beyond_fibres(a, args.threshold)
                 beyond.setdefault((m, kin.joint), {}).update(
-                    {"slices_fd_beyond_fibres": j["fd_beyond_fibres"],
-                     "slices_fixed_topology_beyond_fibres": j["fixed_topology_beyond_fibres"]})
+                    {"before_fd_beyond_fibres": j["fd_beyond_fibres"],
+                     "before_fd_beyond_centroid": j["fd_beyond_centroid"]})
     T = args.threshold
     print(f"# scene {args.scene}: {len(frames)} muscle-joint pairs; simulation {sim_s:.1f} s; "
           f"lines (all lines, 12 thresholds x 2 adaptive lines, 3 methods) {lines_s['default']:.1f} s\n")
@@ -139,7 +147,9 @@ def main():
     print("\n(beyond_fibres: largest frame-to-frame change of the line's moment arm minus the fibres' mean "
           "finite-difference moment arm, i.e. beyond the fibres' own change, frame by frame; fibres_raw: "
           "the same of the fibres' raw mean against their smoothed reference; centroid: the fibre-centroid "
-          "line's, which has no topology; slices_*: the same with re-projection along the slices)")
+          "line's, which has no topology; fd_beyond_centroid: the line's beyond the fibre-centroid line's "
+          "own change, i.e. what its via points and their topology add; before_*: the same with the sixth "
+          "session's default, re-projection to the nearest point and the angle rules alone)")
     # the cost of thresholds, on one muscle
     (m, sw), mf = next(iter(frames.items()))
     kin = kinematics_for(sc, sw)

@@ -34,7 +34,8 @@ def test_merge_gives_the_merged_point_the_nearer_bone_and_the_moment_arm_stays_c
     ang = np.arange(0.0, 20.01, 0.5) * DEG
     kin = hinge_kin(ang)
     m = bony_muscle(kin, np.stack([O, v1, v2, I]))
-    s = L.AdaptiveSettings(thresholds_deg=(90,), merge_to_neighbour=to_neighbour)  # no splits: merges only
+    # no splits: merges only (and no points added to follow the centroid line: the rules alone)
+    s = L.AdaptiveSettings(thresholds_deg=(90,), merge_to_neighbour=to_neighbour, follow_within_mm=0.0)
     imp = L.adaptive_lines(kin, m, s).lines["adaptive_90deg"]
     th = L.adaptive_lines_thesis(kin, m, s).lines["adaptive_thesis_90deg"]
     count = imp.info["via_point_count"]
@@ -89,13 +90,13 @@ def test_rules_run_through_the_approach_from_rest():
     ang = np.arange(40.0, 60.01, 2.0) * DEG
     kin = hinge_kin(ang)
     m = bony_muscle(kin, path)
-    st = L.AdaptiveSettings(thresholds_deg=(3,))
+    st = L.AdaptiveSettings(thresholds_deg=(3,), follow_within_mm=0.0)  # the angle rules alone
     th = L.adaptive_lines_thesis(kin, m, st)
     imp = L.adaptive_lines(kin, m, st)
     assert th.merges[0, 0] == 0 and th.merges[0, 1] >= 3
     assert imp.merges[0, 0] >= 3 and imp.merges[0, 1] + imp.splits[0, 1] <= 1
     # with from_rest=False the improved line starts at frame 0 like the thesis line
-    late = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(3,), from_rest=False))
+    late = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(3,), from_rest=False, follow_within_mm=0.0))
     assert late.merges[0, 0] == 0 and late.merges[0, 1] >= 3
 
 
@@ -153,10 +154,11 @@ def test_slices_reprojection_follows_the_line_and_stays_on_it():
     f = np.linspace(0, 1, kin.frames)[:, None, None]
     bulge = np.sin(np.pi * s)[None, :, None] * f
     m.fibre_nodes = m.fibre_nodes + (bulge * np.array([0.01, 0.008, 0.0]))[:, :, None, :]
-    res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,), reproject_along="slices"))
+    res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,), reproject_along="slices", follow_within_mm=0.0))
     ln = _assert_via_points_on_the_centroid_line(kin, m, res)
     # ...and is not the nearest-point re-projection: the points ride with the line's vertices
-    near = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,))).lines["adaptive_4deg"]
+    near = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(4,), reproject_along="nearest",
+                                                       follow_within_mm=0.0)).lines["adaptive_4deg"]
     assert not np.allclose(near.carriers, ln.carriers, equal_nan=True)
     from warpmuscle.errors import ParameterError
 
@@ -191,8 +193,9 @@ def test_bends_larger_than_the_threshold_are_kept():
     path = np.array([-0.1, 0.02, 0.0]) + np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
     assert np.allclose(180 - np.degrees(L.via_point_angles(path[0], path[1:-1], path[-1])), 2.0)
     m = bony_muscle(kin, path)
-    new = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(1,))).lines["adaptive_1deg"]
-    old = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(1,), straight_within_threshold=False)
+    new = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(1,), follow_within_mm=0.0)).lines["adaptive_1deg"]
+    old = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(1,), straight_within_threshold=False,
+                                                      follow_within_mm=0.0)
                            ).lines["adaptive_1deg"]
     assert new.info["via_point_count"][0] == 7
     assert old.info["via_point_count"].max() < 7
@@ -222,3 +225,56 @@ def test_a_merge_keeps_the_neighbour_on_its_bend():
     path = L.polyline_lengths(np.stack([O, bend, I]))
     length = lambda w: L.polyline_lengths(np.concatenate([O[None], w, I[None]]))  # noqa: E731
     assert abs(length(out[True]["world"]) - path) < 1e-12 < abs(length(out[False]["world"]) - path)
+
+
+def test_follow_line_adds_centroid_points_until_every_segment_is_within_the_tolerance():
+    """follow_line (the improved line's ``follow_within_mm``): a quarter circle of 40 vertices with
+    one via point kept where it is (its bone and starting angle too); the points added are vertices
+    of the line, each in the bone the rule gives, and afterwards no vertex of the line is farther
+    than the tolerance from the via-point line; a tolerance the arc never exceeds adds nothing, and
+    the via-point cap holds."""
+    from warpmuscle.lines.geometry import distance_to_polyline
+    from warpmuscle.lines.improved import follow_line
+
+    phi = np.linspace(0, np.pi / 2, 40)
+    line = 0.1 * np.stack([np.cos(phi), np.sin(phi), 0 * phi], -1)
+    world, body, start = line[[30]], np.array([7]), np.array([1.234])
+    near = lambda p: np.full(len(p), 3)  # noqa: E731
+    for tol in (1e-3, 2e-4):
+        w, b, st, added = follow_line(line, world, body, start, tol, near, 1000)
+        assert added == len(w) - 1 > 0
+        k = int(np.flatnonzero(np.all(w == line[30], axis=1))[0])  # the kept point, in its place
+        assert b[k] == 7 and st[k] == 1.234 and (np.delete(b, k) == 3).all()
+        assert min(np.linalg.norm(line - p, axis=1).min() for p in w) < 1e-15  # vertices of the line
+        u = [int(np.argmin(np.linalg.norm(line - p, axis=1))) for p in w]
+        assert u == sorted(u)  # in order along the line
+        poly = np.concatenate([line[:1], w, line[-1:]])
+        assert distance_to_polyline(poly, line).max() <= tol
+        np.testing.assert_allclose(np.delete(st, k), np.delete(L.via_point_angles(line[0], w, line[-1]), k))
+    sag = 0.1 * (1 - np.cos(phi[30] / 2))  # the most the arc strays from the chord origin -> kept point
+    w, b, st, added = follow_line(line, world, body, start, 1.01 * sag, near, 1000)
+    assert added == 0 and np.array_equal(w, world) and np.array_equal(b, body)
+    w, _, _, added = follow_line(line, world, body, start, 1e-6, near, 5)
+    assert len(w) == 5 and added == 4
+
+
+def test_the_improved_line_follows_the_centroid_line_within_the_tolerance():
+    """With ``follow_within_mm`` (default 1 mm) the improved line's via points at every frame leave no
+    fibre-centroid point more than that from the line they make, where the angle rules alone leave
+    the arched muscle's bend cut by more (and the moment arm then follows the centroid line's)."""
+    from warpmuscle.lines.geometry import distance_to_polyline
+
+    kin, m, _ = _hinged_arch()
+    out = {}
+    for tol in (0.0, 1.0):
+        res = L.adaptive_lines(kin, m, L.AdaptiveSettings(thresholds_deg=(20,), follow_within_mm=tol))
+        ln, worst = res.lines["adaptive_20deg"], 0.0
+        for f in range(kin.frames):
+            n = res.via_point_count[0, f]
+            line = np.concatenate([m.origin_centroid[f][None], m.fibre_nodes[f].mean(axis=1)[1:-1],
+                                   m.insertion_centroid[f][None]])
+            worst = max(worst, distance_to_polyline(ln.carriers[f, 0, :n + 2], line).max())
+        out[tol] = worst
+    assert out[1.0] <= 1e-3 < out[0.0]
+    with pytest.raises(Exception, match="follow_within_mm"):
+        L.AdaptiveSettings(follow_within_mm=-1.0)

@@ -59,9 +59,13 @@ class AdaptiveSettings:
         muscle-joint pairs at 1 deg, against none without it (docs/action_lines.md).
     reproject_along : str
         How a re-projected via point finds its place on the next frame's fibre-centroid line:
-        ``"nearest"`` (default): the nearest point to where its bone carried it; ``"slices"``: the same
-        place between the same two fibre-centroid points (slice centroids) as on the last frame, so
-        it moves with the muscle, not along the line (measured both ways in docs/action_lines.md).
+        ``"slices"`` (default): the same place between the same two fibre-centroid points (slice
+        centroids) as on the last frame, so it moves with the muscle, not along the line;
+        ``"nearest"``: the nearest point to where its bone carried it. The length change over a step
+        is taken with the topology before it, so a point that slides along the line while the
+        muscle moves (``"nearest"``) adds its slide to the moment arm: on the default scene's
+        iliacus at 1 deg 1.61 cm RMS against the fibres with ``"nearest"``, 0.38 with ``"slices"``
+        (with ``follow_within_mm`` = 1; docs/action_lines.md).
     from_rest : bool
         Start at the rest pose (the via points are the rest fibre-centroid points) and run the merge
         rule through the approach from the rest angle to the first frame's angle in steps of at most
@@ -85,6 +89,18 @@ class AdaptiveSettings:
         of the thesis's midpoint of the two. Default True. The midpoint moves the neighbour off the
         bend it holds: the biceps femoris at the knee bends near its insertion only, and a split's
         child there was merged back into the middle of the thigh (0.27 against 0.12 cm at 1 deg).
+    follow_within_mm : float
+        With ``reproject``: after the angle rules at each frame, a segment of the line whose stretch
+        of the fibre-centroid line strays more than this [mm] from it gets a via point at that
+        stretch's farthest fibre-centroid point (nearest bone, its angle there as its starting
+        angle; counted with the splits), until every segment is within it (0: off). The angle rules
+        alone let a smooth bend be merged away point by point: each merge is nearly straight, but
+        their sum cut the iliacus's wrap over the pelvic brim by 10.5 mm at 95 deg of hip flexion.
+        Default 1 mm: with ``"slices"`` the improved line then meets the goal of issue 12 on 12 of
+        the default scene's 15 pairs at every threshold from 1 to 20 deg (9-12 without), and what
+        its topology adds to the moment arm's frame-to-frame jump beyond the fibre-centroid line's
+        is at most 0.39 cm (1.47 without; docs/action_lines.md). Smaller tolerances make it the
+        fibre-centroid line itself (0.25 mm: within 0.04 cm of it).
     """
 
     thresholds_deg: tuple = DEFAULT_THRESHOLDS_DEG
@@ -95,12 +111,13 @@ class AdaptiveSettings:
     adapt_first_frame: bool = False
     merge_restores_split: bool = False
     reproject: bool = True
-    reproject_along: str = "nearest"
+    reproject_along: str = "slices"
     from_rest: bool = True
     approach_step_deg: float = 1.0
     substep: bool = False
     straight_within_threshold: bool = True
     merge_to_neighbour: bool = True
+    follow_within_mm: float = 1.0
 
     def __post_init__(self):
         if len(self.thresholds_deg) == 0 or min(self.thresholds_deg) <= 0:
@@ -111,6 +128,8 @@ class AdaptiveSettings:
             raise ParameterError("need 0 <= merge_below_deg < merge_above_deg <= 180")
         if self.max_via_points < 1 or self.max_ops_per_frame < 1:
             raise ParameterError("max_via_points and max_ops_per_frame must be positive")
+        if not (np.isfinite(self.follow_within_mm) and self.follow_within_mm >= 0):
+            raise ParameterError(f"follow_within_mm must be a length >= 0 [mm], got {self.follow_within_mm}")
         if not self.approach_step_deg > 0:
             raise ParameterError(f"approach_step_deg must be positive, got {self.approach_step_deg}")
 

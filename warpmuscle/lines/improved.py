@@ -52,6 +52,47 @@ from .inputs import Kinematics, MuscleFrames
 __all__ = ["apply_improved_rules", "adaptive_lines"]
 
 
+def follow_line(line, world, body, start, tol, nearest, max_via_points):
+    """Via points ``world`` (n, 3) on polyline ``line`` (P, 3) (whose ends are the line's origin and
+    insertion), with vertices of ``line`` added until no segment of the line they make strays more
+    than ``tol`` [m] from the stretch of ``line`` it spans: each time the farthest vertex of the
+    stretch being looked at (a Douglas-Peucker refinement of ``line`` that keeps every existing
+    point). A new point goes in the bone ``nearest`` gives and takes its angle now as its starting
+    angle. Returns (world, body, start, number added); at most ``max_via_points`` via points."""
+    line = np.asarray(line, float)
+    world = np.asarray(world, float).reshape(-1, 3)
+    P = len(line)
+    pts = [line[0], *world, line[-1]]
+    u = [0.0, *closest_parameters(line, world), P - 1.0]
+    src = [-1, *range(len(world)), -1]  # index into world; -1: an end or a new point
+    k = added = 0
+    while k < len(pts) - 1 and len(pts) - 2 < max_via_points:
+        ids = np.arange(int(np.floor(u[k])) + 1, int(np.ceil(u[k + 1])))
+        if len(ids):
+            a, d = pts[k], pts[k + 1] - pts[k]
+            w = np.clip((line[ids] - a) @ d / max(float(d @ d), 1e-24), 0.0, 1.0)
+            dist = np.linalg.norm(line[ids] - (a + w[:, None] * d), axis=1)
+            m = int(np.argmax(dist))
+            if dist[m] > tol:
+                pts.insert(k + 1, line[ids[m]])
+                u.insert(k + 1, float(ids[m]))
+                src.insert(k + 1, -1)
+                added += 1
+                continue  # look at the first half again
+        k += 1
+    if not added:
+        return world, body, start, 0
+    vw = np.asarray(pts[1:-1], float)
+    idx = np.asarray(src[1:-1], int)
+    new = idx < 0
+    nb = np.empty(len(vw), int)
+    nb[~new] = np.asarray(body, int)[idx[~new]]
+    nb[new] = nearest(vw[new])
+    ns = via_point_angles(line[0], vw, line[-1])
+    ns[~new] = np.asarray(start, float)[idx[~new]]
+    return vw, nb, ns, added
+
+
 def apply_improved_rules(world, body, start, origin, insertion, threshold, nearest, *,
                          merge_below=np.deg2rad(5.0), merge_above=np.deg2rad(175.0), max_via_points=1000,
                          max_ops=10000, project=None, split=True, merge_to_neighbour=False):
@@ -305,6 +346,18 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
                     s["frozen"], blown[j] = True, True
                     if blow_frame[j] < 0:
                         blow_frame[j] = max(f, 0)
+        if line is not None and settings.follow_within_mm > 0:
+            near = nearest_at(Rs[:, k], ts[:, k])
+            for j, s in enumerate(st):
+                if s["frozen"]:
+                    continue
+                w, b, a0, added = follow_line(line, s["world"], s["body"], s["start"], 1e-3 * settings.follow_within_mm,
+                                              near, settings.max_via_points)
+                if added:
+                    s["world"], s["body"], s["start"] = w, b, a0
+                    s["local"] = np.einsum("nji,nj->ni", R[b, k], w - t[b, k])
+                    post[j] = polyline_lengths(np.concatenate([O[k][None], w, I[k][None]]))
+                    pend_s[j] += added
         if line is not None and settings.reproject_along == "slices":
             for s in st:  # each point's place between two slice centroids, for the next frame
                 s["u"] = closest_parameters(line, s["world"])
