@@ -299,29 +299,34 @@ def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, pos
     for body, surf in surfaces.items():
         P0 = rest[body]
         ref_local[body] = (np.asarray(rest_points, float) - P0.t[0]) @ P0.R[0]  # R0^T (x - t0)
-        ref_d[body], _ = _distance(surf, ref_local[body], 0.05)  # beyond 5 cm: a lower bound
+        # beyond 2 cm: a lower bound (a longer search costs more at rest than it saves later: lhdl_hip
+        # 0.46 s at 5 cm, 0.42 at 2 cm, 0.41 at 1 cm; the same points move to the same places)
+        ref_d[body], _ = _distance(surf, ref_local[body], 0.02)
+    every = np.arange(n)
     for f in range(F):
         x = points[f]
-        last = np.ones(n, bool)  # after the first pass, only points just moved can change
+        look = every  # after the first pass, only the points just moved can change
         for _ in range(iterations):
             now = np.zeros(n, bool)
             for body, surf in surfaces.items():
                 P = poses[body]
                 R, t = P.R[f], P.t[f]
-                local = (x - t) @ R  # R^T (x - t)
-                shift = np.linalg.norm(local - ref_local[body], axis=1)
-                cand = np.flatnonzero((shift > np.maximum(ref_d[body] - margin, 0.0) + 1e-9) & last)
-                if not len(cand):
+                local = (x[look] - t) @ R  # R^T (x - t)
+                step = local - ref_local[body][look]
+                shift = np.sqrt(np.einsum("ij,ij->i", step, step))
+                sel = np.flatnonzero(shift > np.maximum(ref_d[body][look] - margin, 0.0) + 1e-9)
+                if not len(sel):
                     continue
-                radius = np.maximum(shift[cand] - ref_d[body][cand], margin) + 1e-6
-                d, c = _distance(surf, local[cand], np.minimum(radius, 0.05) if search is None else search)
+                cand = look[sel]
+                radius = np.maximum(shift[sel] - ref_d[body][cand], margin) + 1e-6
+                d, c = _distance(surf, local[sel], np.minimum(radius, 0.05) if search is None else search)
                 # the query's distance (or the radius searched, a lower bound) where it was made
-                ref_d[body][cand], ref_local[body][cand] = d, local[cand]
+                ref_d[body][cand], ref_local[body][cand] = d, local[sel]
                 bad = d < margin - 1e-7
                 if not bad.any():
                     continue
                 ni, c, d = cand[bad], c[bad], d[bad]
-                direction = local[ni] - c
+                direction = local[sel[bad]] - c
                 norm = np.linalg.norm(direction, axis=1, keepdims=True)
                 direction = np.where(norm > 1e-12, direction / np.maximum(norm, 1e-300), 0.0)
                 direction[d < 0] *= -1  # inside: outwards is from the point to the surface
@@ -329,7 +334,7 @@ def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, pos
                 moved[f, ni] = now[ni] = True
             if not now.any():
                 break
-            last = now
+            look = np.flatnonzero(now)
     return int(moved.sum())
 
 
