@@ -299,9 +299,7 @@ def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, pos
     for body, surf in surfaces.items():
         P0 = rest[body]
         ref_local[body] = (np.asarray(rest_points, float) - P0.t[0]) @ P0.R[0]  # R0^T (x - t0)
-        # beyond 2 cm: a lower bound (a longer search costs more at rest than it saves later: lhdl_hip
-        # 0.46 s at 5 cm, 0.42 at 2 cm, 0.41 at 1 cm; the same points move to the same places)
-        ref_d[body], _ = _distance(surf, ref_local[body], 0.02)
+        ref_d[body], _ = _distance(surf, ref_local[body], 0.05)  # beyond 5 cm: a lower bound
     every = np.arange(n)
     for f in range(F):
         x = points[f]
