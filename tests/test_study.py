@@ -201,6 +201,30 @@ def test_cli_run_and_api_run_write_the_same_datasets(tmp_path):
         assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
 
 
+def test_the_improved_lines_settings_are_study_parameters(tmp_path, capsys):
+    """``study.adaptive_follow_within_mm`` and ``study.adaptive_reproject_along`` reach the improved
+    adaptive line of a run (a sweep can grid over them): the sixth session's line (nearest point,
+    angle rules alone) on the same simulation changes the improved line's datasets and nothing
+    simulated; bad values are refused by name (exit 2)."""
+    from warpmuscle.cli import main
+
+    cache = str(tmp_path / "c")
+    common = ["run", "--muscles", "psoas_r", "--thresholds", "3", "--cache-dir", cache, "-q", "--allow-unsettled",
+              "--set", "scene.muscles.psoas_r.n_fibres=9", "--set", "scene.sweeps.hip_flexion.step_deg=25"]
+    new, old = tmp_path / "new.h5", tmp_path / "old.h5"
+    assert main(common + ["-o", str(new)]) == 0
+    assert main(common + ["-o", str(old), "--set", "study.adaptive_follow_within_mm=0",
+                          "--set", "study.adaptive_reproject_along=\"nearest\""]) == 0
+    a, b = _datasets(new), _datasets(old)
+    assert a.keys() == b.keys()
+    differ = {n for n in a if a[n].tobytes() != b[n].tobytes()}
+    assert any("/lines/adaptive_3deg/" in n for n in differ)
+    assert not any("/fibres/" in n or "/simulation/" in n or "adaptive_thesis" in n for n in differ)
+    for bad in ("study.adaptive_follow_within_mm=-1", "study.adaptive_reproject_along=\"closest\""):
+        assert main(common + ["-o", str(tmp_path / "bad.h5"), "--set", bad]) == 2
+        assert bad.split("=")[0] in capsys.readouterr().err
+
+
 def test_real_mesh_scene_runs_end_to_end(tmp_path):
     """The BodyParts3D knee scene (real meshes, a pelvis body without a mesh) runs through the
     whole study with healthy worlds and no fibre node more than 0.5 mm inside a bone at any frame

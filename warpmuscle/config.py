@@ -5,8 +5,9 @@ Parameters are named by dotted keys in four namespaces:
 
 ``study.<field>``
     :class:`StudyConfig` fields (``thresholds_deg``, ``muscles``, ``sweeps``, ``fd_step``,
-    ``poly_degree``, ``cache_dir``, ``device``, ``seed``) and ``study.scene`` (the scene name or TOML
-    path, default ``lower_limb``).
+    ``poly_degree``, ``cache_dir``, ``device``, ``seed``, ``adaptive_reproject_along``,
+    ``adaptive_follow_within_mm``) and ``study.scene`` (the scene name or TOML path, default
+    ``lower_limb``).
 ``sim.<field>``
     :class:`~warpmuscle.sim.SimParams` fields (stiffnesses, damping, ...).
 ``sweep.<field>``
@@ -53,6 +54,17 @@ class StudyConfig:
     cache_dir: str = ".warpmuscle_cache"
     device: str = "cpu"
     seed: int = 0
+    #: the improved adaptive line (lines.AdaptiveSettings): how its via points are re-projected onto
+    #: each frame's fibre-centroid line ("slices" or "nearest") and how closely it follows that line
+    #: [mm] (0: the angle rules alone); docs/action_lines.md
+    adaptive_reproject_along: str = "slices"
+    adaptive_follow_within_mm: float = 1.0
+
+    def adaptive(self) -> "L.AdaptiveSettings":
+        """The improved adaptive line's settings of this run."""
+        return L.AdaptiveSettings(thresholds_deg=tuple(self.thresholds_deg),
+                                  reproject_along=self.adaptive_reproject_along,
+                                  follow_within_mm=float(self.adaptive_follow_within_mm))
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True, default=str)
@@ -131,6 +143,8 @@ _CHECKS = {
                      "must be 'cpu', 'cuda' or 'cuda:N'"),
     "study.seed": (lambda v: 0 <= v < 2 ** 63, "must be an integer in [0, 2^63)"),
     "study.scene": (lambda v: bool(v), "must name a scene"),
+    "study.adaptive_reproject_along": (lambda v: v in ("slices", "nearest"), "must be 'slices' or 'nearest'"),
+    "study.adaptive_follow_within_mm": (lambda v: math.isfinite(v) and v >= 0, "must be a length >= 0 [mm]"),
 }
 
 

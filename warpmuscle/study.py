@@ -222,7 +222,7 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
                 res.frames[(fr.muscle, sw)] = fr
                 if fr.status["diverged"]:
                     continue
-                a = L.analyse_muscle(kin, muscle_frames(sc, fibres[fr.muscle], fr), thresholds_deg=config.thresholds_deg,
+                a = L.analyse_muscle(kin, muscle_frames(sc, fibres[fr.muscle], fr), adaptive=config.adaptive(),
                                      h=config.fd_step, degree=config.poly_degree)
                 res.analyses[(fr.muscle, sw)] = a
                 res.metrics += metric_rows(a, sw)
