@@ -237,21 +237,37 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
 _WORKER_SCENE: dict = {}  #: in a worker process: the last scene loaded, by (source, overrides)
 
 
-def _worker_scene(source, overrides):
-    """The scene a worker runs units of, loaded once per process (a worker runs many units)."""
+def _worker_scene(source, overrides, blob=None):
+    """The scene a worker runs units of, once per process (a worker runs many units): unpickled from
+    ``blob`` (the parent's loaded scene, with the muscle meshes it cleared of the bones: bp3d_leg
+    takes 6.4 s to load, 0.001 s to unpickle) or, where the scene does not pickle (a builder's
+    local functions), loaded again from its name and overrides."""
+    import hashlib
     import json
+    import pickle
 
-    key = json.dumps([source, overrides or {}], sort_keys=True, default=str)
+    key = hashlib.sha1(blob).hexdigest() if blob is not None else \
+        json.dumps([source, overrides or {}], sort_keys=True, default=str)
     if key not in _WORKER_SCENE:
         _WORKER_SCENE.clear()
-        _WORKER_SCENE[key] = load_scene(source, overrides or None)
+        _WORKER_SCENE[key] = pickle.loads(blob) if blob is not None else load_scene(source, overrides or None)
     return _WORKER_SCENE[key]
+
+
+def _scene_blob(sc: Scene):
+    """``sc`` pickled for the workers, or None where it does not pickle."""
+    import pickle
+
+    try:
+        return pickle.dumps(sc)
+    except (pickle.PicklingError, AttributeError, TypeError):  # e.g. lower_limb's builder closures
+        return None
 
 
 def _unit_job(payload: dict) -> StudyResult:
     """In a worker process: the study of one (sweep, muscle) unit, checkpointed like a whole run's
     sweep."""
-    sc = _worker_scene(payload["scene"], payload["scene_overrides"])
+    sc = _worker_scene(payload["scene"], payload["scene_overrides"], payload.get("scene_blob"))
     ck = Checkpoint(payload["folder"], payload["key"], by_muscles=True)
     sw, m = payload["unit"]
     return run_study(sc, dataclasses.replace(payload["config"], sweeps=(sw,), muscles=(m,)), checkpoint=ck)
@@ -324,8 +340,9 @@ def _run_parallel(sc: Scene, config: StudyConfig, source: tuple, checkpoint, wor
     finally:
         bar.close()
     units = work_units(sc, fibres, muscles, sweeps)
-    jobs = [{"scene": source[0], "scene_overrides": source[1], "key": checkpoint.key, "folder": str(checkpoint.folder),
-             "config": config, "unit": u} for u in units]
+    blob = _scene_blob(sc)  # the loaded scene, so that no worker loads it again
+    jobs = [{"scene": source[0], "scene_overrides": source[1], "scene_blob": blob, "key": checkpoint.key,
+             "folder": str(checkpoint.folder), "config": config, "unit": u} for u in units]
     bar = P.bar(len(jobs), "parts", "part", quiet=not progress)
     pool = process_pool(min(workers, len(jobs)))
     try:
