@@ -20,11 +20,18 @@ pelvis and the line grows from 57 to 132 cm while the fibres shorten):
   so no burst of merges waiting since the rest pose lands in one frame. Splits wait for the
   simulated frames: they add detail from the muscle's shape, which only the frames know (splitting
   in the approach, with bones alone, multiplied the piriformis's via points to 971 at 1 deg).
-- **Optional re-projection** (``AdaptiveSettings.reproject``): each frame, before the rules, every
-  via point moves to its nearest point on that frame's fibre-centroid line, keeping its bone and
-  its place in the topology (never before its predecessor along the line:
-  :func:`~.geometry.project_in_order`); points made by a rule at a frame are placed on that line too
-  (projected midpoints), so they do not slide onto it at the next frame.
+- **Re-projection** (``AdaptiveSettings.reproject``, default on): each frame, before the rules,
+  every via point moves onto that frame's fibre-centroid line, keeping its bone and its place in
+  the topology: by default to the same place between the same two slice centroids as on the last
+  frame (``reproject_along = "slices"``), or to its nearest point (``"nearest"``, never before its
+  predecessor along the line: :func:`~.geometry.project_in_order`); points made by a rule at a frame
+  are placed on that line too (projected midpoints), so they do not slide onto it at the next frame.
+- **Following the fibre-centroid line** (``AdaptiveSettings.follow_within_mm``, default 1 mm): after
+  the angle rules at each frame, a segment whose stretch of the fibre-centroid line strays more
+  than the tolerance from it gets a via point at that stretch's farthest centroid point
+  (:func:`follow_line`), so merges cannot cut a smooth bend away point by point (they cut the
+  iliacus's wrap over the pelvic brim by 10.5 mm). With re-projection along the slices (now the
+  default) this met the goal of issue 12 on 12 of 15 default-scene pairs at every threshold.
 - **Straight within the threshold** (``AdaptiveSettings.straight_within_threshold``): a via point
   is merged as nearly straight when it bends by less than min(5 deg, T), not the thesis's fixed 5
   deg: under 5 deg the thesis's split and merge rules undo each other, and the line cannot keep the
@@ -49,7 +56,7 @@ from .geometry import (closest_parameters, closest_points_on_polyline, points_at
                        project_in_order)
 from .inputs import Kinematics, MuscleFrames
 
-__all__ = ["apply_improved_rules", "adaptive_lines"]
+__all__ = ["apply_improved_rules", "adaptive_lines", "follow_line"]
 
 
 def follow_line(line, world, body, start, tol, nearest, max_via_points):
