@@ -304,8 +304,6 @@ def test_a_parallel_run_sends_its_loaded_scene_and_equals_one_process(scene, tmp
     """A scene that pickles (this TOML scene, bp3d_leg) reaches the workers as the parent loaded it
     (bp3d_leg: 6.4 s to load, 0.001 s to unpickle), one that does not (lower_limb's builder
     closures) is loaded again; either way two workers write the datasets of one process bit for bit."""
-    import h5py as _h5
-
     from warpmuscle.study import _scene_blob, run_to_file
 
     sc, _, tmp = scene
@@ -315,9 +313,9 @@ def test_a_parallel_run_sends_its_loaded_scene_and_equals_one_process(scene, tmp
     for n in (1, 2):
         path = tmp_path / f"w{n}.h5"
         run_to_file(str(tmp / "scene.toml"), cfg, path, workers=n)
-        with _h5.File(path, "r") as h5:
+        with h5py.File(path, "r") as h5:
             d = {}
-            h5.visititems(lambda k, o: d.__setitem__(k, o[()]) if isinstance(o, _h5.Dataset) else None)
+            h5.visititems(lambda k, o: d.__setitem__(k, o[()]) if isinstance(o, h5py.Dataset) else None)
         out[n] = d
     assert out[1].keys() == out[2].keys() and any(k.endswith("fibres/moment_arm") for k in out[1])
     for k in out[1]:
