@@ -234,23 +234,23 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
     return out["default"] if single else out
 
 
-_WORKER_SCENE: dict = {}  #: in a worker process: the last scene loaded, by (source, overrides)
+_WORKER_SCENE: dict = {}  #: in a worker process: the last run's scene, by the run's key
 
 
-def _worker_scene(source, overrides, blob=None):
-    """The scene a worker runs units of, once per process (a worker runs many units): unpickled from
-    ``blob`` (the parent's loaded scene, with the muscle meshes it cleared of the bones: bp3d_leg
-    takes 6.4 s to load, 0.001 s to unpickle) or, where the scene does not pickle (a builder's
-    local functions), loaded again from its name and overrides."""
-    import hashlib
-    import json
+def _worker_scene(payload: dict):
+    """The scene a worker runs units of, once per run and process (a worker runs many units):
+    unpickled from ``payload["scene_blob"]`` (the parent's loaded scene, with the muscle meshes it
+    cleared of the bones: bp3d_leg takes 6.4 s to load, 0.001 s to unpickle) or, where the scene
+    does not pickle (a builder's local functions), loaded again from its name and overrides. Kept
+    under the run's key (scene text, configuration and code version)."""
     import pickle
 
-    key = hashlib.sha1(blob).hexdigest() if blob is not None else \
-        json.dumps([source, overrides or {}], sort_keys=True, default=str)
+    key = payload["key"]
     if key not in _WORKER_SCENE:
         _WORKER_SCENE.clear()
-        _WORKER_SCENE[key] = pickle.loads(blob) if blob is not None else load_scene(source, overrides or None)
+        blob = payload.get("scene_blob")
+        _WORKER_SCENE[key] = pickle.loads(blob) if blob is not None else \
+            load_scene(payload["scene"], payload["scene_overrides"] or None)
     return _WORKER_SCENE[key]
 
 
@@ -267,7 +267,7 @@ def _scene_blob(sc: Scene):
 def _unit_job(payload: dict) -> StudyResult:
     """In a worker process: the study of one (sweep, muscle) unit, checkpointed like a whole run's
     sweep."""
-    sc = _worker_scene(payload["scene"], payload["scene_overrides"], payload.get("scene_blob"))
+    sc = _worker_scene(payload)
     ck = Checkpoint(payload["folder"], payload["key"], by_muscles=True)
     sw, m = payload["unit"]
     return run_study(sc, dataclasses.replace(payload["config"], sweeps=(sw,), muscles=(m,)), checkpoint=ck)
