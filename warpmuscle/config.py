@@ -35,7 +35,7 @@ from .sim.sweep import SweepSettings
 
 __all__ = ["StudyConfig", "RunSpec", "NAMESPACES", "param_keys", "parse_value", "parse_assignments",
            "normalize_param", "load_config_file", "read_toml", "flatten", "resolve", "identity", "digest",
-           "check_scenes", "check_device", "short"]
+           "check_scenes", "check_device", "short", "mesh_cache_dir"]
 
 NAMESPACES = ("study", "sim", "sweep", "scene")
 
@@ -371,6 +371,12 @@ def _fmt(v):
     return json.dumps(v) if not isinstance(v, str) else v
 
 
+def mesh_cache_dir(config):
+    """The scene's mesh cache folder of a run's StudyConfig (what :func:`warpmuscle.study.run_study` uses)."""
+    cache = getattr(config, "cache_dir", None)
+    return os.path.join(cache, "meshes") if cache else None
+
+
 def check_scenes(runs, labels=None) -> dict:
     """Load each distinct scene variant of ``runs`` (RunSpec-like: ``scene``, ``scene_overrides``,
     ``config``) once: unknown scenes, muscles, sweeps and scene keys fail here, before anything runs,
@@ -384,7 +390,7 @@ def check_scenes(runs, labels=None) -> dict:
         where = labels[n] if labels else "parameters"
         if run.scene not in bases:
             try:
-                bases[run.scene] = load_scene(run.scene)
+                bases[run.scene] = load_scene(run.scene, mesh_cache=mesh_cache_dir(run.config))
             except SceneError as exc:
                 raise ConfigError(f"{where}: study.scene = {run.scene!r}: {exc}") from None
         base = bases[run.scene]
@@ -402,7 +408,7 @@ def check_scenes(runs, labels=None) -> dict:
         key = (run.scene, json.dumps(over, sort_keys=True, default=str))
         if key not in done:
             try:
-                done[key] = load_scene(run.scene, over) if over else base
+                done[key] = load_scene(run.scene, over, mesh_cache=mesh_cache_dir(run.config)) if over else base
             except SceneError as exc:
                 shown = ", ".join(f"scene.{k}={_fmt(v)}" for k, v in over.items())
                 raise ConfigError(f"{where}: {shown}: {exc}") from None

@@ -97,44 +97,70 @@ def read_mesh(path, *, units: str, name: str | None = None, **kw) -> Mesh:
     return load_mesh(p, units=units, name=name, **kw)
 
 
-def cached_bone_intake(folder, key_parts: list, source, build):
-    """(Mesh, repair report or None) of ``build()``, kept in ``folder`` as ``bone-<key>.npz`` (arrays
-    and JSON only, never pickle) under a key of ``key_parts`` and the content of the file ``source``;
-    an unreadable or foreign cache file is rebuilt and replaced (written atomically)."""
+def cached_arrays(folder, kind: str, key_parts: list, build, source=None) -> dict:
+    """``build()`` (a dict of arrays and strings), kept in ``folder`` as ``<kind>-<key>.npz`` (never
+    pickle) under a SHA-256 key of ``key_parts`` (str, bytes or arrays) and, when given, the content
+    of the file ``source``. An unreadable or foreign cache file is rebuilt and replaced (written
+    atomically, so worker processes sharing the folder never read half a file); a read-only or full
+    folder only means no cache. ``folder = None``: just ``build()``."""
+    if folder is None:
+        return build()
     import hashlib
     import json
 
-    from .preprocess.mesh import IntakeReport
-
-    h = hashlib.sha256(json.dumps(key_parts).encode())
-    with open(source, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
+    h = hashlib.sha256()
+    for part in key_parts:
+        if isinstance(part, np.ndarray):
+            h.update(repr((part.dtype.str, part.shape)).encode())
+            h.update(np.ascontiguousarray(part).tobytes())
+        elif isinstance(part, bytes):
+            h.update(part)
+        else:
+            h.update(json.dumps(part).encode())
+        h.update(b"|")
+    if source is not None:
+        with open(source, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
     key = h.hexdigest()
-    path = Path(folder) / f"bone-{key[:32]}.npz"
+    path = Path(folder) / f"{kind}-{key[:32]}.npz"
     if path.is_file():
         try:
             with np.load(path, allow_pickle=False) as z:
                 if str(z["key"]) == key:
-                    d = json.loads(str(z["report"]))
-                    d.pop("genus", None)
-                    rep = json.loads(str(z["repair"]))
-                    m = Mesh(np.asarray(z["vertices"], np.float64), np.asarray(z["faces"], np.int64),
-                             str(z["name"]), IntakeReport(**d))
-                    return m, rep
+                    return {k: (str(z[k]) if z[k].dtype.kind == "U" else np.asarray(z[k])) for k in z.files
+                            if k != "key"}
         except Exception:  # noqa: BLE001 - a damaged or foreign cache file is rebuilt, never trusted
             pass
-    m, rep = build()
+    out = build()
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         with open(tmp, "wb") as f:
-            np.savez(f, key=key, vertices=m.vertices, faces=m.faces, name=m.name,
-                     report=json.dumps(m.report.as_dict()), repair=json.dumps(rep))
+            np.savez(f, key=key, **out)
         os.replace(tmp, path)
-    except OSError:  # a read-only or full cache folder: the run goes on without the cache
+    except OSError:
         pass
-    return m, rep
+    return out
+
+
+def cached_bone_intake(folder, key_parts: list, source, build):
+    """(Mesh, repair report or None) of ``build()``, kept in ``folder`` (:func:`cached_arrays`, kind
+    ``bone``) under a key of ``key_parts`` and the content of the file ``source``."""
+    import json
+
+    from .preprocess.mesh import IntakeReport
+
+    def arrays():
+        m, rep = build()
+        return {"vertices": m.vertices, "faces": m.faces, "name": m.name,
+                "report": json.dumps(m.report.as_dict()), "repair": json.dumps(rep)}
+
+    z = cached_arrays(folder, "bone", [json.dumps(key_parts)], arrays, source=source)
+    d = json.loads(z["report"])
+    d.pop("genus", None)
+    m = Mesh(np.asarray(z["vertices"], np.float64), np.asarray(z["faces"], np.int64), z["name"], IntakeReport(**d))
+    return m, json.loads(z["repair"])
 
 
 def shared_data_dir() -> Path | None:
@@ -277,9 +303,11 @@ class Scene:
         return self._bone_cache[body]
 
     def use_mesh_cache(self, folder) -> None:
-        """Keep the bones' intake (cleaning and MeshFix repair of their files) in ``folder``, keyed
-        by each file's content and the intake settings, so a later run reads it instead of redoing
-        it (None: no cache)."""
+        """Keep the bones' intake (cleaning and MeshFix repair of their files), the loaded muscles
+        cleared of the bones (``clear_bones``) and the attachment areas the bone rules find in
+        ``folder``, keyed by everything each reads (file contents, settings, the bones' rest
+        geometry, the code version), so a later run reads them instead of redoing them (None: no
+        cache)."""
         self._settings["mesh_cache"] = None if folder is None else os.fspath(folder)
 
     def _bone_intake(self, body: str, b) -> Mesh:
@@ -331,19 +359,29 @@ class Scene:
     def _clear_loaded(self, muscle: str, m: Mesh, clearance: float) -> Mesh:
         """Resolve segmentation overlaps at rest: vertices inside a bone (or closer than
         ``clearance``) move onto its surface plus ``clearance``; what moved is in :attr:`cleared`."""
-        from .geometry import bone_surfaces, clear_bones, clear_wedged
+        import json
 
-        v = m.vertices.copy()
+        from .geometry import bone_surfaces, clear_bones, clear_wedged
+        from .h5.common import code_version
+
         bones = _rest_bones(self)
-        surfaces = bone_surfaces(bones, v.min(axis=0) - 0.05, v.max(axis=0) + 0.05)
-        start = v.copy()
-        clear_bones(surfaces, v, clearance, iterations=20)
-        deepest = clear_wedged(surfaces, v, clearance)
-        disp = np.linalg.norm(v - start, axis=1)
-        moved, largest = int((disp > 0).sum()), float(disp.max())
-        self.cleared[muscle] = {"clearance_m": float(clearance), "vertices_moved": int(moved),
-                                "largest_move_m": float(largest), "closest_after_m": deepest}
-        return Mesh(v, m.faces, m.name, m.report)
+
+        def build():
+            v = m.vertices.copy()
+            surfaces = bone_surfaces(bones, v.min(axis=0) - 0.05, v.max(axis=0) + 0.05)
+            clear_bones(surfaces, v, clearance, iterations=20)
+            deepest = clear_wedged(surfaces, v, clearance)
+            disp = np.linalg.norm(v - m.vertices, axis=1)
+            facts = {"clearance_m": float(clearance), "vertices_moved": int((disp > 0).sum()),
+                     "largest_move_m": float(disp.max()), "closest_after_m": deepest}
+            return {"vertices": v, "facts": json.dumps(facts)}
+
+        # the bones' rest geometry and the muscle's mesh are the key: 4 s of bp3d_leg's load otherwise
+        key = [code_version(), float(clearance), m.vertices, m.faces,
+               *(a for v, f in bones for a in (np.asarray(v, float), np.asarray(f, np.int64)))]
+        z = cached_arrays(self._settings.get("mesh_cache"), "cleared", key, build)
+        self.cleared[muscle] = json.loads(z["facts"])
+        return Mesh(np.asarray(z["vertices"], np.float64), m.faces, m.name, m.report)
 
     def muscle(self, name: str) -> MuscleSpec:
         if name not in self.muscles:
@@ -514,11 +552,13 @@ class _Ctx:
         return a * scale
 
 
-def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
+def load_scene(name_or_path, overrides: dict | None = None, mesh_cache=None) -> Scene:
     """Load a bundled scene by name or a scene TOML by path, validate it and return a :class:`Scene`.
 
     ``overrides`` maps dotted keys to values (``{"muscles.psoas_r.n_slices": 10}``) applied to the
-    parsed TOML before validation.
+    parsed TOML before validation. ``mesh_cache``: a folder for :meth:`Scene.use_mesh_cache`, set
+    before the automatic via points are found (they read the muscles cleared of the bones and their
+    attachment areas, which are then kept there too).
     """
     text, path = _read(name_or_path)
     ctx = _Ctx(str(path) if path else str(name_or_path))
@@ -749,6 +789,8 @@ def load_scene(name_or_path, overrides: dict | None = None) -> Scene:
     scene = Scene(name=name, description=sc.get("description", ""), path=path, bodies=bodies, skeleton=skel,
                   sweeps=sweeps, muscles=muscles, text=text, credits=built.get("credits", ""), fits=ctx.fits,
                   mesh_pose=mesh_pose)
+    if mesh_cache is not None:
+        scene.use_mesh_cache(mesh_cache)
     for mname in auto_via:
         pts, facts = auto_via_points(scene, mname)
         scene.muscles[mname] = dataclasses.replace(scene.muscles[mname], via_points=pts)
@@ -1097,6 +1139,32 @@ def attachment_details(scene: Scene, muscle: str) -> tuple[dict, dict]:
 def _resolve_attachments(scene: Scene, muscle: str):
     if muscle in scene._attach_cache:
         return scene._attach_cache[muscle]
+    spec = scene.muscle(muscle)
+    folder = scene._settings.get("mesh_cache")
+    if folder is not None and all("bone_distance" in sel or "landmark" in sel for sel in (spec.origin, spec.insertion)):
+        # the rules that search the bones (2 s of bp3d_leg's load), kept on disk under everything they read
+        import json
+
+        from .h5.common import code_version
+
+        mesh = scene.muscle_mesh(muscle)
+
+        def build():
+            o, i, infos = _find_attachments(scene, muscle)
+            return {"origin": np.asarray(o, np.int64), "insertion": np.asarray(i, np.int64),
+                    "infos": json.dumps(infos)}
+
+        key = [code_version(), repr((spec.origin_body, spec.origin, spec.insertion_body, spec.insertion)),
+               mesh.vertices, mesh.faces,
+               *(a for v, f in _rest_bones(scene) for a in (np.asarray(v, float), np.asarray(f, np.int64)))]
+        z = cached_arrays(folder, "attachments", key, build)
+        scene._attach_cache[muscle] = (z["origin"], z["insertion"], tuple(json.loads(z["infos"])))
+    else:
+        scene._attach_cache[muscle] = _find_attachments(scene, muscle)
+    return scene._attach_cache[muscle]
+
+
+def _find_attachments(scene: Scene, muscle: str):
     from .preprocess.attachments import attachment_areas
 
     spec = scene.muscle(muscle)
@@ -1141,8 +1209,7 @@ def _resolve_attachments(scene: Scene, muscle: str):
             sels.append(plain)
         infos.append(info)
     o, i = attachment_areas(mesh, sels[0], sels[1])
-    scene._attach_cache[muscle] = (o, i, (infos[0], infos[1]))
-    return scene._attach_cache[muscle]
+    return o, i, (infos[0], infos[1])
 
 
 def _axial(vertices):

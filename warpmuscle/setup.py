@@ -182,7 +182,8 @@ def build_scene_model(bones, worlds: list, device=None, collision: str = "mesh",
         params = params or SimParams()
         nodes = None
         if fibres is not None and params.collide_fibres:
-            nodes = fibre_nodes_outside_bones(fibres.network.nodes, setup, bones, params.contact_margin, surfaces)
+            nodes = fibre_nodes_outside_bones(fibres.network.nodes, setup, bones, params.contact_margin, surfaces,
+                                              cache_dir=cache_dir)
         b.add_world(WorldSpec(name=label or setup.name, vertices=mesh.vertices, faces=mesh.faces, attachments=att,
                               params=params, fibres=fibres, fibre_nodes=nodes,
                               contact_bones=[index[n] for n in setup.reachable_bones], holds=holds,
@@ -194,17 +195,31 @@ def build_scene_model(bones, worlds: list, device=None, collision: str = "mesh",
 
 
 def fibre_nodes_outside_bones(nodes: np.ndarray, setup: MuscleSetup, bones, margin: float, surfaces=None,
-                              passes: int = 3) -> np.ndarray:
+                              passes: int = 3, cache_dir=None) -> np.ndarray:
     """The fibre nodes at rest with every node closer than ``margin`` to (or inside) a bone the muscle
     can reach moved onto that bone's surface plus ``margin`` (segmentations overlap: up to a few mm of
     a fibre's end slices lie inside the bone they attach to). The end slices follow their bones
     rigidly, so without this they would stay inside through the whole sweep; the free nodes are also
-    kept out by the contacts during the sweep (``SimParams.collide_fibres``)."""
+    kept out by the contacts during the sweep (``SimParams.collide_fibres``). ``cache_dir``: the
+    result is kept there (``fibre-nodes-*.npz``) under everything it reads, since every sweep of a
+    muscle needs it (2.4 s for bp3d_leg's rectus femoris between patella and femur)."""
+    from .h5.common import code_version
+    from .scene import cached_arrays
+
+    by_name = {b.name: b for b in bones}
+    key = [code_version(), np.asarray(nodes, float), float(margin), int(passes)]
+    for name in setup.reachable_bones:
+        R, t = setup.rest_poses[name]
+        key += [name, np.asarray(R, float), np.asarray(t, float), np.asarray(by_name[name].vertices, float),
+                np.asarray(by_name[name].faces, np.int64)]
+    return np.asarray(cached_arrays(cache_dir, "fibre-nodes", key, lambda: {
+        "nodes": _nodes_outside(nodes, setup, by_name, margin, {} if surfaces is None else surfaces, passes)})["nodes"])
+
+
+def _nodes_outside(nodes, setup: MuscleSetup, by_name: dict, margin: float, surfaces: dict, passes: int) -> np.ndarray:
     from .geometry import clear_wedged
     from .kernels.sdf import BoneSurface, signed_distance
 
-    surfaces = {} if surfaces is None else surfaces
-    by_name = {b.name: b for b in bones}
     x = np.asarray(nodes, float).copy()
     for name in setup.reachable_bones:
         if name not in surfaces:

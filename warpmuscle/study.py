@@ -15,7 +15,7 @@ import numpy as np
 
 from . import lines as L
 from . import progress as P
-from .config import StudyConfig, digest, identity
+from .config import StudyConfig, digest, identity, mesh_cache_dir
 from .errors import ConfigError, FileKindError, OutputError, suggest
 from .h5.common import check_output_path, code_version
 from .h5.lock import OutputLock, clean_temporaries
@@ -168,7 +168,7 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
     where it stopped. ``progress`` draws progress bars on a terminal.
     """
     t0 = time.perf_counter()
-    sc = scene if isinstance(scene, Scene) else load_scene(scene)
+    sc = scene if isinstance(scene, Scene) else load_scene(scene, mesh_cache=mesh_cache_dir(config))
     muscles = list(config.muscles or sc.muscles)
     for m in muscles:
         sc.muscle(m)  # clear error for unknown names
@@ -180,7 +180,7 @@ def run_study(scene, config: StudyConfig = StudyConfig(), *, variants: dict | No
     single = variants is None
     variants = {"default": config.sim} if single else dict(variants)
     if config.cache_dir:
-        sc.use_mesh_cache(os.path.join(config.cache_dir, "meshes"))
+        sc.use_mesh_cache(mesh_cache_dir(config))
     cb, bar = P.callback("preprocess", "muscle", quiet=not progress)
     try:
         t = time.perf_counter()
@@ -250,7 +250,7 @@ def _worker_scene(payload: dict):
         _WORKER_SCENE.clear()
         blob = payload.get("scene_blob")
         _WORKER_SCENE[key] = pickle.loads(blob) if blob is not None else \
-            load_scene(payload["scene"], payload["scene_overrides"] or None)
+            load_scene(payload["scene"], payload["scene_overrides"] or None, mesh_cache=mesh_cache_dir(payload["config"]))
     return _WORKER_SCENE[key]
 
 
@@ -333,7 +333,7 @@ def _run_parallel(sc: Scene, config: StudyConfig, source: tuple, checkpoint, wor
     sweeps = [s for s in (config.sweeps or sc.sweeps) if any(sc.crosses(m, s) for m in muscles)]
     t0 = time.perf_counter()
     if config.cache_dir:
-        sc.use_mesh_cache(os.path.join(config.cache_dir, "meshes"))
+        sc.use_mesh_cache(mesh_cache_dir(config))
     cb, bar = P.callback("preprocess", "muscle", quiet=not progress)
     try:
         fibres = preprocess_scene(sc, muscles, cache_dir=config.cache_dir, progress=cb)
@@ -374,8 +374,9 @@ def run_to_file(scene, config: StudyConfig, output, *, scene_name=None, scene_ov
     process."""
     output = os.fspath(output)
     check_output_path(output, kind="run")  # refuses to replace anything but a run file
-    sc = scene if isinstance(scene, Scene) else load_scene(scene, scene_overrides or None)
     check_cache_dir(config.cache_dir)
+    sc = scene if isinstance(scene, Scene) else load_scene(scene, scene_overrides or None,
+                                                           mesh_cache=mesh_cache_dir(config))
     ident = identity(scene_name or (scene if isinstance(scene, str) else sc.name), dict(scene_overrides or {}), config)
     key = digest([ident, sc.text, code_version()])
     with OutputLock(output):

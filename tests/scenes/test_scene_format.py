@@ -182,3 +182,57 @@ def test_bone_intake_is_cached_by_file_content(tmp_path):
         f.write_bytes(b"not an npz")
     cached_bone_intake(folder, ["k", 1], src, build)
     assert len(calls) == 4
+
+
+def test_cleared_muscles_attachments_and_rest_fibre_nodes_are_cached_exactly(byo, tmp_path):
+    """What a scene computes from its bones at load (a loaded muscle cleared of them, the
+    ``bone_distance`` attachment areas, the automatic via points that read both) and each sweep's
+    rest fibre nodes pushed out of them come back from the mesh cache equal to computing them, with
+    the same facts; a damaged cache file is rebuilt, and another clearance is another entry."""
+    import json
+
+    from warpmuscle.preprocess import preprocess
+    from warpmuscle.scene import attachment_details
+    from warpmuscle.setup import fibre_nodes_outside_bones, resolve_bones, resolve_muscle
+
+    path, text = byo
+    # the muscle overlaps both capsules by 3 mm (a segmentation overlap) and attaches by bone distance
+    v, f = capsule(length=180.0, radius=8.0, n_around=24, n_along=40)
+    trimesh.Trimesh(v + [20.0, 0, 0], f).export(path.parent / "muscle.stl")
+    text = (text.replace('origin = { body = "upper", end = "max", distance = 10, axis = [0, 0, 1] }',
+                         'origin = { body = "upper", bone_distance = 3 }\nclear_bones = 1\nvia_points = "auto"')
+            .replace('insertion = { body = "lower", end = "min", distance = 10, axis = [0, 0, 1] }',
+                     'insertion = { body = "lower", bone_distance = 3 }'))
+    path.write_text(text)
+    folder = tmp_path / "meshes"
+    plain = load_scene(path)
+    assert plain.cleared["m"]["vertices_moved"] > 0
+    cold, warm = load_scene(path, mesh_cache=folder), load_scene(path, mesh_cache=folder)
+    assert {p.name.split("-")[0] for p in folder.glob("*.npz")} >= {"cleared", "attachments"}
+    for sc in (cold, warm):
+        np.testing.assert_array_equal(sc.muscle_mesh("m").vertices, plain.muscle_mesh("m").vertices)
+        assert sc.cleared["m"] == plain.cleared["m"]
+        for a, b in zip(attachment_ids(sc, "m"), attachment_ids(plain, "m")):
+            np.testing.assert_array_equal(a, b)
+        assert json.loads(json.dumps(attachment_details(sc, "m"))) == json.loads(json.dumps(attachment_details(plain, "m")))
+        assert [(b, p.tolist()) for b, p in sc.muscles["m"].via_points] == \
+            [(b, p.tolist()) for b, p in plain.muscles["m"].via_points]
+    for p in folder.glob("*.npz"):
+        p.write_bytes(b"not an npz")
+    again = load_scene(path, mesh_cache=folder)
+    np.testing.assert_array_equal(again.muscle_mesh("m").vertices, plain.muscle_mesh("m").vertices)
+    n = len(list(folder.glob("cleared-*.npz")))
+    load_scene(path.parent / "byo.toml", {"muscles.m.clear_bones": 2}, mesh_cache=folder).muscle_mesh("m")
+    assert len(list(folder.glob("cleared-*.npz"))) == n + 1
+
+    su = resolve_muscle(plain, "m")
+    fib = preprocess(su.mesh, {"ids": su.origin_ids}, {"ids": su.insertion_ids}, su.params)
+    nodes = fib.network.nodes.copy()
+    nodes[3] = [0.0, 0.0, 0.12]  # a node deep inside the upper capsule
+    bones = resolve_bones(plain)
+    want = fibre_nodes_outside_bones(nodes, su, bones, 1e-3)
+    assert np.linalg.norm(want[3] - nodes[3]) > 5e-3
+    for _ in range(2):
+        got = fibre_nodes_outside_bones(nodes, su, bones, 1e-3, cache_dir=tmp_path / "bones")
+        np.testing.assert_array_equal(got, want)
+    assert len(list((tmp_path / "bones").glob("fibre-nodes-*.npz"))) == 1
