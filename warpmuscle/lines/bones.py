@@ -57,6 +57,27 @@ def surface_samples(vertices, faces, spacing: float) -> np.ndarray:
     return np.concatenate(out)
 
 
+_TREES: dict = {}
+
+
+def _tree(vertices, faces, spacing: float):
+    """The KD-tree of :func:`surface_samples` of one bone, built once per process for each mesh and
+    spacing (every muscle-sweep of a study asks for the same bones; a bp3d_leg femur takes 0.1 s)."""
+    import hashlib
+
+    from scipy.spatial import cKDTree
+
+    V, Fc = np.ascontiguousarray(vertices, float), np.ascontiguousarray(faces, np.int64)
+    h = hashlib.sha1(V.tobytes())
+    h.update(Fc.tobytes())
+    key = (h.hexdigest(), V.shape, Fc.shape, float(spacing))
+    if key not in _TREES:
+        if len(_TREES) >= 64:  # a long-lived process that sees many scenes: keep the latest
+            _TREES.pop(next(iter(_TREES)))
+        _TREES[key] = cKDTree(surface_samples(V, Fc, spacing))
+    return _TREES[key]
+
+
 @dataclass
 class BoneSurfaces:
     """KD-trees of bone surfaces, each in its bone's body frame.
@@ -77,14 +98,13 @@ class BoneSurfaces:
 
     @classmethod
     def from_meshes(cls, bones: dict, spacing: float = 1.5e-3, coarse_spacing: float = 8e-3) -> "BoneSurfaces":
-        """From ``{bone: (vertices (n, 3) [m] in the bone's frame, faces (m, 3))}``."""
-        from scipy.spatial import cKDTree
-
+        """From ``{bone: (vertices (n, 3) [m] in the bone's frame, faces (m, 3))}`` (each bone's trees
+        built once per process, :func:`_tree`)."""
         names = list(bones)
         if not names:
             raise ParameterError("bone proximity needs at least one bone mesh")
-        trees = [cKDTree(surface_samples(*bones[b], spacing)) for b in names]
-        coarse = [cKDTree(surface_samples(*bones[b], coarse_spacing)) for b in names]
+        trees = [_tree(*bones[b], spacing) for b in names]
+        coarse = [_tree(*bones[b], coarse_spacing) for b in names]
         return cls(names, trees, float(spacing), coarse, float(coarse_spacing))
 
     def _local(self, k, p, R, t):
