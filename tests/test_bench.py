@@ -228,6 +228,33 @@ def test_peers_finds_a_stable_dt_below_an_exploding_one():
     assert mv["moving_step_s"] > 0 and mv["moving_steps"] == 10 and mv["frames_done"] == 0
 
 
+def test_mujoco_peer_has_warpmuscle_springs_and_finds_a_stable_dt():
+    """The tiny peer job in MuJoCo: one flex edge per warpmuscle surface and bending spring (a
+    repeated pair kept as its own edge), three joints per free vertex, the insertion vertices
+    carried exactly by the femur; 1e-3 s explodes, 5e-4 s crushes the body (counted as failed, not
+    stable), and the search returns 2.5e-4 s, whose sweep keeps the volume."""
+    pytest.importorskip("mujoco")
+    from warpmuscle.bench.peers import find_stable_dt, matched_parameters, mujoco_sweep, spring_pairs, tiny_job, warp_sweep
+
+    job = tiny_job()
+    model = warp_sweep(job).pop("model")
+    m, springs = matched_parameters(model), spring_pairs(model)
+    doubled = {k: np.concatenate([v, v[:3]]) for k, v in springs.items()}  # three pairs twice
+
+    def sweep(job, matched, dt, settings, max_speed, **kw):
+        return mujoco_sweep(job, matched, doubled, dt, settings, max_speed, **kw)
+
+    dt, tried = find_stable_dt(job, m, candidates=(1e-3, 5e-4, 2.5e-4), log=lambda *a: None, sweep=sweep)
+    assert [t["dt_s"] for t in tried] == [1e-3, 5e-4, 2.5e-4] and dt == 2.5e-4
+    assert tried[0]["exploded"] and "speed" in tried[0]["why"]
+    assert tried[1]["exploded"] and "collapsed" in tried[1]["why"]
+    ok = tried[2]
+    assert ok["edges"] == sum(len(v) for v in doubled.values()) == model.spring_count + 6
+    free = len(job.vertices) - len(set(job.origin_ids) | set(job.insertion_ids))
+    assert ok["dofs"] == 3 * free and ok["complete"] and ok["volume_change_max"] < 0.05
+    assert ok["anchor_error_max_m"] < 1e-9
+
+
 def test_bench_command_table_has_peers():
     """`warpmuscle bench peers` is a row of the bench command table."""
     from warpmuscle.cli.bench import BENCHMARKS
@@ -256,8 +283,12 @@ def test_peers_run_and_report_on_the_tiny_job():
     pytest.importorskip("pybullet")
     from warpmuscle.bench.peers import format_report, run, tiny_job
 
-    res = run(job=tiny_job(), candidates=(1e-3, 5e-4), moving_steps=10, log=lambda *a: None)
+    res = run(job=tiny_job(), candidates=(1e-3, 5e-4, 2.5e-4), moving_steps=10, log=lambda *a: None)
     assert res["pybullet_1_240"]["exploded"] and res["pybullet_stable_dt_s"] == 5e-4
     assert res["ratio_per_sweep"] > 0 and res["ratio_per_step_equal_dt"] > 0 and res["warpmuscle_moving_steps"] > 0
     text = format_report(res)
     assert f"{res['matched']['surface_stiffness_N_per_m']:.4g} N/m" in text and "EXPLODED" in text
+    if res.get("mujoco_available"):  # the second peer: its rows, its search and its ratios
+        assert [t["engine"] for t in res["mujoco_tried"]] == ["mujoco"] * 3 and res["mujoco_stable_dt_s"] == 2.5e-4
+        assert res["ratio_per_sweep_mujoco"] > 0 and res["ratio_per_step_equal_dt_mujoco"] > 0
+        assert "faster than MuJoCo per sweep" in text and "1-D flex" in text

@@ -1,4 +1,4 @@
-"""The same job in PyBullet and warpmuscle (``warpmuscle bench peers``), interleaved in one run.
+"""The same job in PyBullet, MuJoCo and warpmuscle (``warpmuscle bench peers``), interleaved in one run.
 
 The job (issue 14): the LHDL psoas surface (no fibres), its origin vertices fixed to the pelvis
 and its insertion vertices to the femur (the scene's attachment areas, the same vertex ids in both
@@ -21,9 +21,17 @@ warpmuscle's model and printed.
   ``SimParams.max_speed``, or a node farther than :data:`EXPLODE_EXTENT` x the muscle's length
   from the origin area.
 
+- **MuJoCo** (the second peer): every free vertex a body with three slide joints, the origin
+  vertices fixed in the world and the insertion vertices in the femur (a mocap body moved along
+  the same ramp), and every warpmuscle surface and bending spring an edge of a one-dimensional flex
+  with its stiffness and damping (the same vertex pairs: spring for spring, which PyBullet's own
+  spring construction is not), integrator ``implicitfast``; its largest stable dt found the same
+  way. A frame that ends with the volume changed by more than :data:`COLLAPSE_VOLUME` counts as
+  failed in either peer (a crushed body is not a stable one).
+
 Not matched, and printed: warpmuscle's global (viscous) damping and its volume pressure have no
-PyBullet mass-spring counterpart, and warpmuscle's one-ring anchor springs are PyBullet's hard
-anchors. Reported per engine: wall per sweep, per settled frame, settled frames, steps per frame,
+PyBullet mass-spring counterpart (nor in MuJoCo, which takes no joint damping on flex vertices),
+and warpmuscle's one-ring anchor springs are the peers' hard anchors. Reported per engine: wall per sweep, per settled frame, settled frames, steps per frame,
 largest volume change, centre-line length per frame (the polyline through the preprocessed
 slices' centres, evaluated on each engine's surface); and the time per step at warpmuscle's dt
 while the femur moves.
@@ -39,11 +47,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["Job", "lhdl_psoas_job", "tiny_job", "matched_parameters", "warp_sweep", "pybullet_sweep",
-           "find_stable_dt", "run", "format_report", "DT_CANDIDATES", "EXPLODE_EXTENT"]
+           "find_stable_dt", "run", "format_report", "DT_CANDIDATES", "EXPLODE_EXTENT", "COLLAPSE_VOLUME",
+           "mujoco_sweep", "spring_pairs"]
 
 #: PyBullet time steps tried, largest first (1/240 s is PyBullet's default)
 DT_CANDIDATES = (1.0 / 240.0, 2e-3, 1e-3, 5e-4, 2.5e-4, 1e-4)
 EXPLODE_EXTENT = 3.0  #: a node this many muscle lengths from the origin area means the body exploded
+COLLAPSE_VOLUME = 0.5  #: a frame that ends with the volume changed by more than this fraction: collapsed (failed)
 
 
 @dataclass
@@ -257,14 +267,18 @@ def _move_body(p, body, a, b, s, s_next, dt, kw):
         p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], **kw)
 
 
-def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed: float = 100.0,
+def _settle_frames(job: Job, dt: float, settings, max_speed: float, *, step, nodes, move, to_vertices=None,
                    moving_steps: int = 0) -> dict:
-    """PyBullet's mass-spring body through the job at step ``dt`` under warpmuscle's settle rule
-    (physical times of ``settings`` kept). With ``moving_steps``, instead only times that many
-    steps of ``dt`` while the femur turns from the rest pose towards the first approach pose over
-    them, and returns ``moving_step_s``."""
-    import pybullet as p
-    from scipy.spatial import cKDTree
+    """warpmuscle's settle rule driven on another engine at step ``dt`` (the physical times of
+    ``settings`` kept): the femur ramps to each pose (``move(a, b, s, s_next)`` with the two
+    7-vector poses and the ramp fractions of this step and the next), ``step()`` advances the
+    engine, and after every window ``nodes()`` (every node, world [m]) is tested: exploded (a
+    non-finite node, one faster than ``max_speed``, or one farther than :data:`EXPLODE_EXTENT`
+    muscle lengths from the origin area) or settled (the fastest node's mean speed over the window
+    under ``settle_speed``, after the minimum time). ``to_vertices``: the node of every mesh
+    vertex, for the surfaces kept per frame. With ``moving_steps``, only times that many steps
+    while the femur turns from the rest pose towards the first approach pose."""
+    from scipy.spatial.transform import Rotation
 
     from ..sim.sweep import SweepSettings
 
@@ -274,10 +288,97 @@ def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed:
     max_steps = max(min_steps, int(round(st.max_substeps * scale)))
     window = max(1, int(round(st.check_interval * scale)))
     ramp = max(1, int(getattr(st, "ramp_fraction", 1.0) * min_steps))
-    V, F = job.vertices, np.asarray(job.faces, np.int64)
+    V = job.vertices
     length = float(np.linalg.norm(V[job.origin_ids].mean(0) - V[job.insertion_ids].mean(0)))
-    out = {"engine": "pybullet", "dt_s": dt, "frames": len(job.frames), "min_steps": min_steps,
-           "max_steps": max_steps, "window_steps": window}
+    out = {"min_steps": min_steps, "max_steps": max_steps, "window_steps": window}
+    origin = V[job.origin_ids].mean(axis=0)
+    seq = list(job.approach) + list(job.frames)
+    n_app = len(job.approach)
+    prev = seq[0]
+    steps, settled, surfaces, anchor_err = [], [], [], []
+    total_steps = 0  # approach frames included
+    exploded, why = False, ""
+    if moving_steps:
+        target = seq[1] if len(seq) > 1 else seq[0]
+        tm = time.perf_counter()
+        for j in range(moving_steps):
+            move(seq[0][1], target[1], (j + 1) / moving_steps, min(1.0, (j + 2) / moving_steps))
+            step()
+        out["moving_step_s"] = (time.perf_counter() - tm) / moving_steps
+        out["moving_steps"] = moving_steps
+        seq = []  # timing only
+    F = np.asarray(job.faces, np.int64)
+    rest_v = _volume(V, F)
+    t_sweep = time.perf_counter()
+    for k, pose in enumerate(seq):
+        n, ok = 0, False
+        ref = nodes()
+        last = None
+        while n < max_steps:
+            move(prev[1], pose[1], min(1.0, (n + 1) / ramp), min(1.0, (n + 2) / ramp))
+            step()
+            n += 1
+            total_steps += 1
+            if n % window == 0:
+                now = nodes()
+                finite = bool(np.isfinite(now).all())
+                speed = np.linalg.norm(now - ref, axis=1) / (window * dt) if finite else np.array([np.inf])
+                far = np.linalg.norm(now - origin, axis=1).max() if finite else np.inf
+                if not finite or speed.max() > max_speed or far > EXPLODE_EXTENT * length:
+                    exploded = True
+                    why = ("non-finite node" if not finite else
+                           f"node speed {speed.max():.3g} m/s > {max_speed:g}" if speed.max() > max_speed else
+                           f"node {far:.3g} m from the origin (> {EXPLODE_EXTENT:g} x muscle length)")
+                    break
+                last = now
+                if n >= min_steps and speed.max() < st.settle_speed:
+                    ok = True
+                    break
+                ref = now
+        if exploded:
+            out["exploded_at"] = {"frame": k - n_app, "step_in_frame": n}
+            break
+        prev = pose
+        if k >= n_app:
+            steps.append(n)
+            settled.append(ok)
+            x = last if last is not None else nodes()
+            surfaces.append(x if to_vertices is None else x[to_vertices])
+            change = _volume(surfaces[-1], F) / rest_v - 1
+            if abs(change) > COLLAPSE_VOLUME:
+                exploded, why = True, f"volume changed by {change:.0%} (collapsed: more than {COLLAPSE_VOLUME:.0%})"
+                out["exploded_at"] = {"frame": k - n_app, "step_in_frame": n}
+                break
+            # the anchored insertion vertices against where the femur carries them
+            r0, r1 = Rotation.from_quat(job.rest_poses[1, 3:]), Rotation.from_quat(pose[1, 3:])
+            want = r1.apply(r0.inv().apply(V[job.insertion_ids] - job.rest_poses[1, :3])) + pose[1, :3]
+            anchor_err.append(float(np.linalg.norm(surfaces[-1][job.insertion_ids] - want, axis=1).max()))
+    wall = time.perf_counter() - t_sweep
+    vol = np.array([_volume(x, F) for x in surfaces]) if surfaces else np.zeros(0)
+    steps_arr = np.asarray(steps, int)
+    done = len(surfaces) == len(job.frames) and not exploded
+    out.update({"exploded": exploded, "why": why, "wall_s": wall, "frames_done": len(surfaces),
+                "settled_frames": int(np.sum(settled)),
+                "wall_per_settled_frame_s": wall / np.sum(settled) if np.sum(settled) else None,
+                "steps_per_frame": steps_arr.tolist(), "mean_steps_per_frame": float(steps_arr.mean()) if len(steps) else None,
+                "step_s": wall / max(1, total_steps) if done else None, "total_steps": total_steps,
+                "volume_change_max": float(np.abs(vol / rest_v - 1).max()) if len(vol) else None,
+                "volume_change": (vol / rest_v - 1).tolist(), "centre_line_m": _centre_lengths(job, surfaces),
+                "complete": done, "anchor_error_max_m": max(anchor_err) if anchor_err else None})
+    return out
+
+
+def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed: float = 100.0,
+                   moving_steps: int = 0) -> dict:
+    """PyBullet's mass-spring body through the job at step ``dt`` under warpmuscle's settle rule
+    (:func:`_settle_frames`). With ``moving_steps``, instead only times that many steps of ``dt``
+    while the femur turns from the rest pose towards the first approach pose over them, and
+    returns ``moving_step_s``."""
+    import pybullet as p
+    from scipy.spatial import cKDTree
+
+    V, F = job.vertices, np.asarray(job.faces, np.int64)
+    out = {"engine": "pybullet", "dt_s": dt, "frames": len(job.frames)}
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "muscle.obj")
         with open(path, "w") as fh:
@@ -311,93 +412,116 @@ def pybullet_sweep(job: Job, matched: dict, dt: float, settings=None, max_speed:
             for ids, body in ((job.origin_ids, bodies[0]), (job.insertion_ids, bodies[1])):
                 for k in np.unique(vmap[ids]):
                     p.createSoftBodyAnchor(sb, int(k), body, -1, **kw)
-            origin = V[job.origin_ids].mean(axis=0)
-            seq = list(job.approach) + list(job.frames)
-            n_app = len(job.approach)
-            prev = seq[0]
-            steps, settled, surfaces, anchor_err = [], [], [], []
-            total_steps = 0  # approach frames included
-            exploded, why = False, ""
-            moving = None
-            if moving_steps:
-                target = seq[1] if len(seq) > 1 else seq[0]
-                tm = time.perf_counter()
-                for j in range(moving_steps):
-                    _move_body(p, bodies[1], seq[0][1], target[1], (j + 1) / moving_steps,
-                               min(1.0, (j + 2) / moving_steps), dt, kw)
-                    p.stepSimulation(**kw)
-                moving = (time.perf_counter() - tm) / moving_steps
-                seq = []  # timing only
-            t_sweep = time.perf_counter()
-            for k, pose in enumerate(seq):
-                n, ok = 0, False
-                ref = nodes()
-                last = None
-                while n < max_steps:
-                    _move_body(p, bodies[1], prev[1], pose[1], min(1.0, (n + 1) / ramp), min(1.0, (n + 2) / ramp),
-                               dt, kw)
-                    p.stepSimulation(**kw)
-                    n += 1
-                    total_steps += 1
-                    if n % window == 0:
-                        now = nodes()
-                        speed = np.linalg.norm(now - ref, axis=1) / (window * dt)
-                        far = np.linalg.norm(now - origin, axis=1).max() if np.isfinite(now).all() else np.inf
-                        if not np.isfinite(now).all() or speed.max() > max_speed or far > EXPLODE_EXTENT * length:
-                            exploded = True
-                            why = ("non-finite node" if not np.isfinite(now).all() else
-                                   f"node speed {speed.max():.3g} m/s > {max_speed:g}" if speed.max() > max_speed else
-                                   f"node {far:.3g} m from the origin (> {EXPLODE_EXTENT:g} x muscle length)")
-                            break
-                        last = now
-                        if n >= min_steps and speed.max() < st.settle_speed:
-                            ok = True
-                            break
-                        ref = now
-                if exploded:
-                    out["exploded_at"] = {"frame": k - n_app, "step_in_frame": n}
-                    break
-                prev = pose
-                if k >= n_app:
-                    steps.append(n)
-                    settled.append(ok)
-                    surfaces.append((last if last is not None else nodes())[vmap])
-                    # the anchored insertion vertices against where the femur carries them
-                    from scipy.spatial.transform import Rotation
-
-                    r0, r1 = Rotation.from_quat(job.rest_poses[1, 3:]), Rotation.from_quat(pose[1, 3:])
-                    want = r1.apply(r0.inv().apply(V[job.insertion_ids] - job.rest_poses[1, :3])) + pose[1, :3]
-                    anchor_err.append(float(np.linalg.norm(surfaces[-1][job.insertion_ids] - want, axis=1).max()))
-            wall = time.perf_counter() - t_sweep
+            out.update(_settle_frames(
+                job, dt, settings, max_speed, step=lambda: p.stepSimulation(**kw), nodes=nodes,
+                move=lambda a, b, s, s_next: _move_body(p, bodies[1], a, b, s, s_next, dt, kw),
+                to_vertices=vmap, moving_steps=moving_steps))
         finally:
             p.disconnect(physicsClientId=cid)
-    rest_v = _volume(V, F)
-    vol = np.array([_volume(s, F) for s in surfaces]) if surfaces else np.zeros(0)
-    steps_arr = np.asarray(steps, int)
-    done = len(surfaces) == len(job.frames) and not exploded
-    out.update({"exploded": exploded, "why": why, "wall_s": wall, "frames_done": len(surfaces),
-                "settled_frames": int(np.sum(settled)),
-                "wall_per_settled_frame_s": wall / np.sum(settled) if np.sum(settled) else None,
-                "steps_per_frame": steps_arr.tolist(), "mean_steps_per_frame": float(steps_arr.mean()) if len(steps) else None,
-                "step_s": wall / max(1, total_steps) if done else None, "total_steps": total_steps,
-                "volume_change_max": float(np.abs(vol / rest_v - 1).max()) if len(vol) else None,
-                "volume_change": (vol / rest_v - 1).tolist(), "centre_line_m": _centre_lengths(job, surfaces),
-                "complete": done, "anchor_error_max_m": max(anchor_err) if anchor_err else None})
-    if moving is not None:
-        out["moving_step_s"] = moving
-        out["moving_steps"] = moving_steps
+    return out
+
+
+def spring_pairs(model) -> dict:
+    """warpmuscle's surface and bending springs as vertex pairs ``{"surface": (n, 2), "bending":
+    (m, 2)}`` of the job's one world (what MuJoCo's edges are built from, spring for spring)."""
+    kind = np.asarray(model.spring_kind)
+    idx = model.spring_indices.numpy()
+    return {"surface": idx[kind == 0], "bending": idx[kind == 1]}
+
+
+def _mujoco_xml(job: Job, matched: dict, springs: dict, dt: float, integrator: str) -> tuple[str, list]:
+    """MJCF of the job: every free vertex a body with three slide joints, the origin vertices
+    fixed in the world, the insertion vertices fixed in the femur (a mocap body moved each step),
+    and every warpmuscle spring an edge of a one-dimensional flex (flex edges take one stiffness
+    and damping each, so one flex per spring kind, and a repeated pair in a second flex of its
+    kind: MuJoCo merges repeated edges). Returns (xml, [body name per vertex])."""
+    from scipy.spatial.transform import Rotation
+
+    V = np.asarray(job.vertices, float)
+    n = len(V)
+    m = matched["mass_kg"] / n
+    origin, insertion = set(np.asarray(job.origin_ids).tolist()), set(np.asarray(job.insertion_ids).tolist())
+    p0, q0 = job.rest_poses[1, :3], job.rest_poses[1, 3:]
+    local = Rotation.from_quat(q0).inv().apply(V - p0)
+    inertial = f'<inertial pos="0 0 0" mass="{m:.9g}" diaginertia="1e-12 1e-12 1e-12"/>'
+    world, femur = [], []
+    for v in range(n):
+        if v in insertion:
+            femur.append(f'<body name="v{v}" pos="{local[v, 0]:.9g} {local[v, 1]:.9g} {local[v, 2]:.9g}">{inertial}</body>')
+        else:
+            joints = "" if v in origin else "".join(f'<joint type="slide" axis="{a}"/>' for a in ("1 0 0", "0 1 0", "0 0 1"))
+            world.append(f'<body name="v{v}" pos="{V[v, 0]:.9g} {V[v, 1]:.9g} {V[v, 2]:.9g}">{inertial}{joints}</body>')
+    qw = np.roll(np.asarray(q0, float), 1)  # MuJoCo's quaternions are (w, x, y, z)
+    flexes = []
+    for kind, pairs in springs.items():
+        k = matched[f"{kind}_stiffness_N_per_m"]
+        c = matched[f"{kind}_damping_N_s_per_m"]
+        pairs = np.sort(np.asarray(pairs, int), axis=1)
+        _, first = np.unique(pairs, axis=0, return_index=True)
+        rest = np.setdiff1d(np.arange(len(pairs)), first)
+        for j, part in enumerate((pairs[np.sort(first)], pairs[rest])):
+            if not len(part):
+                continue
+            used, el = np.unique(part, return_inverse=True)
+            flexes.append(f'<flex name="{kind}{j}" dim="1" radius="1e-4" body="{" ".join(f"v{u}" for u in used)}" '
+                          f'element="{" ".join(map(str, el.reshape(-1)))}"><edge stiffness="{k:.9g}" damping="{c:.9g}"/>'
+                          '<contact contype="0" conaffinity="0"/></flex>')
+    g = matched["gravity_m_per_s2"]
+    xml = (f'<mujoco><option timestep="{dt:.9g}" gravity="{g[0]:.9g} {g[1]:.9g} {g[2]:.9g}" integrator="{integrator}"/>'
+           '<worldbody>' + "".join(world) +
+           f'<body name="femur" mocap="true" pos="{p0[0]:.9g} {p0[1]:.9g} {p0[2]:.9g}" '
+           f'quat="{qw[0]:.9g} {qw[1]:.9g} {qw[2]:.9g} {qw[3]:.9g}">' + "".join(femur) + '</body></worldbody>'
+           '<deformable>' + "".join(flexes) + '</deformable></mujoco>')
+    return xml, [f"v{v}" for v in range(n)]
+
+
+def mujoco_sweep(job: Job, matched: dict, springs: dict, dt: float, settings=None, max_speed: float = 100.0,
+                 moving_steps: int = 0, integrator: str = "implicitfast") -> dict:
+    """The same job in MuJoCo (:func:`_mujoco_xml`: warpmuscle's springs as flex edges, hard
+    anchors) at step ``dt`` under warpmuscle's settle rule (:func:`_settle_frames`). MuJoCo resets
+    a simulation whose accelerations blow up (its ``BADQACC`` warning): that counts as exploding."""
+    import mujoco
+    from scipy.spatial.transform import Rotation
+
+    out = {"engine": "mujoco", "dt_s": dt, "frames": len(job.frames), "integrator": integrator}
+    t = time.perf_counter()
+    xml, names = _mujoco_xml(job, matched, springs, dt, integrator)
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    out["load_s"] = time.perf_counter() - t
+    out["dofs"] = int(m.nv)
+    out["edges"] = int(m.nflexedge)
+    ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, nm) for nm in names])
+    bad = mujoco.mjtWarning.mjWARN_BADQACC
+
+    def nodes():
+        if d.warning[bad].number:
+            return np.full((len(ids), 3), np.nan)
+        mujoco.mj_kinematics(m, d)
+        return d.xpos[ids].copy()
+
+    def move(a, b, s, s_next):
+        pp, qq = _lerp_pose(a, b, s)
+        d.mocap_pos[0] = pp
+        d.mocap_quat[0] = np.roll(Rotation.from_quat(qq).as_quat(), 1)
+
+    mujoco.mj_forward(m, d)
+    out.update(_settle_frames(job, dt, settings, max_speed, step=lambda: mujoco.mj_step(m, d), nodes=nodes,
+                              move=move, moving_steps=moving_steps))
     return out
 
 
 def find_stable_dt(job: Job, matched: dict, settings=None, candidates=DT_CANDIDATES, max_speed: float = 100.0,
-                   log=print, **kw) -> tuple[float | None, list]:
-    """Try the PyBullet sweep at each candidate dt, largest first; the first that completes
-    without exploding is the largest stable one. Returns (dt or None, every attempt)."""
+                   log=print, sweep=None, **kw) -> tuple[float | None, list]:
+    """Try a peer's sweep (``sweep(job, matched, dt, settings, max_speed, **kw)``, default
+    :func:`pybullet_sweep`) at each candidate dt, largest first; the first that completes without
+    exploding is the largest stable one. Returns (dt or None, every attempt)."""
+    sweep = sweep or pybullet_sweep
     tried = []
     for dt in sorted(candidates, reverse=True):
-        r = pybullet_sweep(job, matched, dt, settings, max_speed, **kw)
+        r = sweep(job, matched, dt, settings, max_speed, **kw)
         tried.append(r)
-        log(f"  pybullet dt={dt:.3g} s: {'EXPLODED (' + r['why'] + ')' if r['exploded'] else 'stable'}, "
+        log(f"  {r['engine']} dt={dt:.3g} s: {'EXPLODED (' + r['why'] + ')' if r['exploded'] else 'stable'}, "
             f"{r['frames_done']}/{r['frames']} frames, {r['settled_frames']} settled, {r['wall_s']:.1f} s")
         if not r["exploded"]:
             return dt, tried
@@ -426,7 +550,9 @@ def run(quick: bool = False, step_deg: float | None = None, cache_dir: str = ".w
         f"{job.info.get('origin_vertices')} + {job.info.get('insertion_vertices')} attached, "
         f"{len(job.frames)} frames ({len(job.approach)} approach)")
     w1 = warp_sweep(job, params, settings)
-    matched = matched_parameters(w1.pop("model"))
+    model = w1.pop("model")
+    matched = matched_parameters(model)
+    springs = spring_pairs(model)
     log(f"  warpmuscle (1st): {w1['wall_s']:.2f} s, {w1['settled_frames']}/{w1['frames']} settled")
     out = {"job": {"name": job.name, **job.info, "frames": len(job.frames), "approach_frames": len(job.approach),
                    "angles_deg": job.angles_deg.tolist()},
@@ -436,6 +562,7 @@ def run(quick: bool = False, step_deg: float | None = None, cache_dir: str = ".w
     if not ok:
         out["pybullet_note"] = why
         out["warpmuscle"] = w1
+        out.update(_mujoco_rows(job, matched, springs, settings, params, candidates, moving_steps, w1, log))
         return out
     tried = []
     default_dt = 1.0 / 240.0
@@ -448,6 +575,7 @@ def run(quick: bool = False, step_deg: float | None = None, cache_dir: str = ".w
     else:
         best_dt, tried = find_stable_dt(job, matched, settings, rest, params.max_speed, log=log)
         tried = [r240] + tried
+    mj = _mujoco_rows(job, matched, springs, settings, params, candidates, moving_steps, None, log)
     w2 = warp_sweep(job, params, settings)
     w2.pop("model")
     log(f"  warpmuscle (2nd): {w2['wall_s']:.2f} s, {w2['settled_frames']}/{w2['frames']} settled")
@@ -466,6 +594,41 @@ def run(quick: bool = False, step_deg: float | None = None, cache_dir: str = ".w
         out["ratio_per_settled_frame"] = (ps / ws) if (ws and ps) else None
     if out["pybullet_moving_step_s"]:
         out["ratio_per_step_equal_dt"] = out["pybullet_moving_step_s"] / wm["step_s"]
+    out.update(mj)
+    if mj.get("mujoco"):
+        out["ratio_per_sweep_mujoco"] = mj["mujoco"]["wall_s"] / warp["wall_s"]
+        ms = mj["mujoco"]["wall_per_settled_frame_s"]
+        out["ratio_per_settled_frame_mujoco"] = (ms / warp["wall_per_settled_frame_s"]
+                                                 if ms and warp["wall_per_settled_frame_s"] else None)
+    if mj.get("mujoco_moving_step_s"):
+        out["ratio_per_step_equal_dt_mujoco"] = mj["mujoco_moving_step_s"] / wm["step_s"]
+    return out
+
+
+def _mujoco_rows(job, matched, springs, settings, params, candidates, moving_steps, warp, log) -> dict:
+    """MuJoCo as the second peer: its largest stable dt among ``candidates``, and its time per step
+    at warpmuscle's dt while the femur moves. ``warp``: warpmuscle's sweep, to put the ratios in
+    (when PyBullet is absent and :func:`run` returns early)."""
+    try:
+        import mujoco  # noqa: F401
+    except ImportError as exc:
+        return {"mujoco_available": False, "mujoco_note": f"mujoco is not installed ({exc})"}
+
+    def sweep(job, matched, dt, settings, max_speed, **kw):
+        return mujoco_sweep(job, matched, springs, dt, settings, max_speed, **kw)
+
+    dt, tried = find_stable_dt(job, matched, settings, candidates, params.max_speed, log=log, sweep=sweep)
+    mv = sweep(job, matched, settings.dt, settings, params.max_speed, moving_steps=moving_steps)
+    out = {"mujoco_available": True, "mujoco_tried": tried, "mujoco_stable_dt_s": dt,
+           "mujoco": next((r for r in tried if r["dt_s"] == dt), None) if dt else None,
+           "mujoco_moving_step_s": mv.get("moving_step_s"),
+           "mujoco_not_matched": {"warpmuscle global_damping_per_s (MuJoCo takes no joint damping on flex vertices)":
+                                  params.global_damping,
+                                  "warpmuscle volume_stiffness_Pa": params.volume_stiffness,
+                                  "warpmuscle anchor_stiffness (one-ring springs; MuJoCo: vertices fixed in the bodies)":
+                                  params.anchor_stiffness}}
+    if warp is not None and out["mujoco"]:
+        out["ratio_per_sweep_mujoco"] = out["mujoco"]["wall_s"] / warp["wall_s"]
     return out
 
 
@@ -480,40 +643,60 @@ def format_report(res: dict) -> str:
          f"{res['job']['frames']} frames after {res['job']['approach_frames']} approach frames; surface only, no collision",
          f"matched: surface springs {m['surface_stiffness_N_per_m']:.4g} N/m, bending {m['bending_stiffness_N_per_m']:.4g} N/m, "
          f"spring damping {m['surface_damping_N_s_per_m']:.4g} N s/m, mass {m['mass_kg']:.4g} kg, gravity {m['gravity_m_per_s2']}",
-         "not matched: " + "; ".join(f"{k} = {v}" for k, v in m["not_matched"].items()),
-         "settle rule (warpmuscle's, physical times kept in PyBullet): " + ", ".join(
+         "not matched in PyBullet: " + "; ".join(f"{k} = {v}" for k, v in m["not_matched"].items()),
+         "settle rule (warpmuscle's, physical times kept in the peers): " + ", ".join(
              f"{k}={v}" for k, v in res["settle_rule"].items())]
-    if not res.get("pybullet_available"):
-        L.append(f"PyBullet: {res.get('pybullet_note')}")
-        return "\n".join(L)
+    if res.get("mujoco_available"):
+        L.insert(3, "MuJoCo: every warpmuscle surface and bending spring is an edge of a 1-D flex (the same pairs, "
+                    "stiffness and damping), integrator " + str((res["mujoco_tried"] or [{}])[0].get("integrator"))
+                 + "; not matched: " + "; ".join(f"{k} = {v}" for k, v in res["mujoco_not_matched"].items()))
     head = (f"  {'engine':22s} {'dt (s)':>9s} {'wall/sweep s':>12s} {'wall/settled fr s':>17s} {'settled':>8s} "
             f"{'steps/frame':>11s} {'max |dV/V|':>10s} {'status':>10s}")
+    rows = [("warpmuscle (1st)", res["warpmuscle_first"])]
+    if res.get("warpmuscle_second"):
+        rows.append(("warpmuscle (2nd)", res["warpmuscle_second"]))
+    rows += [("pybullet", r) for r in res.get("pybullet_tried", [])] + [("mujoco", r) for r in res.get("mujoco_tried", [])]
     L.append(head)
-    rows = ([("warpmuscle (1st)", res["warpmuscle_first"]), ("warpmuscle (2nd)", res["warpmuscle_second"])]
-            + [("pybullet", r) for r in res["pybullet_tried"]])
     for name, r in rows:
         L.append(f"  {name:22s} {r['dt_s']:9.3g} {r['wall_s']:12.2f} {_f(r['wall_per_settled_frame_s'], '{:17.3f}'):>17s} "
                  f"{r['settled_frames']:>3d}/{r['frames']:<4d} {_f(r.get('mean_steps_per_frame'), '{:11.0f}'):>11s} "
                  f"{_f(r['volume_change_max'], '{:10.1%}'):>10s} "
                  f"{('EXPLODED' if r['exploded'] else 'stable'):>10s}")
-    errs = [r["anchor_error_max_m"] for r in res["pybullet_tried"] if r.get("anchor_error_max_m") is not None]
-    if errs:
-        L.append(f"PyBullet's anchored insertion vertices followed the femur within {1e3 * max(errs):.3g} mm "
-                 f"(every frame it completed)")
-    L.append(f"PyBullet's largest stable dt among {', '.join(f'{c:.3g}' for c in DT_CANDIDATES)}: "
-             f"{_f(res['pybullet_stable_dt_s'])} s; at its default 1/240 s: "
-             f"{'EXPLODED (' + res['pybullet_1_240']['why'] + ')' if res['pybullet_1_240']['exploded'] else 'stable'}")
-    if res.get("ratio_per_sweep"):
-        L.append(f"warpmuscle faster per sweep: {res['ratio_per_sweep']:.1f}x; per settled frame: "
-                 f"{_f(res.get('ratio_per_settled_frame'), '{:.1f}x', 'n/a (an engine settled no frame)')}")
-    L.append(f"per step at dt {res['settle_rule']['dt']:g} s while the femur moves: PyBullet "
-             f"{_f(res['pybullet_moving_step_s'] and res['pybullet_moving_step_s'] * 1e3, '{:.2f}')} ms, warpmuscle "
-             f"{res['warpmuscle_moving_step_s'] * 1e3:.3f} ms (its sweep loop, one frame of "
-             f"{res.get('warpmuscle_moving_steps')} substeps): "
-             f"{_f(res.get('ratio_per_step_equal_dt'), '{:.1f}x')}")
-    w, b = res["warpmuscle"], res.get("pybullet")
-    if b and w["centre_line_m"] and b["centre_line_m"]:
-        L.append("centre-line length per frame (cm), warpmuscle / PyBullet:")
-        for a, x, y in zip(res["job"]["angles_deg"], w["centre_line_m"], b["centre_line_m"]):
-            L.append(f"  {a:6.1f} deg  {100 * x:7.2f}  {100 * y:7.2f}")
+    if not res.get("pybullet_available"):
+        L.append(f"PyBullet: {res.get('pybullet_note')}")
+    else:
+        errs = [r["anchor_error_max_m"] for r in res["pybullet_tried"] if r.get("anchor_error_max_m") is not None]
+        if errs:
+            L.append(f"PyBullet's anchored insertion vertices followed the femur within {1e3 * max(errs):.3g} mm "
+                     f"(every frame it completed)")
+        L.append(f"PyBullet's largest stable dt among {', '.join(f'{c:.3g}' for c in DT_CANDIDATES)}: "
+                 f"{_f(res['pybullet_stable_dt_s'])} s; at its default 1/240 s: "
+                 f"{'EXPLODED (' + res['pybullet_1_240']['why'] + ')' if res['pybullet_1_240']['exploded'] else 'stable'}")
+        if res.get("ratio_per_sweep"):
+            L.append(f"warpmuscle faster than PyBullet per sweep: {res['ratio_per_sweep']:.1f}x; per settled frame: "
+                     f"{_f(res.get('ratio_per_settled_frame'), '{:.1f}x', 'n/a (an engine settled no frame)')}")
+        L.append(f"per step at dt {res['settle_rule']['dt']:g} s while the femur moves: PyBullet "
+                 f"{_f(res['pybullet_moving_step_s'] and res['pybullet_moving_step_s'] * 1e3, '{:.2f}')} ms, warpmuscle "
+                 f"{res['warpmuscle_moving_step_s'] * 1e3:.3f} ms (its sweep loop, one frame of "
+                 f"{res.get('warpmuscle_moving_steps')} substeps): "
+                 f"{_f(res.get('ratio_per_step_equal_dt'), '{:.1f}x')}")
+    if res.get("mujoco_available"):
+        L.append(f"MuJoCo's largest stable dt among the same: {_f(res['mujoco_stable_dt_s'])} s")
+        if res.get("ratio_per_sweep_mujoco"):
+            L.append(f"warpmuscle faster than MuJoCo per sweep: {res['ratio_per_sweep_mujoco']:.1f}x; per settled frame: "
+                     f"{_f(res.get('ratio_per_settled_frame_mujoco'), '{:.1f}x', 'n/a (an engine settled no frame)')}")
+        if res.get("mujoco_moving_step_s"):
+            L.append(f"per step at dt {res['settle_rule']['dt']:g} s while the femur moves: MuJoCo "
+                     f"{res['mujoco_moving_step_s'] * 1e3:.2f} ms: {_f(res.get('ratio_per_step_equal_dt_mujoco'), '{:.1f}x')}")
+    elif res.get("mujoco_note"):
+        L.append(f"MuJoCo: {res['mujoco_note']}")
+    w = res["warpmuscle"]
+    peers = [(n, res.get(n)) for n in ("pybullet", "mujoco")]
+    peers = [(n, r) for n, r in peers if r and r.get("centre_line_m")]
+    if w["centre_line_m"] and peers:
+        L.append("centre-line length per frame (cm), warpmuscle / " + " / ".join(
+            {"pybullet": "PyBullet", "mujoco": "MuJoCo"}[n] for n, _ in peers) + ":")
+        for j, a in enumerate(res["job"]["angles_deg"]):
+            L.append(f"  {a:6.1f} deg  {100 * w['centre_line_m'][j]:7.2f}" + "".join(
+                f"  {100 * r['centre_line_m'][j]:7.2f}" if j < len(r["centre_line_m"]) else "        -" for _, r in peers))
     return "\n".join(L)
