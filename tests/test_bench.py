@@ -228,13 +228,15 @@ def test_peers_finds_a_stable_dt_below_an_exploding_one():
     assert mv["moving_step_s"] > 0 and mv["moving_steps"] == 10 and mv["frames_done"] == 0
 
 
-def test_mujoco_peer_has_warpmuscle_springs_and_finds_a_stable_dt():
+def test_mujoco_peer_has_warpmuscle_springs_damping_and_finds_a_stable_dt():
     """The tiny peer job in MuJoCo: one flex edge per warpmuscle surface and bending spring (a
-    repeated pair kept as its own edge), three joints per free vertex, the insertion vertices
-    carried exactly by the femur; 1e-3 s explodes, 5e-4 s crushes the body (counted as failed, not
-    stable), and the search returns 2.5e-4 s, whose sweep keeps the volume."""
-    pytest.importorskip("mujoco")
-    from warpmuscle.bench.peers import find_stable_dt, matched_parameters, mujoco_sweep, spring_pairs, tiny_job, warp_sweep
+    repeated pair kept as its own edge), three joints per free vertex, warpmuscle's global damping
+    as exactly -rate m v on a moving vertex, the insertion vertices carried exactly by the femur;
+    1e-3 s explodes and the search returns 5e-4 s, whose frames settle. Without the damping the
+    body crushes at 5e-4 s, which counts as failed, not stable."""
+    mujoco = pytest.importorskip("mujoco")
+    from warpmuscle.bench.peers import (_mujoco_xml, find_stable_dt, matched_parameters, mujoco_sweep, spring_pairs,
+                                        tiny_job, warp_sweep)
 
     job = tiny_job()
     model = warp_sweep(job).pop("model")
@@ -244,15 +246,24 @@ def test_mujoco_peer_has_warpmuscle_springs_and_finds_a_stable_dt():
     def sweep(job, matched, dt, settings, max_speed, **kw):
         return mujoco_sweep(job, matched, doubled, dt, settings, max_speed, **kw)
 
-    dt, tried = find_stable_dt(job, m, candidates=(1e-3, 5e-4, 2.5e-4), log=lambda *a: None, sweep=sweep)
-    assert [t["dt_s"] for t in tried] == [1e-3, 5e-4, 2.5e-4] and dt == 2.5e-4
+    dt, tried = find_stable_dt(job, m, candidates=(1e-3, 5e-4), log=lambda *a: None, sweep=sweep)
+    assert [t["dt_s"] for t in tried] == [1e-3, 5e-4] and dt == 5e-4
     assert tried[0]["exploded"] and "speed" in tried[0]["why"]
-    assert tried[1]["exploded"] and "collapsed" in tried[1]["why"]
-    ok = tried[2]
+    ok = tried[1]
     assert ok["edges"] == sum(len(v) for v in doubled.values()) == model.spring_count + 6
     free = len(job.vertices) - len(set(job.origin_ids) | set(job.insertion_ids))
-    assert ok["dofs"] == 3 * free and ok["complete"] and ok["volume_change_max"] < 0.05
+    assert ok["dofs"] == 3 * free and ok["complete"] and ok["settled_frames"] == 2
     assert ok["anchor_error_max_m"] < 1e-9
+    # the damping: a vertex moving at v feels -rate m v (its springs at rest, the others still)
+    xml, _ = _mujoco_xml(job, m, springs, 1e-4, "implicitfast")
+    mm = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(mm)
+    d.qvel[:3] = [0.2, -0.1, 0.05]
+    mujoco.mj_forward(mm, d)
+    mass = m["mass_kg"] / len(job.vertices)
+    np.testing.assert_allclose(d.qfrc_fluid[:3], -m["global_damping_per_s"] * mass * d.qvel[:3], rtol=1e-6)
+    undamped = mujoco_sweep(job, {**m, "global_damping_per_s": 0.0}, springs, 5e-4)
+    assert undamped["exploded"] and "collapsed" in undamped["why"]
 
 
 def test_bench_command_table_has_peers():
@@ -289,6 +300,10 @@ def test_peers_run_and_report_on_the_tiny_job():
     text = format_report(res)
     assert f"{res['matched']['surface_stiffness_N_per_m']:.4g} N/m" in text and "EXPLODED" in text
     if res.get("mujoco_available"):  # the second peer: its rows, its search and its ratios
-        assert [t["engine"] for t in res["mujoco_tried"]] == ["mujoco"] * 3 and res["mujoco_stable_dt_s"] == 2.5e-4
+        assert [t["engine"] for t in res["mujoco_tried"]] == ["mujoco"] * 2 and res["mujoco_stable_dt_s"] == 5e-4
         assert res["ratio_per_sweep_mujoco"] > 0 and res["ratio_per_step_equal_dt_mujoco"] > 0
         assert "faster than MuJoCo per sweep" in text and "1-D flex" in text
+    # warpmuscle's own largest stable dt, found the same way, and the every-engine-at-its-best ratios
+    assert res["warpmuscle_stable_dt_s"] == 2.5e-4 and res["warpmuscle_best"]["settled_frames"] == 2
+    assert [t["dt_s"] for t in res["warpmuscle_tried"]] == [1e-3, 5e-4, 2.5e-4]
+    assert res["ratio_per_sweep_pybullet_best_dt"] > 0 and "at its largest stable dt" in text

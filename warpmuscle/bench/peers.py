@@ -25,13 +25,16 @@ warpmuscle's model and printed.
   vertices fixed in the world and the insertion vertices in the femur (a mocap body moved along
   the same ramp), and every warpmuscle surface and bending spring an edge of a one-dimensional flex
   with its stiffness and damping (the same vertex pairs: spring for spring, which PyBullet's own
-  spring construction is not), integrator ``implicitfast``; its largest stable dt found the same
-  way. A frame that ends with the volume changed by more than :data:`COLLAPSE_VOLUME` counts as
-  failed in either peer (a crushed body is not a stable one).
+  spring construction is not), warpmuscle's global damping (``-rate m v`` on every particle) as
+  MuJoCo's viscous fluid force on each vertex body (its inertia box sized so that the Stokes force
+  is that), integrator ``implicitfast``; its largest stable dt found the same way. A frame that
+  ends with the volume changed by more than :data:`COLLAPSE_VOLUME` counts as failed in either
+  peer (a crushed body is not a stable one).
+- **warpmuscle at its own largest stable dt** on the job, found the same way (the package's dt is
+  set by the fibre networks, which this job has not), for the every-engine-at-its-best ratios.
 
-Not matched, and printed: warpmuscle's global (viscous) damping and its volume pressure have no
-PyBullet mass-spring counterpart (nor in MuJoCo, which takes no joint damping on flex vertices),
-and warpmuscle's one-ring anchor springs are the peers' hard anchors. Reported per engine: wall per sweep, per settled frame, settled frames, steps per frame,
+Not matched, and printed: warpmuscle's volume pressure (in both peers) and its global damping (in
+PyBullet) have no counterpart, and warpmuscle's one-ring anchor springs are the peers' hard anchors. Reported per engine: wall per sweep, per settled frame, settled frames, steps per frame,
 largest volume change, centre-line length per frame (the polyline through the preprocessed
 slices' centres, evaluated on each engine's surface); and the time per step at warpmuscle's dt
 while the femur moves.
@@ -184,6 +187,7 @@ def matched_parameters(model) -> dict:
             "bending_damping_N_s_per_m": one(c[kind == 1], "bending spring damping") if (kind == 1).any() else 0.0,
             "mass_kg": float(model.particle_mass.numpy()[: int(model.surface_count[0])].sum()),
             "gravity_m_per_s2": list(prm.gravity),
+            "global_damping_per_s": float(prm.global_damping),
             "not_matched": {"warpmuscle global_damping_per_s": prm.global_damping,
                             "warpmuscle volume_stiffness_Pa": prm.volume_stiffness,
                             "warpmuscle anchor_stiffness (one-ring springs; PyBullet: hard anchors)": prm.anchor_stiffness,
@@ -218,14 +222,54 @@ def warp_sweep(job: Job, params=None, settings=None, device=None) -> dict:
     rest_v = _volume(job.vertices, job.faces)
     vol = np.array([_volume(s, job.faces) for s in surf])
     steps = np.asarray(res.steps)
+    diverged = bool(res.status[0]["diverged"])
     return {"engine": "warpmuscle", "dt_s": settings.dt, "build_s": build, "wall_s": res.wall_time,
-            "frames": len(job.frames), "settled_frames": int(settled.sum()),
+            "frames": len(job.frames), "frames_done": 0 if diverged else len(job.frames),
+            "why": f"diverged ({res.status[0]['status']})" if diverged else "", "settled_frames": int(settled.sum()),
             "wall_per_settled_frame_s": res.wall_time / settled.sum() if settled.sum() else None,
             "steps_per_frame": steps.tolist(), "mean_steps_per_frame": float(steps.mean()),
             "step_s_upper_bound": res.wall_time / max(1, int(steps.sum())),  # approach substeps not counted
-            "exploded": bool(res.status[0]["diverged"]), "volume_change_max": float(np.abs(vol / rest_v - 1).max()),
-            "volume_change": (vol / rest_v - 1).tolist(), "centre_line_m": _centre_lengths(job, surf),
+            "exploded": diverged, "volume_change_max": None if diverged else float(np.abs(vol / rest_v - 1).max()),
+            "volume_change": None if diverged else (vol / rest_v - 1).tolist(),
+            "centre_line_m": None if diverged else _centre_lengths(job, surf),
             "model": model}
+
+
+def settings_at(settings, dt: float):
+    """``settings`` at step ``dt`` with the same physical times (minimum, maximum and window per
+    frame, refinement), windows kept whole numbers of contact intervals."""
+    import dataclasses
+
+    scale = settings.dt / dt
+
+    def steps(n, even=False):
+        k = max(1, int(round(n * scale)))
+        return max(2, 2 * round(k / 2)) if even else k
+
+    check = steps(settings.check_interval, even=True)
+    return dataclasses.replace(settings, dt=float(dt), min_substeps=steps(settings.min_substeps),
+                               max_substeps=max(steps(settings.max_substeps), steps(settings.min_substeps)),
+                               refine_substeps=steps(settings.refine_substeps) if settings.refine_substeps else 0,
+                               check_interval=check, contact_interval=2)
+
+
+def warp_stable_dt(job: Job, params=None, settings=None, candidates=DT_CANDIDATES, log=print):
+    """warpmuscle's largest stable dt on the job, found as the peers' are (candidates tried from the
+    largest down, physical times kept: :func:`settings_at`); (dt or None, every attempt)."""
+    import warnings
+
+    from ..sim.sweep import SweepSettings
+
+    base = settings or SweepSettings()
+
+    def sweep(job, matched, dt, st, max_speed):
+        with warnings.catch_warnings():  # the explicit-bound warning: the attempt itself says
+            warnings.simplefilter("ignore", RuntimeWarning)
+            r = warp_sweep(job, params, settings_at(base, dt))
+        r.pop("model")
+        return r
+
+    return find_stable_dt(job, {}, base, candidates, log=log, sweep=sweep)
 
 
 def warp_moving_step(job: Job, params=None, settings=None, device=None) -> dict:
@@ -443,7 +487,15 @@ def _mujoco_xml(job: Job, matched: dict, springs: dict, dt: float, integrator: s
     origin, insertion = set(np.asarray(job.origin_ids).tolist()), set(np.asarray(job.insertion_ids).tolist())
     p0, q0 = job.rest_poses[1, :3], job.rest_poses[1, 3:]
     local = Rotation.from_quat(q0).inv().apply(V - p0)
-    inertial = f'<inertial pos="0 0 0" mass="{m:.9g}" diaginertia="1e-12 1e-12 1e-12"/>'
+    # warpmuscle's global damping (v *= exp(-rate dt): the force -rate m v) as MuJoCo's viscous
+    # fluid force on each vertex, -3 pi viscosity a v on its equivalent inertia box (a cube of side
+    # a, inertia m a^2 / 6): a = rate m / (3 pi) at viscosity 1, or a larger cube (MuJoCo wants
+    # inertia >= 1e-12 here) with the viscosity lowered to match
+    rate = float(matched.get("global_damping_per_s", 0.0))
+    a = rate * m / (3.0 * np.pi)
+    inertia = max(m * a * a / 6.0, 1e-12)
+    viscosity = rate * m / (3.0 * np.pi * np.sqrt(6.0 * inertia / m))
+    inertial = f'<inertial pos="0 0 0" mass="{m:.9g}" diaginertia="{inertia:.9g} {inertia:.9g} {inertia:.9g}"/>'
     world, femur = [], []
     for v in range(n):
         if v in insertion:
@@ -467,7 +519,8 @@ def _mujoco_xml(job: Job, matched: dict, springs: dict, dt: float, integrator: s
                           f'element="{" ".join(map(str, el.reshape(-1)))}"><edge stiffness="{k:.9g}" damping="{c:.9g}"/>'
                           '<contact contype="0" conaffinity="0"/></flex>')
     g = matched["gravity_m_per_s2"]
-    xml = (f'<mujoco><option timestep="{dt:.9g}" gravity="{g[0]:.9g} {g[1]:.9g} {g[2]:.9g}" integrator="{integrator}"/>'
+    xml = (f'<mujoco><option timestep="{dt:.9g}" gravity="{g[0]:.9g} {g[1]:.9g} {g[2]:.9g}" integrator="{integrator}" '
+           f'viscosity="{viscosity:.9g}" density="0"/>'
            '<worldbody>' + "".join(world) +
            f'<body name="femur" mocap="true" pos="{p0[0]:.9g} {p0[1]:.9g} {p0[2]:.9g}" '
            f'quat="{qw[0]:.9g} {qw[1]:.9g} {qw[2]:.9g} {qw[3]:.9g}">' + "".join(femur) + '</body></worldbody>'
@@ -580,6 +633,10 @@ def run(quick: bool = False, step_deg: float | None = None, cache_dir: str = ".w
     w2.pop("model")
     log(f"  warpmuscle (2nd): {w2['wall_s']:.2f} s, {w2['settled_frames']}/{w2['frames']} settled")
     warp = min((w1, w2), key=lambda r: r["wall_s"])
+    # both sides at their largest stable dt, found the same way
+    wdt, wtried = warp_stable_dt(job, params, settings, candidates, log=log)
+    wbest = next((r for r in wtried if r["dt_s"] == wdt), None) if wdt else None
+    out.update({"warpmuscle_tried": wtried, "warpmuscle_stable_dt_s": wdt, "warpmuscle_best": wbest})
     best = next((r for r in tried if r["dt_s"] == best_dt), None) if best_dt else None
     # per step at warpmuscle's dt while the femur moves
     mv = pybullet_sweep(job, matched, settings.dt, settings, params.max_speed, moving_steps=moving_steps)
@@ -595,6 +652,12 @@ def run(quick: bool = False, step_deg: float | None = None, cache_dir: str = ".w
     if out["pybullet_moving_step_s"]:
         out["ratio_per_step_equal_dt"] = out["pybullet_moving_step_s"] / wm["step_s"]
     out.update(mj)
+    for peer in ("pybullet", "mujoco"):
+        if wbest and out.get(peer) and not wbest["exploded"]:
+            out[f"ratio_per_sweep_{peer}_best_dt"] = out[peer]["wall_s"] / wbest["wall_s"]
+            ps = out[peer]["wall_per_settled_frame_s"]
+            out[f"ratio_per_settled_frame_{peer}_best_dt"] = (ps / wbest["wall_per_settled_frame_s"]
+                                                            if ps and wbest["wall_per_settled_frame_s"] else None)
     if mj.get("mujoco"):
         out["ratio_per_sweep_mujoco"] = mj["mujoco"]["wall_s"] / warp["wall_s"]
         ms = mj["mujoco"]["wall_per_settled_frame_s"]
@@ -622,9 +685,7 @@ def _mujoco_rows(job, matched, springs, settings, params, candidates, moving_ste
     out = {"mujoco_available": True, "mujoco_tried": tried, "mujoco_stable_dt_s": dt,
            "mujoco": next((r for r in tried if r["dt_s"] == dt), None) if dt else None,
            "mujoco_moving_step_s": mv.get("moving_step_s"),
-           "mujoco_not_matched": {"warpmuscle global_damping_per_s (MuJoCo takes no joint damping on flex vertices)":
-                                  params.global_damping,
-                                  "warpmuscle volume_stiffness_Pa": params.volume_stiffness,
+           "mujoco_not_matched": {"warpmuscle volume_stiffness_Pa": params.volume_stiffness,
                                   "warpmuscle anchor_stiffness (one-ring springs; MuJoCo: vertices fixed in the bodies)":
                                   params.anchor_stiffness}}
     if warp is not None and out["mujoco"]:
@@ -648,13 +709,16 @@ def format_report(res: dict) -> str:
              f"{k}={v}" for k, v in res["settle_rule"].items())]
     if res.get("mujoco_available"):
         L.insert(3, "MuJoCo: every warpmuscle surface and bending spring is an edge of a 1-D flex (the same pairs, "
-                    "stiffness and damping), integrator " + str((res["mujoco_tried"] or [{}])[0].get("integrator"))
+                    "stiffness and damping), warpmuscle's global damping as MuJoCo's viscous force on each vertex "
+                    f"({m.get('global_damping_per_s', 0):g}/s x its mass), integrator "
+                    + str((res["mujoco_tried"] or [{}])[0].get("integrator"))
                  + "; not matched: " + "; ".join(f"{k} = {v}" for k, v in res["mujoco_not_matched"].items()))
     head = (f"  {'engine':22s} {'dt (s)':>9s} {'wall/sweep s':>12s} {'wall/settled fr s':>17s} {'settled':>8s} "
             f"{'steps/frame':>11s} {'max |dV/V|':>10s} {'status':>10s}")
     rows = [("warpmuscle (1st)", res["warpmuscle_first"])]
     if res.get("warpmuscle_second"):
         rows.append(("warpmuscle (2nd)", res["warpmuscle_second"]))
+    rows += [("warpmuscle (dt search)", r) for r in res.get("warpmuscle_tried", [])]
     rows += [("pybullet", r) for r in res.get("pybullet_tried", [])] + [("mujoco", r) for r in res.get("mujoco_tried", [])]
     L.append(head)
     for name, r in rows:
@@ -690,6 +754,14 @@ def format_report(res: dict) -> str:
                      f"{res['mujoco_moving_step_s'] * 1e3:.2f} ms: {_f(res.get('ratio_per_step_equal_dt_mujoco'), '{:.1f}x')}")
     elif res.get("mujoco_note"):
         L.append(f"MuJoCo: {res['mujoco_note']}")
+    if res.get("warpmuscle_stable_dt_s"):
+        best = ", ".join(f"{n} {res[f'ratio_per_sweep_{k}_best_dt']:.1f}x per sweep" + (
+            f" ({res[f'ratio_per_settled_frame_{k}_best_dt']:.1f}x per settled frame)"
+            if res.get(f"ratio_per_settled_frame_{k}_best_dt") else "")
+            for k, n in (("pybullet", "PyBullet"), ("mujoco", "MuJoCo")) if res.get(f"ratio_per_sweep_{k}_best_dt"))
+        L.append(f"every engine at its largest stable dt (warpmuscle {res['warpmuscle_stable_dt_s']:.3g} s, "
+                 f"{res['warpmuscle_best']['wall_s']:.2f} s per sweep, {res['warpmuscle_best']['settled_frames']}/"
+                 f"{res['warpmuscle_best']['frames']} settled): warpmuscle faster than " + (best or "-"))
     w = res["warpmuscle"]
     peers = [(n, res.get(n)) for n in ("pybullet", "mujoco")]
     peers = [(n, r) for n, r in peers if r and r.get("centre_line_m")]
