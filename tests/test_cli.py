@@ -78,3 +78,28 @@ def test_console_script_runs():
     """The installed `warpmuscle` entry point works as a module too."""
     out = subprocess.run([sys.executable, "-m", "warpmuscle.cli", "--version"], capture_output=True, text=True)
     assert out.returncode == 0 and "warpmuscle" in out.stdout
+
+
+def test_scene_info_keeps_what_it_works_out_from_the_bones(tmp_path, monkeypatch, capsys):
+    """`scene info` keeps the bones' intake and the muscles cleared of them in the default cache
+    (as `run` does), so a second call prints the same from the cache; a named folder that cannot be
+    a cache is one clear error (exit 2), and a working folder it cannot write just means no cache."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["scene", "info", "bp3d_knee"]) == 0
+    first = capsys.readouterr().out
+    kinds = {p.name.split("-")[0] for p in (tmp_path / ".warpmuscle_cache" / "meshes").glob("*.npz")}
+    assert {"bone", "cleared"} <= kinds
+    assert main(["scene", "info", "bp3d_knee"]) == 0
+    assert capsys.readouterr().out == first
+    (tmp_path / "afile").write_text("not a folder")
+    assert main(["scene", "info", "bp3d_knee", "--cache-dir", str(tmp_path / "afile")]) == 2
+    assert "afile" in capsys.readouterr().err
+    ro = tmp_path / "ro"  # (root writes there anyway: then this is only the cached case again)
+    ro.mkdir()
+    ro.chmod(0o555)
+    monkeypatch.chdir(ro)
+    try:
+        assert main(["scene", "info", "bp3d_knee"]) == 0
+        assert capsys.readouterr().out == first
+    finally:
+        ro.chmod(0o755)

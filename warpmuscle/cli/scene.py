@@ -14,26 +14,45 @@ __all__ = ["add_parser", "handle_list", "handle_info", "handle_render"]
 def add_parser(sub) -> None:
     sc = sub.add_parser("scene", help="list, describe and render scenes")
     ssub = sc.add_subparsers(dest="scene_command", metavar="ACTION")
+    cache_help = ("cache folder (what is worked out from the bones is kept in its meshes/, as "
+                  "`warpmuscle run` does; default .warpmuscle_cache)")
     sl = ssub.add_parser("list", help="the bundled scenes")
+    sl.add_argument("--cache-dir", default=None, help=cache_help)
     sl.set_defaults(func=handle_list)
     si = ssub.add_parser("info", help="bodies, joints, sweeps and muscles of a scene")
     si.add_argument("scene", help="a bundled scene name or a .toml path")
+    si.add_argument("--cache-dir", default=None, help=cache_help)
     si.set_defaults(func=handle_info)
     sr = ssub.add_parser("render", help="a picture of bones, muscles and attachment areas")
     sr.add_argument("scene", help="a bundled scene name or a .toml path")
     sr.add_argument("--output", "-o", default="scene.png", help="PNG file to write")
     sr.add_argument("--preprocess", action="store_true", help="also preprocess and draw contours and fibres")
-    sr.add_argument("--cache-dir", default=".warpmuscle_cache", help="preprocessing cache folder")
+    sr.add_argument("--cache-dir", default=".warpmuscle_cache", help="preprocessing cache folder (and " + cache_help + ")")
     sr.set_defaults(func=handle_render)
     sc.set_defaults(func=lambda a: (sc.print_help(), 2)[1])
+
+
+def _mesh_cache(args, given: bool | None = None):
+    """The mesh cache under ``--cache-dir``: a folder the user named is checked (a clear error for a
+    bad one); the default is used where it can be (a read-only working folder just means no cache:
+    the scene is worked out again)."""
+    import os
+
+    folder = args.cache_dir
+    if given is None:
+        given = folder is not None
+    if given:
+        check_cache_dir(folder)
+    return os.path.join(folder or ".warpmuscle_cache", "meshes")
 
 
 def handle_list(args) -> int:
     from ..scene import SceneError, list_scenes, load_scene
 
+    cache = _mesh_cache(args)
     for name in list_scenes():
         try:
-            s = load_scene(name)
+            s = load_scene(name, mesh_cache=cache)
             print(f"{name:14s} {s.description}  [{len(s.muscles)} muscles, sweeps: {', '.join(s.sweeps)}]")
         except SceneError as exc:
             print(f"{name:14s} unavailable here: {exc}")
@@ -43,7 +62,7 @@ def handle_list(args) -> int:
 def handle_info(args) -> int:
     from ..scene import attachment_ids, load_scene
 
-    s = load_scene(args.scene)
+    s = load_scene(args.scene, mesh_cache=_mesh_cache(args))
     print(f"scene {s.name}: {s.description}")
     print(f"  file: {s.path}")
     print("bodies:")
@@ -110,10 +129,11 @@ def handle_render(args) -> int:
     from ..scene import attachment_ids, load_scene
 
     check_figure_path(args.output)
-    s = load_scene(args.scene)
-    pre = None
     if args.preprocess:
         check_cache_dir(args.cache_dir)
+    s = load_scene(args.scene, mesh_cache=_mesh_cache(args, given=args.preprocess))
+    pre = None
+    if args.preprocess:
         pre = {}
         for name, m in s.muscles.items():
             o, i = attachment_ids(s, name)
