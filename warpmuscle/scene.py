@@ -270,6 +270,7 @@ class Scene:
     _muscle_cache: dict = field(default_factory=dict, repr=False)
     _settings: dict = field(default_factory=dict, repr=False)
     _reach_cache: dict = field(default_factory=dict, repr=False)
+    _bones_digest: dict = field(default_factory=dict, repr=False)  #: {"rest": _rest_bones_key()}
 
     # -- meshes
     def bone_mesh(self, body: str) -> Mesh:
@@ -362,13 +363,10 @@ class Scene:
         import json
 
         from .geometry import bone_surfaces, clear_bones, clear_wedged
-        from .h5.common import code_version
-
-        bones = _rest_bones(self)
 
         def build():
             v = m.vertices.copy()
-            surfaces = bone_surfaces(bones, v.min(axis=0) - 0.05, v.max(axis=0) + 0.05)
+            surfaces = bone_surfaces(_rest_bones(self), v.min(axis=0) - 0.05, v.max(axis=0) + 0.05)
             clear_bones(surfaces, v, clearance, iterations=20)
             deepest = clear_wedged(surfaces, v, clearance)
             disp = np.linalg.norm(v - m.vertices, axis=1)
@@ -377,8 +375,7 @@ class Scene:
             return {"vertices": v, "facts": json.dumps(facts)}
 
         # the bones' rest geometry and the muscle's mesh are the key: 4 s of bp3d_leg's load otherwise
-        key = [code_version(), float(clearance), m.vertices, m.faces,
-               *(a for v, f in bones for a in (np.asarray(v, float), np.asarray(f, np.int64)))]
+        key = [_rest_bones_key(self), float(clearance), m.vertices, m.faces]
         z = cached_arrays(self._settings.get("mesh_cache"), "cleared", key, build)
         self.cleared[muscle] = json.loads(z["facts"])
         return Mesh(np.asarray(z["vertices"], np.float64), m.faces, m.name, m.report)
@@ -1054,6 +1051,23 @@ def _point(val, bodies, ctx, where, scale):
     return val["body"], ctx.vec(val.get("pos"), 3, where + ".pos", scale)
 
 
+def _rest_bones_key(scene: Scene) -> str:
+    """SHA-256 of the code version and every bone's rest geometry, once per scene: the part of the
+    mesh-cache keys that every muscle's clearing and attachment areas share."""
+    if "rest" not in scene._bones_digest:
+        import hashlib
+
+        from .h5.common import code_version
+
+        h = hashlib.sha256(code_version().encode())
+        for v, f in _rest_bones(scene):
+            h.update(np.ascontiguousarray(v, float).tobytes())
+            h.update(np.ascontiguousarray(f, np.int64).tobytes())
+            h.update(b"|")
+        scene._bones_digest["rest"] = h.hexdigest()
+    return scene._bones_digest["rest"]
+
+
 def _rest_bones(scene: Scene, exclude=()) -> list:
     """(vertices in the rest pose [m], faces) of every body with a mesh, in scene order."""
     rest = scene.skeleton.poses()
@@ -1145,8 +1159,6 @@ def _resolve_attachments(scene: Scene, muscle: str):
         # the rules that search the bones (2 s of bp3d_leg's load), kept on disk under everything they read
         import json
 
-        from .h5.common import code_version
-
         mesh = scene.muscle_mesh(muscle)
 
         def build():
@@ -1154,9 +1166,8 @@ def _resolve_attachments(scene: Scene, muscle: str):
             return {"origin": np.asarray(o, np.int64), "insertion": np.asarray(i, np.int64),
                     "infos": json.dumps(infos)}
 
-        key = [code_version(), repr((spec.origin_body, spec.origin, spec.insertion_body, spec.insertion)),
-               mesh.vertices, mesh.faces,
-               *(a for v, f in _rest_bones(scene) for a in (np.asarray(v, float), np.asarray(f, np.int64)))]
+        key = [_rest_bones_key(scene), repr((spec.origin_body, spec.origin, spec.insertion_body, spec.insertion)),
+               mesh.vertices, mesh.faces]
         z = cached_arrays(folder, "attachments", key, build)
         scene._attach_cache[muscle] = (z["origin"], z["insertion"], tuple(json.loads(z["infos"])))
     else:
