@@ -228,7 +228,7 @@ def test_peers_finds_a_stable_dt_below_an_exploding_one():
     assert mv["moving_step_s"] > 0 and mv["moving_steps"] == 10 and mv["frames_done"] == 0
 
 
-def test_mujoco_peer_has_warpmuscle_springs_damping_and_finds_a_stable_dt():
+def test_mujoco_peer_has_warpmuscle_springs_damping_and_finds_a_stable_dt(tmp_path, monkeypatch):
     """The tiny peer job in MuJoCo: one flex edge per warpmuscle surface and bending spring (a
     repeated pair kept as its own edge), three joints per free vertex, warpmuscle's global damping
     as exactly -rate m v on a moving vertex, the insertion vertices carried exactly by the femur;
@@ -264,6 +264,27 @@ def test_mujoco_peer_has_warpmuscle_springs_damping_and_finds_a_stable_dt():
     np.testing.assert_allclose(d.qfrc_fluid[:3], -m["global_damping_per_s"] * mass * d.qvel[:3], rtol=1e-6)
     undamped = mujoco_sweep(job, {**m, "global_damping_per_s": 0.0}, springs, 5e-4)
     assert undamped["exploded"] and "collapsed" in undamped["why"]
+    # MuJoCo's own alarm (accelerations blown up: it resets the state) counts as exploding, and its
+    # warning is kept in the result instead of a MUJOCO_LOG.TXT in the working folder
+    monkeypatch.chdir(tmp_path)
+    blown = mujoco_sweep(job, {**m, "global_damping_per_s": 0.0}, springs, 1e-3, integrator="Euler")
+    assert blown["exploded"] and blown["why"] == "non-finite node" and "QACC" in blown["warnings"][0]
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def test_warpmuscle_settings_at_another_dt_keep_the_physical_times():
+    """The peers' dt search runs warpmuscle with its settle rule's physical times kept: minimum,
+    maximum and window scaled, the window whole contact intervals."""
+    from warpmuscle.bench.peers import settings_at
+    from warpmuscle.sim.sweep import SweepSettings
+
+    base = SweepSettings()
+    st = settings_at(base, 2.5e-4)
+    assert st.dt == 2.5e-4 and st.min_substeps * st.dt == pytest.approx(base.min_substeps * base.dt)
+    assert st.max_substeps * st.dt == pytest.approx(base.max_substeps * base.dt)
+    assert st.check_interval * st.dt == pytest.approx(base.check_interval * base.dt)
+    odd = settings_at(SweepSettings(contact_interval=3, check_interval=102), 1.7e-4)
+    assert odd.check_interval % 6 == 0 and odd.contact_interval == 3
 
 
 def test_bench_command_table_has_peers():

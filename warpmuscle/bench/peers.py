@@ -239,18 +239,19 @@ def settings_at(settings, dt: float):
     """``settings`` at step ``dt`` with the same physical times (minimum, maximum and window per
     frame, refinement), windows kept whole numbers of contact intervals."""
     import dataclasses
+    import math
 
     scale = settings.dt / dt
 
-    def steps(n, even=False):
-        k = max(1, int(round(n * scale)))
-        return max(2, 2 * round(k / 2)) if even else k
+    def steps(n):
+        return max(1, int(round(n * scale)))
 
-    check = steps(settings.check_interval, even=True)
+    unit = math.lcm(2, settings.contact_interval)  # a window is even and whole contact intervals
+    check = max(unit, unit * round(settings.check_interval * scale / unit))
     return dataclasses.replace(settings, dt=float(dt), min_substeps=steps(settings.min_substeps),
                                max_substeps=max(steps(settings.max_substeps), steps(settings.min_substeps)),
                                refine_substeps=steps(settings.refine_substeps) if settings.refine_substeps else 0,
-                               check_interval=check, contact_interval=2)
+                               check_interval=check)
 
 
 def warp_stable_dt(job: Job, params=None, settings=None, candidates=DT_CANDIDATES, log=print):
@@ -501,7 +502,7 @@ def _mujoco_xml(job: Job, matched: dict, springs: dict, dt: float, integrator: s
         if v in insertion:
             femur.append(f'<body name="v{v}" pos="{local[v, 0]:.9g} {local[v, 1]:.9g} {local[v, 2]:.9g}">{inertial}</body>')
         else:
-            joints = "" if v in origin else "".join(f'<joint type="slide" axis="{a}"/>' for a in ("1 0 0", "0 1 0", "0 0 1"))
+            joints = "" if v in origin else "".join(f'<joint type="slide" axis="{ax}"/>' for ax in ("1 0 0", "0 1 0", "0 0 1"))
             world.append(f'<body name="v{v}" pos="{V[v, 0]:.9g} {V[v, 1]:.9g} {V[v, 2]:.9g}">{inertial}{joints}</body>')
     qw = np.roll(np.asarray(q0, float), 1)  # MuJoCo's quaternions are (w, x, y, z)
     flexes = []
@@ -530,9 +531,11 @@ def _mujoco_xml(job: Job, matched: dict, springs: dict, dt: float, integrator: s
 
 def mujoco_sweep(job: Job, matched: dict, springs: dict, dt: float, settings=None, max_speed: float = 100.0,
                  moving_steps: int = 0, integrator: str = "implicitfast") -> dict:
-    """The same job in MuJoCo (:func:`_mujoco_xml`: warpmuscle's springs as flex edges, hard
-    anchors) at step ``dt`` under warpmuscle's settle rule (:func:`_settle_frames`). MuJoCo resets
-    a simulation whose accelerations blow up (its ``BADQACC`` warning): that counts as exploding."""
+    """The same job in MuJoCo (:func:`_mujoco_xml`: warpmuscle's springs as flex edges, its global
+    damping as viscous forces, hard anchors) at step ``dt`` under warpmuscle's settle rule
+    (:func:`_settle_frames`). MuJoCo resets a simulation whose accelerations blow up (its
+    ``BADQACC`` warning): that counts as exploding. MuJoCo's warnings are collected
+    (``warnings``) instead of written to ``MUJOCO_LOG.TXT`` in the working folder."""
     import mujoco
     from scipy.spatial.transform import Rotation
 
@@ -558,9 +561,16 @@ def mujoco_sweep(job: Job, matched: dict, springs: dict, dt: float, settings=Non
         d.mocap_pos[0] = pp
         d.mocap_quat[0] = np.roll(Rotation.from_quat(qq).as_quat(), 1)
 
-    mujoco.mj_forward(m, d)
-    out.update(_settle_frames(job, dt, settings, max_speed, step=lambda: mujoco.mj_step(m, d), nodes=nodes,
-                              move=move, moving_steps=moving_steps))
+    said = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(said.append)
+    try:
+        mujoco.mj_forward(m, d)
+        out.update(_settle_frames(job, dt, settings, max_speed, step=lambda: mujoco.mj_step(m, d), nodes=nodes,
+                                  move=move, moving_steps=moving_steps))
+    finally:
+        mujoco.set_mju_user_warning(previous)
+    out["warnings"] = [str(w).strip() for w in said[:5]]
     return out
 
 
