@@ -192,6 +192,31 @@ def test_accuracy_run_tiny_one_factor_resumes_from_its_cells(tmp_path):
     assert [r["vs_finest_cm"] for r in again["rows"]] == [r["vs_finest_cm"] for r in rows]
 
 
+def test_mesh_factor_resamples_a_millimetre_scene_keeping_its_lengths_and_springs(tmp_path):
+    """The mesh factor on a real scene in millimetres (bp3d_knee, bundled): the resampled muscle is
+    written in the muscle's own units, so its clearance and attachment rules keep their lengths (it
+    was written in metres with the units overridden, so ``clear_bones = 0.5`` read as 0.5 m and the
+    lhdl_hip rows failed to load); the muscle keeps its springs' N/m at the default surface's vertex
+    count, and a finer surface steps with dt scaled by its edge length."""
+    from warpmuscle.bench.accuracy import _Scenes, mesh_dt_scale
+    from warpmuscle.setup import resolve_muscle
+
+    S = _Scenes("bp3d_knee", None, str(tmp_path))
+    base = S.get(1.0)
+    coarse = S.get(0.25)
+    for m in base.muscles:
+        b, c = resolve_muscle(base, m), resolve_muscle(coarse, m)
+        assert 0.15 < len(c.mesh.vertices) / len(b.mesh.vertices) < 0.4, m
+        assert c.surface_reference == len(b.mesh.vertices) and b.surface_reference is None
+        np.testing.assert_allclose(c.mesh.vertices.min(axis=0), b.mesh.vertices.min(axis=0), atol=3e-3)
+        np.testing.assert_allclose(c.mesh.vertices.max(axis=0), b.mesh.vertices.max(axis=0), atol=3e-3)
+        for ids_c, ids_b in ((c.origin_ids, b.origin_ids), (c.insertion_ids, b.insertion_ids)):
+            area_c = c.mesh.vertices[ids_c].mean(axis=0)
+            assert len(ids_c) and np.linalg.norm(area_c - b.mesh.vertices[ids_b].mean(axis=0)) < 5e-3, m
+    assert mesh_dt_scale(1.0, 4.0) == pytest.approx(0.5) and mesh_dt_scale(1.0, 0.25) == 1.0
+    assert mesh_dt_scale((24, 48), (48, 96)) == pytest.approx(0.5) and mesh_dt_scale((24, 48), (16, 32)) == 1.0
+
+
 # ----------------------------------------------------------------------------- peers
 
 

@@ -241,6 +241,10 @@ class MuscleSpec:
     #: fibre network's coefficients hold (sim.network_scaling "continuum"), so overriding n_fibres or
     #: n_slices discretises the same muscle finer or coarser instead of making another one
     network_reference: tuple | None = None
+    #: the surface vertex count at which the springs' N/m hold (sim.network_scaling "continuum"):
+    #: a resampled mesh of the same muscle (``bench accuracy``'s mesh factor) keeps every spring's
+    #: stiffness instead of softening them all as vertices are added; None: the mesh's own count
+    surface_reference: int | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -519,7 +523,7 @@ _ATTACH_KEYS = {"body", "bone_distance", "end_fraction", "tip_fraction", "path_e
 _ANATOMY = ("femur", "hip_bone", "tibia", "fibula", "patella", "sacrum", "vertebra")
 _PARAM_KEYS = {f.name for f in dataclasses.fields(PreprocessParams)}
 _MUSCLE_KEYS = {"mesh", "units", "keep_largest", "repair", "generator", "origin", "insertion", "via_points",
-                "path", "clear_bones", "network_reference"} | _PARAM_KEYS
+                "path", "clear_bones", "network_reference", "surface_reference"} | _PARAM_KEYS
 _TOP_KEYS = {"scene", "builder", "bodies", "joints", "sweeps", "muscles", "defaults"}
 
 
@@ -737,6 +741,8 @@ def load_scene(name_or_path, overrides: dict | None = None, mesh_cache=None) -> 
                 changes["generator"] = {**(prev.generator or {}), **mt["generator"]}
             changes["network_reference"] = _reference(mt, ctx, where) or _written_counts(written, mname, prev.params,
                                                                                          params)
+            if "surface_reference" in mt:
+                changes["surface_reference"] = _surface_reference(mt, ctx, where)
             muscles[mname] = dataclasses.replace(prev, **changes)
             continue
         for k in ("origin", "insertion"):
@@ -767,7 +773,8 @@ def load_scene(name_or_path, overrides: dict | None = None, mesh_cache=None) -> 
             network_reference=_reference(mt, ctx, where) or _written_counts(written, mname, PreprocessParams(), params),
             mesh=_mesh_path(mt["mesh"], base, ctx, where + ".mesh", name) if "mesh" in mt else None,
             units=munits, keep_largest=bool(mt.get("keep_largest", True)), repair=bool(mt.get("repair", False)),
-            generator=mt.get("generator"), path=path_pts, via_points=vias, source="scene", clear_bones=clear)
+            generator=mt.get("generator"), path=path_pts, via_points=vias, source="scene", clear_bones=clear,
+            surface_reference=_surface_reference(mt, ctx, where))
     for mname, m in muscles.items():
         for k in ("origin_body", "insertion_body"):
             if getattr(m, k) not in bodies:
@@ -848,6 +855,17 @@ def _reference(mt: dict, ctx, where: str) -> tuple | None:
     if not ok:
         raise ctx.err(where + ".network_reference", f"must be [n_fibres, n_slices], integers >= 1 and >= 2, got {v!r}")
     return int(v[0]), int(v[1])
+
+
+def _surface_reference(mt: dict, ctx, where: str) -> int | None:
+    """A muscle table's ``surface_reference``: the surface vertex count at which its springs' N/m
+    hold (an integer >= 4); None where absent."""
+    if "surface_reference" not in mt:
+        return None
+    v = mt["surface_reference"]
+    if not (isinstance(v, int) and not isinstance(v, bool) and v >= 4):
+        raise ctx.err(where + ".surface_reference", f"must be a vertex count, an integer >= 4, got {v!r}")
+    return int(v)
 
 
 def _written_counts(written: dict, mname: str, base, params) -> tuple:

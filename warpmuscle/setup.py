@@ -50,6 +50,8 @@ class MuscleSetup:
     #: (n_fibres, n_slices) at which the network's coefficients hold: the scene's counts as written
     #: (an override of n_fibres / n_slices discretises the same muscle); None: ``params``' counts
     network_reference: tuple | None = None
+    #: surface vertex count at which the springs' N/m hold (a resampled mesh of the same muscle); None: its own
+    surface_reference: int | None = None
 
 
 _MUSCLES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -87,7 +89,7 @@ def resolve_muscle(scene, name: str) -> MuscleSetup:
                         rest_poses={b: _rest(rest[b]) for b in bodies}, holds=tuple(holds),
                         reachable_bones=tuple(reach), reach_sweeps=dict(reach),
                         reach_boxes=_reach_boxes(scene, spec, mesh.vertices, reach),
-                        network_reference=spec.network_reference)
+                        network_reference=spec.network_reference, surface_reference=spec.surface_reference)
     memo[name] = setup
     return setup
 
@@ -189,6 +191,7 @@ def build_scene_model(bones, worlds: list, device=None, collision: str = "mesh",
                               contact_bones=[index[n] for n in setup.reachable_bones], holds=holds,
                               reference_counts=setup.network_reference or (int(setup.params.n_fibres),
                                                                            int(setup.params.n_slices)),
+                              reference_vertices=setup.surface_reference,
                               spring_damping_ratio=fibres.network.c_s if fibres is not None else 0.05,
                               node_damping_ratio=fibres.network.c_d if fibres is not None else 3e-5))
     return b.finalize(device), [bone.name for bone in bones]

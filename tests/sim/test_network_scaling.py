@@ -172,3 +172,77 @@ def test_a_muscle_table_names_the_counts_its_network_holds_at():
     for bad in ([9], [0, 6], [9, 1], [9.5, 6], "9x6", [True, 6]):
         with pytest.raises(SceneError, match=r"muscles\.gem_r\.network_reference: must be \[n_fibres, n_slices\]"):
             load_scene("lower_limb", {"muscles.gem_r.network_reference": bad})
+
+
+def _surface_model(mesh, fib, ref_vertices):
+    b = ModelBuilder()
+    top, bottom = b.add_bone("top", None, None), b.add_bone("bottom", None, None)
+    ident = (np.eye(3), np.zeros(3))
+    att = [(select_vertices(mesh, A["origin"]), top, ident), (select_vertices(mesh, A["insertion"]), bottom, ident)]
+    b.add_world(WorldSpec("m", mesh.vertices, mesh.faces, attachments=att, fibres=fib, params=SimParams(),
+                          reference_counts=REF, reference_vertices=ref_vertices))
+    return b.finalize("cpu")
+
+
+def test_a_finer_surface_of_the_same_muscle_keeps_every_springs_stiffness(mesh):
+    """``reference_vertices`` (a scene muscle's ``surface_reference``, which ``bench accuracy``'s mesh
+    factor sets): the spring unit m omega0^2 holds at the reference surface's particle mass, so a
+    finer surface of the same muscle keeps its edge springs' N/m (a spring membrane's modulus does
+    not depend on its edge length) and the network its bundle. Without it every spring of the finer
+    model, the network's too, softened by the particle counts' ratio: the mesh factor of the
+    convergence study measured a stiffness change (about 2x at 4x the faces), not a discretisation."""
+    coarse = _surface_model(mesh, _fibres(mesh, *REF), None)
+    # at its own count the reference is the same model, bit for bit
+    same = _surface_model(mesh, _fibres(mesh, *REF), len(mesh.vertices))
+    for name in ("spring_stiffness", "spring_damping", "anchor_stiffness", "particle_mass"):
+        np.testing.assert_array_equal(getattr(coarse, name).numpy(), getattr(same, name).numpy(), err_msg=name)
+    fine_mesh = wm.example_muscle(32, 48)
+    assert len(fine_mesh.vertices) > 3 * len(mesh.vertices)
+    fib = _fibres(fine_mesh, *REF)
+    fine = _surface_model(fine_mesh, fib, len(mesh.vertices))
+    held = _totals(fine, fib)
+    plain = _totals(_surface_model(fine_mesh, fib, None), fib)
+    ref = _totals(coarse, _fibres(mesh, *REF))
+    # the unit is the reference particle mass: the muscle's mass (density x the volume its surface
+    # encloses, 2% more for the finer polygon) over the reference particle count
+    mass = float(fine.particle_mass.numpy().astype(float).sum() / coarse.particle_mass.numpy().astype(float).sum())
+    assert 1.0 < mass < 1.05
+    assert held["surface_edge"] == pytest.approx(ref["surface_edge"] * mass, rel=1e-5)
+    assert held["bundle"] == pytest.approx(ref["bundle"] * mass, rel=1e-5)
+    # each anchor keeps its N/m as well (the finer outline has about twice the anchors: holding each
+    # outline's total instead, x sqrt(V0 / V), moved the finest rows further from the default in
+    # bench accuracy, lower_limb rectus femoris at the knee 0.96 -> 1.19 cm, lhdl_hip iliacus 0.13 -> 0.15)
+    ka, ka0 = fine.anchor_stiffness.numpy().astype(float), coarse.anchor_stiffness.numpy().astype(float)
+    np.testing.assert_allclose(ka, ka0[0] * mass, rtol=1e-5)
+    # the particle counts' ratio (surface + nodes) is what the plain model lost
+    n0, n1 = len(mesh.vertices) + REF[0] * REF[1], len(fine_mesh.vertices) + REF[0] * REF[1]
+    assert plain["surface_edge"] / ref["surface_edge"] == pytest.approx(mass * n0 / n1, rel=1e-5)
+    assert plain["bundle"] / ref["bundle"] == pytest.approx(mass * n0 / n1, rel=1e-5)
+    with pytest.raises(ParameterError, match="reference_vertices must be >= 4"):
+        _surface_model(mesh, _fibres(mesh, *REF), 3)
+
+
+def test_a_muscle_table_names_the_surface_its_springs_hold_at():
+    """``surface_reference`` in a muscle's table reaches the setup and the model (the edge springs of
+    the default mesh kept at a finer one); bad values are refused by name."""
+    from warpmuscle.scene import SceneError, load_scene
+    from warpmuscle.setup import build_scene_model, resolve_bones, resolve_muscle
+
+    base = resolve_muscle(load_scene("lower_limb"), "gem_r")
+    assert base.surface_reference is None
+    over = {"builder.n_around": 32, "builder.n_along": 64}
+    finer = load_scene("lower_limb", {**over, "muscles.gem_r.surface_reference": len(base.mesh.vertices)})
+    s1 = resolve_muscle(finer, "gem_r")
+    assert s1.surface_reference == len(base.mesh.vertices) < len(s1.mesh.vertices)
+
+    def edge_k(scene, su):
+        fib = wm.preprocess(su.mesh, {"ids": su.origin_ids}, {"ids": su.insertion_ids}, su.params)
+        m = build_scene_model(resolve_bones(scene), [(su, fib, SimParams(collide_fibres=False), "gem_r")])[0]
+        return float(np.mean(m.spring_stiffness.numpy()[m.spring_kind == 0]))
+
+    plain = load_scene("lower_limb", over)
+    k0, k1, k2 = edge_k(load_scene("lower_limb"), base), edge_k(finer, s1), edge_k(plain, resolve_muscle(plain, "gem_r"))
+    assert k1 == pytest.approx(k0, rel=0.05) and k2 < 0.8 * k0  # (the finer polygon's volume: its mass)
+    for bad in (3, 10.5, "many", True):
+        with pytest.raises(SceneError, match=r"muscles\.gem_r\.surface_reference: must be a vertex count"):
+            load_scene("lower_limb", {"muscles.gem_r.surface_reference": bad})

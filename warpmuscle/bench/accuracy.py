@@ -28,7 +28,10 @@ What each factor changes:
 - ``n_fibres`` / ``n_slices``: the preprocessing of every muscle (a muscle whose scene default is
   not 20 slices gets the value scaled by its default / 20, at least 3).
 - ``mesh``: generated scenes (``[builder] n_around x n_along``); real meshes are decimated
-  (``fast_simplification``) or subdivided at the midpoints (``trimesh``), a face-count ratio.
+  (``fast_simplification``) or subdivided at the midpoints (``trimesh``), a face-count ratio. Every
+  spring keeps its N/m at another resolution (each muscle's ``surface_reference`` is set to the
+  default surface's vertex count), so the factor changes the discretisation only; a finer surface
+  steps with dt scaled by its edge length (:func:`mesh_dt_scale`), as its explicit bound is.
 - ``stiffness``: a multiplier of every spring stiffness (``stiffness_frequency x sqrt(s)`` when the
   stiffness is mass-normalised, else ``stiffness_scale x s``). Not a discretisation: its row shows
   the sensitivity to a physical parameter, against the stiffest.
@@ -165,6 +168,23 @@ def _rms_cm(a, b) -> float:
 # ----------------------------------------------------------------------------- one cell
 
 
+def _sweep_defaults():
+    from ..sim.sweep import SweepSettings
+
+    return SweepSettings()
+
+
+def mesh_dt_scale(default, value) -> float:
+    """The time step's factor at surface resolution ``value`` against the scene's ``default``: the
+    edge length's ratio where the surface is finer (1 where it is not). With every spring keeping
+    its N/m (``surface_reference``) a vertex's mass falls as the edge length squared, so the explicit
+    bound 2 / omega falls as the edge length (at 4x the faces of the default, half the dt); the dt
+    factor itself is converged at the default (docs/simulator.md), so the row shows the mesh alone."""
+    if isinstance(default, (list, tuple)):  # generated: (n_around, n_along)
+        return float(min(1.0, default[0] / value[0], default[1] / value[1]))
+    return float(min(1.0, np.sqrt(float(default) / float(value))))  # real: a face-count ratio
+
+
 def sweep_settings(base, setting: dict):
     """``base`` SweepSettings with the setting's dt (substep counts scaled to keep physical times)
     and settle multiplier applied to every settle tolerance field it has."""
@@ -214,6 +234,7 @@ class _Scenes:
         return {f"sweeps.{s}.step_deg": self.step_deg for s in base.sweeps} if self.step_deg else {}
 
     def get(self, mesh):
+        from ..preprocess.mesh import UNITS
         from ..scene import load_scene
 
         key = json.dumps(mesh)
@@ -222,17 +243,22 @@ class _Scenes:
         over = self._overrides()
         base = _load_base(self)
         vals, d = factor_values("mesh", base)
+        # the same muscles at another resolution: every spring keeps its N/m (the unit held at the
+        # default surface's vertex count), so the factor changes the discretisation, not the stiffness
+        ref = {f"muscles.{m}.surface_reference": len(base.muscle_mesh(m).vertices) for m in base.muscles}
         if mesh == vals[d]:
             sc = base
         elif _generated(base):
-            sc = load_scene(self.name, {**over, "builder.n_around": int(mesh[0]), "builder.n_along": int(mesh[1])})
+            sc = load_scene(self.name, {**over, **ref, "builder.n_around": int(mesh[0]),
+                                        "builder.n_along": int(mesh[1])})
         else:
-            extra = {}
+            extra = dict(ref)
             for m in base.muscles:
                 path = os.path.join(self.workdir, f"{self.name}_{m}_mesh{mesh:g}.stl")
-                _write_resampled(base.muscle_mesh(m), float(mesh), path)
+                # written in the muscle's own units, so its lengths (clear_bones, the attachment
+                # rules' distances and radii) keep their meaning (with "m" they read as metres)
+                _write_resampled(base.muscle_mesh(m), float(mesh), path, UNITS[base.muscle(m).units])
                 extra[f"muscles.{m}.mesh"] = path
-                extra[f"muscles.{m}.units"] = "m"
             sc = load_scene(self.name, {**over, **extra})
             # the bones are the same files: reuse the loaded ones
             if hasattr(base, "_bone_cache") and hasattr(sc, "_bone_cache"):
@@ -241,9 +267,9 @@ class _Scenes:
         return sc
 
 
-def _write_resampled(mesh, ratio: float, path: str) -> None:
+def _write_resampled(mesh, ratio: float, path: str, unit: float = 1.0) -> None:
     """Write ``mesh`` [m] with about ``ratio`` x its faces: decimated (ratio < 1) or midpoint-
-    subdivided (ratio 4, 16, ...) as STL."""
+    subdivided (ratio 4, 16, ...) as STL, in units of ``unit`` metres (1e-3: millimetres)."""
     import trimesh
 
     V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
@@ -256,7 +282,7 @@ def _write_resampled(mesh, ratio: float, path: str) -> None:
         while ratio >= 4 - 1e-9:
             V, F = trimesh.remesh.subdivide(V, F)
             ratio /= 4
-    trimesh.Trimesh(V, F, process=True).export(path)
+    trimesh.Trimesh(V / unit, F, process=True).export(path)
 
 
 def _fibres(scene, muscles, setting, cache_dir):
@@ -557,7 +583,11 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
                 continue
             else:
                 sc = S.get(setting["mesh"])
-                res = run_cell(sc, muscles, setting, cache_dir, sweep_base, sim_base)
+                run_setting = setting
+                scale = mesh_dt_scale(default["mesh"], setting["mesh"])
+                if setting["dt"] is None and scale < 1.0:  # a finer surface steps with a proportionally smaller dt
+                    run_setting = {**setting, "dt": (sweep_base or _sweep_defaults()).dt * scale}
+                res = run_cell(sc, muscles, run_setting, cache_dir, sweep_base, sim_base)
                 res["revision"] = rev
                 res["physics_digest"] = digest
                 store[key] = res

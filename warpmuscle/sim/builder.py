@@ -40,6 +40,11 @@ class WorldSpec:
     #: (n_fibres, n_slices) at which the network's coefficients hold as given (the muscle's own
     #: preprocessing parameters); None: the network's own counts. Used by ``network_scaling = "continuum"``
     reference_counts: tuple | None = None
+    #: surface vertex count at which the spring unit ``m omega0^2`` holds (``network_scaling =
+    #: "continuum"``): a finer or coarser surface of the same muscle then keeps every spring's N/m,
+    #: as a spring membrane's modulus does not depend on its edge length (and each anchor its N/m);
+    #: None: the surface's own count
+    reference_vertices: int | None = None
 
 
 def _bending_pairs(faces: np.ndarray) -> np.ndarray:
@@ -263,6 +268,10 @@ class ModelBuilder:
             rest = np.where(fibre, rest * (1.0 - p.fibre_pretension), rest)
         # stiffness per unit coefficient [N/m]: mass-normalised (Bullet-like) or absolute
         factor, n_ref = network_scaling(p.network_scaling, w, kind, N)
+        if w.reference_vertices is not None and p.network_scaling == "continuum" and len(V):
+            if int(w.reference_vertices) < 4:
+                raise ParameterError(f"world '{w.name}': reference_vertices must be >= 4, got {w.reference_vertices}")
+            n_ref += int(w.reference_vertices) - len(V)  # the unit at the reference surface's particle mass
         m_ref = mass[0] if n_ref == N else mass[0] * N / n_ref  # the particle mass at the reference counts
         scale = float(m_ref * p.stiffness_frequency ** 2) if p.stiffness_frequency else float(p.stiffness_scale)
         stiff = stiff * factor
