@@ -76,11 +76,14 @@ def eval_signed_distance_normal(
 class BoneSurface:
     """A bone mesh on a Warp device, ready for signed-distance queries (positions in metres)."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, device=None):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, device=None, winding: bool = True):
         self.device = wp.get_device(device)
         self.points = wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=self.device)
         self.indices = wp.array(np.asarray(faces, np.int32).reshape(-1), dtype=wp.int32, device=self.device)
-        self.mesh = wp.Mesh(points=self.points, indices=self.indices, support_winding_number=True)
+        #: built for the winding-number sign (``winding=False``: the face-normal sign only, for a
+        #: watertight bone; about half the build time, 0.04 against 0.07-0.10 s for an 85k-face bone)
+        self.winding = bool(winding)
+        self.mesh = wp.Mesh(points=self.points, indices=self.indices, support_winding_number=self.winding)
         self._scratch = None  #: CPU query buffers (capacity, points, radii, distances, closest points)
 
     def scratch(self, n: int) -> tuple:
@@ -103,6 +106,9 @@ def signed_distance(bone: BoneSurface, points: np.ndarray, max_dist=1.0, sign: s
     kernels = {"winding": eval_signed_distance, "normal": eval_signed_distance_normal}
     if sign not in kernels:
         raise ValueError(f"sign must be one of {sorted(kernels)}, got {sign!r}")
+    if sign == "winding" and not getattr(bone, "winding", True):
+        raise ValueError("this BoneSurface was built without winding-number support (winding=False): "
+                         "use sign='normal' (watertight bones) or build it with winding=True")
     pts = np.asarray(points, np.float32).reshape(-1, 3)
     n = len(pts)
     r = np.atleast_1d(np.asarray(max_dist, np.float32))

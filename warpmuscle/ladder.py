@@ -147,16 +147,21 @@ def relative_power(R: np.ndarray, t: np.ndarray, w: np.ndarray, points: np.ndarr
     K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
     V = np.eye(3)[None] + c1[:, None, None] * K + c2[:, None, None] * (K @ K)
     v = np.linalg.solve(V, t[..., None])[..., 0]  # (F, 3)
-    w = np.asarray(w, float)[None, :, None]  # (1, n, 1)
-    p = np.asarray(points, float)[None]  # (1, n, 3)
-    pw = w * phi[:, None, :]  # (F, n, 3) rotation vectors
-    th = np.linalg.norm(pw, axis=2, keepdims=True)
-    k = np.divide(pw, th, out=np.zeros_like(pw), where=th > 1e-300)
+    # per frame: the unit axis k, the twist v and its cross products with phi (all (F, 3)); per
+    # point only the scalars of w theta (the axis is the same for every point: w phi / |w phi| = k)
+    k = np.divide(phi, theta[:, None], out=np.zeros_like(phi), where=theta[:, None] > 1e-300)
+    pv, ppv = np.cross(phi, v), np.cross(phi, np.cross(phi, v))
+    w = np.asarray(w, float)[None, :]  # (1, n)
+    p = np.asarray(points, float)  # (n, 3)
+    th = w * theta[:, None]  # (F, n) rotation angles
     cos, sin = np.cos(th), np.sin(th)
-    rot = p * cos + np.cross(k, p) * sin + k * (k * p).sum(axis=2, keepdims=True) * (1 - cos)
-    c1w, c2w = _series(th[..., 0])
-    vw = w * v[:, None, :]
-    trans = vw + c1w[..., None] * np.cross(pw, vw) + c2w[..., None] * np.cross(pw, np.cross(pw, vw))
+    kxp = np.cross(k[:, None, :], p[None])  # (F, n, 3)
+    kp = p @ k.T  # (n, F): k . p
+    rot = p[None] * cos[..., None] + kxp * sin[..., None] + k[:, None, :] * (kp.T * (1 - cos))[..., None]
+    c1w, c2w = _series(th)
+    # V(w phi) w v = w v + c1(w theta) w^2 (phi x v) + c2(w theta) w^3 (phi x (phi x v))
+    trans = (w[..., None] * v[:, None, :] + (c1w * w ** 2)[..., None] * pv[:, None, :]
+             + (c2w * w ** 3)[..., None] * ppv[:, None, :])
     return rot + trans
 
 
@@ -264,7 +269,8 @@ def _bone_surfaces(scene, names):
     bones = {b.name: b for b in resolve_bones(scene)}
     for n in names:
         if n not in memo and bones[n].vertices is not None:
-            memo[n] = (BoneSurface(bones[n].vertices, bones[n].faces), bool(bones[n].watertight))
+            tight = bool(bones[n].watertight)  # the face-normal sign: no winding-number data to build
+            memo[n] = (BoneSurface(bones[n].vertices, bones[n].faces, winding=not tight), tight)
     return {n: memo[n] for n in names if n in memo}
 
 

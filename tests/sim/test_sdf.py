@@ -52,6 +52,19 @@ def test_box_distance_and_sign_including_edges_and_corners(sign):
     assert (d < 0).sum() > 20 and (d > 0).sum() > 20
 
 
+def test_a_surface_built_without_winding_data_gives_the_same_normal_sign_and_refuses_the_winding_one():
+    """``BoneSurface(..., winding=False)`` (what the kinematic rung builds for a watertight bone:
+    half the build time) answers the face-normal query exactly as the full build does; asking it
+    for the winding-number sign is refused by name instead of reading data that was never built."""
+    tm = trimesh.creation.icosphere(subdivisions=3, radius=R)
+    p = _points(200, -2 * R, 2 * R, 2)
+    full, lean = BoneSurface(tm.vertices, tm.faces), BoneSurface(tm.vertices, tm.faces, winding=False)
+    for a, b in zip(signed_distance(full, p, 1.0, sign="normal"), signed_distance(lean, p, 1.0, sign="normal")):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="without winding-number support"):
+        signed_distance(lean, p, 1.0, sign="winding")
+
+
 def test_points_beyond_max_dist_report_max_dist():
     """A point farther than ``max_dist`` from the surface gets ``max_dist`` (the search gave up)."""
     tm = trimesh.creation.box(extents=(2 * H, 2 * H, 2 * H))
