@@ -84,17 +84,31 @@ class BoneSurface:
         #: watertight bone; about half the build time, 0.04 against 0.07-0.10 s for an 85k-face bone)
         self.winding = bool(winding)
         self.mesh = wp.Mesh(points=self.points, indices=self.indices, support_winding_number=self.winding)
-        self._scratch = None  #: CPU query buffers (capacity, points, radii, distances, closest points)
+        self._scratch = None  #: CPU query buffers (capacity, arrays, their numpy views, recorded launches)
 
-    def scratch(self, n: int) -> tuple:
-        """Query buffers of at least ``n`` entries, kept between queries (a query on the CPU then
-        costs no allocations: many small queries, as the kinematic rung makes, were mostly that)."""
-        if self._scratch is None or self._scratch[0] < n:
-            cap = max(n, 256, 2 * (self._scratch[0] if self._scratch else 0))
+    def scratch(self, n: int) -> dict:
+        """Query buffers of at least ``n`` entries, kept between queries, with their numpy views and
+        one recorded launch per sign kernel (a query on the CPU then costs no allocations and no
+        argument packing: many small queries, as the kinematic rung makes, were mostly that)."""
+        if self._scratch is None or self._scratch["cap"] < n:
+            cap = max(n, 256, 2 * (self._scratch["cap"] if self._scratch else 0))
             d = self.device
-            self._scratch = (cap, wp.empty(cap, dtype=wp.vec3, device=d), wp.empty(cap, dtype=float, device=d),
-                             wp.empty(cap, dtype=float, device=d), wp.empty(cap, dtype=wp.vec3, device=d))
+            arrays = (wp.empty(cap, dtype=wp.vec3, device=d), wp.empty(cap, dtype=float, device=d),
+                      wp.empty(cap, dtype=float, device=d), wp.empty(cap, dtype=wp.vec3, device=d))
+            self._scratch = {"cap": cap, "arrays": arrays, "views": tuple(a.numpy() for a in arrays), "launch": {}}
         return self._scratch
+
+    def launch(self, kernel, n: int) -> None:
+        """Run ``kernel`` (points, radii -> distances, closest points) on the first ``n`` scratch
+        entries from a launch recorded once per kernel and buffer set (CPU)."""
+        sc = self.scratch(n)
+        cmd = sc["launch"].get(kernel)
+        if cmd is None:
+            p, r, d, c = sc["arrays"]
+            cmd = sc["launch"][kernel] = wp.launch(kernel, dim=n, inputs=[self.mesh.id, r, p], outputs=[d, c],
+                                                   device=self.device, record_cmd=True)
+        cmd.set_dim(n)
+        cmd.launch()
 
 
 def signed_distance(bone: BoneSurface, points: np.ndarray, max_dist=1.0, sign: str = "winding"):
@@ -116,15 +130,16 @@ def signed_distance(bone: BoneSurface, points: np.ndarray, max_dist=1.0, sign: s
         raise ValueError(f"max_dist must be one value or one per point ({n}), got shape {r.shape}")
     if not n:
         return np.zeros(0), np.zeros((0, 3))
-    if bone.device.is_cpu:  # the kept buffers, filled through their numpy views
-        _, p, rb, d, c = bone.scratch(n)
-        p.numpy()[:n] = pts
-        rb.numpy()[:n] = r  # one value or one per point
-    else:
-        p = wp.array(pts, dtype=wp.vec3, device=bone.device)
-        rb = wp.array(r, dtype=float, device=bone.device)
-        d = wp.empty(n, dtype=float, device=bone.device)
-        c = wp.empty(n, dtype=wp.vec3, device=bone.device)
+    if bone.device.is_cpu:  # the kept buffers, filled through their numpy views, and a recorded launch
+        vp, vr, vd, vc = bone.scratch(n)["views"]
+        vp[:n] = pts
+        vr[:n] = r  # one value or one per point
+        bone.launch(kernels[sign], n)
+        return vd[:n].astype(np.float64), vc[:n].astype(np.float64)
+    p = wp.array(pts, dtype=wp.vec3, device=bone.device)
+    rb = wp.array(r, dtype=float, device=bone.device)
+    d = wp.empty(n, dtype=float, device=bone.device)
+    c = wp.empty(n, dtype=wp.vec3, device=bone.device)
     wp.launch(kernels[sign], dim=n, inputs=[bone.mesh.id, rb, p], outputs=[d, c], device=bone.device)
     return d.numpy()[:n].astype(np.float64), c.numpy()[:n].astype(np.float64)
 
