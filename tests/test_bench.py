@@ -99,6 +99,32 @@ def test_quick_values_are_coarsest_default_finest():
         assert quick == [full[0], full[d], full[-1]] and quick[dq] == full[d]
 
 
+def test_contact_factor_changes_the_contact_period_alone():
+    """The ``contact`` factor resolves bone contacts every 4, 2 (default) or 1 substeps at the
+    default dt, the settle window kept a whole number of contact intervals and buffer swaps; with the
+    dt factor the substep counts scale as before, with the contact interval the cell's."""
+    from warpmuscle.bench.accuracy import _default_setting, _fmt_value, cells_for, sweep_settings
+    from warpmuscle.scene import load_scene
+    from warpmuscle.sim.sweep import SweepSettings
+
+    base = SweepSettings()
+    assert base.contact_interval == 2
+    for ci in (1, 4):
+        st = sweep_settings(base, {"contact": ci})
+        assert (st.contact_interval, st.dt, st.check_interval, st.min_substeps) == (ci, base.dt, 100, 100)
+    odd = sweep_settings(base, {"contact": 3})
+    assert odd.contact_interval == 3 and odd.check_interval % 6 == 0 and abs(odd.check_interval - 100) <= 3
+    both = sweep_settings(base, {"contact": 1, "dt": 5e-5})
+    assert (both.contact_interval, both.dt, both.check_interval, both.min_substeps, both.max_substeps) == \
+        (1, 5e-5, 200, 200, 6000)
+    assert sweep_settings(base, {"contact": None}) == base == sweep_settings(base, {"contact": 2})
+    scene = load_scene("lower_limb")
+    cells = [(v, s) for f, v, s in cells_for(scene, quick=True) if f == "contact"]
+    assert [v for v, _ in cells] == [4, 2, 1]
+    assert [s["contact"] for _, s in cells] == [4, None, 1] and cells[1][1] == _default_setting(scene)
+    assert _fmt_value("contact", 1) == "every 1"
+
+
 def test_model_factor_is_the_ladder_on_the_speed_accuracy_chart():
     """The model factor's rows against full: per muscle the cheapest rung within 0.1 and 0.5 cm, per
     scene the Pareto front of (cell wall time, worst error); a rung both slower and worse than

@@ -35,6 +35,11 @@ What each factor changes:
 - ``stiffness``: a multiplier of every spring stiffness (``stiffness_frequency x sqrt(s)`` when the
   stiffness is mass-normalised, else ``stiffness_scale x s``). Not a discretisation: its row shows
   the sensitivity to a physical parameter, against the stiffest.
+- ``contact``: bone contacts resolved every 4, 2 (default) or 1 substeps: the contact period alone
+  at the default dt (the dt factor halves it with dt). Nodes pressed against a bone sink between two
+  resolutions by about (F/m) period^2, and the wrapping muscles' equilibria follow it (the default
+  study's iliacus at 5 deg steps is 0.26 cm from a run with half the dt and contacts every substep,
+  0.08 with contacts every substep at the default dt; benchmarks/README.md "Ninth session").
 - ``model``: the ladder of fibre models (``sim.model`` = path, kinematic, surface, full; issue 16),
   each rung against ``full`` at the default settings. Its rows put every rung on the speed-accuracy
   chart (:func:`ladder_summary`: per scene the Pareto front of (cell wall time, worst muscle's
@@ -67,6 +72,9 @@ FACTORS = {
     "n_slices": ([10, 20, 30, 40], 1),
     "mesh": (None, None),
     "stiffness": ([0.5, 1.0, 2.0, 4.0], 1),
+    # bone contacts resolved every this many substeps (the contact period at the default dt; the
+    # dt factor halves it with dt)
+    "contact": ([4, 2, 1], 1),
     # the ladder of fibre models (warpmuscle.ladder.RUNGS, cheapest first): each rung against full
     "model": (["path", "kinematic", "surface", "full"], 3),
 }
@@ -99,7 +107,7 @@ def factor_values(factor: str, scene=None, quick: bool = False) -> tuple[list, i
 def _default_setting(scene) -> dict:
     vals, d = factor_values("mesh", scene)
     return {"dt": None, "settle": 1.0, "n_fibres": None, "n_slices": None, "mesh": vals[d], "stiffness": 1.0,
-            "model": None}
+            "model": None, "contact": None}
 
 
 def cells_for(scene, quick: bool = False) -> list[tuple[str, object, dict]]:
@@ -188,17 +196,23 @@ def mesh_dt_scale(default, value) -> float:
 def sweep_settings(base, setting: dict):
     """``base`` SweepSettings with the setting's dt (substep counts scaled to keep physical times)
     and settle multiplier applied to every settle tolerance field it has."""
+    import math
+
     kw = {}
+    ci = getattr(base, "contact_interval", 1)
+    if setting.get("contact") is not None and int(setting["contact"]) != ci:
+        ci = kw["contact_interval"] = int(setting["contact"])
+    step = math.lcm(2, ci)  # a window is even and whole contact intervals
     dt = setting.get("dt")
     if dt is not None and dt != base.dt:
         r = base.dt / dt
         kw["dt"] = dt
         kw["min_substeps"] = max(1, int(round(base.min_substeps * r)))
-        ci = getattr(base, "contact_interval", 1)
-        step = 2 * ci
         window = max(step, int(round(base.check_interval * r / step)) * step)
         kw["check_interval"] = window
         kw["max_substeps"] = max(kw["min_substeps"], int(round(base.max_substeps * r)))
+    elif "contact_interval" in kw and base.check_interval % step:
+        kw["check_interval"] = max(step, int(round(base.check_interval / step)) * step)
     f = setting.get("settle", 1.0)
     if f != 1.0:
         for name in ("settle_speed", "settle_length", "settle_residual"):
@@ -457,6 +471,8 @@ def _fmt_value(factor, v):
         return f"{v:.3g} s"
     if factor in ("settle", "stiffness"):
         return f"x{v:g}"
+    if factor == "contact":
+        return f"every {v}"
     return str(v)
 
 

@@ -135,7 +135,7 @@ def add_parser(sub) -> None:
                     help="accuracy: start no new cell after this many minutes (done cells are kept in "
                          "<output>/accuracy_cells.json; the same command goes on from there)")
     bp.add_argument("--factors", default=None,
-                    help="accuracy: comma-separated subset of dt,settle,n_fibres,n_slices,mesh,stiffness")
+                    help="accuracy: comma-separated subset of dt,settle,n_fibres,n_slices,mesh,stiffness,contact,model")
     bp.set_defaults(func=handle)
 
 
