@@ -37,9 +37,9 @@ What each factor changes:
   the sensitivity to a physical parameter, against the stiffest.
 - ``contact``: bone contacts resolved every 4, 2 (default) or 1 substeps: the contact period alone
   at the default dt (the dt factor halves it with dt). Nodes pressed against a bone sink between two
-  resolutions by about (F/m) period^2, and the wrapping muscles' equilibria follow it (the default
-  study's iliacus at 5 deg steps is 0.26 cm from a run with half the dt and contacts every substep,
-  0.08 with contacts every substep at the default dt; benchmarks/README.md "Ninth session").
+  resolutions by about (F/m) period^2, and the wrapping muscles' equilibria follow it (default
+  scene, 5 deg steps: every 2nd substep is 0.091 cm from every substep on the iliacus, every 4th
+  0.648 on the rectus femoris at the knee; benchmarks/README.md "Ninth session").
 - ``model``: the ladder of fibre models (``sim.model`` = path, kinematic, surface, full; issue 16),
   each rung against ``full`` at the default settings. Its rows put every rung on the speed-accuracy
   chart (:func:`ladder_summary`: per scene the Pareto front of (cell wall time, worst muscle's
@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import tempfile
 import time
@@ -176,28 +177,21 @@ def _rms_cm(a, b) -> float:
 # ----------------------------------------------------------------------------- one cell
 
 
-def _sweep_defaults():
-    from ..sim.sweep import SweepSettings
-
-    return SweepSettings()
-
-
 def mesh_dt_scale(default, value) -> float:
     """The time step's factor at surface resolution ``value`` against the scene's ``default``: the
     edge length's ratio where the surface is finer (1 where it is not). With every spring keeping
     its N/m (``surface_reference``) a vertex's mass falls as the edge length squared, so the explicit
-    bound 2 / omega falls as the edge length (at 4x the faces of the default, half the dt); the dt
-    factor itself is converged at the default (docs/simulator.md), so the row shows the mesh alone."""
+    bound 2 / omega falls as the edge length (at 4x the faces of the default, half the dt). The dt
+    factor is measured on its own (halving dt moves the fibres far less than the mesh rows show)."""
     if isinstance(default, (list, tuple)):  # generated: (n_around, n_along)
         return float(min(1.0, default[0] / value[0], default[1] / value[1]))
     return float(min(1.0, np.sqrt(float(default) / float(value))))  # real: a face-count ratio
 
 
 def sweep_settings(base, setting: dict):
-    """``base`` SweepSettings with the setting's dt (substep counts scaled to keep physical times)
-    and settle multiplier applied to every settle tolerance field it has."""
-    import math
-
+    """``base`` SweepSettings with the setting's dt (substep counts scaled to keep physical times),
+    contact interval (the settle window kept whole intervals) and settle multiplier applied to every
+    settle tolerance field it has."""
     kw = {}
     ci = getattr(base, "contact_interval", 1)
     if setting.get("contact") is not None and int(setting["contact"]) != ci:
@@ -602,7 +596,9 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
                 run_setting = setting
                 scale = mesh_dt_scale(default["mesh"], setting["mesh"])
                 if setting["dt"] is None and scale < 1.0:  # a finer surface steps with a proportionally smaller dt
-                    run_setting = {**setting, "dt": (sweep_base or _sweep_defaults()).dt * scale}
+                    from ..sim.sweep import SweepSettings
+
+                    run_setting = {**setting, "dt": (sweep_base or SweepSettings()).dt * scale}
                 res = run_cell(sc, muscles, run_setting, cache_dir, sweep_base, sim_base)
                 res["revision"] = rev
                 res["physics_digest"] = digest
