@@ -508,8 +508,10 @@ def solve_bone_contacts(
     particle_qd_out: wp.array(dtype=wp.vec3),
     world_contact_count_out: wp.array(dtype=wp.int32),
     particle_touched_out: wp.array(dtype=wp.int32),
-    particle_contact_ref_out: wp.array(dtype=wp.vec3),
-    particle_contact_free_out: wp.array(dtype=float),
+    particle_ref_out: wp.array(dtype=wp.vec3),
+    particle_free_out: wp.array(dtype=float),
+    particle_contact_ref_out: wp.array2d(dtype=wp.vec3),
+    particle_contact_free_out: wp.array2d(dtype=float),
 ):
     """Push a free particle that is inside, or closer than ``margin`` to, a bone its world may touch
     onto the bone surface plus margin (signed distance from ``wp.Mesh`` queries in the bone frame:
@@ -519,12 +521,17 @@ def solve_bone_contacts(
     (``bone_volume`` != 0) is queried there instead: d and its gradient by trilinear sampling, the
     particle moved by (margin - d) along the gradient.
 
-    Skipped where it cannot change anything: each particle remembers where it was last queried and
-    how far it then was from every bone (``free`` = the least signed distance); while no bone has
-    moved since the last contact step (``bones_moved[0] == 0``, :func:`eval_bones_moved`) and the
-    particle has moved less than (free - margin) / 2 from there, it cannot be within the margin of a
-    bone (the distance is 1-Lipschitz, its trilinear samples at most sqrt(3)-Lipschitz), so the
-    queries are skipped. Moving bones are always queried."""
+    Skipped where it cannot change anything, bone by bone: for each bone its world may touch (slot j
+    of its contact list) a particle remembers where it last queried that bone, in the bone's own
+    frame, and how far it then was from it (``free[i, j]``, the signed distance; -1 once the bone
+    pushed it). While the particle, seen from the bone, has moved less than (free - margin) / 2 from
+    there, it cannot be within the margin of that bone (the distance is 1-Lipschitz, its trilinear
+    samples at most sqrt(3)-Lipschitz, and rigid in the bone's frame), so that bone's queries are
+    skipped: a particle resting on the femur queries the femur, not the pelvis, and a moving bone
+    is queried only by the particles it comes near. While no bone has moved since the last contact
+    step (``bones_moved[0] == 0``, :func:`eval_bones_moved`) one test per particle comes first:
+    where it was at its last contact step (``particle_ref``) and a lower bound of its distance from
+    every bone there (``particle_free``, -1 if a bone pushed it), the same test for all its bones."""
     i = active[wp.tid()]
     if i < 0:
         return
@@ -534,13 +541,14 @@ def solve_bone_contacts(
     x = particle_q_out[i]
     margin = world_margin[w % world_margin.shape[0]]
     band = world_band[w % world_band.shape[0]]
-    static = bones_moved[0] == 0 and skip != 0
-    free = particle_contact_free_out[i]
-    if static and free > margin:
-        if 2.0 * wp.length(x - particle_contact_ref_out[i]) < free - margin:
-            return
-    dmin = margin + band
+    if skip != 0 and bones_moved[0] == 0:
+        free_all = particle_free_out[i]
+        if free_all > margin:
+            if 2.0 * wp.length(x - particle_ref_out[i]) < free_all - margin:
+                return
+    c0 = world_contact_start[w]
     touched = int(0)
+    bound = float(1.0e30)  # least lower bound of the distance from any bone, here (if nothing pushes it)
     pushers = int(0)  # bones that moved the particle in round 0
     target = margin
     own = particle_attach_bone[i]
@@ -550,10 +558,20 @@ def solve_bone_contacts(
                 break
             target = target * 0.5
         moved = int(0)
-        for c in range(world_contact_start[w], world_contact_start[w + 1]):
+        for c in range(c0, world_contact_start[w + 1]):
             b = contact_bone[c]
             if b == own:
                 continue
+            j = c - c0
+            xq = wp.transform_point(bone_X_inv[b], x)  # where the bone sees the particle
+            if skip != 0:
+                free = particle_contact_free_out[i, j]
+                if free > margin:
+                    gone = 2.0 * wp.length(xq - particle_contact_ref_out[i, j])
+                    if gone < free - margin:
+                        bound = wp.min(bound, free - gone)
+                        continue  # cannot be within the margin of this bone
+            dmin = margin + band  # what this query finds of the bone (no closer than margin + band if nothing)
             X = bone_X[b]
             mid = bone_mesh[b]
             # a few projections per bone: in a concave fold, moving off one face can bring the particle
@@ -568,7 +586,7 @@ def solve_bone_contacts(
                     g = wp.vec3(0.0, 0.0, 0.0)
                     dv = wp.volume_sample_grad_f(vid, wp.volume_world_to_index(vid, xl), wp.Volume.LINEAR, g)
                     gl = wp.length(g)
-                    if it == 0 and rnd == 0:
+                    if it == 0:
                         dmin = wp.min(dmin, dv)
                     if dv >= target * 0.999 or gl < 1.0e-9:
                         break
@@ -600,7 +618,7 @@ def solve_bone_contacts(
                     delta = xl - cp
                     dist = wp.length(delta)
                     sd = sign * dist
-                    if it == 0 and rnd == 0:
+                    if it == 0:
                         dmin = wp.min(dmin, sd)
                     if sd >= target * 0.999:
                         break
@@ -620,15 +638,22 @@ def solve_bone_contacts(
                 moved = 1
                 if rnd == 0:
                     pushers += 1
+            if skip != 0:
+                # where this bone was queried and how free of it the particle was there (one it pushed
+                # sits at the margin: queried again)
+                particle_contact_ref_out[i, j] = xq
+                if pushed != 0:
+                    dmin = -1.0
+                particle_contact_free_out[i, j] = dmin
+                bound = wp.min(bound, dmin)
         if moved == 0:
             break
     particle_q_out[i] = x
     if skip != 0:
-        # where it was queried and how free it was (a moved particle sits at the margin: queried again)
-        particle_contact_ref_out[i] = x
+        particle_ref_out[i] = x
         if touched != 0:
-            dmin = -1.0
-        particle_contact_free_out[i] = dmin
+            bound = -1.0
+        particle_free_out[i] = bound
 
 
 @wp.kernel
@@ -655,13 +680,16 @@ def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, b
                                world_contact_count_out, particle_touched_out, particle_contact_ref_out,
                                particle_contact_free_out, skip: bool = True, active=None):
     """Resolve bone contacts of ``state`` in place (bone poses ``bone_X``), counting them per world and
-    marking the particles moved (``particle_touched_out``, cleared by the settle test); particles
-    that cannot have reached a bone since their last query are skipped (``skip``; exact)."""
+    marking the particles moved (``particle_touched_out``, cleared by the settle test); a particle's
+    queries of a bone it cannot have reached since it last queried it are skipped (``skip``; exact;
+    ``particle_contact_ref_out`` / ``particle_contact_free_out``: the memory of :func:`contact_memory`,
+    each a pair (per particle, per particle and contact bone))."""
     m = model
     bones_moved.zero_()
     launch(eval_bones_moved, m.bone_count, m.device, bone_X=bone_X, bone_X_last_out=bone_X_last,
            bones_moved_out=bones_moved)
     act = active or full_set(m)
+    (ref1, ref2), (free1, free2) = particle_contact_ref_out, particle_contact_free_out
     launch(solve_bone_contacts, act.count["particle"], m.device, active=act.index["particle"],
            particle_world=m.particle_world, particle_bone=m.particle_bone, particle_collide=m.particle_collide,
            particle_attach_bone=m.particle_attach_bone,
@@ -670,8 +698,22 @@ def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, b
            world_band=m.world_band, world_status=world_status, bone_X=bone_X, bone_X_inv=bone_X_inv,
            bones_moved=bones_moved, skip=int(bool(skip)), particle_q_out=state.particle_q,
            particle_qd_out=state.particle_qd, world_contact_count_out=world_contact_count_out,
-           particle_touched_out=particle_touched_out, particle_contact_ref_out=particle_contact_ref_out,
-           particle_contact_free_out=particle_contact_free_out)
+           particle_touched_out=particle_touched_out, particle_ref_out=ref1, particle_free_out=free1,
+           particle_contact_ref_out=ref2, particle_contact_free_out=free2)
+
+
+def contact_memory(model) -> tuple:
+    """The contact step's memory (:func:`solve_bone_contacts`): ``(ref, ref_bone), (free, free_bone)``:
+    where each particle was at its last contact step (vec3, world frame) and a lower bound of its
+    distance from every bone there (-1: query again), both (particle_count,); and where it last
+    queried each bone of its world's contact list (vec3, in the bone's frame) and how free of it it
+    was there, both (particle_count, the most contact bones of any world)."""
+    cs = model.world_contact_start.numpy()
+    slots = max(1, int(np.diff(cs).max())) if len(cs) > 1 else 1
+    N, dev = model.particle_count, model.device
+    ref = (wp.zeros(N, dtype=wp.vec3, device=dev), wp.zeros((N, slots), dtype=wp.vec3, device=dev))
+    free = (wp.full(N, -1.0, dtype=float, device=dev), wp.full((N, slots), -1.0, dtype=float, device=dev))
+    return ref, free
 
 
 @wp.kernel
@@ -1124,6 +1166,7 @@ def eval_surface_residual(
     particle_kind: wp.array(dtype=wp.int32),
     # State in:
     particle_q: wp.array(dtype=wp.vec3),
+    world_dt_scale: wp.array(dtype=float),
     # Control:
     window_time: float,
     # Out (read and written):
@@ -1139,8 +1182,8 @@ def eval_surface_residual(
     reference becomes x and the contact marks are cleared."""
     i = wp.tid()
     x = particle_q[i]
-    sp = wp.length(x - particle_q_ref_out[i]) / window_time
     w = particle_world[i]
+    sp = wp.length(x - particle_q_ref_out[i]) / (window_time * world_dt_scale[w % world_dt_scale.shape[0]])
     if particle_kind[i] == 0:
         wp.atomic_max(world_residual_surface_out, w, sp)
     if particle_touched_out[i] == 0:
@@ -1151,14 +1194,17 @@ def eval_surface_residual(
 
 @wp.kernel
 def eval_fibre_residual_rate(
+    # Model:
+    world_dt_scale: wp.array(dtype=float),
     # Control:
     window_time: float,
     # Out (read and written):
     world_residual_out: wp.array(dtype=float),
 ):
-    """Turn the window's largest fibre length change [m] into a rate [m/s]."""
+    """Turn the window's largest fibre length change [m] into a rate [m/s] (the window lasts
+    window_time x the world's dt_scale)."""
     w = wp.tid()
-    world_residual_out[w] = world_residual_out[w] / window_time
+    world_residual_out[w] = world_residual_out[w] / (window_time * world_dt_scale[w % world_dt_scale.shape[0]])
 
 
 @wp.kernel
@@ -1236,10 +1282,12 @@ def launch_eval_settle_window(model, particle_q, particle_touched, world_status,
         launch_eval_fibre_lengths(m, particle_q, fibre_length)
         launch(eval_fibre_residual, m.fibre_count, m.device, fibre_world=m.fibre_world, fibre_length=fibre_length,
                fibre_length_ref_out=fibre_length_ref, world_residual_out=win_res)
-        launch(eval_fibre_residual_rate, m.world_count, m.device, window_time=float(window_time),
+        launch(eval_fibre_residual_rate, m.world_count, m.device, world_dt_scale=m.world_dt_scale,
+               window_time=float(window_time),
                world_residual_out=win_res)
     launch(eval_surface_residual, m.particle_count, m.device, particle_world=m.particle_world,
-           particle_kind=m.particle_kind, particle_q=particle_q, window_time=float(window_time),
+           particle_kind=m.particle_kind, world_dt_scale=m.world_dt_scale, particle_q=particle_q,
+           window_time=float(window_time),
            particle_q_ref_out=particle_q_ref, particle_touched_out=particle_touched,
            world_residual_surface_out=win_surf, world_window_speed_out=win_speed)
     unsettled_count.zero_()

@@ -96,11 +96,11 @@ def test_quick_values_are_coarsest_default_finest():
         if f == "model":
             assert quick == full == list(RUNGS) and quick[dq] == "full"
             continue
-        assert quick == [full[0], full[d], full[-1]] and quick[dq] == full[d]
+        assert quick == [full[k] for k in sorted({0, d, len(full) - 1})] and quick[dq] == full[d]
 
 
 def test_contact_factor_changes_the_contact_period_alone():
-    """The ``contact`` factor resolves bone contacts every 4, 2 (default) or 1 substeps at the
+    """The ``contact`` factor resolves bone contacts every 4, 2 or 1 (default) substeps at the
     default dt, the settle window kept a whole number of contact intervals and buffer swaps; with the
     dt factor the substep counts scale as before, with the contact interval the cell's."""
     from warpmuscle.bench.accuracy import _default_setting, _fmt_value, cells_for, sweep_settings
@@ -108,20 +108,20 @@ def test_contact_factor_changes_the_contact_period_alone():
     from warpmuscle.sim.sweep import SweepSettings
 
     base = SweepSettings()
-    assert base.contact_interval == 2
-    for ci in (1, 4):
+    assert base.contact_interval == 1
+    for ci in (2, 4):
         st = sweep_settings(base, {"contact": ci})
         assert (st.contact_interval, st.dt, st.check_interval, st.min_substeps) == (ci, base.dt, 100, 100)
     odd = sweep_settings(base, {"contact": 3})
     assert odd.contact_interval == 3 and odd.check_interval % 6 == 0 and abs(odd.check_interval - 100) <= 3
-    both = sweep_settings(base, {"contact": 1, "dt": 5e-5})
+    both = sweep_settings(base, {"contact": 2, "dt": 5e-5})  # a quarter of the default (largest) dt
     assert (both.contact_interval, both.dt, both.check_interval, both.min_substeps, both.max_substeps) == \
-        (1, 5e-5, 200, 200, 6000)
-    assert sweep_settings(base, {"contact": None}) == base == sweep_settings(base, {"contact": 2})
+        (2, 5e-5, 400, 400, 12000)
+    assert sweep_settings(base, {"contact": None}) == base == sweep_settings(base, {"contact": 1})
     scene = load_scene("lower_limb")
     cells = [(v, s) for f, v, s in cells_for(scene, quick=True) if f == "contact"]
-    assert [v for v, _ in cells] == [4, 2, 1]
-    assert [s["contact"] for _, s in cells] == [4, None, 1] and cells[1][1] == _default_setting(scene)
+    assert [v for v, _ in cells] == [4, 1]  # coarsest and default (the default is the finest)
+    assert [s["contact"] for _, s in cells] == [4, None] and cells[1][1] == _default_setting(scene)
     assert _fmt_value("contact", 1) == "every 1"
 
 
@@ -297,9 +297,13 @@ def test_mujoco_peer_has_warpmuscle_springs_damping_and_finds_a_stable_dt(tmp_pa
     def sweep(job, matched, dt, settings, max_speed, **kw):
         return mujoco_sweep(job, matched, doubled, dt, settings, max_speed, **kw)
 
-    dt, tried = find_stable_dt(job, m, candidates=(1e-3, 5e-4), log=lambda *a: None, sweep=sweep)
+    from warpmuscle.sim.sweep import SweepSettings, fixed_step
+
+    settings = fixed_step(SweepSettings(), model)  # the package's step on this job, as bench peers uses
+    dt, tried = find_stable_dt(job, m, settings, candidates=(1e-3, 5e-4), log=lambda *a: None, sweep=sweep)
     assert [t["dt_s"] for t in tried] == [1e-3, 5e-4] and dt == 5e-4
-    assert tried[0]["exploded"] and "speed" in tried[0]["why"]
+    # exploded: a node too fast or non-finite, whichever the check meets first at the job's step
+    assert tried[0]["exploded"] and any(k in tried[0]["why"] for k in ("speed", "non-finite")), tried[0]["why"]
     ok = tried[1]
     assert ok["edges"] == sum(len(v) for v in doubled.values()) == model.spring_count + 6
     free = len(job.vertices) - len(set(job.origin_ids) | set(job.insertion_ids))

@@ -125,6 +125,7 @@ _CHECKS = {
     "sim.network_scaling": (lambda v: v in ("continuum", "particle"), "must be 'continuum' or 'particle'"),
     "sweep.integrator": (lambda v: v in ("semi_implicit", "xpbd"), "must be 'semi_implicit' or 'xpbd'"),
     "sweep.dt": (_pos, "must be positive"),
+    "sweep.dt_bound_fraction": (lambda v: 0 <= v < 1, "must be in [0, 1) (0: off, 0.9: each world at 90% of its explicit stability bound)"),
     "sweep.warm_start_secant": (lambda v: 0 <= v <= 1, "must be in [0, 1] (0: off, 1: the full secant step)"),
     "sweep.min_substeps": (lambda v: v >= 1, "must be >= 1"),
     "sweep.max_substeps": (lambda v: v >= 1, "must be >= 1"),

@@ -56,7 +56,7 @@ def test_settled_frames_have_small_residual_and_stay_put():
     for _ in range(10):
         loop.block()
     L1, _ = _fibre_lengths(model, loop.s0.particle_q.numpy())
-    window_tol = st.settle_length * st.check_interval * st.dt
+    window_tol = st.settle_length * st.check_interval * r.world_dt[0]  # a window of the world's own steps
     assert np.abs(L1 - L0).max() < 20 * window_tol, np.abs(L1 - L0).max()
 
 
@@ -94,7 +94,9 @@ def test_frames_unsettled_at_half_dt_go_on_at_a_quarter():
     the same 10 ms) for up to the same budget again; out-of-range levels are refused."""
     model = _model()
     frames = _frames(model, [0, 10, 20])
-    kw = dict(min_substeps=100, max_substeps=100, check_interval=100, refine_substeps=200)
+    # at a fixed dt 1e-4 (each world at its own bound settles this example within the budget)
+    kw = dict(dt=1e-4, dt_bound_fraction=0.0, min_substeps=100, max_substeps=100, check_interval=100,
+              refine_substeps=200)
     one = run_sweep(model, frames, SweepSettings(refine_levels=1, **kw))
     two = run_sweep(model, frames, SweepSettings(**kw))
     late = ~one.settled[:, 0]
@@ -210,7 +212,8 @@ def test_the_volume_mode_of_a_small_muscle_is_capped_and_stays_stable():
     """A small muscle (the example shrunk 7x) under 5e5 Pa has a volume mode faster than the explicit
     step allows (omega_p > 2/dt): uncapped it diverges within 2000 substeps; with the default cap
     (volume_frequency 1e4 rad/s) its stiffness is lowered to put omega_p exactly at the cap, the
-    stability bound includes it, and it stays healthy."""
+    stability bound includes it, and it stays healthy. At the default step (0.9 x each world's own
+    bound, which includes the volume mode) the uncapped one is healthy too."""
     from warpmuscle.sim.builder import volume_frequency
     from warpmuscle.sim.solvers import stability_bound
 
@@ -227,11 +230,14 @@ def test_the_volume_mode_of_a_small_muscle_is_capped_and_stays_stable():
     assert omega(capped) == pytest.approx(1e4, rel=1e-4)
     assert not stability_bound(free, 1e-4).stable and stability_bound(capped, 1e-4).stable
     poses = np.tile([0, 0, 0, 0, 0, 0, 1.0], (2, 2, 1))
-    st = SweepSettings(max_substeps=2000)
+    st = SweepSettings(dt=1e-4, dt_bound_fraction=0.0, max_substeps=2000)
     with pytest.warns(RuntimeWarning, match="stability bound"):
         r_free = run_sweep(free, poses, st)
     r_cap = run_sweep(capped, poses, st)
     assert r_free.status[0]["diverged"] and not r_cap.status[0]["diverged"], (r_free.status, r_cap.status)
+    free_own = _small_muscle_model(1 / 7, SimParams(volume_frequency=None))
+    r_own = run_sweep(free_own, poses, SweepSettings(max_substeps=2000))
+    assert not r_own.status[0]["diverged"] and r_own.world_dt[0] < 2 / omega(free_own), r_own.status
     # a muscle whose volume mode is under the cap keeps its stiffness exactly
     assert float(_small_muscle_model(1.0, SimParams()).world_volume_stiffness.numpy()[0]) == 5e5
 
@@ -261,9 +267,9 @@ def test_skipping_the_contact_queries_of_free_particles_changes_nothing():
     np.testing.assert_array_equal(a.particle_q, b.particle_q)
     np.testing.assert_array_equal(a.world_steps, b.world_steps)
     np.testing.assert_array_equal(a.residual, b.residual)
-    free = out[True][1].particle_contact_free.numpy()
+    free = out[True][1].particle_contact_free[1].numpy()  # (particle, contact bone)
     margin = SimParams().contact_margin
-    assert (free > 2 * margin).sum() > 0.5 * len(free), np.percentile(free, [10, 50, 90])
+    assert (free > 2 * margin).mean() > 0.5, np.percentile(free, [10, 50, 90])
 
 
 def test_a_bone_moved_without_a_new_frame_is_still_queried():
@@ -358,3 +364,86 @@ def test_visiting_only_the_stepping_worlds_changes_nothing():
     np.testing.assert_array_equal(a.world_steps, b.world_steps)
     np.testing.assert_array_equal(a.residual, b.residual)
     np.testing.assert_array_equal(a.volume, b.volume)
+
+
+def test_each_world_steps_at_a_fraction_of_its_own_stability_bound():
+    """With ``dt_bound_fraction`` a world steps at min(dt x its dt_scale, fraction x its explicit
+    bound): a stiffer world takes smaller steps than a softer one in the same batch, no step
+    exceeds the bound, the steps are in the result, and the sweep is stable and settles."""
+    from warpmuscle.sim.solvers import world_stability_bounds
+
+    from .test_solvers import _build
+
+    model = _build([SimParams(), SimParams(stiffness_frequency=2000.0), SimParams(dt_scale=0.5)])
+    bounds = world_stability_bounds(model)
+    st = SweepSettings(dt=4e-4, dt_bound_fraction=0.9, max_substeps=3000)
+    r = run_sweep(model, _frames(model, [0, 5]), st)
+    want = np.minimum(st.dt * np.array([1.0, 1.0, 0.5]), 0.9 * bounds)
+    np.testing.assert_allclose(r.world_dt, want, rtol=1e-6)
+    assert r.world_dt[1] < r.world_dt[0]  # the stiffer world: a smaller step
+    assert (r.world_dt < bounds).all() and r.settled.all()
+    assert all(s["status"] == "ok" for s in r.status), r.status
+
+
+def test_a_worlds_own_step_sets_its_damping_and_its_settle_window():
+    """A world stepping at dt x s (here s = 0.5) is damped over its own step, exp(-rate dt s), and
+    its settle window lasts window x dt x s: the same displacement over one window is twice as fast."""
+    from warpmuscle.sim.solvers import make_solver
+
+    from .test_solvers import _build
+
+    model = _build([SimParams(global_damping=50.0), SimParams(global_damping=50.0, dt_scale=0.5)])
+    solver = make_solver(model, "semi_implicit")
+    rate = model.world_global_damping.numpy().astype(float)
+    rate = np.broadcast_to(rate, 2)
+    f = solver.damping_factor(1e-4).numpy()
+    np.testing.assert_allclose(f, np.exp(-rate * 1e-4 * np.array([1.0, 0.5])), rtol=1e-6)
+    s, c = model.state(), model.control()
+    solver.begin_window(s)
+    q = s.particle_q.numpy()
+    q[:, 0] += 1e-4
+    s.particle_q.assign(q)
+    solver.end_window(s, c, 100 * 1e-4, 1.0, 1.0, freeze=False)
+    rep = solver.settle_report()
+    sp = rep["residual_surface"]
+    np.testing.assert_allclose(sp, [1e-4 / (100 * 1e-4), 1e-4 / (100 * 1e-4 * 0.5)], rtol=1e-4)  # float32
+
+
+def test_bones_far_from_a_particle_are_not_queried_and_nothing_changes():
+    """Two obstacles: a sphere pressed into the muscle's belly and a second one that moves every
+    frame but stays clear of the muscle. Positions, substeps and residuals equal those of querying
+    every bone for every particle, bit for bit; particles resting on the sphere remember the far
+    obstacle as far (its queries skipped bone by bone, in its own frame, while it moves)."""
+    from warpmuscle.sim.solvers import make_solver
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.006)
+    model0 = _model()
+    nv = int(model0.surface_count[0])
+    q_end = run_sweep(model0, _frames(model0, [0, 2]), SweepSettings(max_substeps=400)).particle_q[-1][nv:]
+    centre = q_end.reshape(-1, 16, 3)[len(q_end) // 32].mean(axis=0)
+    near = (sphere.vertices + centre + [0.004, 0, 0], sphere.faces)
+    far = (sphere.vertices + centre + [0.05, 0, 0], sphere.faces)
+    out = {}
+    for skip in (False, True):
+        b, spec, _ = _example_worlds([])
+        spec.contact_bones = [b.add_bone("near", *near), b.add_bone("far", *far)]
+        b.add_world(spec)
+        model = b.finalize("cpu")
+        frames = _frames(model, [0, 4, 8])
+        # the far obstacle turns about the muscle's axis every frame (a moving bone that stays clear)
+        frames[:, 3, 3:] = Rotation.from_rotvec(np.outer(np.deg2rad([0, 20, 40]), [0, 0, 1])).as_quat()
+        solver = make_solver(model, "semi_implicit")
+        solver.contact_skip = skip
+        out[skip] = (run_sweep(model, frames, SweepSettings(max_substeps=1500), solver=solver), solver)
+    a, b_ = out[False][0], out[True][0]
+    assert a.contacts.sum() > 0
+    np.testing.assert_array_equal(a.particle_q, b_.particle_q)
+    np.testing.assert_array_equal(a.world_steps, b_.world_steps)
+    np.testing.assert_array_equal(a.residual, b_.residual)
+    free = out[True][1].particle_contact_free[1].numpy()  # (particle, contact bone): near, far
+    margin = SimParams().contact_margin
+    model = out[True][1].model
+    queried = (model.particle_collide.numpy() != 0) & (model.particle_bone.numpy() < 0)
+    resting = queried & (free[:, 0] == -1.0)  # pushed by the near sphere at the last contact step
+    assert resting.sum() > 0
+    assert (free[resting, 1] > 2 * margin).all(), free[resting, 1].min()

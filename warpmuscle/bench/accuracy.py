@@ -67,7 +67,9 @@ LADDER_TOLERANCES_CM = (0.1, 0.5)  #: the model factor: the cheapest rung within
 
 #: factor -> (values coarse to fine, index of the default); "mesh" depends on the scene (MESH_VALUES)
 FACTORS = {
-    "dt": ([2e-4, 1e-4, 5e-5, 2.5e-5], 1),
+    # the largest step (each world steps at most at 0.9 x its own stability bound: the default
+    # 2e-4 is bound-limited for every muscle, 1.0-1.9e-4)
+    "dt": ([2e-4, 1e-4, 5e-5, 2.5e-5], 0),
     "settle": ([3.0, 1.0, 0.3, 0.1], 1),
     "n_fibres": ([25, 50, 100, 200], 2),
     "n_slices": ([10, 20, 30, 40], 1),
@@ -75,7 +77,7 @@ FACTORS = {
     "stiffness": ([0.5, 1.0, 2.0, 4.0], 1),
     # bone contacts resolved every this many substeps (the contact period at the default dt; the
     # dt factor halves it with dt)
-    "contact": ([4, 2, 1], 1),
+    "contact": ([4, 2, 1], 2),
     # the ladder of fibre models (warpmuscle.ladder.RUNGS, cheapest first): each rung against full
     "model": (["path", "kinematic", "surface", "full"], 3),
 }

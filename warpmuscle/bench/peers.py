@@ -602,13 +602,15 @@ def run(quick: bool = False, step_deg: float | None = None, cache_dir: str = ".w
     import tracemalloc  # noqa: F401  (peak memory below is the process's, from resource)
 
     from ..sim import SimParams
-    from ..sim.sweep import SweepSettings
+    from ..sim.sweep import SweepSettings, fixed_step
     from .pybullet_ref import pybullet_available
 
     ok, why = pybullet_available()
-    settings = SweepSettings()
     params = SimParams()
     job = job or lhdl_psoas_job(step_deg or (25.0 if quick else None), cache_dir)
+    # the package's settings at the step its sweep takes on this job (each muscle steps at 0.9 x its
+    # own stability bound), as a fixed dt that the peers' settle rule and the equal-dt rows can use
+    settings = fixed_step(SweepSettings(), _model(job, params))
     log(f"  job: {job.name}, {job.info.get('surface_vertices')} vertices, "
         f"{job.info.get('origin_vertices')} + {job.info.get('insertion_vertices')} attached, "
         f"{len(job.frames)} frames ({len(job.approach)} approach)")

@@ -209,7 +209,7 @@ def sweep_loop_times(model, dt: float, target_s: float) -> dict:
     out = {}
     loops = {}
     for captured in (True, False):
-        st = SweepSettings(dt=dt, capture=captured)
+        st = SweepSettings(dt=dt, dt_bound_fraction=0.0, capture=captured)  # timed at this dt
         loop = SweepLoop(model, st)
         pose = np.tile([0, 0, 0, 0, 0, 0, 1.0], (max(model.bone_count, 1), 1))
         loop.control.set_poses(pose, pose)
@@ -545,7 +545,7 @@ class SimulatorSuite:
 
         from ..sim.sweep import SweepLoop, SweepSettings
 
-        self.loop = SweepLoop(self.model, SweepSettings(dt=DT_MAX))
+        self.loop = SweepLoop(self.model, SweepSettings(dt=DT_MAX, dt_bound_fraction=0.0))
         self.loop.solver.begin_window(self.loop.s0)
         self.loop.block()
         self.loop.block()

@@ -16,7 +16,7 @@ import warp as wp
 from ..kernels import softbody as K
 from .model import Control, Model, State
 
-__all__ = ["SolverSemiImplicit", "SolverXPBD", "stability_bound", "StabilityReport", "make_solver",
+__all__ = ["SolverSemiImplicit", "SolverXPBD", "stability_bound", "world_stability_bounds", "StabilityReport", "make_solver",
            "STATUS_NAMES"]
 
 STATUS_NAMES = {K.STATUS_OK: "ok", K.STATUS_NAN: "NaN or inf", K.STATUS_VELOCITY: "runaway velocity",
@@ -43,10 +43,9 @@ class StabilityReport:
                 f"at particle {self.node}); semi-implicit Euler will likely diverge: lower dt or use XPBD")
 
 
-def stability_bound(model: Model, dt: float, world: int | None = None) -> StabilityReport:
-    """Gershgorin bound omega^2 <= 2 sum(k) / m per free particle, over springs and anchors, plus
-    its world's volume mode omega_p^2 (:func:`~warpmuscle.sim.builder.volume_frequency`; on small
-    muscles it is of the springs' order), with each world's own dt (``dt x dt_scale``)."""
+def _particle_bounds(model: Model) -> tuple:
+    """Per particle: omega^2 <= 2 sum(k) / m + its world's volume mode omega_p^2 (0 where fixed),
+    the damping bound m / sum(c) (inf where none) and the free mask, on the particle's world's own step."""
     idx = model.spring_indices.numpy()
     k = model.spring_stiffness.numpy().astype(float)
     c = model.spring_damping.numpy().astype(float)
@@ -62,21 +61,45 @@ def stability_bound(model: Model, dt: float, world: int | None = None) -> Stabil
     ap = model.anchor_particle.numpy()
     np.add.at(ksum, ap, model.anchor_stiffness.numpy())
     free = inv > 0
+    pw = model.particle_world.numpy()
+    w2 = np.where(free, 2.0 * ksum / m + _volume_omega2(model)[pw], 0.0)
+    with np.errstate(divide="ignore"):
+        dmp = np.where(free & (csum > 0), m / np.maximum(csum, 1e-300), np.inf)
+    return w2, dmp, free, pw
+
+
+def stability_bound(model: Model, dt: float, world: int | None = None) -> StabilityReport:
+    """Gershgorin bound omega^2 <= 2 sum(k) / m per free particle, over springs and anchors, plus
+    its world's volume mode omega_p^2 (:func:`~warpmuscle.sim.builder.volume_frequency`; on small
+    muscles it is of the springs' order), with each world's own dt (``dt x dt_scale``)."""
+    w2, dmp, free, pw = _particle_bounds(model)
     if world is not None:
-        pw = model.particle_world.numpy()
         free &= pw == world
     if not free.any():
         return StabilityReport(dt, np.inf, np.inf, -1)
     # a world stepping with dt x dt_scale: compare dt with the bound divided by its scale
-    dts = model.world_dt_scale.numpy()
-    pw_all = model.particle_world.numpy()
-    scale = dts[pw_all % len(dts)]
-    w2 = np.where(free, 2.0 * ksum / m + _volume_omega2(model)[pw_all], 0.0) * scale ** 2
+    dts = model.world_dt_scale.numpy().astype(float)
+    scale = dts[pw % len(dts)]
+    w2 = np.where(free, w2, 0.0) * scale ** 2
     node = int(np.argmax(w2))
     dt_max = 2.0 / np.sqrt(w2[node]) if w2[node] > 0 else np.inf
-    with np.errstate(divide="ignore"):
-        dmp = np.where(free & (csum > 0), m / np.maximum(csum, 1e-300), np.inf)
+    dmp = np.where(free, dmp / scale, np.inf)
     return StabilityReport(dt, float(dt_max), float(dmp.min()), node)
+
+
+def world_stability_bounds(model: Model) -> np.ndarray:
+    """(world_count,) each world's explicit bound on its own time step [s]: the smaller of the
+    Gershgorin spring bound 2 / omega_max and the damping bound m / sum(c) over its free particles
+    (inf for a world with none), whatever its ``dt_scale``."""
+    w2, dmp, free, pw = _particle_bounds(model)
+    W = model.world_count
+    w2max = np.zeros(W)
+    np.maximum.at(w2max, pw[free], w2[free])
+    dmin = np.full(W, np.inf)
+    np.minimum.at(dmin, pw[free], dmp[free])
+    with np.errstate(divide="ignore"):
+        spring = np.where(w2max > 0, 2.0 / np.sqrt(np.maximum(w2max, 1e-300)), np.inf)
+    return np.minimum(spring, dmin)
 
 
 def _volume_omega2(model: Model) -> np.ndarray:
@@ -140,9 +163,8 @@ class _Solver:
         self.unsettled_count = wp.zeros(1, dtype=wp.int32, device=m.device)
         self.window_alpha = wp.zeros(1, dtype=float, device=m.device)  #: alpha when the current window began
         self.world_clearance = wp.zeros((m.world_count, 2), dtype=float, device=m.device)
-        # contact skipping (solve_bone_contacts): where each particle was last queried, how free it was
-        self.particle_contact_ref = wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device)
-        self.particle_contact_free = wp.full(m.particle_count, -1.0, dtype=float, device=m.device)
+        #: where each particle was last queried and how free of the bones, per particle and per (particle, bone)
+        self.particle_contact_ref, self.particle_contact_free = K.contact_memory(m)
         self.bone_X_last = wp.zeros(max(m.bone_count, 1), dtype=wp.transform, device=m.device)  #: poses at the last contact step
         self.bones_moved = wp.ones(1, dtype=wp.int32, device=m.device)
         self.contact_skip = True  #: skip the queries of particles that cannot have reached a bone (exact)
@@ -291,11 +313,18 @@ class _Solver:
         return self.world_clearance.numpy().astype(float)
 
     def damping_factor(self, dt: float) -> wp.array:
-        """(1 or world_count,) exp(-rate dt) per row of ``Model.world_global_damping`` (made once per dt)."""
+        """(1 or world_count,) exp(-rate dt dt_scale) per world (each world's rate of
+        ``Model.world_global_damping`` over its own step; made once per dt)."""
         key = float(dt)
         if key not in self._damp:  # kept per dt: a captured block holds on to its array
             rates = self.model.world_global_damping.numpy().astype(np.float64)
-            self._damp[key] = wp.array(np.exp(-rates * key).astype(np.float32), dtype=float, device=self.model.device)
+            scale = self.model.world_dt_scale.numpy().astype(np.float64)
+            if len(rates) != len(scale):  # one of them per world, the other one value for all
+                n = self.model.world_count
+                rates, scale = np.broadcast_to(rates, n) if len(rates) == 1 else rates, \
+                    np.broadcast_to(scale, n) if len(scale) == 1 else scale
+            h = key * scale if np.any(scale != 1.0) else key  # (unscaled: exactly the one product as before)
+            self._damp[key] = wp.array(np.exp(-rates * h).astype(np.float32), dtype=float, device=self.model.device)
         return self._damp[key]
 
     def damp(self, state: State, dt: float) -> None:

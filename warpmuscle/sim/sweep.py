@@ -39,13 +39,17 @@ from ..errors import ParameterError
 from .model import Model
 from .solvers import make_solver
 
-__all__ = ["SweepSettings", "SweepResult", "run_sweep", "poses_array", "SweepLoop"]
+__all__ = ["SweepSettings", "SweepResult", "run_sweep", "poses_array", "SweepLoop", "bound_steps", "fixed_step"]
 
 
 @dataclass(frozen=True)
 class SweepSettings:
     integrator: str = "semi_implicit"  #: "semi_implicit" or "xpbd"
-    dt: float = 1.0e-4  #: [s]
+    dt: float = 2.0e-4  #: [s] the time step; with ``dt_bound_fraction`` the largest one
+    #: > 0: a world steps at min(dt x its sim.dt_scale, this x its explicit stability bound)
+    #: (:func:`~warpmuscle.sim.solvers.world_stability_bounds`), so each muscle steps as far as it
+    #: safely can and no further than dt; 0: every world at dt x its dt_scale (semi-implicit only)
+    dt_bound_fraction: float = 0.9
     min_substeps: int = 100  #: the bones arrive after ramp_fraction x this many substeps of a frame
     max_substeps: int = 3000  #: per frame (rounded up to whole check windows)
     refine_substeps: int = 8000  #: a frame still unsettled after max_substeps goes on at dt/2 for up to this many (0: off)
@@ -54,7 +58,7 @@ class SweepSettings:
     settle_length: float = 2.0e-3  #: [m/s] largest change rate of any fibre's length over a window (2e-5 m per 10 ms)
     settle_speed: float = 0.05  #: [m/s] largest mean speed over a window of any particle no bone contact moved in it
     ramp_fraction: float = 1.0  #: fraction of min_substeps over which the bones move to the new frame
-    contact_interval: int = 2  #: bone contacts are resolved every this many substeps
+    contact_interval: int = 1  #: bone contacts are resolved every this many substeps
     check_interval: int = 100  #: the settle window [substeps]: divergence and settling are tested after each
     xpbd_iterations: int = 8
     approach_step_deg: float = 10.0  #: rest pose -> first frame in steps of at most this
@@ -75,6 +79,9 @@ class SweepSettings:
     def __post_init__(self):
         if not self.dt > 0:
             raise ParameterError(f"dt must be positive, got {self.dt}")
+        if not 0 <= self.dt_bound_fraction < 1:
+            raise ParameterError(f"dt_bound_fraction must be in [0, 1) (0: off; e.g. 0.9 steps each world at "
+                                 f"90% of its explicit stability bound), got {self.dt_bound_fraction}")
         if not 1 <= self.min_substeps <= self.max_substeps:
             raise ParameterError(f"need 1 <= min_substeps ({self.min_substeps}) <= max_substeps ({self.max_substeps})")
         if not 0 <= self.warm_start_secant <= 1:
@@ -115,6 +122,7 @@ class SweepResult:
     world_steps: np.ndarray | None = None  #: (frames, world_count) substeps each world stepped in each frame
     clearance: np.ndarray | None = None  #: (frames, world_count, 2) deepest signed distance into a bone of
     #: a surface vertex [:, :, 0] and of a fibre node [:, :, 1] [m], negative inside
+    world_dt: np.ndarray | None = None  #: (world_count,) each world's time step [s] (dt x its dt_scale)
 
     def world(self, model: Model, w: int) -> np.ndarray:
         a, b = model.particle_world_start[w], model.particle_world_start[w + 1]
@@ -134,6 +142,36 @@ def poses_array(poses: dict, bodies: list) -> np.ndarray:
     return out
 
 
+def bound_steps(model: Model, dt: float, fraction: float) -> np.ndarray:
+    """Set each world's ``dt_scale`` so that it steps at min(dt x its dt_scale, ``fraction`` x its
+    explicit stability bound) (``Model.world_dt_scale`` becomes one value per world); returns the
+    (world_count,) steps [s]. The bound is Gershgorin's (:func:`world_stability_bounds`), an upper
+    bound of the stiffest mode, so a fraction below 1 keeps every world stable."""
+    import warp as wp
+
+    from .solvers import world_stability_bounds
+
+    W = model.world_count
+    scale = np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64), W)
+    h = np.minimum(dt * scale, fraction * world_stability_bounds(model))
+    model.world_dt_scale = wp.array((h / dt).astype(np.float32), dtype=float, device=model.device)
+    return dt * model.world_dt_scale.numpy().astype(np.float64)
+
+
+def fixed_step(settings: SweepSettings, model: Model, world: int = 0) -> SweepSettings:
+    """``settings`` with the step that ``world`` of ``model`` takes under them as a fixed dt
+    (``dt_bound_fraction`` 0): the same run for that world, at a dt a peer engine can be given."""
+    import dataclasses
+
+    from .solvers import world_stability_bounds
+
+    if settings.dt_bound_fraction <= 0 or settings.integrator != "semi_implicit":
+        return settings
+    scale = np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64), model.world_count)[world]
+    h = min(settings.dt * scale, settings.dt_bound_fraction * float(world_stability_bounds(model)[world]))
+    return dataclasses.replace(settings, dt=float(h / scale), dt_bound_fraction=0.0)
+
+
 class SweepLoop:
     """The substep loop of a sweep, one settle window at a time: the loop ``warpmuscle run`` uses
     (and the throughput benchmark times). :meth:`frame` runs one frame to settling."""
@@ -145,6 +183,8 @@ class SweepLoop:
             kw = {"iterations": settings.xpbd_iterations} if settings.integrator == "xpbd" else {}
             solver = make_solver(model, settings.integrator, **kw)
         self.solver = solver
+        if settings.dt_bound_fraction > 0 and solver.explicit:
+            bound_steps(model, settings.dt, settings.dt_bound_fraction)
         self.s0, self.s1 = model.state(), model.state()
         self.control = model.control()
         self.window = int(settings.check_interval)
@@ -311,4 +351,6 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
                        rest_volume=model.world_rest_volume.numpy().astype(float),
                        wall_time=time.perf_counter() - t0, contacts=solver.contact_counts(), stability=stab,
                        residual=residual, residual_surface=residual_surface, peak_speed=peak, clearance=clearance,
-                       world_steps=world_steps)
+                       world_steps=world_steps,
+                       world_dt=settings.dt * np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64),
+                                                              model.world_count).copy())
