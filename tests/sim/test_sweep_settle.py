@@ -242,6 +242,15 @@ def test_the_volume_mode_of_a_small_muscle_is_capped_and_stays_stable():
     assert float(_small_muscle_model(1.0, SimParams()).world_volume_stiffness.numpy()[0]) == 5e5
 
 
+def _belly_sphere():
+    """A 6 mm sphere obstacle and the centre of the example muscle's belly after a short sweep."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.006)
+    model0 = _model()
+    nv = int(model0.surface_count[0])
+    q_end = run_sweep(model0, _frames(model0, [0, 2]), SweepSettings(max_substeps=400)).particle_q[-1][nv:]
+    return sphere, q_end.reshape(-1, 16, 3)[len(q_end) // 32].mean(axis=0)
+
+
 def test_skipping_the_contact_queries_of_free_particles_changes_nothing():
     """A sphere bone against the muscle's belly and a hip-like sweep: with the contact step skipping
     particles that cannot have reached a bone since their last query (the default), positions,
@@ -249,11 +258,7 @@ def test_skipping_the_contact_queries_of_free_particles_changes_nothing():
     skipping was used (particles remembered as free of the bone by more than the margin)."""
     from warpmuscle.sim.solvers import make_solver
 
-    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.006)
-    model0 = _model()
-    nv = int(model0.surface_count[0])
-    q_end = run_sweep(model0, _frames(model0, [0, 2]), SweepSettings(max_substeps=400)).particle_q[-1][nv:]
-    centre = q_end.reshape(-1, 16, 3)[len(q_end) // 32].mean(axis=0)
+    sphere, centre = _belly_sphere()
     bone = (sphere.vertices + centre + [0.004, 0, 0], sphere.faces)
     st = SweepSettings(max_substeps=1500)
     out = {}
@@ -416,11 +421,7 @@ def test_bones_far_from_a_particle_are_not_queried_and_nothing_changes():
     obstacle as far (its queries skipped bone by bone, in its own frame, while it moves)."""
     from warpmuscle.sim.solvers import make_solver
 
-    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.006)
-    model0 = _model()
-    nv = int(model0.surface_count[0])
-    q_end = run_sweep(model0, _frames(model0, [0, 2]), SweepSettings(max_substeps=400)).particle_q[-1][nv:]
-    centre = q_end.reshape(-1, 16, 3)[len(q_end) // 32].mean(axis=0)
+    sphere, centre = _belly_sphere()
     near = (sphere.vertices + centre + [0.004, 0, 0], sphere.faces)
     far = (sphere.vertices + centre + [0.05, 0, 0], sphere.faces)
     out = {}
