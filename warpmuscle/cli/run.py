@@ -24,7 +24,8 @@ def add_parser(sub) -> None:
     pr.add_argument("--sweeps", help="comma-separated subset of sweeps")
     pr.add_argument("--thresholds", help="adaptive thresholds in degrees, comma-separated (default 1..10,15,20)")
     pr.add_argument("--integrator", choices=["semi_implicit", "xpbd"], help="default semi_implicit")
-    pr.add_argument("--dt", type=float, help="time step [s] (default 1e-4; 1e-3 suits xpbd)")
+    pr.add_argument("--dt", type=float, help="the largest time step [s] (default 2e-4: each muscle steps at min(dt, 0.9 x its own "
+                    "explicit stability bound), sweep.dt_bound_fraction; 0 there for one fixed dt; 1e-3 suits xpbd)")
     pr.add_argument("--device", help="cpu (default) or cuda")
     pr.add_argument("--cache-dir", help="preprocessing cache folder (default .warpmuscle_cache)")
     pr.add_argument("--method", default="fd_poly", help="moment-arm method of the printed table")
