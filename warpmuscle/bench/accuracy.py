@@ -35,11 +35,12 @@ What each factor changes:
 - ``stiffness``: a multiplier of every spring stiffness (``stiffness_frequency x sqrt(s)`` when the
   stiffness is mass-normalised, else ``stiffness_scale x s``). Not a discretisation: its row shows
   the sensitivity to a physical parameter, against the stiffest.
-- ``contact``: bone contacts resolved every 4, 2 (default) or 1 substeps: the contact period alone
-  at the default dt (the dt factor halves it with dt). Nodes pressed against a bone sink between two
-  resolutions by about (F/m) period^2, and the wrapping muscles' equilibria follow it (default
-  scene, 5 deg steps: every 2nd substep is 0.091 cm from every substep on the iliacus, every 4th
-  0.648 on the rectus femoris at the knee; benchmarks/README.md "Ninth session").
+- ``contact``: bone contacts resolved every 4, 2 or 1 (default) substeps: the contact period alone
+  at each muscle's step (the dt factor lowers it with dt). Nodes pressed against a bone sink between
+  two resolutions by about (F/m) period^2, and the wrapping muscles' equilibria follow it (default
+  scene at the ninth session's fixed dt 1e-4 s, 5 deg steps: every 2nd substep was 0.091 cm from
+  every substep on the iliacus, every 4th 0.648 on the rectus femoris at the knee;
+  benchmarks/README.md "Ninth session").
 - ``model``: the ladder of fibre models (``sim.model`` = path, kinematic, surface, full; issue 16),
   each rung against ``full`` at the default settings. Its rows put every rung on the speed-accuracy
   chart (:func:`ladder_summary`: per scene the Pareto front of (cell wall time, worst muscle's
