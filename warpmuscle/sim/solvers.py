@@ -317,14 +317,11 @@ class _Solver:
         ``Model.world_global_damping`` over its own step; made once per dt)."""
         key = float(dt)
         if key not in self._damp:  # kept per dt: a captured block holds on to its array
+            # each (1 or world_count,): one value for all worlds or one per world
             rates = self.model.world_global_damping.numpy().astype(np.float64)
             scale = self.model.world_dt_scale.numpy().astype(np.float64)
-            if len(rates) != len(scale):  # one of them per world, the other one value for all
-                n = self.model.world_count
-                rates, scale = np.broadcast_to(rates, n) if len(rates) == 1 else rates, \
-                    np.broadcast_to(scale, n) if len(scale) == 1 else scale
-            h = key * scale if np.any(scale != 1.0) else key  # (unscaled: exactly the one product as before)
-            self._damp[key] = wp.array(np.exp(-rates * h).astype(np.float32), dtype=float, device=self.model.device)
+            self._damp[key] = wp.array(np.exp(-rates * (key * scale)).astype(np.float32), dtype=float,
+                                       device=self.model.device)
         return self._damp[key]
 
     def damp(self, state: State, dt: float) -> None:

@@ -142,18 +142,24 @@ def poses_array(poses: dict, bodies: list) -> np.ndarray:
     return out
 
 
+def _bounded_steps(model: Model, dt: float, fraction: float) -> tuple:
+    """(steps, scales), both (world_count,): min(dt x each world's dt_scale, ``fraction`` x its
+    explicit stability bound) [s], and the dt_scale each world had."""
+    from .solvers import world_stability_bounds
+
+    scale = np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64), model.world_count)
+    return np.minimum(dt * scale, fraction * world_stability_bounds(model)), scale
+
+
 def bound_steps(model: Model, dt: float, fraction: float) -> np.ndarray:
     """Set each world's ``dt_scale`` so that it steps at min(dt x its dt_scale, ``fraction`` x its
-    explicit stability bound) (``Model.world_dt_scale`` becomes one value per world); returns the
+    explicit stability bound) (``Model.world_dt_scale`` becomes one value per world: the model keeps
+    it, so a later fixed-dt loop on the same model steps with these scales); returns the
     (world_count,) steps [s]. The bound is Gershgorin's (:func:`world_stability_bounds`), an upper
     bound of the stiffest mode, so a fraction below 1 keeps every world stable."""
     import warp as wp
 
-    from .solvers import world_stability_bounds
-
-    W = model.world_count
-    scale = np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64), W)
-    h = np.minimum(dt * scale, fraction * world_stability_bounds(model))
+    h, _ = _bounded_steps(model, dt, fraction)
     model.world_dt_scale = wp.array((h / dt).astype(np.float32), dtype=float, device=model.device)
     return dt * model.world_dt_scale.numpy().astype(np.float64)
 
@@ -163,13 +169,10 @@ def fixed_step(settings: SweepSettings, model: Model, world: int = 0) -> SweepSe
     (``dt_bound_fraction`` 0): the same run for that world, at a dt a peer engine can be given."""
     import dataclasses
 
-    from .solvers import world_stability_bounds
-
     if settings.dt_bound_fraction <= 0 or settings.integrator != "semi_implicit":
         return settings
-    scale = np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64), model.world_count)[world]
-    h = min(settings.dt * scale, settings.dt_bound_fraction * float(world_stability_bounds(model)[world]))
-    return dataclasses.replace(settings, dt=float(h / scale), dt_bound_fraction=0.0)
+    h, scale = _bounded_steps(model, settings.dt, settings.dt_bound_fraction)
+    return dataclasses.replace(settings, dt=float(h[world] / scale[world]), dt_bound_fraction=0.0)
 
 
 class SweepLoop:
@@ -183,8 +186,12 @@ class SweepLoop:
             kw = {"iterations": settings.xpbd_iterations} if settings.integrator == "xpbd" else {}
             solver = make_solver(model, settings.integrator, **kw)
         self.solver = solver
+        #: (world_count,) each world's step [s]
         if settings.dt_bound_fraction > 0 and solver.explicit:
-            bound_steps(model, settings.dt, settings.dt_bound_fraction)
+            self.world_dt = bound_steps(model, settings.dt, settings.dt_bound_fraction)
+        else:
+            self.world_dt = settings.dt * np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64),
+                                                          model.world_count).copy()
         self.s0, self.s1 = model.state(), model.state()
         self.control = model.control()
         self.window = int(settings.check_interval)
@@ -351,6 +358,4 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
                        rest_volume=model.world_rest_volume.numpy().astype(float),
                        wall_time=time.perf_counter() - t0, contacts=solver.contact_counts(), stability=stab,
                        residual=residual, residual_surface=residual_surface, peak_speed=peak, clearance=clearance,
-                       world_steps=world_steps,
-                       world_dt=settings.dt * np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64),
-                                                              model.world_count).copy())
+                       world_steps=world_steps, world_dt=loop.world_dt)
