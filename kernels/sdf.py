@@ -14,8 +14,8 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["BoneSurface", "BoneVolume", "eval_signed_distance", "eval_signed_distance_normal", "eval_volume_distance", "signed_distance",
-           "volume_distance"]
+__all__ = ["BoneSurface", "BoneVolume", "eval_signed_distance", "eval_signed_distance_normal", "eval_volume_distance",
+           "project_out_frames", "signed_distance", "volume_distance"]
 
 
 @wp.kernel
@@ -71,6 +71,129 @@ def eval_signed_distance_normal(
     else:
         dist_out[i] = r
         closest_out[i] = p
+
+
+@wp.func
+def _query_signed(mesh: wp.uint64, winding: int, p: wp.vec3, r: float):
+    """(found, signed distance, closest point) of ``p`` on ``mesh`` within ``r``: the winding-number
+    sign (``winding`` = 1) or the face-normal sign (0), as the two kernels above."""
+    if winding == 1:
+        q = wp.mesh_query_point_sign_winding_number(mesh, p, r, 2.0, 0.5)
+        if q.result:
+            c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+            return True, q.sign * wp.length(p - c), c
+    else:
+        q = wp.mesh_query_point_sign_normal(mesh, p, r)
+        if q.result:
+            c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+            return True, q.sign * wp.length(p - c), c
+    return False, r, p
+
+
+@wp.kernel
+def project_out_frames(
+    # Model:
+    meshes: wp.array(dtype=wp.uint64),
+    winding: wp.array(dtype=int),
+    rotation: wp.array2d(dtype=wp.mat33),
+    translation: wp.array2d(dtype=wp.vec3),
+    margin: float,
+    iterations: int,
+    wedge_steps: int,
+    search: float,
+    skip: int,
+    # State in/out:
+    ref_local: wp.array2d(dtype=wp.vec3),
+    ref_dist: wp.array2d(dtype=float),
+    points: wp.array2d(dtype=wp.vec3),
+    # State out:
+    moved: wp.array2d(dtype=int),
+    queries: wp.array(dtype=int),
+):
+    """Push one point (thread) out of every bone, frame after frame (``points`` (F, n) world [m];
+    bone b's pose at frame f: x_world = rotation[f, b] x_local + translation[f, b]).
+
+    Per frame, up to ``iterations`` passes over the bones in order: a point closer than ``margin``
+    to bone b (or inside it) is moved onto its closest surface point plus ``margin`` outwards; a
+    pass that moves nothing ends the frame; a point still moving after the last pass (in a gap
+    between two bones, pushed from one into the other) then moves along the sum of every bone's
+    push, half a step at a time, up to ``wedge_steps`` times (as ``geometry.clear_wedged``). A bone is queried only where it can matter: the
+    distance is 1-Lipschitz, so a point that has moved (in the bone's frame) less than
+    ``ref_dist - margin`` (> 0) from where it was last queried (``ref_local``, ``ref_dist``: carried frame
+    to frame, kept per point and bone) is skipped exactly, and the others search no farther than
+    max(move - ref_dist, margin) (``search`` > 0: that radius instead; ``skip`` = 0: query every
+    point at every pass, the reference the skipping is tested against). ``moved[f, i]`` = 1 where
+    frame f moved the point; ``queries[i]``: how many bone queries the point made. Each point is
+    independent of the others (a projection moves only its own point), so one thread carries one
+    point through every frame: one launch for a whole sweep."""
+    i = wp.tid()
+    nb = meshes.shape[0]
+    count = int(0)
+    for f in range(points.shape[0]):
+        x = points[f, i]
+        hit = int(0)
+        unresolved = int(1)
+        for it in range(iterations):
+            now = int(0)
+            for b in range(nb):
+                R = rotation[f, b]
+                local = wp.transpose(R) * (x - translation[f, b])
+                dref = ref_dist[b, i]
+                shift = wp.length(local - ref_local[b, i])
+                # skipped only while provably clear by more than the margin (1 um of float32 slack):
+                # a point that was inside or within the margin is asked again, though it has not moved
+                if skip == 1 and shift + 1.0e-6 <= dref - margin:
+                    continue
+                r = search
+                if r <= 0.0:
+                    r = wp.min(wp.max(shift - dref, margin) + 1.0e-6, 0.05)
+                found, d, c = _query_signed(meshes[b], winding[b], local, r)
+                count += 1
+                ref_dist[b, i] = d  # the distance where the query was made (or the radius: a lower bound)
+                ref_local[b, i] = local
+                if found and d < margin - 1.0e-7:
+                    u = local - c
+                    n = wp.length(u)
+                    if n > 1.0e-12:
+                        u = u / n
+                    else:
+                        u = wp.vec3(0.0)
+                    if d < 0.0:
+                        u = -u  # inside: outwards is from the point to the surface
+                    x = R * (c + margin * u) + translation[f, b]
+                    now = 1
+            if now == 0:
+                unresolved = 0
+                break
+            hit = 1
+        if unresolved == 1:
+            # still pushed from bone to bone after every pass: the point is in a gap between two
+            # bones (a tendon between patella and femur); move it along the sum of every bone's
+            # push, half a step at a time, which takes it out of the gap sideways
+            for k in range(wedge_steps):
+                push = wp.vec3(0.0)
+                for b in range(nb):
+                    R = rotation[f, b]
+                    local = wp.transpose(R) * (x - translation[f, b])
+                    found, d, c = _query_signed(meshes[b], winding[b], local, 0.02)
+                    count += 1
+                    ref_dist[b, i] = -1.0  # moved after this query: ask again next frame
+                    if found and d < margin - 1.0e-7:
+                        u = local - c
+                        n = wp.length(u)
+                        if n > 1.0e-12:
+                            u = u / n
+                        else:
+                            u = wp.vec3(0.0)
+                        if d < 0.0:
+                            u = -u
+                        push = push + R * ((margin - d) * u)
+                if wp.length(push) == 0.0:
+                    break
+                x = x + 0.5 * push
+        points[f, i] = x
+        moved[f, i] = hit
+    queries[i] = count
 
 
 class BoneSurface:

@@ -165,7 +165,7 @@ def _project_every_point(points, surfaces, poses, margin, passes=6):
             last = now
 
 
-def test_projection_skips_queries_but_moves_points_as_a_full_search(scene, monkeypatch):
+def test_projection_skips_queries_but_moves_points_as_a_full_search(scene):
     """project_out queries only the points that can have come within the margin of a bone (known
     distances carried frame to frame, searches no wider than needed) and moves exactly the points,
     to exactly the places, that querying every point against every bone at every pass gives."""
@@ -181,15 +181,57 @@ def test_projection_skips_queries_but_moves_points_as_a_full_search(scene, monke
     margin = SimParams().contact_margin
     want = raw.copy()
     _project_every_point(want, bones, poses, margin)
-    queried = []
-    real = LD._distance
-    monkeypatch.setattr(LD, "_distance", lambda b, p, r: queried.append(len(p)) or real(b, p, r))
+    counts = {}
     got = raw.copy()
-    moved = LD.project_out(got, fib.mesh.vertices, bones, poses, rest, margin)
+    moved = LD.project_out(got, fib.mesh.vertices, bones, poses, rest, margin, counts=counts)
     assert moved > 0 and not np.array_equal(got, raw)  # the case is real
-    np.testing.assert_array_equal(got, want)
+    # the kernel moves points in float32 (as every bone query), the reference transforms in float64:
+    # the same points move, to the same places, except where a point is equally near two faces (this
+    # scene is mirror-symmetric, so some points lie on the plane between two closest points): those
+    # go to the other one, at the same clearance; and where the passes end with a point still pushed
+    # from bone to bone (the inner bend's gap), which the kernel then clears sideways: never closer
+    np.testing.assert_array_equal((got != raw).any(axis=2), (want != raw).any(axis=2))
+    off = np.abs(got - want).max(axis=2) > 2e-6
+    assert off.mean() < 0.005, off.sum()
+
+    def clearance(x):
+        out = np.full(x.shape[:2], np.inf)
+        for body, surf in bones.items():
+            local = np.einsum("fji,fnj->fni", poses[body].R, x - poses[body].t[:, None, :])
+            out = np.minimum(out, LD._distance(surf, local.reshape(-1, 3), 0.05)[0].reshape(x.shape[:2]))
+        return out
+
+    assert (clearance(got)[off] >= clearance(want)[off] - 2e-6).all()
+    assert clearance(got).min() > clearance(want).min()  # the wedged points are the case
+    # the same kernel with every point searched 5 cm at every pass: the skipping is exact
+    every = raw.copy()
+    LD.project_out(every, fib.mesh.vertices, bones, poses, rest, margin, search=0.05, skip=False)
+    np.testing.assert_array_equal(got, every)
     # what a full search costs: every point against both bones in the first pass of every frame
-    assert sum(queried) < 0.5 * len(angles) * raw.shape[1] * 2
+    assert counts["queries"] < 0.5 * len(angles) * raw.shape[1] * 2
+
+
+def test_projection_pushes_out_a_point_inside_a_bone_at_rest_that_rides_with_it(scene):
+    """A point inside a bone at rest (segmentations overlap) and carried rigidly with it has not
+    moved against the bone, yet it must be pushed out at every frame: a known distance inside the
+    margin is no reason to skip (the projection kept such points inside before: 4450 node-frames of
+    bp3d_leg's rectus femoris, up to 13.9 mm inside the femur)."""
+    sc, _, _ = scene
+    sw = sc.sweeps["flexion"]
+    angles = np.linspace(0.0, sw.angles[-1], 5)
+    poses, rest = sc.skeleton.poses({sw.joint: angles}), sc.skeleton.poses()
+    bones = LD._bone_surfaces(sc, ("upper", "lower"))
+    margin = SimParams().contact_margin
+    R, t = LD.body_motion(poses, rest, "lower")  # the lower bone's world motion from rest
+    # 9-12 mm deep, off the bone's axis (on it, Warp's face-normal sign says "outside": see docs/ladder.md)
+    p0 = np.array([[0.003, 0.001, -0.12], [0.005, 0.0, -0.10], [0.0, 0.006, -0.15]])
+    assert (_bone_distance(sc, "lower", np.broadcast_to(p0, (len(sw.angles), 3, 3)).copy())[0] < -0.008).all()
+    pts = np.einsum("fij,nj->fni", R, p0) + t[:, None, :]
+    moved = LD.project_out(pts, p0, {"lower": bones["lower"]}, poses, rest, margin)
+    assert moved == pts.shape[0] * pts.shape[1]
+    local = np.einsum("fji,fnj->fni", poses["lower"].R, pts - poses["lower"].t[:, None, :])
+    d = LD._distance(bones["lower"], local.reshape(-1, 3), 0.05)[0]
+    np.testing.assert_allclose(d, margin, atol=1e-6)
 
 
 def test_all_rungs_agree_for_a_muscle_that_does_not_cross(scene, monkeypatch):

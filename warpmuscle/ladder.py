@@ -284,62 +284,66 @@ def _distance(bone, points, max_dist):
 
 
 def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, poses: dict, rest: dict, margin: float,
-                iterations: int = 6, search: float | None = None) -> int:
+                iterations: int = 6, wedge_steps: int = 12, search: float | None = None, counts: dict | None = None,
+                skip: bool = True) -> int:
     """Move world points (F, n, 3) (in place) that lie inside a bone, or closer than ``margin`` [m]
     to it, onto its surface plus ``margin`` outwards (the bone in the frame's pose). Returns how
     many point-frames moved. Each frame is projected on its own: each bone in turn, then again
-    for the points just moved, up to ``iterations`` passes.
+    for the points just moved, up to ``iterations`` passes; a point still moving after them is in a
+    gap between two bones and moves along the sum of both pushes, half a step at a time (up to
+    ``wedge_steps``), which takes it out sideways.
 
     Only points that may have come that close are queried. A point's distance to a bone changes by
     at most how far it moved in the bone's frame (the distance is 1-Lipschitz), so with a known
     distance ``d_ref`` at a known place (``rest_points`` (n, 3), world at rest, to begin with; then
     the last query, frames taken in order) a point that has moved less than ``d_ref - margin`` since
-    is skipped (exactly), and the others search the bone's surface only as far as it can matter:
+    is skipped (exactly; one that was inside or within the margin is always asked again: a point
+    inside a bone at rest and carried rigidly with it was never pushed out before), and the others search the bone's surface only as far as it can matter:
     a point inside is at most (move - d_ref) deep, so with no face within max(that, margin) the
     point is outside by more than the margin (``search`` [m]: one fixed radius instead). The same
     points move to the same places as querying every point at every pass (tested); the searches
-    are the kinematic rung's time, and frame to frame most points move little against a bone."""
+    are the kinematic rung's time, and frame to frame most points move little against a bone.
+
+    One launch of :func:`warpmuscle.kernels.sdf.project_out_frames` does the whole sweep (a thread
+    per point, frames in order; a moved point's new place is float32, as every bone query, and
+    every other point keeps its place exactly). ``counts``: a dict that
+    gets "queries" added (bone queries made, the rest references' included); ``skip=False``:
+    every point queried at every pass (the reference the skipping is tested against)."""
+    import warp as wp
+
+    from .kernels.sdf import project_out_frames
+
     F, n, _ = points.shape
-    moved = np.zeros((F, n), bool)
-    ref_d, ref_local = {}, {}
-    for body, surf in surfaces.items():
+    if not surfaces or not n or not F:
+        return 0
+    bodies = list(surfaces)
+    device = surfaces[bodies[0]][0].device
+    ref_local, ref_d = np.zeros((len(bodies), n, 3)), np.zeros((len(bodies), n))
+    for k, body in enumerate(bodies):
         P0 = rest[body]
-        ref_local[body] = (np.asarray(rest_points, float) - P0.t[0]) @ P0.R[0]  # R0^T (x - t0)
-        ref_d[body], _ = _distance(surf, ref_local[body], 0.05)  # beyond 5 cm: a lower bound
-    every = np.arange(n)
-    for f in range(F):
-        x = points[f]
-        look = every  # after the first pass, only the points just moved can change
-        for _ in range(iterations):
-            now = np.zeros(n, bool)
-            for body, surf in surfaces.items():
-                P = poses[body]
-                R, t = P.R[f], P.t[f]
-                local = (x[look] - t) @ R  # R^T (x - t)
-                step = local - ref_local[body][look]
-                shift = np.sqrt(np.einsum("ij,ij->i", step, step))
-                sel = np.flatnonzero(shift > np.maximum(ref_d[body][look] - margin, 0.0) + 1e-9)
-                if not len(sel):
-                    continue
-                cand = look[sel]
-                radius = np.maximum(shift[sel] - ref_d[body][cand], margin) + 1e-6
-                d, c = _distance(surf, local[sel], np.minimum(radius, 0.05) if search is None else search)
-                # the query's distance (or the radius searched, a lower bound) where it was made
-                ref_d[body][cand], ref_local[body][cand] = d, local[sel]
-                bad = d < margin - 1e-7
-                if not bad.any():
-                    continue
-                ni, c, d = cand[bad], c[bad], d[bad]
-                direction = local[sel[bad]] - c
-                norm = np.linalg.norm(direction, axis=1, keepdims=True)
-                direction = np.where(norm > 1e-12, direction / np.maximum(norm, 1e-300), 0.0)
-                direction[d < 0] *= -1  # inside: outwards is from the point to the surface
-                x[ni] = (c + margin * direction) @ R.T + t
-                moved[f, ni] = now[ni] = True
-            if not now.any():
-                break
-            look = np.flatnonzero(now)
-    return int(moved.sum())
+        ref_local[k] = (np.asarray(rest_points, float) - P0.t[0]) @ P0.R[0]  # R0^T (x - t0)
+        ref_d[k], _ = _distance(surfaces[body], ref_local[k], 0.05)  # beyond 5 cm: a lower bound
+    R = np.stack([np.broadcast_to(poses[b].R, (F, 3, 3)) for b in bodies], axis=1)
+    t = np.stack([np.broadcast_to(poses[b].t, (F, 3)) for b in bodies], axis=1)
+
+    def arr(x, dtype, shape=None):
+        return wp.array(np.ascontiguousarray(x, np.float32), dtype=dtype, device=device, shape=shape)
+
+    pts = arr(points, wp.vec3)
+    out = wp.zeros((F, n), dtype=int, device=device)
+    nq = wp.zeros(n, dtype=int, device=device)
+    wp.launch(project_out_frames, dim=n, device=device,
+              inputs=[wp.array([surfaces[b][0].mesh.id for b in bodies], dtype=wp.uint64, device=device),
+                      wp.array([0 if surfaces[b][1] else 1 for b in bodies], dtype=int, device=device),
+                      arr(R, wp.mat33), arr(t, wp.vec3), float(margin), int(iterations), int(wedge_steps),
+                      0.0 if search is None else float(search), int(bool(skip)),
+                      arr(ref_local, wp.vec3), arr(ref_d, float), pts],
+              outputs=[out, nq])
+    hit = out.numpy().astype(bool)
+    points[hit] = pts.numpy()[hit]  # a point not moved keeps its float64 place exactly
+    if counts is not None:
+        counts["queries"] = counts.get("queries", 0) + int(nq.numpy().sum()) + len(bodies) * n
+    return int(hit.sum())
 
 
 # ============================================================================ shared pieces
