@@ -90,6 +90,21 @@ def _query_signed(mesh: wp.uint64, winding: int, p: wp.vec3, r: float):
     return False, r, p
 
 
+@wp.func
+def _outward(p: wp.vec3, c: wp.vec3, d: float):
+    """Unit direction out of the bone at closest point ``c`` of ``p`` (signed distance ``d``):
+    from the surface to the point outside, from the point to the surface inside."""
+    u = p - c
+    n = wp.length(u)
+    if n > 1.0e-12:
+        u = u / n
+    else:
+        u = wp.vec3(0.0)
+    if d < 0.0:
+        u = -u
+    return u
+
+
 @wp.kernel
 def project_out_frames(
     # Model:
@@ -152,15 +167,7 @@ def project_out_frames(
                 ref_dist[b, i] = d  # the distance where the query was made (or the radius: a lower bound)
                 ref_local[b, i] = local
                 if found and d < margin - 1.0e-7:
-                    u = local - c
-                    n = wp.length(u)
-                    if n > 1.0e-12:
-                        u = u / n
-                    else:
-                        u = wp.vec3(0.0)
-                    if d < 0.0:
-                        u = -u  # inside: outwards is from the point to the surface
-                    x = R * (c + margin * u) + translation[f, b]
+                    x = R * (c + margin * _outward(local, c, d)) + translation[f, b]
                     now = 1
             if now == 0:
                 unresolved = 0
@@ -179,15 +186,7 @@ def project_out_frames(
                     count += 1
                     ref_dist[b, i] = -1.0  # moved after this query: ask again next frame
                     if found and d < margin - 1.0e-7:
-                        u = local - c
-                        n = wp.length(u)
-                        if n > 1.0e-12:
-                            u = u / n
-                        else:
-                            u = wp.vec3(0.0)
-                        if d < 0.0:
-                            u = -u
-                        push = push + R * ((margin - d) * u)
+                        push = push + R * ((margin - d) * _outward(local, c, d))
                 if wp.length(push) == 0.0:
                     break
                 x = x + 0.5 * push
