@@ -223,8 +223,9 @@ def test_projection_pushes_out_a_point_inside_a_bone_at_rest_that_rides_with_it(
     bones = LD._bone_surfaces(sc, ("upper", "lower"))
     margin = SimParams().contact_margin
     R, t = LD.body_motion(poses, rest, "lower")  # the lower bone's world motion from rest
-    # 9-12 mm deep, off the bone's axis (on it, Warp's face-normal sign says "outside": see docs/ladder.md)
-    p0 = np.array([[0.003, 0.001, -0.12], [0.005, 0.0, -0.10], [0.0, 0.006, -0.15]])
+    # 9-15 mm deep; the first on the bone's axis, where Warp's face-normal sign says "outside"
+    # (docs/ladder.md: such answers are asked again with the ray-cast sign)
+    p0 = np.array([[0.0, 0.0, -0.12], [0.005, 0.0, -0.10], [0.0, 0.006, -0.15]])
     assert (_bone_distance(sc, "lower", np.broadcast_to(p0, (len(sw.angles), 3, 3)).copy())[0] < -0.008).all()
     pts = np.einsum("fij,nj->fni", R, p0) + t[:, None, :]
     moved = LD.project_out(pts, p0, {"lower": bones["lower"]}, poses, rest, margin)

@@ -205,3 +205,19 @@ def test_a_search_radius_per_point_and_kept_buffers():
     assert signed_distance(surf, np.zeros((0, 3)))[0].shape == (0,)
     with pytest.raises(ValueError, match="max_dist"):
         signed_distance(surf, p, max_dist=np.ones(3))
+
+
+def test_normal_sign_is_right_on_a_long_bones_axis():
+    """Warp's face-normal sign calls a point on the axis of a closed cylinder-like mesh "outside"
+    (every face equally near); the normal-sign query asks such answers (over 3 mm outside) again
+    with the ray-cast sign, so it agrees with the winding number inside and out."""
+    from warpmuscle.geometry import capsule
+
+    v, f = capsule(length=200.0, radius=15.0, n_around=16, n_along=20)
+    v = v * 1e-3
+    p = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.05], [1e-4, 0.0, 0.0], [0.005, 0.0, 0.02], [0.03, 0.0, 0.0],
+                  [0.0, 0.0, 0.13]])
+    dn, _ = signed_distance(BoneSurface(v, f, winding=False), p, max_dist=0.05, sign="normal")
+    dw, _ = signed_distance(BoneSurface(v, f), p, max_dist=0.05, sign="winding")
+    np.testing.assert_allclose(dn, dw, atol=1e-7)
+    assert (dn[:4] < -0.009).all() and (dn[4:] > 0.0).all()
