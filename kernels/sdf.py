@@ -19,9 +19,10 @@ __all__ = ["BoneSurface", "BoneVolume", "eval_signed_distance", "eval_signed_dis
 
 
 @wp.func
-def _normal_signed(mesh: wp.uint64, p: wp.vec3, r: float):
+def _normal_signed(mesh: wp.uint64, p: wp.vec3, r: float, reach: float):
     """(found, signed distance, closest point) of ``p`` on a closed ``mesh`` within ``r``: the
-    face-normal sign, and where that says "outside" by more than 3 mm the ray-cast sign instead.
+    face-normal sign, and where that says "outside" by more than 3 mm (and no more than ``reach``:
+    how deep the point can be, as far as the caller knows) the ray-cast sign instead.
     The face-normal sign can call a point near a long bone's medial axis "outside" (on the axis of
     a 16-sided capsule of radius 15 mm: +14.7 mm for -14.7); within 3 mm of the surface it agreed
     with the winding number at every one of a million random points on 15 real bones."""
@@ -29,7 +30,7 @@ def _normal_signed(mesh: wp.uint64, p: wp.vec3, r: float):
     if q.result:
         c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
         d = q.sign * wp.length(p - c)
-        if d > 0.003:
+        if d > 0.003 and d <= reach:
             qr = wp.mesh_query_point(mesh, p, r)
             if qr.result:
                 d = qr.sign * wp.length(p - c)
@@ -38,7 +39,7 @@ def _normal_signed(mesh: wp.uint64, p: wp.vec3, r: float):
 
 
 @wp.func
-def _query_signed(mesh: wp.uint64, winding: int, p: wp.vec3, r: float):
+def _query_signed(mesh: wp.uint64, winding: int, p: wp.vec3, r: float, reach: float):
     """(found, signed distance, closest point) of ``p`` on ``mesh`` within ``r``: the winding-number
     sign (``winding`` = 1) or :func:`_normal_signed` (0)."""
     if winding == 1:
@@ -47,7 +48,7 @@ def _query_signed(mesh: wp.uint64, winding: int, p: wp.vec3, r: float):
             c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
             return True, q.sign * wp.length(p - c), c
         return False, r, p
-    return _normal_signed(mesh, p, r)
+    return _normal_signed(mesh, p, r, reach)
 
 
 @wp.kernel
@@ -93,7 +94,7 @@ def eval_signed_distance_normal(
     ``max_dist`` where no face is within ``max_dist`` [m] (per point, or one value for all).
     Cheaper than the winding-number sign, exact only on a closed, consistently oriented mesh."""
     i = wp.tid()
-    found, d, c = _normal_signed(mesh, points[i], max_dist[i % max_dist.shape[0]])
+    found, d, c = _normal_signed(mesh, points[i], max_dist[i % max_dist.shape[0]], 1.0e30)
     dist_out[i] = d
     closest_out[i] = c
 
@@ -118,6 +119,7 @@ def project_out_frames(
     # Model:
     meshes: wp.array(dtype=wp.uint64),
     winding: wp.array(dtype=int),
+    deepest: wp.array(dtype=float),
     rotation: wp.array2d(dtype=wp.mat33),
     translation: wp.array2d(dtype=wp.vec3),
     margin: float,
@@ -144,7 +146,8 @@ def project_out_frames(
     distance is 1-Lipschitz, so a point that has moved (in the bone's frame) less than
     ``ref_dist - margin`` (> 0) from where it was last queried (``ref_local``, ``ref_dist``: carried frame
     to frame, kept per point and bone) is skipped exactly, and the others search no farther than
-    max(move - ref_dist, margin) (``search`` > 0: that radius instead; ``skip`` = 0: query every
+    max(move - ref_dist, margin) (``search`` > 0: that radius instead; ``deepest[b]``: a bound on
+    how deep a point can be inside bone b, which limits the face-normal sign's second looks; ``skip`` = 0: query every
     point at every pass, the reference the skipping is tested against). ``moved[f, i]`` = 1 where
     frame f moved the point; ``queries[i]``: how many bone queries the point made. Each point is
     independent of the others (a projection moves only its own point), so one thread carries one
@@ -170,7 +173,11 @@ def project_out_frames(
                 r = search
                 if r <= 0.0:
                     r = wp.min(wp.max(shift - dref, margin) + 1.0e-6, 0.05)
-                found, d, c = _query_signed(meshes[b], winding[b], local, r)
+                # a point known outside by dref that moved by shift is at most (shift - dref) deep,
+                # and no point is deeper in a bone than ``deepest``: an "outside by more" answer of
+                # the face-normal sign needs no second look
+                found, d, c = _query_signed(meshes[b], winding[b], local, r,
+                                            wp.min(shift - dref + 1.0e-6, deepest[b]))
                 count += 1
                 ref_dist[b, i] = d  # the distance where the query was made (or the radius: a lower bound)
                 ref_local[b, i] = local
@@ -190,7 +197,7 @@ def project_out_frames(
                 for b in range(nb):
                     R = rotation[f, b]
                     local = wp.transpose(R) * (x - translation[f, b])
-                    found, d, c = _query_signed(meshes[b], winding[b], local, 0.02)
+                    found, d, c = _query_signed(meshes[b], winding[b], local, 0.02, deepest[b])
                     count += 1
                     ref_dist[b, i] = -1.0  # moved after this query: ask again next frame
                     if found and d < margin - 1.0e-7:
