@@ -142,13 +142,15 @@ def project_out_frames(
     to bone b (or inside it) is moved onto its closest surface point plus ``margin`` outwards; a
     pass that moves nothing ends the frame; a point still moving after the last pass (in a gap
     between two bones, pushed from one into the other) then moves along the sum of every bone's
-    push, half a step at a time, up to ``wedge_steps`` times (as ``geometry.clear_wedged``). A bone is queried only where it can matter: the
-    distance is 1-Lipschitz, so a point that has moved (in the bone's frame) less than
-    ``ref_dist - margin`` (> 0) from where it was last queried (``ref_local``, ``ref_dist``: carried frame
-    to frame, kept per point and bone) is skipped exactly, and the others search no farther than
-    max(move - ref_dist, margin) (``search`` > 0: that radius instead; ``deepest[b]``: a bound on
-    how deep a point can be inside bone b, which limits the face-normal sign's second looks; ``skip`` = 0: query every
-    point at every pass, the reference the skipping is tested against). ``moved[f, i]`` = 1 where
+    push, half a step at a time, up to ``wedge_steps`` times (as ``geometry.clear_wedged``).
+
+    A bone is queried only where it can matter: the distance is 1-Lipschitz, so a point that has
+    moved (in the bone's frame) less than ``ref_dist - margin`` (> 0) from where it was last
+    queried (``ref_local``, ``ref_dist``: carried frame to frame, kept per point and bone) is
+    skipped exactly, and the others search no farther than max(move - ref_dist, margin)
+    (``search`` > 0: that radius instead; ``skip`` = 0: query every point at every pass, the
+    reference the skipping is tested against). ``deepest[b]``: a bound on how deep a point can be
+    inside bone b, which limits the face-normal sign's second looks. ``moved[f, i]`` = 1 where
     frame f moved the point; ``queries[i]``: how many bone queries the point made. Each point is
     independent of the others (a projection moves only its own point), so one thread carries one
     point through every frame: one launch for a whole sweep."""

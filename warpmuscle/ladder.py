@@ -297,10 +297,11 @@ def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, pos
     at most how far it moved in the bone's frame (the distance is 1-Lipschitz), so with a known
     distance ``d_ref`` at a known place (``rest_points`` (n, 3), world at rest, to begin with; then
     the last query, frames taken in order) a point that has moved less than ``d_ref - margin`` since
-    is skipped (exactly; one that was inside or within the margin is always asked again: a point
-    inside a bone at rest and carried rigidly with it was never pushed out before), and the others search the bone's surface only as far as it can matter:
-    a point inside is at most (move - d_ref) deep, so with no face within max(that, margin) the
-    point is outside by more than the margin (``search`` [m]: one fixed radius instead). The same
+    is skipped (exactly; one that was inside or within the margin is always asked again, so a point
+    inside a bone at rest and carried rigidly with it is pushed out), and the others search the
+    bone's surface only as far as it can matter: a point inside is at most (move - d_ref) deep, so
+    with no face within max(that, margin) the point is outside by more than the margin
+    (``search`` [m]: one fixed radius instead). The same
     points move to the same places as querying every point at every pass (tested); the searches
     are the kinematic rung's time, and frame to frame most points move little against a bone.
 
@@ -326,8 +327,8 @@ def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, pos
     R = np.stack([np.broadcast_to(poses[b].R, (F, 3, 3)) for b in bodies], axis=1)
     t = np.stack([np.broadcast_to(poses[b].t, (F, 3)) for b in bodies], axis=1)
 
-    def arr(x, dtype, shape=None):
-        return wp.array(np.ascontiguousarray(x, np.float32), dtype=dtype, device=device, shape=shape)
+    def arr(x, dtype):
+        return wp.array(np.ascontiguousarray(x, np.float32), dtype=dtype, device=device)
 
     pts = arr(points, wp.vec3)
     out = wp.zeros((F, n), dtype=int, device=device)
