@@ -73,3 +73,28 @@ def test_fixed_topology_freezes_each_deformable_point_in_its_nearest_bone():
     half = np.where(L.arc_fractions(lines["fibre_centroid"].carriers[0, 0]) <= 0.5, 0, 1)
     np.testing.assert_array_equal(lines["fibre_centroid"].carrier_body[0, 0], half)
     assert half[2] == 0 and half[-2] == 1
+
+
+def test_nearest_of_a_few_points_equals_the_argmin_and_its_remembered_answers_are_copies():
+    """A few points at a time (as the adaptive lines ask for new via points) take the direct path and
+    are remembered: the answer equals the distances' argmin for every pose, a repeated question
+    gives the same answer, and changing a returned array changes nothing remembered."""
+    rng = np.random.default_rng(7)
+    a = trimesh.creation.icosphere(subdivisions=2, radius=0.03)
+    b = trimesh.creation.box(extents=[0.08, 0.02, 0.03])
+    b.apply_translation([0.07, 0.0, 0.0])
+    surf = L.BoneSurfaces.from_meshes({"a": (a.vertices, a.faces), "b": (b.vertices, b.faces)}, spacing=2e-3)
+    p = rng.uniform([-0.06, -0.05, -0.05], [0.14, 0.05, 0.05], size=(400, 3))
+    R = np.stack([np.eye(3), trimesh.transformations.rotation_matrix(0.7, [0, 0, 1])[:3, :3]])
+    t = np.array([[0.0, 0.0, 0.0], [0.01, -0.02, 0.0]])
+    want = surf.distances(p, R, t).argmin(axis=1)
+    assert 0.2 < want.mean() < 0.8  # both bones are nearest somewhere
+    got = np.concatenate([surf.nearest(p[i:i + 2], R, t) for i in range(0, len(p), 2)])
+    np.testing.assert_array_equal(got, want)
+    assert len(surf._memo) == len(p) // 2
+    first = surf.nearest(p[:1], R, t)
+    first[:] = 1 - first
+    np.testing.assert_array_equal(surf.nearest(p[:1], R, t), want[:1])
+    # the same point under another pose is another question
+    np.testing.assert_array_equal(surf.nearest(p[:3], R[::-1], t[::-1]),
+                                  surf.distances(p[:3], R[::-1], t[::-1]).argmin(axis=1))

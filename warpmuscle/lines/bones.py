@@ -13,12 +13,15 @@ surfaces are within that of being equally near, where either is as good.
 :meth:`BoneSurfaces.nearest` first asks coarse trees (``coarse_spacing``, 8 mm): a bone whose coarse
 distance minus the coarse error bound exceeds the smallest coarse distance cannot be nearest, and
 only points left with two or more candidate bones go to the fine trees, with the search cut at that
-smallest coarse distance plus the fine error bound.
+smallest coarse distance plus the fine error bound. Up to ``_FEW`` points (a new via point of an
+adaptive line) skip the coarse stage, since each tree query costs about 0.05 ms of call overhead,
+and their answers are remembered by the exact bytes of points and poses (the same via point is
+often asked for at several thresholds): the same answers, fewer queries.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -58,6 +61,7 @@ def surface_samples(vertices, faces, spacing: float) -> np.ndarray:
 
 
 _TREES: dict = {}
+_FEW = 8  #: up to this many points, :meth:`BoneSurfaces.nearest` asks the fine trees directly
 
 
 def _tree(vertices, faces, spacing: float):
@@ -95,6 +99,9 @@ class BoneSurfaces:
     spacing: float
     coarse: list
     coarse_spacing: float
+    #: answers of :meth:`nearest` for a few points, by the exact bytes of (points, R, t): the adaptive
+    #: lines ask for one or two new via points at a time, often the same at several thresholds
+    _memo: dict = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
     def from_meshes(cls, bones: dict, spacing: float = 1.5e-3, coarse_spacing: float = 8e-3) -> "BoneSurfaces":
@@ -145,9 +152,20 @@ class BoneSurfaces:
         :meth:`distances`); equal to ``distances(...).argmin(-1)``, in two stages (module docstring)."""
         p = np.asarray(points, float)
         nb = len(self.names)
-        local = [self._local(k, p, R, t) for k in range(nb)]
         if nb == 1:
             return np.zeros(p.shape[:-1], int)
+        if p.size <= 3 * _FEW:
+            # a few points (a new via point): every fine tree at once is cheaper than two stages
+            # (each tree query costs ~0.1 ms of call overhead), and repeated questions are remembered
+            Ra, ta = np.ascontiguousarray(R, float), np.ascontiguousarray(t, float)
+            key = (p.shape, p.tobytes(), Ra.shape, Ra.tobytes(), ta.shape, ta.tobytes())
+            got = self._memo.get(key)
+            if got is None:
+                if len(self._memo) >= 4096:
+                    self._memo.clear()
+                got = self._memo[key] = self.distances(p, Ra, ta).argmin(axis=-1)
+            return got.copy()
+        local = [self._local(k, p, R, t) for k in range(nb)]
         err = self.coarse_spacing / np.sqrt(3.0)
         # coarse distances, searched only out to `reach` (fast); rows whose answer may lie further
         # are searched again without the cut
