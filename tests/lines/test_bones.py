@@ -83,12 +83,15 @@ def test_nearest_of_a_few_points_equals_the_argmin_and_its_remembered_answers_ar
     a = trimesh.creation.icosphere(subdivisions=2, radius=0.03)
     b = trimesh.creation.box(extents=[0.08, 0.02, 0.03])
     b.apply_translation([0.07, 0.0, 0.0])
-    surf = L.BoneSurfaces.from_meshes({"a": (a.vertices, a.faces), "b": (b.vertices, b.faces)}, spacing=2e-3)
-    p = rng.uniform([-0.06, -0.05, -0.05], [0.14, 0.05, 0.05], size=(400, 3))
-    R = np.stack([np.eye(3), trimesh.transformations.rotation_matrix(0.7, [0, 0, 1])[:3, :3]])
-    t = np.array([[0.0, 0.0, 0.0], [0.01, -0.02, 0.0]])
+    c = trimesh.creation.icosphere(subdivisions=1, radius=0.01)
+    c.apply_translation([0.03, 0.04, 0.0])
+    surf = L.BoneSurfaces.from_meshes({"a": (a.vertices, a.faces), "b": (b.vertices, b.faces),
+                                       "c": (c.vertices, c.faces)}, spacing=2e-3)
+    p = rng.uniform([-0.06, -0.05, -0.05], [0.14, 0.07, 0.05], size=(400, 3))
+    R = np.stack([np.eye(3), trimesh.transformations.rotation_matrix(0.7, [0, 0, 1])[:3, :3], np.eye(3)])
+    t = np.array([[0.0, 0.0, 0.0], [0.01, -0.02, 0.0], [0.0, 0.0, 0.01]])
     want = surf.distances(p, R, t).argmin(axis=1)
-    assert 0.2 < want.mean() < 0.8  # both bones are nearest somewhere
+    assert min(np.mean(want == k) for k in range(3)) > 0.05  # every bone is nearest somewhere
     got = np.concatenate([surf.nearest(p[i:i + 2], R, t) for i in range(0, len(p), 2)])
     np.testing.assert_array_equal(got, want)
     assert len(surf._memo) == len(p) // 2

@@ -14,8 +14,8 @@ surfaces are within that of being equally near, where either is as good.
 distance minus the coarse error bound exceeds the smallest coarse distance cannot be nearest, and
 only points left with two or more candidate bones go to the fine trees, with the search cut at that
 smallest coarse distance plus the fine error bound. Up to ``_FEW`` points (a new via point of an
-adaptive line) skip the coarse stage, since each tree query costs about 0.05 ms of call overhead,
-and their answers are remembered by the exact bytes of points and poses (the same via point is
+adaptive line) take a leaner path through the same two stages (each tree query costs about 0.05 ms
+of call overhead, so the bookkeeping around it counts), and their answers are remembered by the exact bytes of points and poses (the same via point is
 often asked for at several thresholds): the same answers, fewer queries.
 """
 
@@ -61,7 +61,8 @@ def surface_samples(vertices, faces, spacing: float) -> np.ndarray:
 
 
 _TREES: dict = {}
-_FEW = 8  #: up to this many points, :meth:`BoneSurfaces.nearest` asks the fine trees directly
+_SHIFT = 1024.0  #: [m] between the bones of the combined coarse tree (a few points farther out take the two stages)
+_FEW = 8  #: up to this many points, :meth:`BoneSurfaces.nearest` takes :meth:`BoneSurfaces._nearest_few`
 
 
 def _tree(vertices, faces, spacing: float):
@@ -102,6 +103,7 @@ class BoneSurfaces:
     #: answers of :meth:`nearest` for a few points, by the exact bytes of (points, R, t): the adaptive
     #: lines ask for one or two new via points at a time, often the same at several thresholds
     _memo: dict = field(default_factory=dict, repr=False, compare=False)
+    _all: object = field(default=None, repr=False, compare=False)
 
     @classmethod
     def from_meshes(cls, bones: dict, spacing: float = 1.5e-3, coarse_spacing: float = 8e-3) -> "BoneSurfaces":
@@ -147,6 +149,38 @@ class BoneSurfaces:
             out[..., k] = tree.query(self._local(k, p, np.asarray(R), np.asarray(t)))[0].reshape(p.shape[:-1])
         return out
 
+    def _coarse_all(self):
+        """One KD-tree of every bone's coarse samples, bone k's shifted by ``_SHIFT * k`` along x."""
+        if self._all is None:
+            from scipy.spatial import cKDTree
+
+            self._all = cKDTree(np.concatenate([tr.data + [_SHIFT * k, 0.0, 0.0] for k, tr in enumerate(self.coarse)]))
+        return self._all
+
+    def _nearest_few(self, p, R, t) -> np.ndarray:
+        """:meth:`nearest` of a few points: the same two stages, with each bone's coarse tree asked once
+        without a reach (a coarse tree is small) and the fine trees only of the candidate bones."""
+        nb = len(self.names)
+        local = [self._local(k, p, R, t) for k in range(nb)]
+        # every bone's coarse distance in one query of the coarse samples of all bones, bone k's
+        # shifted _SHIFT * k along x (so each point's nearest sample is its own bone's)
+        m = len(local[0])
+        q = np.concatenate(local)
+        q[:, 0] += np.repeat(_SHIFT * np.arange(nb), m)
+        dc = self._coarse_all().query(q)[0].reshape(nb, m).T  # (m, nb)
+        best = dc.min(axis=1)
+        cand = dc - self.coarse_spacing / np.sqrt(3.0) <= best[:, None]
+        out = dc.argmin(axis=1)
+        amb = cand.sum(axis=1) > 1
+        if amb.any():
+            fine_err = self.spacing / np.sqrt(3.0) + 1e-9
+            df = np.full(dc.shape, np.inf)
+            for k in np.flatnonzero(cand[amb].any(axis=0)):
+                rows = np.flatnonzero(amb & cand[:, k])
+                df[rows, k] = self.trees[k].query(local[k][rows], distance_upper_bound=best[rows].max() + fine_err)[0]
+            out[amb] = df[amb].argmin(axis=1)
+        return out.reshape(p.shape[:-1])
+
     def nearest(self, points, R, t) -> np.ndarray:
         """Index into ``names`` of the nearest bone surface of each point (...,) (arguments as
         :meth:`distances`); equal to ``distances(...).argmin(-1)``, in two stages (module docstring)."""
@@ -154,16 +188,16 @@ class BoneSurfaces:
         nb = len(self.names)
         if nb == 1:
             return np.zeros(p.shape[:-1], int)
-        if p.size <= 3 * _FEW:
-            # a few points (a new via point): every fine tree at once is cheaper than two stages
-            # (each tree query costs ~0.1 ms of call overhead), and repeated questions are remembered
+        if p.size <= 3 * _FEW and np.all(np.abs(p) < 0.25 * _SHIFT):
+            # a few points (a new via point): each tree query costs ~0.05 ms of call overhead, so the
+            # bookkeeping is kept lean (:meth:`_nearest_few`), and repeated questions are remembered
             Ra, ta = np.ascontiguousarray(R, float), np.ascontiguousarray(t, float)
             key = (p.shape, p.tobytes(), Ra.shape, Ra.tobytes(), ta.shape, ta.tobytes())
             got = self._memo.get(key)
             if got is None:
                 if len(self._memo) >= 4096:
                     self._memo.clear()
-                got = self._memo[key] = self.distances(p, Ra, ta).argmin(axis=-1)
+                got = self._memo[key] = self._nearest_few(p, Ra, ta)
             return got.copy()
         local = [self._local(k, p, R, t) for k in range(nb)]
         err = self.coarse_spacing / np.sqrt(3.0)
