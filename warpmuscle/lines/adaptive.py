@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import ParameterError
 from .constants import DEFAULT_THRESHOLDS_DEG, adaptive_line_name
 from .curves import ActionLine
-from .geometry import _to_local, arc_fractions
+from .geometry import _to_local, arc_fractions, cross3, norm3
 from .inputs import Kinematics, MuscleFrames
 
 __all__ = ["AdaptiveSettings", "AdaptiveResult", "via_point_angles", "apply_adaptive_rules",
@@ -170,9 +170,9 @@ def via_point_angles(origin, vias, insertion) -> np.ndarray:
     P = np.concatenate([np.asarray(origin, float)[None], vias, np.asarray(insertion, float)[None]])
     a = P[:-2] - P[1:-1]
     b = P[2:] - P[1:-1]
-    cr = np.linalg.norm(np.cross(a, b), axis=-1)
+    cr = norm3(cross3(a, b))
     dt = (a * b).sum(-1)
-    deg = (np.linalg.norm(a, axis=-1) < 1e-14) | (np.linalg.norm(b, axis=-1) < 1e-14)
+    deg = (norm3(a) < 1e-14) | (norm3(b) < 1e-14)
     return np.where(deg, np.pi, np.arctan2(cr, dt))
 
 
@@ -382,8 +382,8 @@ def adaptive_lines_thesis(kin: Kinematics, muscle: MuscleFrames, settings: Adapt
             inner = np.concatenate([np.arange(1, n + 1) + k for n, k in
                                     zip(sizes, np.cumsum([0] + [n + 2 for n in sizes[:-1]]))]).astype(int)
             a, b = P[inner - 1] - P[inner], P[inner + 1] - P[inner]
-            ang = np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), (a * b).sum(-1))
-            ang = np.where((np.linalg.norm(a, axis=-1) < 1e-14) | (np.linalg.norm(b, axis=-1) < 1e-14), np.pi, ang)
+            ang = np.arctan2(norm3(cross3(a, b)), (a * b).sum(-1))
+            ang = np.where((norm3(a) < 1e-14) | (norm3(b) < 1e-14), np.pi, ang)
             start = np.concatenate([s.start for s in states]) if sum(sizes) else np.zeros(0)
             owner = np.repeat(np.arange(nT), sizes)
             n_of = np.asarray(sizes)[owner]

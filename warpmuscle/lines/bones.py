@@ -13,10 +13,13 @@ surfaces are within that of being equally near, where either is as good.
 :meth:`BoneSurfaces.nearest` first asks coarse trees (``coarse_spacing``, 8 mm): a bone whose coarse
 distance minus the coarse error bound exceeds the smallest coarse distance cannot be nearest, and
 only points left with two or more candidate bones go to the fine trees, with the search cut at that
-smallest coarse distance plus the fine error bound. Up to ``_FEW`` points (a new via point of an
-adaptive line) take a leaner path through the same two stages (each tree query costs about 0.05 ms
-of call overhead, so the bookkeeping around it counts), and their answers are remembered by the exact bytes of points and poses (the same via point is
-often asked for at several thresholds): the same answers, fewer queries.
+smallest coarse distance plus the fine error bound.
+
+Up to ``_FEW`` points (a new via point of an adaptive line) take a leaner path through the same two
+stages, since each tree query costs about 0.05 ms of call overhead: every bone's coarse distance in
+one query of a combined coarse tree, the fine trees of the candidate bones only; and their answers
+are remembered by the exact bytes of points and poses (the same via point is often asked for at
+several thresholds): the same answers, fewer queries.
 """
 
 from __future__ import annotations

@@ -9,15 +9,28 @@ from .constants import _EPS
 __all__ = ["polyline_lengths", "arc_fractions"]
 
 
+def cross3(a, b):
+    """``np.cross(a, b)`` of (..., 3) arrays, the same floats, without its axis juggling (the lines
+    call it on a few points at a time, where that overhead is most of the cost)."""
+    a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2]
+    b1, b2, b3 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1], axis=-1)
+
+
+def norm3(v):
+    """``np.linalg.norm(v, axis=-1)`` of (..., 3) arrays, the same floats, cheaper on small arrays."""
+    return np.sqrt(np.add.reduce(v * v, axis=-1))
+
+
 def polyline_lengths(points) -> np.ndarray:
     """Lengths [m] of polylines ``points`` (..., P, 3) [m]; shape (...)."""
     p = np.asarray(points, float)
-    return np.linalg.norm(np.diff(p, axis=-2), axis=-1).sum(axis=-1)
+    return norm3(np.diff(p, axis=-2)).sum(axis=-1)
 
 
 def arc_fractions(points) -> np.ndarray:
     """Normalised arc length (0 at the first point, 1 at the last) of polylines (..., P, 3); (..., P)."""
-    seg = np.linalg.norm(np.diff(points, axis=-2), axis=-1)
+    seg = norm3(np.diff(points, axis=-2))
     s = np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)
     tot = s[..., -1:]
     safe = np.where(tot > _EPS, tot, 1.0)
@@ -38,7 +51,7 @@ def _closest_fraction(path, q) -> np.ndarray:
     dd = np.maximum((d * d).sum(-1), _EPS)
     w = np.clip(((q[:, None, :] - a) * d).sum(-1) / dd, 0.0, 1.0)  # (k, P-1)
     x = a + w[..., None] * d
-    dist = np.linalg.norm(q[:, None, :] - x, axis=-1)
+    dist = norm3(q[:, None, :] - x)
     j = dist.argmin(axis=1)
     seg = np.sqrt(dd)
     s = np.concatenate([[0.0], np.cumsum(seg)])
@@ -84,14 +97,14 @@ def closest_points_on_polyline(path, q) -> np.ndarray:
     dd = np.maximum((d * d).sum(-1), _EPS)
     w = np.clip(((q[:, None, :] - a) * d).sum(-1) / dd, 0.0, 1.0)  # (k, P-1)
     x = a + w[..., None] * d
-    j = np.linalg.norm(q[:, None, :] - x, axis=-1).argmin(axis=1)
+    j = norm3(q[:, None, :] - x).argmin(axis=1)
     return x[np.arange(len(q)), j]
 
 
 def distance_to_polyline(path, q) -> np.ndarray:
     """Distance [m] (k,) of each of ``q`` (k, 3) to polyline ``path`` (P, 3)."""
     q = np.asarray(q, float).reshape(-1, 3)
-    return np.linalg.norm(q - closest_points_on_polyline(path, q), axis=-1)
+    return norm3(q - closest_points_on_polyline(path, q))
 
 
 def points_at_fractions(path, fractions) -> np.ndarray:
@@ -113,7 +126,7 @@ def closest_parameters(path, q, ordered: bool = True) -> np.ndarray:
     d = b - a
     dd = np.maximum((d * d).sum(-1), _EPS)
     w = np.clip(((q[:, None, :] - a) * d).sum(-1) / dd, 0.0, 1.0)  # (k, P-1)
-    j = np.linalg.norm(q[:, None, :] - (a + w[..., None] * d), axis=-1).argmin(axis=1)
+    j = norm3(q[:, None, :] - (a + w[..., None] * d)).argmin(axis=1)
     u = j + w[np.arange(len(q)), j]
     return np.maximum.accumulate(u) if ordered else u
 

@@ -52,8 +52,8 @@ from ..errors import ParameterError
 from .adaptive import AdaptiveResult, AdaptiveSettings, padded_carriers, via_point_angles
 from .constants import adaptive_line_name
 from .curves import ActionLine
-from .geometry import (closest_parameters, closest_points_on_polyline, points_at_parameters, polyline_lengths,
-                       project_in_order)
+from .geometry import (closest_parameters, closest_points_on_polyline, cross3, norm3, points_at_parameters,
+                       polyline_lengths, project_in_order)
 from .inputs import Kinematics, MuscleFrames
 
 __all__ = ["apply_improved_rules", "adaptive_lines", "follow_line"]
@@ -78,7 +78,7 @@ def follow_line(line, world, body, start, tol, nearest, max_via_points):
         if len(ids):
             a, d = pts[k], pts[k + 1] - pts[k]
             w = np.clip((line[ids] - a) @ d / max(float(d @ d), 1e-24), 0.0, 1.0)
-            dist = np.linalg.norm(line[ids] - (a + w[:, None] * d), axis=1)
+            dist = norm3(line[ids] - (a + w[:, None] * d))
             m = int(np.argmax(dist))
             if dist[m] > tol:
                 pts.insert(k + 1, line[ids[m]])
@@ -328,8 +328,8 @@ def adaptive_lines(kin: Kinematics, muscle: MuscleFrames, settings: AdaptiveSett
             inner = np.concatenate([np.arange(1, n + 1) + o for n, o in
                                     zip(sizes, np.cumsum([0] + [n + 2 for n in sizes[:-1]]))]).astype(int)
             a, b = P[inner - 1] - P[inner], P[inner + 1] - P[inner]
-            ang = np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), (a * b).sum(-1))
-            ang = np.where((np.linalg.norm(a, axis=-1) < 1e-14) | (np.linalg.norm(b, axis=-1) < 1e-14), np.pi, ang)
+            ang = np.arctan2(norm3(cross3(a, b)), (a * b).sum(-1))
+            ang = np.where((norm3(a) < 1e-14) | (norm3(b) < 1e-14), np.pi, ang)
             start = np.concatenate([s["start"] for s in st]) if tot else np.zeros(0)
             owner = np.repeat(np.arange(nT), sizes)
             n_of = np.asarray(sizes)[owner]
