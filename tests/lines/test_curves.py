@@ -79,3 +79,16 @@ def test_scene_via_points_are_fixed_in_their_bones_and_automatic_ones_at_thirds(
 
 # ------------------------------------------------------------------------------------------
 # adaptive line
+
+
+def test_cross3_and_norm3_give_numpys_floats():
+    """The lines' cheap cross product and norm equal np.cross and np.linalg.norm bit for bit."""
+    from warpmuscle.lines.geometry import cross3, norm3
+
+    rng = np.random.default_rng(11)
+    for shape in [(3,), (1, 3), (7, 3), (4, 5, 3)]:
+        a, b = rng.normal(size=shape), rng.normal(size=shape)
+        np.testing.assert_array_equal(cross3(a, b), np.cross(a, b))
+        np.testing.assert_array_equal(norm3(a), np.linalg.norm(a, axis=-1))
+    a = rng.normal(size=(6, 3))[:, ::-1]  # a strided view
+    np.testing.assert_array_equal(cross3(a, a[::-1]), np.cross(a, a[::-1]))
