@@ -112,10 +112,6 @@ def rung_of(params, muscle: str):
 
 # ============================================================================ the kinematic blend
 
-def _skew_apply(a, x):
-    return np.cross(a, x)
-
-
 def _series(theta):
     """c1 = (1 - cos t) / t^2, c2 = (t - sin t) / t^3 (Taylor series near 0)."""
     t = np.asarray(theta, float)
@@ -137,6 +133,8 @@ def relative_power(R: np.ndarray, t: np.ndarray, w: np.ndarray, points: np.ndarr
     """
     from scipy.spatial.transform import Rotation
 
+    from .lines.geometry import cross3
+
     R = np.asarray(R, float)
     t = np.asarray(t, float)
     phi = Rotation.from_matrix(R).as_rotvec()  # (F, 3)
@@ -150,12 +148,13 @@ def relative_power(R: np.ndarray, t: np.ndarray, w: np.ndarray, points: np.ndarr
     # per frame: the unit axis k, the twist v and its cross products with phi (all (F, 3)); per
     # point only the scalars of w theta (the axis is the same for every point: w phi / |w phi| = k)
     k = np.divide(phi, theta[:, None], out=np.zeros_like(phi), where=theta[:, None] > 1e-300)
-    pv, ppv = np.cross(phi, v), np.cross(phi, np.cross(phi, v))
+    pv = cross3(phi, v)
+    ppv = cross3(phi, pv)
     w = np.asarray(w, float)[None, :]  # (1, n)
     p = np.asarray(points, float)  # (n, 3)
     th = w * theta[:, None]  # (F, n) rotation angles
     cos, sin = np.cos(th), np.sin(th)
-    kxp = np.cross(k[:, None, :], p[None])  # (F, n, 3)
+    kxp = cross3(k[:, None, :], p[None])  # (F, n, 3)
     kp = p @ k.T  # (n, F): k . p
     rot = p[None] * cos[..., None] + kxp * sin[..., None] + k[:, None, :] * (kp.T * (1 - cos))[..., None]
     c1w, c2w = _series(th)
@@ -368,7 +367,9 @@ def _contours(fib, surf):
 def _volume(surf, faces):
     """(F,) enclosed volume [m^3] of surfaces (F, V, 3)."""
     a, b, c = surf[:, faces[:, 0]], surf[:, faces[:, 1]], surf[:, faces[:, 2]]
-    return np.einsum("fni,fni->f", a, np.cross(b, c)) / 6.0
+    from .lines.geometry import cross3
+
+    return np.einsum("fni,fni->f", a, cross3(b, c)) / 6.0
 
 
 def _ok_status(label):
