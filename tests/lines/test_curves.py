@@ -1,6 +1,7 @@
 """Bezier curves and via-point lines (warpmuscle.lines.bezier, warpmuscle.lines.curves)."""
 
 import numpy as np
+import pytest
 
 from warpmuscle import lines as L
 from warpmuscle.kinematics import axis_angle_matrix
@@ -92,3 +93,25 @@ def test_cross3_and_norm3_give_numpys_floats():
         np.testing.assert_array_equal(norm3(a), np.linalg.norm(a, axis=-1))
     a = rng.normal(size=(6, 3))[:, ::-1]  # a strided view
     np.testing.assert_array_equal(cross3(a, a[::-1]), np.cross(a, a[::-1]))
+
+
+# The default scene's inferior gemellus: its rest fibre-centroid path (origin centroid, 4 slice
+# centroids, insertion centroid) [mm, from the first point], as the quadratic and cubic lines fit it.
+_GEMELLUS_REST_PATH_MM = [[0.0, 0.0, 0.0], [-4.07, -3.48, 0.02], [-13.13, -11.08, 0.08],
+                          [-28.31, -31.18, -1.22], [-39.82, -41.92, 1.85], [-49.33, -45.31, 2.1]]
+
+
+@pytest.mark.xfail(strict=True, reason="the orthogonal-distance Bezier fit of a path of few points has no minimiser "
+                   "at finite control points: it drifts with the iteration cap (the gemellus's cubic 171 mm from 500 to "
+                   "5000 iterations; the cubic line's moment arm moves up to 1.6 cm RMS), twelfth session's finding")
+@pytest.mark.parametrize("degree", [2, 3])
+def test_bezier_fit_of_a_real_rest_path_does_not_depend_on_the_iteration_cap(degree):
+    """The quadratic and cubic lines' control points are a property of the rest path, not of how long
+    the fit runs: 500 and 5000 iterations agree within 0.1 mm, and the control points stay within the
+    path's own size of it."""
+    X = np.asarray(_GEMELLUS_REST_PATH_MM) / 1e3
+    a = L.fit_bezier_controls(X, degree, max_iter=500)
+    b = L.fit_bezier_controls(X, degree, max_iter=5000)
+    assert np.abs(a - b).max() < 1e-4
+    size = np.linalg.norm(X[-1] - X[0])
+    assert all(np.linalg.norm(X - p, axis=1).min() < size for p in b[1:-1])
