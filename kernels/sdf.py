@@ -223,6 +223,8 @@ class BoneSurface:
         #: watertight bone; about half the build time, 0.04 against 0.07-0.10 s for an 85k-face bone)
         self.winding = bool(winding)
         self.mesh = wp.Mesh(points=self.points, indices=self.indices, support_winding_number=self.winding)
+        #: [m] no point is deeper inside the bone than half its bounding box's smallest side (+1 mm)
+        self.deepest = 0.5 * float(np.ptp(np.asarray(vertices, float), axis=0).min()) + 1e-3
         self._scratch = None  #: CPU query buffers (capacity, arrays, their numpy views, recorded launches)
 
     def scratch(self, n: int) -> dict:

@@ -335,9 +335,7 @@ def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, pos
     wp.launch(project_out_frames, dim=n, device=device,
               inputs=[wp.array([surfaces[b][0].mesh.id for b in bodies], dtype=wp.uint64, device=device),
                       wp.array([0 if surfaces[b][1] else 1 for b in bodies], dtype=int, device=device),
-                      # no point is deeper in a bone than half its bounding box's smallest side
-                      wp.array([0.5 * float(np.ptp(surfaces[b][0].points.numpy(), axis=0).min()) + 1e-3
-                                for b in bodies], dtype=float, device=device),
+                      wp.array([surfaces[b][0].deepest for b in bodies], dtype=float, device=device),
                       arr(R, wp.mat33), arr(t, wp.vec3), float(margin), int(iterations), int(wedge_steps),
                       0.0 if search is None else float(search), int(bool(skip)),
                       arr(ref_local, wp.vec3), arr(ref_d, float), pts],

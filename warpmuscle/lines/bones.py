@@ -160,29 +160,37 @@ class BoneSurfaces:
             self._all = cKDTree(np.concatenate([tr.data + [_SHIFT * k, 0.0, 0.0] for k, tr in enumerate(self.coarse)]))
         return self._all
 
+    def _refine(self, local, dc) -> np.ndarray:
+        """The second stage, shared by both paths: from coarse distances ``dc`` (m, nb), the bone of
+        each point, the fine trees asked only for points with two or more candidate bones (those
+        whose coarse distance minus its error bound is within the smallest), searched no farther
+        than the smallest coarse distance plus the fine error bound."""
+        best = dc.min(axis=1)
+        cand = dc - self.coarse_spacing / np.sqrt(3.0) <= best[:, None]
+        out = dc.argmin(axis=1)
+        amb = np.flatnonzero(cand.sum(axis=1) > 1)
+        if len(amb):
+            fine_err = self.spacing / np.sqrt(3.0) + 1e-9
+            df = np.full((len(amb), dc.shape[1]), np.inf)
+            for k in range(dc.shape[1]):
+                m = cand[amb, k]
+                if m.any():
+                    df[np.flatnonzero(m), k] = self.trees[k].query(
+                        local[k][amb[m]], distance_upper_bound=best[amb[m]].max() + fine_err)[0]
+            out[amb] = df.argmin(axis=1)
+        return out
+
     def _nearest_few(self, p, R, t) -> np.ndarray:
-        """:meth:`nearest` of a few points: the same two stages, with each bone's coarse tree asked once
-        without a reach (a coarse tree is small) and the fine trees only of the candidate bones."""
+        """:meth:`nearest` of a few points: every bone's coarse distance in one query of the coarse
+        samples of all bones (bone k's shifted ``_SHIFT * k`` along x, so each point's nearest sample
+        is its own bone's), then :meth:`_refine`."""
         nb = len(self.names)
         local = [self._local(k, p, R, t) for k in range(nb)]
-        # every bone's coarse distance in one query of the coarse samples of all bones, bone k's
-        # shifted _SHIFT * k along x (so each point's nearest sample is its own bone's)
         m = len(local[0])
         q = np.concatenate(local)
         q[:, 0] += np.repeat(_SHIFT * np.arange(nb), m)
         dc = self._coarse_all().query(q)[0].reshape(nb, m).T  # (m, nb)
-        best = dc.min(axis=1)
-        cand = dc - self.coarse_spacing / np.sqrt(3.0) <= best[:, None]
-        out = dc.argmin(axis=1)
-        amb = cand.sum(axis=1) > 1
-        if amb.any():
-            fine_err = self.spacing / np.sqrt(3.0) + 1e-9
-            df = np.full(dc.shape, np.inf)
-            for k in np.flatnonzero(cand[amb].any(axis=0)):
-                rows = np.flatnonzero(amb & cand[:, k])
-                df[rows, k] = self.trees[k].query(local[k][rows], distance_upper_bound=best[rows].max() + fine_err)[0]
-            out[amb] = df[amb].argmin(axis=1)
-        return out.reshape(p.shape[:-1])
+        return self._refine(local, dc).reshape(p.shape[:-1])
 
     def nearest(self, points, R, t) -> np.ndarray:
         """Index into ``names`` of the nearest bone surface of each point (...,) (arguments as
@@ -216,16 +224,5 @@ class BoneSurfaces:
                 if len(m):
                     dc[m, k] = self.coarse[k].query(local[k][m])[0]
             best = dc.min(axis=1)
-        cand = dc - err <= best[:, None]
-        out = dc.argmin(axis=1)
-        amb = np.flatnonzero(cand.sum(axis=1) > 1)
-        fine_err = self.spacing / np.sqrt(3.0) + 1e-9
-        if len(amb):
-            df = np.full((len(amb), nb), np.inf)
-            for k in range(nb):
-                m = cand[amb, k]
-                if m.any():
-                    q = self.trees[k].query(local[k][amb[m]], distance_upper_bound=best[amb[m]].max() + fine_err)[0]
-                    df[np.flatnonzero(m), k] = q
-            out[amb] = df.argmin(axis=1)
+        out = self._refine(local, dc)
         return out.reshape(p.shape[:-1])
