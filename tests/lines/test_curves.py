@@ -35,14 +35,53 @@ def test_bezier_line_in_the_pipeline_meets_the_length_tolerance():
         assert np.abs(ln.lengths[:, 0] - fine).max() < 1e-6
 
 
-def test_bezier_fit_recovers_the_control_points_of_a_sampled_bezier():
-    """Points sampled at uneven parameters of a known quadratic / cubic are fitted back to its control points (1e-7 m)."""
+def test_bezier_fit_recovers_the_control_points_of_a_densely_sampled_bezier():
+    """Points sampled at uneven parameters of a known quadratic / cubic are fitted back to its control
+    points (within 0.05 mm: the path polyline's chords sag below the curve by under 2 um); a straight,
+    evenly sampled path gives the straight line exactly."""
     rng = np.random.default_rng(1)
-    u = np.sort(np.concatenate([[0.0, 1.0], rng.uniform(0.02, 0.98, 15)]))
+    u = np.sort(np.concatenate([[0.0, 1.0], rng.uniform(0.0, 1.0, 199)]))
     for P in (np.array([[0, 0, 0], [0.05, 0.06, 0.01], [0.15, 0.0, 0.02]]),
               np.array([[0, 0, 0], [0.04, 0.05, 0.0], [0.10, -0.03, 0.01], [0.16, 0.01, 0.0]])):
         X = L.bernstein_matrix(len(P) - 1, u) @ P
-        np.testing.assert_allclose(L.fit_bezier_controls(X, len(P) - 1), P, atol=1e-7)
+        got = L.fit_bezier_controls(X, len(P) - 1)
+        np.testing.assert_array_equal(got[[0, -1]], X[[0, -1]])
+        np.testing.assert_allclose(got, P, atol=5e-5)
+    line = np.linspace([0.0, 0.0, 0.0], [0.1, 0.02, -0.03], 11)
+    for d in (2, 3):
+        np.testing.assert_allclose(L.bernstein_matrix(d, np.linspace(0, 1, 201)) @ L.fit_bezier_controls(line, d),
+                                   np.linspace(line[0], line[-1], 201), atol=1e-9)
+
+
+def test_bezier_fit_is_a_minimum_of_the_two_sided_distance_and_beats_the_chord_fit():
+    """On a curved path of few uneven points, moving any free control point by 0.1 mm raises the
+    two-sided residual (path -> curve plus curve -> path), and the fit is nearer the path than the
+    least squares at chord-length parameters it starts from."""
+    from warpmuscle.lines.bezier import _chord_least_squares
+
+    rng = np.random.default_rng(4)
+    s = np.sort(np.concatenate([[0.0, 1.0], rng.uniform(0.05, 0.95, 7)]))
+    X = np.stack([0.2 * s, 0.05 * np.sin(2.5 * s) + 0.01 * s ** 3, 0.01 * np.cos(3 * s)], -1)
+    for d in (2, 3):
+        P = L.fit_bezier_controls(X, d)
+        best = (L.bezier_path_residuals(P, X) ** 2).sum()
+        assert best < (L.bezier_path_residuals(_chord_least_squares(X, d), X) ** 2).sum()
+        for _ in range(20):
+            Q = P.copy()
+            Q[1:-1] += 1e-4 * rng.normal(size=(d - 1, 3))
+            assert (L.bezier_path_residuals(Q, X) ** 2).sum() > best
+
+
+def test_bezier_fit_rejects_a_bad_path_with_a_clear_error():
+    """A path of the wrong shape, one point or a NaN, or degree 0, is a ParameterError naming the problem."""
+    from warpmuscle.errors import ParameterError
+
+    good = np.linspace([0.0, 0.0, 0.0], [0.1, 0.0, 0.0], 5)
+    bad = good.copy()
+    bad[2, 1] = np.nan
+    for path, d in ((good[:, :2], 2), (good[:1], 2), (bad, 3), (good, 0)):
+        with pytest.raises(ParameterError, match="Bezier"):
+            L.fit_bezier_controls(path, d)
 
 
 def test_bezier_control_points_are_fixed_in_the_nearer_bone():
@@ -101,17 +140,21 @@ _GEMELLUS_REST_PATH_MM = [[0.0, 0.0, 0.0], [-4.07, -3.48, 0.02], [-13.13, -11.08
                           [-28.31, -31.18, -1.22], [-39.82, -41.92, 1.85], [-49.33, -45.31, 2.1]]
 
 
-@pytest.mark.xfail(strict=True, reason="the orthogonal-distance Bezier fit of a path of few points has no minimiser "
-                   "at finite control points: it drifts with the iteration cap (the gemellus's cubic 171 mm from 500 to "
-                   "5000 iterations; the cubic line's moment arm moves up to 1.6 cm RMS), twelfth session's finding")
 @pytest.mark.parametrize("degree", [2, 3])
 def test_bezier_fit_of_a_real_rest_path_does_not_depend_on_the_iteration_cap(degree):
     """The quadratic and cubic lines' control points are a property of the rest path, not of how long
-    the fit runs: 500 and 5000 iterations agree within 0.1 mm, and the control points stay within the
-    path's own size of it."""
+    the fit may run (the twelfth session's one-sided fit of this 6-point path ran its cubic control
+    points from 1.9 / 2.6 cm off the path at 500 iterations to 21 / 96 cm at 50,000): ten times the
+    evaluation budget gives the same control points, they stay within half the path's size of it,
+    and the curve never leaves the path polyline by more than 3 mm (the quadratic 2.3 mm, the cubic 1.0;
+    the one-sided fit 3.1 and 6.5 at 500 iterations, 14 and 46 at 5000)."""
+    from warpmuscle.lines.bezier import _to_polyline
+
     X = np.asarray(_GEMELLUS_REST_PATH_MM) / 1e3
-    a = L.fit_bezier_controls(X, degree, max_iter=500)
-    b = L.fit_bezier_controls(X, degree, max_iter=5000)
-    assert np.abs(a - b).max() < 1e-4
+    a = L.fit_bezier_controls(X, degree, max_evaluations=2000)
+    b = L.fit_bezier_controls(X, degree, max_evaluations=20000)
+    assert np.abs(a - b).max() < 1e-9
     size = np.linalg.norm(X[-1] - X[0])
-    assert all(np.linalg.norm(X - p, axis=1).min() < size for p in b[1:-1])
+    assert all(np.linalg.norm(X - p, axis=1).min() < 0.5 * size for p in a[1:-1])
+    curve = L.bernstein_matrix(degree, np.linspace(0, 1, 1001)) @ a
+    assert np.linalg.norm(_to_polyline(curve, X), axis=1).max() < 3e-3

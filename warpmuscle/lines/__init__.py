@@ -92,7 +92,7 @@ from __future__ import annotations
 
 from .adaptive import AdaptiveResult, AdaptiveSettings, adaptive_lines_thesis, apply_adaptive_rules, via_point_angles
 from .analysis import LineAnalysis, analyse_muscle, compute_action_lines
-from .bezier import bernstein_matrix, bezier_segments, fit_bezier_controls
+from .bezier import bernstein_matrix, bezier_path_residuals, bezier_segments, fit_bezier_controls
 from .bones import BoneSurfaces
 from .constants import (COMMON_LINES, DEFAULT_THRESHOLDS_DEG, DEFORMABLE_LINES, LINE_TYPES, MOMENT_ARM_METHODS,
                         REFERENCE, REFERENCE_DESCRIPTION, GOAL_THRESHOLD_DEG, SIGN_CONVENTION, adaptive_line_name, adaptive_threshold)
@@ -136,6 +136,7 @@ __all__ = [
     "polyline_lengths",
     "bernstein_matrix",
     "bezier_segments",
+    "bezier_path_residuals",
     "fit_bezier_controls",
     "arc_fractions",
     "via_point_angles",

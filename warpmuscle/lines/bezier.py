@@ -1,14 +1,15 @@
-"""Bezier curves (thesis eq. 12-13): Bernstein basis, adaptive sampling, least-squares fit."""
+"""Bezier curves (thesis eq. 12-13): Bernstein basis, adaptive sampling, the fit to a path."""
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
 from ..errors import ParameterError
-from .constants import _EPS
 from .geometry import arc_fractions, polyline_lengths
 
-__all__ = ["bernstein_matrix", "bezier_segments", "fit_bezier_controls"]
+__all__ = ["bernstein_matrix", "bezier_path_residuals", "bezier_segments", "fit_bezier_controls"]
 
 
 def bernstein_matrix(degree: int, u) -> np.ndarray:
@@ -51,30 +52,88 @@ def bezier_segments(control, tol: float = 1e-6, n_min: int = 16, n_max: int = 1 
         n, L = 2 * n, L2
 
 
-def _bezier_eval(P, u, order=0):
-    """Bezier point / derivative of control points P (d+1, 3) at parameters u (k,)."""
-    D = P
-    for _ in range(order):
-        D = (len(D) - 1) * np.diff(D, axis=0)
-    if len(D) == 0:
-        return np.zeros((len(u), 3))
-    return bernstein_matrix(len(D) - 1, u) @ D
+def _project_onto_bezier(P, X, samples: int = 256) -> np.ndarray:
+    """Parameters (K,) of the points of curve ``P`` (d+1, 3) nearest to points ``X`` (K, 3).
+
+    Started at the nearest of ``samples + 1`` uniform curve samples and refined by Newton's method on
+    ``(Q(u) - X) . Q'(u) = 0`` within [0, 1] (quadratic convergence; stops when no parameter moves by
+    1e-14, at most 50 steps).
+    """
+    d = len(P) - 1
+    ug = np.linspace(0.0, 1.0, samples + 1)
+    g = bernstein_matrix(d, ug) @ P
+    u = ug[np.argmin(((X[:, None] - g[None]) ** 2).sum(-1), axis=1)]
+    D1 = d * np.diff(P, axis=0)
+    D2 = (d - 1) * np.diff(D1, axis=0)
+    for _ in range(50):
+        q = bernstein_matrix(d, u) @ P - X
+        t1 = bernstein_matrix(d - 1, u) @ D1
+        t2 = bernstein_matrix(d - 2, u) @ D2 if d > 1 else np.zeros_like(t1)
+        h = (t1 * t1).sum(-1) + (q * t2).sum(-1)
+        ok = h > 0.0
+        u_new = np.clip(u - np.where(ok, (q * t1).sum(-1) / np.where(ok, h, 1.0), 0.0), 0.0, 1.0)
+        done = np.max(np.abs(u_new - u)) < 1e-14
+        u = u_new
+        if done:
+            break
+    return u
 
 
-def fit_bezier_controls(path, degree: int, max_iter: int = 500, tol: float = 1e-13) -> np.ndarray:
-    """Least-squares Bezier fit to a path, ends clamped to the path's ends.
+def _to_polyline(Y, X) -> np.ndarray:
+    """Vectors (M, 3) from the nearest points of polyline ``X`` (K, 3) to points ``Y`` (M, 3)."""
+    A, AB = X[:-1], np.diff(X, axis=0)
+    ab2 = np.maximum((AB * AB).sum(-1), np.finfo(float).tiny)
+    t = np.clip(((Y[:, None] - A[None]) * AB[None]).sum(-1) / ab2[None], 0.0, 1.0)
+    v = Y[:, None] - (A[None] + t[..., None] * AB[None])
+    return v[np.arange(len(Y)), np.argmin((v * v).sum(-1), axis=1)]
 
-    Parameters start at the normalised chord length and are corrected by Newton projection of each
-    path point onto the current curve, alternating with the linear least-squares solve for the
-    free control points, until no parameter moves by more than ``tol``: at convergence the fit
-    minimises the sum of squared point-to-curve distances.
+
+def _chord_least_squares(X, degree: int) -> np.ndarray:
+    """Control points (ends clamped) of the linear least squares at chord-length parameters."""
+    P = np.empty((degree + 1, 3))
+    P[0], P[-1] = X[0], X[-1]
+    if degree > 1:
+        B = bernstein_matrix(degree, arc_fractions(X))
+        rhs = X - np.outer(B[:, 0], X[0]) - np.outer(B[:, -1], X[-1])
+        P[1:-1] = np.linalg.lstsq(B[:, 1:-1], rhs, rcond=None)[0]
+    return P
+
+
+def bezier_path_residuals(P, path, samples: int = 128) -> np.ndarray:
+    """Two-sided residual vector of curve ``P`` against polyline ``path``.
+
+    The path points' offsets from the curve (each over sqrt(K)) and the offsets of ``samples + 1``
+    uniform-in-u curve points from the path polyline (each over sqrt(samples + 1)): its squared norm
+    is the mean squared distance path -> curve plus the mean squared distance curve -> path.
+    """
+    X = np.asarray(path, float)
+    P = np.asarray(P, float)
+    r1 = bernstein_matrix(len(P) - 1, _project_onto_bezier(P, X)) @ P - X
+    c = bernstein_matrix(len(P) - 1, np.linspace(0.0, 1.0, samples + 1)) @ P
+    r2 = _to_polyline(c, X)
+    return np.concatenate([r1.ravel() / np.sqrt(len(X)), r2.ravel() / np.sqrt(samples + 1)])
+
+
+def fit_bezier_controls(path, degree: int, samples: int = 128, max_evaluations: int = 2000) -> np.ndarray:
+    """The Bezier curve of a degree nearest to a path both ways, ends clamped to the path's ends.
+
+    Minimises, over the free control points, the mean squared distance of the path's points to the
+    curve plus the mean squared distance of the curve (``samples + 1`` points uniform in u) to the
+    path polyline (:func:`bezier_path_residuals`), by ``scipy.optimize.least_squares`` (trust region)
+    from the linear least squares at chord-length parameters (The NURBS Book 9.4.1). The second term
+    makes the problem well posed: a one-sided, orthogonal-distance fit (path -> curve only) lets the
+    curve leave the path between or beyond its points, and on paths of few points its control points
+    ran away without bound (the inferior gemellus's cubic: 96 cm from its 7 cm path after 50,000
+    iterations); here any such excursion costs its squared distance, so a minimiser exists at finite
+    control points, and the solver stops on its tolerances (a step under 1e-10 of the path's size),
+    not on a cap (:class:`ParameterError` if ``max_evaluations`` is reached).
 
     Parameters
     ----------
     path : (K, 3) float
-        Points to fit [m], first = curve start, last = curve end (K >= degree + 1 advised).
+        Points to fit [m], first = curve start, last = curve end (K >= 2).
     degree : int
-        2 (quadratic) or 3 (cubic); any degree >= 1 works.
+        2 (quadratic) or 3 (cubic); any degree >= 1 works (1: the chord).
 
     Returns
     -------
@@ -84,27 +143,33 @@ def fit_bezier_controls(path, degree: int, max_iter: int = 500, tol: float = 1e-
     X = np.asarray(path, float)
     if degree < 1:
         raise ParameterError(f"Bezier degree must be >= 1, got {degree}")
-    u = arc_fractions(X)
-    P = np.empty((degree + 1, 3))
-    P[0], P[-1] = X[0], X[-1]
-    for _ in range(max_iter):
-        B = bernstein_matrix(degree, u)
-        if degree > 1:
-            rhs = X - np.outer(B[:, 0], X[0]) - np.outer(B[:, -1], X[-1])
-            P[1:-1] = np.linalg.lstsq(B[:, 1:-1], rhs, rcond=None)[0]
-        q = _bezier_eval(P, u) - X
-        d1 = _bezier_eval(P, u, 1)
-        d2 = _bezier_eval(P, u, 2)
-        den = (d1 * d1).sum(-1) + (q * d2).sum(-1)
-        du = np.where(np.abs(den) > _EPS, (q * d1).sum(-1) / np.where(np.abs(den) > _EPS, den, 1.0), 0.0)
-        du[0] = du[-1] = 0.0
-        u_new = np.clip(u - du, 0.0, 1.0)
-        step = np.max(np.abs(u_new - u))
-        u = u_new
-        if step < tol:
-            break
-    B = bernstein_matrix(degree, u)
-    if degree > 1:
-        rhs = X - np.outer(B[:, 0], X[0]) - np.outer(B[:, -1], X[-1])
-        P[1:-1] = np.linalg.lstsq(B[:, 1:-1], rhs, rcond=None)[0]
+    if X.ndim != 2 or X.shape[1] != 3 or len(X) < 2 or not np.isfinite(X).all():
+        raise ParameterError(f"a Bezier fit needs a finite (K >= 2, 3) path, got shape {X.shape}")
+    return _fit_cached(np.ascontiguousarray(X).tobytes(), len(X), int(degree), int(samples),
+                       int(max_evaluations)).copy()
+
+
+@functools.lru_cache(maxsize=256)
+def _fit_cached(key: bytes, k: int, degree: int, samples: int, max_evaluations: int) -> np.ndarray:
+    """:func:`fit_bezier_controls` of the path whose float64 bytes are ``key`` (a study fits the same
+    rest path for every sweep and variant)."""
+    from scipy.optimize import least_squares
+
+    X = np.frombuffer(key, dtype=float).reshape(k, 3)
+    P = _chord_least_squares(X, degree)
+    if degree == 1:
+        return P
+    size = float(np.linalg.norm(X.max(0) - X.min(0)))
+
+    def residuals(z):
+        Q = P.copy()
+        Q[1:-1] = z.reshape(degree - 1, 3)
+        return bezier_path_residuals(Q, X, samples)
+
+    sol = least_squares(residuals, P[1:-1].ravel(), x_scale=max(size, 1e-12), xtol=1e-10, ftol=1e-12,
+                        gtol=1e-12, max_nfev=max_evaluations)
+    if sol.status == 0:
+        raise ParameterError(f"the degree-{degree} Bezier fit of a {len(X)}-point path did not converge in "
+                             f"{max_evaluations} evaluations")
+    P[1:-1] = sol.x.reshape(degree - 1, 3)
     return P
