@@ -51,6 +51,10 @@ def test_bezier_fit_recovers_the_control_points_of_a_densely_sampled_bezier():
     for d in (2, 3):
         np.testing.assert_allclose(L.bernstein_matrix(d, np.linspace(0, 1, 201)) @ L.fit_bezier_controls(line, d),
                                    np.linspace(line[0], line[-1], 201), atol=1e-9)
+    # a path of too few points for the degree (here its two ends, away from the origin): the chord
+    two = np.array([[0.3, 0.2, 0.1], [0.4, 0.25, 0.1]])
+    for d in (2, 3):
+        np.testing.assert_allclose(L.fit_bezier_controls(two, d), np.linspace(two[0], two[1], d + 1), atol=1e-12)
 
 
 def test_bezier_fit_is_a_minimum_of_the_two_sided_distance_and_beats_the_chord_fit():

@@ -89,13 +89,15 @@ def _to_polyline(Y, X) -> np.ndarray:
 
 
 def _chord_least_squares(X, degree: int) -> np.ndarray:
-    """Control points (ends clamped) of the linear least squares at chord-length parameters."""
-    P = np.empty((degree + 1, 3))
-    P[0], P[-1] = X[0], X[-1]
+    """Control points (ends clamped) of the linear least squares at chord-length parameters.
+
+    Solved for the control points' offsets from the straight line's (evenly spaced on the chord),
+    so a path of too few points for the degree (K < degree + 1: the minimum-norm solution) gets the
+    straight line, not control points at the world origin."""
+    P = np.linspace(X[0], X[-1], degree + 1)
     if degree > 1:
         B = bernstein_matrix(degree, arc_fractions(X))
-        rhs = X - np.outer(B[:, 0], X[0]) - np.outer(B[:, -1], X[-1])
-        P[1:-1] = np.linalg.lstsq(B[:, 1:-1], rhs, rcond=None)[0]
+        P[1:-1] += np.linalg.lstsq(B[:, 1:-1], X - B @ P, rcond=None)[0]
     return P
 
 
