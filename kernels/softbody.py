@@ -1148,14 +1148,20 @@ def eval_fibre_residual(
     fibre_world: wp.array(dtype=wp.int32),
     # State in:
     fibre_length: wp.array(dtype=float),
+    rms: int,
     # Out (read and written):
     fibre_length_ref_out: wp.array(dtype=float),
     world_residual_out: wp.array(dtype=float),
 ):
-    """r_w = max over the world's fibres of |L_f - L_f(window start)| [m]; the reference becomes L_f."""
+    """r_w = max over the world's fibres of |L_f - L_f(window start)| [m] (``rms``: the sum of their
+    squares, made the root mean square by eval_fibre_residual_rate); the reference becomes L_f."""
     f = wp.tid()
     L = fibre_length[f]
-    wp.atomic_max(world_residual_out, fibre_world[f], wp.abs(L - fibre_length_ref_out[f]))
+    d = wp.abs(L - fibre_length_ref_out[f])
+    if rms != 0:
+        wp.atomic_add(world_residual_out, fibre_world[f], d * d)
+    else:
+        wp.atomic_max(world_residual_out, fibre_world[f], d)
     fibre_length_ref_out[f] = L
 
 
@@ -1196,15 +1202,22 @@ def eval_surface_residual(
 def eval_fibre_residual_rate(
     # Model:
     world_dt_scale: wp.array(dtype=float),
+    world_fibre_count: wp.array(dtype=float),
+    rms: int,
     # Control:
     window_time: float,
     # Out (read and written):
     world_residual_out: wp.array(dtype=float),
 ):
-    """Turn the window's largest fibre length change [m] into a rate [m/s] (the window lasts
-    window_time x the world's dt_scale)."""
+    """Turn the window's largest fibre length change [m] (``rms``: its root mean square over the
+    world's fibres) into a rate [m/s] (the window lasts window_time x the world's dt_scale)."""
     w = wp.tid()
-    world_residual_out[w] = world_residual_out[w] / (window_time * world_dt_scale[w % world_dt_scale.shape[0]])
+    r = world_residual_out[w]
+    if rms != 0:
+        n = world_fibre_count[w]
+        if n > 0.0:
+            r = wp.sqrt(r / n)
+    world_residual_out[w] = r / (window_time * world_dt_scale[w % world_dt_scale.shape[0]])
 
 
 @wp.kernel
@@ -1269,10 +1282,12 @@ def eval_settled(
 def launch_eval_settle_window(model, particle_q, particle_touched, world_status, bone_alpha, window_alpha, window_time,
                               tol_length, tol_speed, freeze, substep, fibre_length, fibre_length_ref, particle_q_ref,
                               window_residuals, world_residual, world_residual_surface, world_window_speed,
-                              world_frame_substeps, world_settled, unsettled_count):
+                              world_frame_substeps, world_settled, unsettled_count, world_fibre_count, rms=False):
     """The settle test of one window of ``window_time`` [s]: the window's residuals measured into
     ``window_residuals`` (3 scratch arrays), compared with the tolerances [m/s] and recorded per
-    stepping world; the references move on to ``particle_q``."""
+    stepping world; the references move on to ``particle_q``. The fibres' residual is the largest
+    change rate of a fibre's length, or with ``rms`` the root mean square of the world's fibres' change
+    rates (``world_fibre_count``: (world_count,) float, fibres per world)."""
     m = model
     win_res, win_surf, win_speed = window_residuals
     win_res.zero_()
@@ -1281,8 +1296,9 @@ def launch_eval_settle_window(model, particle_q, particle_touched, world_status,
     if m.fibre_count:
         launch_eval_fibre_lengths(m, particle_q, fibre_length)
         launch(eval_fibre_residual, m.fibre_count, m.device, fibre_world=m.fibre_world, fibre_length=fibre_length,
-               fibre_length_ref_out=fibre_length_ref, world_residual_out=win_res)
+               rms=int(bool(rms)), fibre_length_ref_out=fibre_length_ref, world_residual_out=win_res)
         launch(eval_fibre_residual_rate, m.world_count, m.device, world_dt_scale=m.world_dt_scale,
+               world_fibre_count=world_fibre_count, rms=int(bool(rms)),
                window_time=float(window_time),
                world_residual_out=win_res)
     launch(eval_surface_residual, m.particle_count, m.device, particle_world=m.particle_world,

@@ -130,6 +130,7 @@ _CHECKS = {
     "sweep.min_substeps": (lambda v: v >= 1, "must be >= 1"),
     "sweep.max_substeps": (lambda v: v >= 1, "must be >= 1"),
     "sweep.settle_speed": (_pos, "must be positive"),
+    "sweep.settle_fibres": (lambda v: v in ("rms", "max"), "must be 'rms' or 'max'"),
     "sweep.ramp_fraction": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
     "sweep.contact_interval": (lambda v: v >= 1, "must be >= 1"),
     "sweep.check_interval": (lambda v: v >= 1, "must be >= 1"),

@@ -41,7 +41,7 @@ class SweepFrames:
     contact_bones: list  #: bones this muscle collided with (its swept bounding box meets them)
     wall_time: float = 0.0
     stats: dict = field(default_factory=dict)
-    residual: np.ndarray | None = None  #: (F,) [m/s] largest fibre length change rate over the frame's last window
+    residual: np.ndarray | None = None  #: (F,) [m/s] fibre length change rate over the frame's last window (rms or max: sweep.settle_fibres)
     residual_surface: np.ndarray | None = None  #: (F,) [m/s] largest surface vertex speed over that window
     peak_speed: np.ndarray | None = None  #: (F,) [m/s] fastest particle at the frame's end
     clearance_surface: np.ndarray | None = None  #: (F,) [m] deepest signed distance of a surface vertex into a bone (negative inside)

@@ -94,9 +94,10 @@ def test_frames_unsettled_at_half_dt_go_on_at_a_quarter():
     the same 10 ms) for up to the same budget again; out-of-range levels are refused."""
     model = _model()
     frames = _frames(model, [0, 10, 20])
-    # at a fixed dt 1e-4 (each world at its own bound settles this example within the budget)
+    # at a fixed dt 1e-4 (each world at its own bound settles this example within the budget), the
+    # largest fibre's rate bounded (the default; under "rms" its frames settle in one dt/2 window)
     kw = dict(dt=1e-4, dt_bound_fraction=0.0, min_substeps=100, max_substeps=100, check_interval=100,
-              refine_substeps=200)
+              refine_substeps=200, settle_fibres="max")
     one = run_sweep(model, frames, SweepSettings(refine_levels=1, **kw))
     two = run_sweep(model, frames, SweepSettings(**kw))
     late = ~one.settled[:, 0]
@@ -448,3 +449,47 @@ def test_bones_far_from_a_particle_are_not_queried_and_nothing_changes():
     resting = queried & (free[:, 0] == -1.0)  # pushed by the near sphere at the last contact step
     assert resting.sum() > 0
     assert (free[resting, 1] > 2 * margin).all(), free[resting, 1].min()
+
+
+@pytest.mark.parametrize("rms", [True, False])
+def test_the_fibre_residual_is_the_rms_or_the_largest_of_the_worlds_fibre_rates(rms):
+    """Two worlds (the second at half the step), fibre nodes moved by random amounts: the window's
+    fibre residual of each world is the root mean square (``settle_fibres = "rms"``) or the largest
+    (``"max"``, the default) of its fibres' length changes over the window time, measured here from
+    the fibre lengths in numpy; the world whose one fibre moves most is not held by it under "rms"."""
+    from warpmuscle.sim.solvers import make_solver
+
+    from .test_solvers import _build
+
+    model = _build([SimParams(), SimParams(dt_scale=0.5)])
+    solver = make_solver(model, "semi_implicit")
+    s, c = model.state(), model.control()
+    q0 = s.particle_q.numpy().astype(np.float64)
+    solver.begin_window(s)
+    rng = np.random.default_rng(7)
+    q = q0 + rng.normal(scale=2e-5, size=q0.shape)
+    kind = model.particle_kind.numpy()
+    fibre_nodes = np.flatnonzero(kind != 0)
+    q[fibre_nodes[:3]] += [3e-4, 0.0, 0.0]  # a few nodes of one fibre moved far more than the rest
+    s.particle_q.assign(q.astype(np.float32))
+    window = 100 * 1e-4
+    solver.end_window(s, c, window, 1.0, 1.0, freeze=False, rms=rms)
+    got = solver.settle_report()["residual"]
+    seg = model.fibre_segment_indices.numpy()
+    fib = model.fibre_segment_fibre.numpy()
+    L = lambda x: np.bincount(fib, weights=np.linalg.norm(x[seg[:, 1]] - x[seg[:, 0]], axis=1))
+    d = np.abs(L(q.astype(np.float32).astype(np.float64)) - L(q0))
+    start = np.asarray(model.fibre_world_start)
+    scale = np.broadcast_to(model.world_dt_scale.numpy().astype(float), model.world_count)
+    for w in range(model.world_count):
+        dw = d[start[w]:start[w + 1]]
+        want = (np.sqrt(np.mean(dw ** 2)) if rms else dw.max()) / (window * scale[w])
+        np.testing.assert_allclose(got[w], want, rtol=2e-3)
+    if rms:  # the outlier fibre alone would exceed what the rms reports
+        dw = d[start[0]:start[1]]
+        assert dw.max() / window > 2 * got[0]
+
+
+def test_settle_fibres_must_be_rms_or_max():
+    with pytest.raises(ParameterError, match="settle_fibres"):
+        SweepSettings(settle_fibres="mean")

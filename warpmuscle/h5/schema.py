@@ -88,8 +88,10 @@ def _run_entries():
         Dataset(f"{_MJ}/simulation/settled", ("frame",), "1", "1 if it settled under the fibre-length and speed "
                                                                "tolerances within the step budget (refinement included)"),
         Dataset(f"{_MJ}/simulation/volume", ("frame",), "m^3", "enclosed volume of the muscle surface"),
-        Dataset(f"{_MJ}/simulation/residual", ("frame",), "m/s", "largest fibre length change rate over the frame's "
-                                                                "last settling window (when the simulator gives it)"),
+        Dataset(f"{_MJ}/simulation/residual", ("frame",), "m/s", "fibre length change rate over the frame's last "
+                                                                "settling window, root mean square over the fibres "
+                                                                "(sweep.settle_fibres 'rms') or the largest ('max') "
+                                                                "(when the simulator gives it)"),
         Dataset(f"{_MJ}/simulation/residual_surface", ("frame",), "m/s", "largest surface vertex speed over that "
                                                                         "window (when given)"),
         Dataset(f"{_MJ}/simulation/peak_speed", ("frame",), "m/s", "fastest particle at the frame's end (when given)"),

@@ -156,6 +156,8 @@ class _Solver:
         self.world_residual_surface = wp.zeros(m.world_count, dtype=float, device=m.device)
         self.world_window_speed = wp.zeros(m.world_count, dtype=float, device=m.device)
         self.world_settled = wp.zeros(m.world_count, dtype=wp.int32, device=m.device)
+        fstart = np.asarray(m.fibre_world_start if m.fibre_world_start is not None else np.zeros(m.world_count + 1))
+        self.world_fibre_count = wp.array(np.diff(fstart).astype(np.float32), dtype=float, device=m.device)
         #: the stepping worlds' elements the substep kernels visit (:meth:`set_active`; all by default)
         self.active = K.ActiveSet(m)
         self.world_frame_substeps = wp.zeros(m.world_count, dtype=wp.int32, device=m.device)
@@ -254,10 +256,11 @@ class _Solver:
         self.window_alpha.zero_()  # a new frame's bones are about to move
 
     def end_window(self, state: State, control: Control, window_time: float, tol_length: float,
-                   tol_speed: float, freeze: bool = True) -> None:
+                   tol_speed: float, freeze: bool = True, rms: bool = False) -> None:
         """End a window of ``window_time`` [s]: flag diverged worlds, measure each world's residuals
-        over the window (largest change rate of a fibre's length, largest mean speed of a surface
-        vertex and of any particle [m/s]), decide which worlds are settled and count the live ones
+        over the window (largest change rate of a fibre's length, or with ``rms`` the root mean square
+        of its fibres' rates; largest mean speed of a surface vertex and of any particle [m/s]),
+        decide which worlds are settled and count the live ones
         that are not (:meth:`unsettled`); the references move to ``state``, so windows follow. With
         ``freeze`` a settled world stops stepping until the next :meth:`begin_frame`."""
         self.world_peak_speed.zero_()
@@ -268,7 +271,7 @@ class _Solver:
                                     self.fibre_length, self.fibre_length_ref, self.particle_q_ref,
                                     self._window_residuals, self.world_residual, self.world_residual_surface,
                                     self.world_window_speed, self.world_frame_substeps, self.world_settled,
-                                    self.unsettled_count)
+                                    self.unsettled_count, world_fibre_count=self.world_fibre_count, rms=rms)
 
     def unsettled(self) -> int:
         """Live worlds not settled at the last :meth:`end_window` (the host's one look per block)."""

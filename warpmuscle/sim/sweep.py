@@ -5,7 +5,8 @@ At each frame the bones move from the previous frame's pose to the next over the
 without a jump in velocity), then the worlds step on until they are *settled*: tested at the end
 of every window of ``check_interval`` substeps from the first one, a world is settled when its
 bones have arrived and over the window no fibre's length changed faster than ``settle_length``
-[m/s] (the quantity the study measures) and no particle (surface vertex or fibre node) moved
+[m/s] (the quantity the study measures; ``settle_fibres = "rms"``: their root mean square rate)
+and no particle (surface vertex or fibre node) moved
 faster than ``settle_speed`` [m/s] on average (the surface the study also uses; averaged over the
 window, because a particle resting on a bone gains speed between two contact resolutions). The frame ends when every
 live world is settled, or after ``max_substeps`` (rounded up to whole windows) and then up to
@@ -55,7 +56,7 @@ class SweepSettings:
     refine_substeps: int = 8000  #: a frame still unsettled after max_substeps goes on at dt/2 for up to this many (0: off)
     #: then, still unsettled, at dt/4 for up to refine_substeps more, ... (this many halvings of dt)
     refine_levels: int = 2
-    settle_length: float = 2.0e-3  #: [m/s] largest change rate of any fibre's length over a window (2e-5 m per 10 ms)
+    settle_length: float = 2.0e-3  #: [m/s] fibres' length change rate over a window (2e-5 m per 10 ms; see settle_fibres)
     settle_speed: float = 0.05  #: [m/s] largest mean speed over a window of any particle no bone contact moved in it
     ramp_fraction: float = 1.0  #: fraction of min_substeps over which the bones move to the new frame
     contact_interval: int = 1  #: bone contacts are resolved every this many substeps
@@ -71,6 +72,10 @@ class SweepSettings:
     #: blend (1: a secant step, each frame starts where the last two frames point; 0: off), from the
     #: sweep's third frame on
     warm_start_secant: float = 0.0
+    #: what settle_length bounds: "max", the largest of a world's fibres' length change rates over
+    #: the window, or "rms", their root mean square (18-56% fewer substeps, but as loose as a 4x
+    #: larger max tolerance on bp3d_leg's iliacus and short head: docs/simulator.md)
+    settle_fibres: str = "max"
     clearance_max: float = 0.01  #: [m] clearances are measured up to this distance from a bone
     collision: str = "sdf"  #: bone contacts query "sdf" (narrow-band sampled, cached) or "mesh" (exact)
     sdf_voxel: float = 5.0e-4  #: [m] voxel of the bones' narrow-band SDFs
@@ -87,6 +92,8 @@ class SweepSettings:
         if not 0 <= self.warm_start_secant <= 1:
             raise ParameterError(f"warm_start_secant must be in [0, 1] (0: off, 1: the full secant step), "
                                  f"got {self.warm_start_secant}")
+        if self.settle_fibres not in ("rms", "max"):
+            raise ParameterError(f"settle_fibres must be 'rms' or 'max', got {self.settle_fibres!r}")
         if self.refine_substeps < 0:
             raise ParameterError(f"refine_substeps must be >= 0, got {self.refine_substeps}")
         lv = self.refine_levels
@@ -210,7 +217,7 @@ class SweepLoop:
     def _tols(self, fine: int) -> tuple:
         st = self.settings
         n, dt = self._modes[fine]
-        return n * dt, st.settle_length, st.settle_speed, st.freeze_settled
+        return n * dt, st.settle_length, st.settle_speed, st.freeze_settled, st.settle_fibres == "rms"
 
     def _substeps(self, fine: int, count: int) -> None:
         """``count`` (a multiple of :attr:`unit`) substeps: bones ramped on the device, contacts
