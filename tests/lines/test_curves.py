@@ -76,6 +76,17 @@ def test_bezier_fit_is_a_minimum_of_the_two_sided_distance_and_beats_the_chord_f
             assert (L.bezier_path_residuals(Q, X) ** 2).sum() > best
 
 
+def test_a_remembered_bezier_fit_is_handed_out_as_a_copy():
+    """The fit is remembered per path (a study fits each rest path once); changing what one call
+    returned changes neither the next call's answer nor the answer for an equal path."""
+    X = np.asarray(_GEMELLUS_REST_PATH_MM) / 1e3
+    a = L.fit_bezier_controls(X, 3)
+    keep = a.copy()
+    a[1:-1] += 1.0
+    np.testing.assert_array_equal(L.fit_bezier_controls(X, 3), keep)
+    np.testing.assert_array_equal(L.fit_bezier_controls(X.copy(), 3), keep)
+
+
 def test_bezier_fit_rejects_a_bad_path_with_a_clear_error():
     """A path of the wrong shape, one point or a NaN, or degree 0, is a ParameterError naming the problem."""
     from warpmuscle.errors import ParameterError
