@@ -145,8 +145,11 @@ def fit_bezier_controls(path, degree: int, samples: int = 128, max_evaluations: 
     X = np.asarray(path, float)
     if degree < 1:
         raise ParameterError(f"Bezier degree must be >= 1, got {degree}")
-    if X.ndim != 2 or X.shape[1] != 3 or len(X) < 2 or not np.isfinite(X).all():
-        raise ParameterError(f"a Bezier fit needs a finite (K >= 2, 3) path, got shape {X.shape}")
+    if X.ndim != 2 or X.shape[1] != 3 or len(X) < 2:
+        raise ParameterError(f"a Bezier fit needs a (K >= 2, 3) path of points, got shape {X.shape}")
+    if not np.isfinite(X).all():
+        bad = np.flatnonzero(~np.isfinite(X).all(axis=1))
+        raise ParameterError(f"a Bezier fit needs finite points; path points {bad.tolist()} are NaN or infinite")
     return _fit_cached(np.ascontiguousarray(X).tobytes(), len(X), int(degree), int(samples),
                        int(max_evaluations)).copy()
 
