@@ -519,17 +519,19 @@ def surface_frames(scene, sweep, worlds, settings, device=None, progress=None, a
     batch: the surface mass-spring systems without fibres, fibres re-morphed per frame."""
     from .setup import build_scene_model, resolve_bones
     from .simulate import approach_angles
-    from .sim.sweep import poses_array, run_sweep
+    from .sim.sweep import poses_array, run_order, run_sweep
 
     t0 = time.perf_counter()
     sw, angles, poses, rest = _sweep_poses(scene, sweep, angles)
     model, order = build_scene_model(resolve_bones(scene), [(s, None, p, lab) for s, _, p, lab in worlds],
                                      device=device)
-    frames = poses_array(poses, order)
+    run = run_order(angles, settings)  # settings.direction
+    frames = poses_array(poses, order)[run]
     start = scene.mesh_pose.get(sw.joint, 0.0)
-    app = start + approach_angles(float(angles[0]) - start, settings.approach_step_deg)
+    app = start + approach_angles(float(angles[run[0]]) - start, settings.approach_step_deg)
     approach = poses_array(scene.skeleton.poses(scene.sweep_q(sweep, app)), order)
-    res = run_sweep(model, frames, settings, approach_poses=approach, angles=angles, progress=progress)
+    res = run_sweep(model, frames, settings, approach_poses=approach, angles=angles[run],
+                    progress=progress).reordered(np.argsort(run))
     out = []
     for w, (setup, fib, _, label) in enumerate(worlds):
         surf = res.world(model, w).astype(np.float64)

@@ -13,7 +13,7 @@ from .preprocess import preprocess
 from .scene import Scene
 from .setup import build_scene_model, resolve_bones, resolve_muscle
 from .sim import SimParams
-from .sim.sweep import SweepSettings, poses_array, run_sweep
+from .sim.sweep import SweepSettings, poses_array, run_order, run_sweep
 
 __all__ = ["SweepFrames", "preprocess_scene", "simulate_sweep", "approach_angles", "sweep_approach"]
 
@@ -60,11 +60,13 @@ def preprocess_scene(scene: Scene, muscles=None, cache_dir=".warpmuscle_cache", 
     return out
 
 
-def sweep_approach(scene: Scene, sweep: str, settings: SweepSettings) -> np.ndarray:
-    """The swept joint's angles from the pose the meshes were captured in to the sweep's first frame."""
+def sweep_approach(scene: Scene, sweep: str, settings: SweepSettings, angles=None) -> np.ndarray:
+    """The swept joint's angles from the pose the meshes were captured in to the first frame the
+    sweep runs (``angles``, in the order they are run; default the sweep's own)."""
     sw = scene.sweeps[sweep]
+    first = float((sw.angles if angles is None else np.asarray(angles))[0])
     start = scene.mesh_pose.get(sw.joint, 0.0)
-    return start + approach_angles(float(sw.angles[0]) - start, settings.approach_step_deg)
+    return start + approach_angles(first - start, settings.approach_step_deg)
 
 
 def approach_angles(target: float, step_deg: float) -> np.ndarray:
@@ -95,16 +97,21 @@ def simulate_sweep(scene: Scene, sweep: str, fibres: dict, variants: dict | None
     model, order = build_scene_model(resolve_bones(scene), worlds, device=device, collision=settings.collision,
                                      sdf_voxel=settings.sdf_voxel, cache_dir=settings.bone_cache)
     sw = scene.sweeps[sweep]
-    frames = poses_array(scene.skeleton.poses(scene.sweep_q(sweep)), order)
-    app_angles = sweep_approach(scene, sweep, settings)
+    run = run_order(sw.angles, settings)  # the frames in the order they are run (settings.direction)
+    angles = sw.angles[run]
+    frames = poses_array(scene.skeleton.poses(scene.sweep_q(sweep, angles)), order)
+    app_angles = sweep_approach(scene, sweep, settings, angles)
     approach = poses_array(scene.skeleton.poses(scene.sweep_q(sweep, app_angles)), order)
-    predicted = None
-    if settings.warm_start:
+    predicted = tether = None
+    tethered = any(p.tether_stiffness > 0 for _, _, p, _ in worlds)
+    if settings.warm_start or tethered:
         from .ladder import predicted_positions
 
-        predicted = predicted_positions(scene, sweep, worlds, model, np.concatenate([app_angles, sw.angles]))
-    res = run_sweep(model, frames, settings, approach_poses=approach, angles=sw.angles, progress=progress,
-                    predicted=predicted)
+        blend = predicted_positions(scene, sweep, worlds, model, np.concatenate([app_angles, angles]))
+        predicted = blend if settings.warm_start else None
+        tether = blend if tethered else None
+    res = run_sweep(model, frames, settings, approach_poses=approach, angles=angles, progress=progress,
+                    predicted=predicted, tether=tether).reordered(np.argsort(run))
     out = []
     for w, (setup, fib, _, label) in enumerate(worlds):
         m = setup.name

@@ -40,7 +40,7 @@ from ..errors import ParameterError
 from .model import Model
 from .solvers import make_solver
 
-__all__ = ["SweepSettings", "SweepResult", "run_sweep", "poses_array", "SweepLoop", "bound_steps", "fixed_step"]
+__all__ = ["SweepSettings", "SweepResult", "run_sweep", "run_order", "poses_array", "SweepLoop", "bound_steps", "fixed_step"]
 
 
 @dataclass(frozen=True)
@@ -76,6 +76,11 @@ class SweepSettings:
     #: the window, or "rms", their root mean square (18-56% fewer substeps, but as loose as a 4x
     #: larger max tolerance on bp3d_leg's iliacus and short head: docs/simulator.md)
     settle_fibres: str = "max"
+    #: the order the frames are run in: "up" (the sweep's angles from the first, the default) or
+    #: "down" (from the last); results are stored in the sweep's order either way. Where a muscle
+    #: has more than one equilibrium (it can lie on either side of a bone) the two differ: the
+    #: hysteresis benchmark measures by how much (docs/simulator.md)
+    direction: str = "up"
     clearance_max: float = 0.01  #: [m] clearances are measured up to this distance from a bone
     collision: str = "sdf"  #: bone contacts query "sdf" (narrow-band sampled, cached) or "mesh" (exact)
     sdf_voxel: float = 5.0e-4  #: [m] voxel of the bones' narrow-band SDFs
@@ -92,6 +97,8 @@ class SweepSettings:
         if not 0 <= self.warm_start_secant <= 1:
             raise ParameterError(f"warm_start_secant must be in [0, 1] (0: off, 1: the full secant step), "
                                  f"got {self.warm_start_secant}")
+        if self.direction not in ("up", "down"):
+            raise ParameterError(f"direction must be 'up' or 'down', got {self.direction!r}")
         if self.settle_fibres not in ("rms", "max"):
             raise ParameterError(f"settle_fibres must be 'rms' or 'max', got {self.settle_fibres!r}")
         if self.refine_substeps < 0:
@@ -131,9 +138,24 @@ class SweepResult:
     #: a surface vertex [:, :, 0] and of a fibre node [:, :, 1] [m], negative inside
     world_dt: np.ndarray | None = None  #: (world_count,) each world's time step [s] (dt x its dt_scale)
 
+    def reordered(self, order) -> "SweepResult":
+        """The same result with its frames in ``order`` (indices into the frames as run)."""
+        import dataclasses
+
+        o = np.asarray(order)
+        per_frame = ("angles", "particle_q", "steps", "settled", "volume", "residual", "residual_surface",
+                     "peak_speed", "world_steps", "clearance")
+        return dataclasses.replace(self, **{k: getattr(self, k)[o] for k in per_frame if getattr(self, k) is not None})
+
     def world(self, model: Model, w: int) -> np.ndarray:
         a, b = model.particle_world_start[w], model.particle_world_start[w + 1]
         return self.particle_q[:, a:b]
+
+
+def run_order(angles, settings: SweepSettings) -> np.ndarray:
+    """The indices of a sweep's frames in the order ``settings.direction`` runs them."""
+    n = len(angles)
+    return np.arange(n) if settings.direction == "up" else np.arange(n)[::-1]
 
 
 def poses_array(poses: dict, bodies: list) -> np.ndarray:
@@ -301,14 +323,17 @@ class SweepLoop:
 
 def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = SweepSettings(), *,
               approach_poses: np.ndarray | None = None, angles=None, progress=None, solver=None,
-              predicted: np.ndarray | None = None) -> SweepResult:
+              predicted: np.ndarray | None = None, tether: np.ndarray | None = None) -> SweepResult:
     """Run the quasi-static sweep through ``frame_poses`` (frames, bones, 7), after settling along
     ``approach_poses`` (which should start at the rest pose the model was built in).
 
     ``predicted`` (approach + frames, particle_count, 3) [m], optional: where each particle is
     expected at each pose (e.g. the kinematic blend of its bones, warpmuscle.ladder); each frame's
     difference of predictions is then carried along as the bones move (a warm start: the frame
-    starts near its equilibrium and settles sooner; the equilibrium itself is the simulation's)."""
+    starts near its equilibrium and settles sooner; the equilibrium itself is the simulation's).
+    ``tether`` (the same shape): the tether targets at each pose, in a model with tethers
+    (``SimParams.tether_stiffness``); each frame's targets move from the last pose's to this one's
+    with the bones."""
     import warp as wp
 
     t0 = time.perf_counter()
@@ -330,6 +355,10 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
     seq += list(frame_poses)
     if predicted is not None and len(predicted) != len(seq):
         raise ParameterError(f"predicted positions for {len(predicted)} poses, the sweep has {len(seq)}")
+    if tether is not None and len(tether) != len(seq):
+        raise ParameterError(f"tether targets for {len(tether)} poses, the sweep has {len(seq)}")
+    if solver.tethered and tether is None:
+        raise ParameterError("the model has tethers (SimParams.tether_stiffness > 0) but no tether targets were given")
     prev = seq[0]
     departure = []  # the last two sweep frames' (settled positions - predicted) [m]
     for k, pose in enumerate(seq):
@@ -339,6 +368,8 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
                 # (a diverged world's NaNs: no carry)
                 carry = carry + settings.warm_start_secant * np.nan_to_num(departure[1] - departure[0])
             solver.set_carry(carry)
+        if tether is not None:
+            solver.set_tether(tether[max(k - 1, 0)], tether[k])
         n, _ = loop.frame(prev, pose)
         s0 = loop.s0
         solver.collide(s0, loop.control)
