@@ -324,6 +324,49 @@ def launch_eval_anchor_forces(model, state, world_status, bone_X, particle_f_out
 
 
 @wp.kernel
+def eval_tether_forces(
+    active: wp.array(dtype=wp.int32),
+    # Model:
+    particle_world: wp.array(dtype=wp.int32),
+    particle_inv_mass: wp.array(dtype=float),
+    world_tether_stiffness: wp.array(dtype=float),
+    # State in:
+    particle_q: wp.array(dtype=wp.vec3),
+    world_status: wp.array(dtype=wp.int32),
+    # Control:
+    bone_alpha: wp.array(dtype=float),
+    tether_from: wp.array(dtype=wp.vec3),
+    tether_to: wp.array(dtype=wp.vec3),
+    # Out:
+    particle_f_out: wp.array(dtype=wp.vec3),
+):
+    """Zero-length spring from a free particle to its tether target, which moves from ``tether_from``
+    to ``tether_to`` with the bones (alpha): F = k_w (target - x) [N] with its world's k_w."""
+    i = active[wp.tid()]
+    if i < 0:
+        return
+    w = particle_world[i]
+    k = world_tether_stiffness[w % world_tether_stiffness.shape[0]]
+    if k == 0.0 or world_status[w] != 0 or particle_inv_mass[i] == 0.0:
+        return
+    a = bone_alpha[0]
+    target = tether_from[i] * (1.0 - a) + tether_to[i] * a
+    wp.atomic_add(particle_f_out, i, (target - particle_q[i]) * k)
+
+
+def launch_eval_tether_forces(model, state, world_status, bone_alpha, tether_from, tether_to, particle_f_out,
+                              active=None):
+    """Add every free particle's tether force (towards its target between ``tether_from`` and
+    ``tether_to`` at the bones' alpha) to ``particle_f_out`` (nothing in a world without tethers)."""
+    m = model
+    act = active or full_set(m)
+    launch(eval_tether_forces, act.count["particle"], m.device, active=act.index["particle"],
+           particle_world=m.particle_world, particle_inv_mass=m.particle_inv_mass,
+           world_tether_stiffness=m.world_tether_stiffness, particle_q=state.particle_q, world_status=world_status,
+           bone_alpha=bone_alpha, tether_from=tether_from, tether_to=tether_to, particle_f_out=particle_f_out)
+
+
+@wp.kernel
 def eval_world_volume(
     active: wp.array(dtype=wp.int32),
     # Model:

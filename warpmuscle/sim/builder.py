@@ -202,6 +202,7 @@ class ModelBuilder:
             world_band=arr(rows(lambda p: p.contact_band, np.float32), float),
             world_max_speed=arr(rows(lambda p: p.max_speed, np.float32), float),
             world_global_damping=arr(rows(lambda p: p.global_damping, np.float32), float),
+            world_tether_stiffness=arr(collapse([p["tether"] for p in parts]), float),
             world_contact_start=arr(cstart, wp.int32), contact_bone=arr(contact, wp.int32),
             bone_count=len(self.bones), bone_mesh=arr(np.array(ids or [0], np.uint64), wp.uint64),
             bone_volume=arr(np.array([sdfs[k].volume.id if k in sdfs else 0 for k in range(len(self.bones))] or [0],
@@ -329,6 +330,7 @@ class ModelBuilder:
             "anchor_particle": anchor_p, "anchor_bone": anchor_b, "anchor_local": anchor_l,
             "anchor_stiffness": np.full(len(anchor_p), p.anchor_stiffness * scale),
             "node_damping": w.node_damping_ratio * 2.0 * np.sqrt(scale * mass[0]), "scale": scale,
+            "tether": float(p.tether_stiffness) * scale,
         }
 
 

@@ -49,6 +49,12 @@ class SimParams:
     contact_margin: float = 1.0e-3  #: particles are kept this far outside bones [m]
     contact_band: float = 5.0e-3  #: bone surfaces searched up to margin + band away [m]
     collide_fibres: bool = True  #: resolve contacts of fibre nodes too, and start them outside bones (issue 11: no fibre inside a bone)
+    #: zero-length springs from every free particle to where the kinematic blend of its bones puts it
+    #: (the ``kinematic`` rung's blend, carried frame to frame like the warm start), as a coefficient of
+    #: the stiffness unit m omega0^2 (0: off, the default). Connective tissue holding a muscle in its bed:
+    #: it gives the directions in which a muscle can slide around a bone at no cost in length a stiffness,
+    #: so the quasi-static equilibrium no longer depends on the way a sweep is run (docs/simulator.md)
+    tether_stiffness: float = 0.0
     fibre_pretension: float = 0.3  #: fibre springs rest at (1 - this) x their preprocessed length (resting tension)
     dt_scale: float = 1.0  #: this world steps with dt x dt_scale (semi-implicit; stability studies)
     max_speed: float = 100.0  #: a world faster than this is flagged diverged [m/s]
@@ -108,6 +114,7 @@ class Model:
     world_band: wp.array  #: (1 or world_count,) contact search band [m]
     world_max_speed: wp.array  #: (1 or world_count,) divergence limit SimParams.max_speed [m/s]
     world_global_damping: wp.array  #: (1 or world_count,) viscous settling rate SimParams.global_damping [1/s]
+    world_tether_stiffness: wp.array  #: (1 or world_count,) [N/m] of each free particle's tether (0: none)
     world_contact_start: wp.array  #: (world_count + 1,) int32
     contact_bone: wp.array  #: bones each world may touch
     bone_count: int

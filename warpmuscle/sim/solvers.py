@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from ..errors import ParameterError
 from ..kernels import softbody as K
 from .model import Control, Model, State
 
@@ -62,6 +63,8 @@ def _particle_bounds(model: Model) -> tuple:
     np.add.at(ksum, ap, model.anchor_stiffness.numpy())
     free = inv > 0
     pw = model.particle_world.numpy()
+    kt = model.world_tether_stiffness.numpy().astype(float)
+    ksum += kt[pw % len(kt)]
     w2 = np.where(free, 2.0 * ksum / m + _volume_omega2(model)[pw], 0.0)
     with np.errstate(divide="ignore"):
         dmp = np.where(free & (csum > 0), m / np.maximum(csum, 1e-300), np.inf)
@@ -171,6 +174,9 @@ class _Solver:
         self.bones_moved = wp.ones(1, dtype=wp.int32, device=m.device)
         self.contact_skip = True  #: skip the queries of particles that cannot have reached a bone (exact)
         self.particle_carry = None  #: (particle_count,) vec3: the frame's predicted displacement (see carry)
+        #: the tethers' targets at the frame's start and end (see set_tether); None: no tethers
+        self.tether_from = self.tether_to = None
+        self.tethered = bool(np.any(m.world_tether_stiffness.numpy() > 0))
 
     def check_stability(self, dt: float, warn: bool = True) -> StabilityReport:
         rep = stability_bound(self.model, dt)
@@ -235,6 +241,20 @@ class _Solver:
         if self.particle_carry is None:
             self.particle_carry = wp.zeros(self.model.particle_count, dtype=wp.vec3, device=self.model.device)
         self.particle_carry.assign(d)
+
+    def set_tether(self, start, end) -> None:
+        """The tether targets [m] (particle_count, 3) of the next frame: where the kinematic blend puts
+        every particle at the frame's start and at its end (they move with the bones' alpha). Only
+        in a model with tethers (``SimParams.tether_stiffness`` > 0); the arrays keep their place, so
+        captured blocks stay valid."""
+        if not self.tethered:
+            return
+        n = self.model.particle_count
+        if self.tether_from is None:
+            self.tether_from = wp.zeros(n, dtype=wp.vec3, device=self.model.device)
+            self.tether_to = wp.zeros(n, dtype=wp.vec3, device=self.model.device)
+        self.tether_from.assign(np.asarray(start, np.float32).reshape(n, 3))
+        self.tether_to.assign(np.asarray(end, np.float32).reshape(n, 3))
 
     def carry(self, state: State, ramp: int) -> None:
         """Move the free particles by the share of the frame's predicted displacement the bones made
@@ -339,6 +359,9 @@ class _Solver:
         act = self.active
         K.launch_eval_spring_forces(m, state, state.particle_f, self.world_status, active=act)
         K.launch_eval_anchor_forces(m, state, self.world_status, self.bone_X, state.particle_f, active=act)
+        if self.tether_from is not None:
+            K.launch_eval_tether_forces(m, state, self.world_status, control.bone_alpha, self.tether_from,
+                                        self.tether_to, state.particle_f, active=act)
         if m.tri_indices.shape[0]:
             K.launch_eval_world_volume(m, state.particle_q, self.world_volume, active=act)
             K.launch_eval_pressure_forces(m, state, self.world_volume, self.world_status, state.particle_f, active=act)
@@ -376,6 +399,9 @@ class SolverXPBD(_Solver):
 
     def __init__(self, model: Model, iterations: int = 8, relaxation: float = 1.0):
         super().__init__(model)
+        if self.tethered:
+            raise ParameterError("sim.tether_stiffness > 0 needs sweep.integrator = 'semi_implicit' (XPBD has no "
+                                 "tether constraint)")
         self.iterations = int(iterations)
         self.relaxation = float(relaxation)
         m = model
