@@ -1,0 +1,139 @@
+"""Does a muscle's answer depend on the way its sweep is run? Every muscle-sweep up and down.
+
+A quasi-static sweep settles every frame from the frame before. Where a muscle has one equilibrium
+at each pose the order of the frames does not matter; where it can rest in more than one place (on
+either side of a bone, caught on a ridge) the state it is found in depends on where it came from.
+This benchmark runs each muscle-sweep of a scene with ``sweep.direction = "up"`` (the study's
+default: from the sweep's first angle) and ``"down"`` (from its last) and prints, per muscle-sweep,
+how far apart the two fibre mean moment arms are (the study's ground truth: thesis eq. 14 on the mean
+fibre length, 4th-order polynomial, OpenSim sign): RMS over the sweep and the largest difference at
+one frame, the largest difference of the mean fibre length at one pose, both directions' substeps
+and whether every frame settled. A difference here is not a numerical error that a finer setting
+removes: both runs settle every frame to the same tolerance. It bounds how far any setting's
+answer can be trusted on that muscle (docs/simulator.md, "One pose, two equilibria").
+
+    python benchmarks/hysteresis.py [--scene lower_limb] [--scene lhdl_hip] [--workers 2]
+        [--muscles a,b] [--set sim.tether_stiffness=0.1] [--output results.json]
+
+Each (muscle, sweep, direction) runs alone in a worker process (as ``warpmuscle run`` runs a unit),
+so the numbers are those of ``warpmuscle run --set sweep.direction='"down"'`` for that muscle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+
+def _unit(job: tuple) -> tuple:
+    """In a worker: one muscle-sweep in one direction -> (job, angles, fibre lengths, substeps, settled, wall)."""
+    import dataclasses
+    import warnings
+
+    from warpmuscle.config import parse_assignments, resolve
+    from warpmuscle.scene import load_scene
+    from warpmuscle.simulate import preprocess_scene, simulate_sweep
+    from warpmuscle.study import sweep_settings
+
+    scene, muscle, sweep, direction, sets, cache_dir = job
+    warnings.simplefilter("ignore", RuntimeWarning)
+    cfg = resolve(parse_assignments(list(sets))).config
+    cfg = dataclasses.replace(cfg, cache_dir=cache_dir, sweep=dataclasses.replace(cfg.sweep, direction=direction))
+    sc = load_scene(scene)
+    fib = preprocess_scene(sc, [muscle], cache_dir=cache_dir)
+    t = time.perf_counter()
+    fr = simulate_sweep(sc, sweep, fib, {"default": cfg.sim}, sweep_settings(cfg))[0]
+    wall = time.perf_counter() - t
+    lengths = np.linalg.norm(np.diff(fr.fibre_nodes, axis=1), axis=-1).sum(axis=1)  # (frames, fibres) [m]
+    return job, np.asarray(fr.angles), lengths, np.asarray(fr.steps), np.asarray(fr.settled), wall
+
+
+def fibre_mean_moment_arm(angles, lengths) -> np.ndarray:
+    """The study's fibre mean moment arm [cm]: eq. 14 on the mean fibre length, then the 4th-order fit."""
+    from warpmuscle.lines.moment_arms import moment_arm_fd, smooth_poly
+
+    return 100.0 * smooth_poly(moment_arm_fd(lengths.mean(axis=1), angles), angles)
+
+
+def compare(up: tuple, down: tuple) -> dict:
+    """One muscle-sweep's two directions compared."""
+    ang, Lu, Ld = up[1], up[2], down[2]
+    if not np.allclose(ang, down[1]):
+        raise RuntimeError("the two directions' frames are not at the same angles")
+    mu, md = fibre_mean_moment_arm(ang, Lu), fibre_mean_moment_arm(ang, Ld)
+    d = mu - md
+    k = int(np.argmax(np.abs(d)))
+    dl = 1e3 * np.abs(Lu.mean(axis=1) - Ld.mean(axis=1))
+    return {"rms_cm": float(np.sqrt(np.mean(d ** 2))), "max_cm": float(np.abs(d).max()),
+            "max_at_deg": float(np.degrees(ang[k])), "mean_length_max_diff_mm": float(dl.max()),
+            "mean_length_diff_at_deg": float(np.degrees(ang[int(np.argmax(dl))])),
+            "moment_arm_range_cm": float(np.ptp(mu)),
+            "substeps_up": int(up[3].sum()), "substeps_down": int(down[3].sum()),
+            "settled_up": bool(up[4].all()), "settled_down": bool(down[4].all()),
+            "wall_up_s": float(up[5]), "wall_down_s": float(down[5]),
+            "moment_arm_up_cm": mu.tolist(), "moment_arm_down_cm": md.tolist(), "angles_deg": np.degrees(ang).tolist()}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scene", action="append", help="scene name (repeatable; default lower_limb)")
+    ap.add_argument("--muscles", help="comma-separated muscles (default: all of each scene)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a configuration override as for warpmuscle run (e.g. sim.tether_stiffness=0.1)")
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--cache-dir", default=".warpmuscle_cache")
+    ap.add_argument("--output", help="write every number (and both moment-arm curves) to this JSON file")
+    args = ap.parse_args()
+    from warpmuscle.config import parse_assignments
+    from warpmuscle.scene import load_scene
+
+    parse_assignments(args.set)  # a bad key or value is refused here, before any run
+    sets = tuple(args.set)
+    jobs = []
+    for name in args.scene or ["lower_limb"]:
+        sc = load_scene(name)
+        muscles = args.muscles.split(",") if args.muscles else list(sc.muscles)
+        for m in muscles:
+            for s in sc.sweeps:
+                if m in sc.muscles and sc.crosses(m, s):
+                    jobs += [(name, m, s, d, sets, args.cache_dir) for d in ("up", "down")]
+    if not jobs:
+        raise SystemExit("no muscle-sweep to run (check --scene and --muscles)")
+    t0 = time.perf_counter()
+    got = {}
+    with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
+        for r in pool.map(_unit, sorted(jobs, key=lambda j: j[1] not in ("iliacus_r", "psoas_r"))):
+            got[r[0][:4]] = r
+            print(f"  {r[0][0]} {r[0][1]} {r[0][2]} {r[0][3]}: {r[5]:.1f} s, {r[3].sum()} substeps", flush=True)
+    rows = {}
+    for (scene, m, s, d) in got:
+        if d == "up":
+            rows[(scene, m, s)] = compare(got[(scene, m, s, "up")], got[(scene, m, s, "down")])
+    print(f"\nsettings: {', '.join(args.set) or 'defaults'}; {len(jobs)} runs in {time.perf_counter() - t0:.0f} s "
+          f"on {args.workers} workers\n")
+    print("| scene | muscle | sweep | up - down RMS [cm] | largest [cm] (at deg) | mean fibre length, largest "
+          "difference [mm] (at deg) | moment-arm range [cm] | substeps up / down | all settled |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for (scene, m, s), r in sorted(rows.items(), key=lambda kv: -kv[1]["rms_cm"]):
+        print(f"| {scene} | {m} | {s} | {r['rms_cm']:.3f} | {r['max_cm']:.3f} ({r['max_at_deg']:.0f}) | "
+              f"{r['mean_length_max_diff_mm']:.2f} ({r['mean_length_diff_at_deg']:.0f}) | {r['moment_arm_range_cm']:.2f} | "
+              f"{r['substeps_up']} / {r['substeps_down']} | {'yes' if r['settled_up'] and r['settled_down'] else 'NO'} |")
+    over = [k for k, r in rows.items() if r["rms_cm"] > 0.1]
+    print(f"\nover 0.1 cm RMS: {len(over)} of {len(rows)}" + (f" ({', '.join(f'{m} {s}' for _, m, s in over)})" if over else ""))
+    if args.output:
+        with open(args.output, "w") as fh:
+            json.dump({"command": "python benchmarks/hysteresis.py " + " ".join(
+                [f"--scene {s}" for s in args.scene or ["lower_limb"]] + [f"--set {s}" for s in args.set]),
+                "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.python_version()}",
+                "rows": {f"{k[0]}/{k[1]}/{k[2]}": v for k, v in rows.items()}}, fh, indent=1)
+        print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
