@@ -142,9 +142,10 @@ def test_tethers_enter_the_stability_bound_and_hold_a_sweep_near_its_targets():
     assert d_held < 0.5 * d_free, (d_held, d_free)
 
 
-def test_a_tethered_sweep_of_a_scene_follows_the_kinematic_blend():
-    """Through simulate_sweep the targets are the kinematic blend (the warm start's prediction):
-    run with and without the warm start, a tethered sweep gets its targets either way."""
+def test_a_tethered_scene_sweep_gets_its_targets_with_or_without_the_warm_start():
+    """Through simulate_sweep the targets are the kinematic blend (the warm start's prediction), made
+    whether or not the warm start is on: the tether moves the equilibrium (against the untethered
+    sweep), the warm start only the way there (tethered with and without it agree within 1 mm)."""
     pytest.importorskip("mujoco")
     from warpmuscle.scene import load_scene
     from warpmuscle.simulate import preprocess_scene, simulate_sweep
