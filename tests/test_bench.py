@@ -125,6 +125,27 @@ def test_contact_factor_changes_the_contact_period_alone():
     assert _fmt_value("contact", 1) == "every 1"
 
 
+def test_direction_factor_runs_the_sweep_down_and_is_reported_as_a_band():
+    """The ``direction`` factor's one other cell runs the sweep down (the default cell is up); its
+    rows are printed as the band no other factor converges below, and it supports no default."""
+    from warpmuscle.bench.accuracy import cells_for, format_table, summary, sweep_settings
+    from warpmuscle.scene import load_scene
+    from warpmuscle.sim.sweep import SweepSettings
+
+    base = SweepSettings()
+    assert sweep_settings(base, {"direction": "down"}).direction == "down"
+    assert sweep_settings(base, {"direction": None}) == base == sweep_settings(base, {"direction": "up"})
+    cells = [(v, s) for f, v, s in cells_for(load_scene("lower_limb"), quick=True) if f == "direction"]
+    assert [v for v, _ in cells] == ["down", "up"] and [s["direction"] for _, s in cells] == ["down", None]
+    rows = [{"scene": "x", "factor": "direction", "value": v, "muscle_sweep": ms, "vs_finest_cm": e,
+             "default": v == "up", "finest": v == "up", "wall_s": 1.0, "steps_per_frame": 400, "diverged": False}
+            for v, ms, e in (("down", "a knee", 0.84), ("down", "b hip", 0.01), ("up", "a knee", 0.0), ("up", "b hip", 0.0))]
+    res = {"scenes": ["x"], "rows": rows, "summary": summary(rows), "step_deg": {"x": 5}, "ladder": {},
+           "settle_check": {"max_cm": None}, "supported_defaults": {}}
+    text = format_table(res)
+    assert "run down moves the worst muscle by 0.840 cm" in text and "NOT converged" not in text
+
+
 def test_model_factor_is_the_ladder_on_the_speed_accuracy_chart():
     """The model factor's rows against full: per muscle the cheapest rung within 0.1 and 0.5 cm, per
     scene the Pareto front of (cell wall time, worst error); a rung both slower and worse than

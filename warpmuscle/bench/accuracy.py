@@ -41,6 +41,11 @@ What each factor changes:
   scene at the ninth session's fixed dt 1e-4 s, 5 deg steps: every 2nd substep was 0.091 cm from
   every substep on the iliacus, every 4th 0.648 on the rectus femoris at the knee;
   benchmarks/README.md "Ninth session").
+- ``direction``: the sweep run down (from its last angle, ``sweep.direction = "down"``) against the
+  default, up. Not a discretisation: where a muscle can rest in more than one place the two differ
+  (benchmarks/hysteresis.py, docs/simulator.md "One pose, two equilibria"), and no other factor can
+  be converged on that muscle to better than this row. It is reported as that band, not as a
+  convergence, and supports no default.
 - ``model``: the ladder of fibre models (``sim.model`` = path, kinematic, surface, full; issue 16),
   each rung against ``full`` at the default settings. Its rows put every rung on the speed-accuracy
   chart (:func:`ladder_summary`: per scene the Pareto front of (cell wall time, worst muscle's
@@ -81,6 +86,9 @@ FACTORS = {
     "contact": ([4, 2, 1], 2),
     # the ladder of fibre models (warpmuscle.ladder.RUNGS, cheapest first): each rung against full
     "model": (["path", "kinematic", "surface", "full"], 3),
+    # the sweep run from its last angle against the default, from its first: not a discretisation
+    # but the spread of a muscle with more than one equilibrium, which every other row is read against
+    "direction": (["down", "up"], 1),
 }
 #: generated scenes: (n_around, n_along); real meshes: face-count ratio to the original
 MESH_VALUES = {"generated": ([(16, 32), (24, 48), (32, 64), (48, 96)], 1), "real": ([0.25, 0.5, 1.0, 4.0], 2)}
@@ -111,7 +119,7 @@ def factor_values(factor: str, scene=None, quick: bool = False) -> tuple[list, i
 def _default_setting(scene) -> dict:
     vals, d = factor_values("mesh", scene)
     return {"dt": None, "settle": 1.0, "n_fibres": None, "n_slices": None, "mesh": vals[d], "stiffness": 1.0,
-            "model": None, "contact": None}
+            "model": None, "contact": None, "direction": None}
 
 
 def cells_for(scene, quick: bool = False) -> list[tuple[str, object, dict]]:
@@ -210,6 +218,8 @@ def sweep_settings(base, setting: dict):
         kw["max_substeps"] = max(kw["min_substeps"], int(round(base.max_substeps * r)))
     elif "contact_interval" in kw and base.check_interval % step:
         kw["check_interval"] = max(step, int(round(base.check_interval / step)) * step)
+    if setting.get("direction") is not None and setting["direction"] != base.direction:
+        kw["direction"] = setting["direction"]
     f = setting.get("settle", 1.0)
     if f != 1.0:
         for name in ("settle_speed", "settle_length", "settle_residual"):
@@ -507,6 +517,11 @@ def format_table(res: dict) -> str:
         lines.append("")
     lines.append(f"converged within {TOLERANCE_CM} cm of the finest value (every muscle):")
     for s in res["summary"]:
+        if s["factor"] == "direction":
+            wd = "-" if s["worst_cm"].get(json.dumps("down")) is None else f"{s['worst_cm'][json.dumps('down')]:.3f}"
+            lines.append(f"  {s['scene']:10s} {'direction':10s} run down moves the worst muscle by {wd} cm: the "
+                         "band no other factor converges below (not a convergence)")
+            continue
         c = s["coarsest_converged"]
         wd = "-" if s["default_worst_cm"] is None else f"{s['default_worst_cm']:.3f}"
         verdict = "default converged" if s["default_converged"] else f"default NOT converged ({wd} cm)"
@@ -617,7 +632,7 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
     summ = summary(rows)
     sc = settle_check(rows)
     supported = {}
-    for f in FACTORS:
+    for f in [f for f in FACTORS if f != "direction"]:  # the direction is a band, not a setting to choose
         for s in [s for s in summ if s["factor"] == f]:
             if f == "settle" and sc["vacuous"]:
                 s["vacuous"] = True  # zero errors because no tolerance ever ended a frame
