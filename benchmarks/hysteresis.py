@@ -13,7 +13,11 @@ removes: both runs settle every frame to the same tolerance. It bounds how far a
 answer can be trusted on that muscle (docs/simulator.md, "One pose, two equilibria").
 
     python benchmarks/hysteresis.py [--scene lower_limb] [--scene lhdl_hip] [--workers 2]
-        [--muscles a,b] [--set sim.tether_stiffness=0.1] [--output results.json]
+        [--muscles a,b] [--set sim.tether_stiffness=0.1] [--output results.json] [--figure out.png]
+    python benchmarks/hysteresis.py --replot results.json [results2.json ...] --figure out.png
+
+``--figure`` draws both directions' moment arms of every muscle-sweep over ``--band`` (0.04 cm RMS);
+``--replot`` draws it from earlier results without running anything.
 
 Each (muscle, sweep, direction) runs alone in a worker process (as ``warpmuscle run`` runs a unit),
 so the numbers are those of ``warpmuscle run --set sweep.direction='"down"'`` for that muscle.
@@ -80,6 +84,32 @@ def compare(up: tuple, down: tuple) -> dict:
             "moment_arm_up_cm": mu.tolist(), "moment_arm_down_cm": md.tolist(), "angles_deg": np.degrees(ang).tolist()}
 
 
+def figure(rows: dict, path: str, band: float = 0.04) -> str:
+    """Up and down fibre mean moment arms [cm] against the angle, one panel per muscle-sweep whose
+    RMS difference exceeds ``band`` [cm], largest first; written to ``path``."""
+    from warpmuscle.plots import _figure, save_figure
+
+    keep = sorted(((k, r) for k, r in rows.items() if r["rms_cm"] > band), key=lambda kv: -kv[1]["rms_cm"])
+    if not keep:
+        raise SystemExit(f"no muscle-sweep differs by more than {band} cm: nothing to draw")
+    cols = min(3, len(keep))
+    nrow = (len(keep) + cols - 1) // cols
+    fig = _figure(figsize=(4.2 * cols, 3.0 * nrow), constrained_layout=True)
+    for k, (key, r) in enumerate(keep):
+        ax = fig.add_subplot(nrow, cols, k + 1)
+        a = r["angles_deg"]
+        ax.plot(a, r["moment_arm_up_cm"], "-o", ms=3, label="up (the study's)")
+        ax.plot(a, r["moment_arm_down_cm"], "-s", ms=3, label="down")
+        ax.set_title(f"{key}: {r['rms_cm']:.2f} cm RMS", fontsize=9)
+        ax.set_xlabel("joint angle [deg]")
+        ax.set_ylabel("fibre mean moment arm [cm]")
+        ax.grid(alpha=0.3)
+        if k == 0:
+            ax.legend(fontsize=8)
+    fig.suptitle("The same muscle-sweep run up and down (every frame settled both ways)", fontsize=10)
+    return save_figure(fig, path, dpi=110)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scene", action="append", help="scene name (repeatable; default lower_limb)")
@@ -89,7 +119,19 @@ def main():
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--cache-dir", default=".warpmuscle_cache")
     ap.add_argument("--output", help="write every number (and both moment-arm curves) to this JSON file")
+    ap.add_argument("--figure", help="draw the muscle-sweeps over --band to this PNG")
+    ap.add_argument("--band", type=float, default=0.04, help="[cm] RMS difference a muscle-sweep is drawn above")
+    ap.add_argument("--replot", nargs="+", metavar="JSON", help="draw --figure from these results; run nothing")
     args = ap.parse_args()
+    if args.replot:
+        if not args.figure:
+            raise SystemExit("--replot needs --figure")
+        rows = {}
+        for path in args.replot:
+            with open(path) as fh:
+                rows.update(json.load(fh)["rows"])
+        print(f"wrote {figure(rows, args.figure, args.band)}")
+        return
     from warpmuscle.config import parse_assignments
     from warpmuscle.scene import load_scene
 
@@ -133,6 +175,8 @@ def main():
                 "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.python_version()}",
                 "rows": {f"{k[0]}/{k[1]}/{k[2]}": v for k, v in rows.items()}}, fh, indent=1)
         print(f"wrote {args.output}")
+    if args.figure:
+        print(f"wrote {figure({f'{k[0]}/{k[1]}/{k[2]}': v for k, v in rows.items()}, args.figure, args.band)}")
 
 
 if __name__ == "__main__":
