@@ -14,10 +14,9 @@ from __future__ import annotations
 
 import argparse
 
-import h5py
-
 from warpmuscle import lines as L
-from warpmuscle.h5.run import read_metrics
+from warpmuscle.errors import WarpMuscleError
+from warpmuscle.h5.run import open_run, read_metrics
 
 
 def by_pair(rows: list, method: str) -> dict:
@@ -37,8 +36,11 @@ def main():
     args = ap.parse_args()
     rows = {}
     for name in (args.a, args.b):
-        with h5py.File(name, "r") as f:
-            rows[name] = read_metrics(f)
+        try:
+            with open_run(name) as f:  # a clear error for a missing file or one that is not a run file
+                rows[name] = read_metrics(f)
+        except WarpMuscleError as exc:
+            raise SystemExit(f"compare_lines: {exc}") from None
     A, B = (by_pair(rows[n], args.method) for n in (args.a, args.b))
     ga = {(g["muscle"], g["joint"]): g for g in L.goal_table(rows[args.a], args.threshold, args.method)}
     gb = {(g["muscle"], g["joint"]): g for g in L.goal_table(rows[args.b], args.threshold, args.method)}

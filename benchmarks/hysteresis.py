@@ -135,11 +135,22 @@ def main():
     from warpmuscle.config import parse_assignments
     from warpmuscle.scene import load_scene
 
-    parse_assignments(args.set)  # a bad key or value is refused here, before any run
+    from warpmuscle.errors import WarpMuscleError
+
+    try:
+        parse_assignments(args.set)  # a bad key or value is refused here, before any run
+        for name in args.scene or ["lower_limb"]:
+            load_scene(name)
+    except WarpMuscleError as exc:
+        raise SystemExit(f"hysteresis: {exc}") from None
     sets = tuple(args.set)
     jobs = []
-    for name in args.scene or ["lower_limb"]:
-        sc = load_scene(name)
+    scenes = {name: load_scene(name) for name in args.scene or ["lower_limb"]}
+    unknown = [m for m in (args.muscles.split(",") if args.muscles else []) if not any(m in sc.muscles for sc in scenes.values())]
+    if unknown:
+        raise SystemExit(f"hysteresis: no muscle {', '.join(map(repr, unknown))} in "
+                         f"{', '.join(scenes)} (muscles: {', '.join(m for sc in scenes.values() for m in sc.muscles)})")
+    for name, sc in scenes.items():
         muscles = args.muscles.split(",") if args.muscles else list(sc.muscles)
         for m in muscles:
             for s in sc.sweeps:

@@ -97,6 +97,19 @@ def main():
     args = ap.parse_args()
     from warpmuscle.sim.sweep import SweepSettings
 
+    from warpmuscle.errors import WarpMuscleError
+    from warpmuscle.scene import load_scene
+
+    try:
+        sc = load_scene(args.scene)
+        sc.muscle(args.muscle)
+        if args.sweep not in sc.sweeps or not sc.crosses(args.muscle, args.sweep):
+            raise SystemExit(f"settle_trace: muscle '{args.muscle}' does not cross a sweep '{args.sweep}' of "
+                             f"{args.scene} (sweeps: {', '.join(sc.sweeps)})")
+    except WarpMuscleError as exc:
+        raise SystemExit(f"settle_trace: {exc}") from None
+    if args.windows < 2:
+        raise SystemExit("settle_trace: --windows must be >= 2 (the bones move during the first)")
     t = trace(args.scene, args.muscle, args.sweep, args.windows, args.cache_dir)
     d = SweepSettings()
     rules = [("default", 1.0), ("tolerances / 2", 0.5), ("tolerances / 10", 0.1)]
