@@ -65,6 +65,25 @@ def test_a_sweep_run_down_is_stored_in_the_sweeps_order_and_agrees_where_the_mus
     assert np.abs(out["up"][1] - out["down"][1]).max() < 2e-4  # [m]: 0.02 cm
 
 
+@pytest.mark.skipif(__import__("importlib").util.find_spec("mujoco") is None, reason="needs mujoco (lower_limb)")
+def test_the_surface_rung_runs_down_too_and_stores_its_frames_in_the_sweeps_order():
+    from warpmuscle.scene import load_scene
+    from warpmuscle.simulate import preprocess_scene, simulate_sweep
+
+    sc = load_scene("lower_limb", {"muscles.gem_r.n_fibres": 9, "muscles.gem_r.n_slices": 8,
+                                   "sweeps.hip_flexion.step_deg": 40})
+    fib = preprocess_scene(sc, ["gem_r"], cache_dir=None)
+    run = {d: simulate_sweep(sc, "hip_flexion", fib, {"s": SimParams(model="surface")},
+                             SweepSettings(direction=d))[0] for d in ("up", "down")}
+    for fr in run.values():
+        np.testing.assert_array_equal(fr.angles, sc.sweeps["hip_flexion"].angles)
+        assert fr.stats["model"] == "surface" and fr.settled.all()
+    assert not np.array_equal(run["up"].surface, run["down"].surface)  # really run the other way
+    # frames in the sweep's order: each frame's attached vertices sit where that frame's bones put them
+    ins = fib["gem_r"].insertion
+    np.testing.assert_allclose(run["down"].surface[:, ins], run["up"].surface[:, ins], atol=1e-6)
+
+
 def _tethered_model(k):
     return _model(SimParams(tether_stiffness=k))
 
