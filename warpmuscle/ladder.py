@@ -522,6 +522,10 @@ def surface_frames(scene, sweep, worlds, settings, device=None, progress=None, a
     from .sim.sweep import poses_array, run_order, run_sweep
 
     t0 = time.perf_counter()
+    tethered = [lab for _, _, p, lab in worlds if p.tether_stiffness > 0]
+    if tethered:
+        raise ParameterError(f"{', '.join(tethered)}: sim.tether_stiffness needs the full model (sim.model = "
+                             "'full'); the surface rung has no tethers")
     sw, angles, poses, rest = _sweep_poses(scene, sweep, angles)
     model, order = build_scene_model(resolve_bones(scene), [(s, None, p, lab) for s, _, p, lab in worlds],
                                      device=device)

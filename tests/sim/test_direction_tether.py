@@ -79,6 +79,8 @@ def test_the_surface_rung_runs_down_too_and_stores_its_frames_in_the_sweeps_orde
         np.testing.assert_array_equal(fr.angles, sc.sweeps["hip_flexion"].angles)
         assert fr.stats["model"] == "surface" and fr.settled.all()
     assert not np.array_equal(run["up"].surface, run["down"].surface)  # really run the other way
+    with pytest.raises(ParameterError, match="tether_stiffness needs the full model"):
+        simulate_sweep(sc, "hip_flexion", fib, {"s": SimParams(model="surface", tether_stiffness=0.1)})
     # frames in the sweep's order: each frame's attached vertices sit where that frame's bones put them
     ins = fib["gem_r"].insertion
     np.testing.assert_allclose(run["down"].surface[:, ins], run["up"].surface[:, ins], atol=1e-6)
