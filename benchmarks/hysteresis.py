@@ -35,8 +35,24 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 
+def frame_energies(sc, sweep: str, muscle: str, fib, params, fr, settings) -> np.ndarray:
+    """(frames,) potential energy [J] of each settled frame (:func:`warpmuscle.sim.potential_energy`),
+    on the model the sweep was run with (built again the same way) and the frame's bone poses."""
+    from warpmuscle.setup import build_scene_model, resolve_bones, resolve_muscle
+    from warpmuscle.sim import potential_energy
+    from warpmuscle.sim.sweep import poses_array
+
+    model, order = build_scene_model(resolve_bones(sc), [(resolve_muscle(sc, muscle), fib, params, f"{muscle}/e")],
+                                     collision=settings.collision, sdf_voxel=settings.sdf_voxel,
+                                     cache_dir=settings.bone_cache)
+    poses = poses_array(sc.skeleton.poses(sc.sweep_q(sweep, fr.angles)), order)
+    q = np.concatenate([fr.surface, fr.fibre_nodes.reshape(len(fr.angles), -1, 3)], axis=1)
+    return np.array([potential_energy(model, q[k], poses[k])["total"][0] for k in range(len(fr.angles))])
+
+
 def _unit(job: tuple) -> tuple:
-    """In a worker: one muscle-sweep in one direction -> (job, angles, fibre lengths, substeps, settled, wall)."""
+    """In a worker: one muscle-sweep in one direction -> (job, angles, fibre lengths, substeps,
+    settled, wall, potential energy per frame or None)."""
     import dataclasses
     import warnings
 
@@ -45,7 +61,7 @@ def _unit(job: tuple) -> tuple:
     from warpmuscle.simulate import preprocess_scene, simulate_sweep
     from warpmuscle.study import sweep_settings
 
-    scene, muscle, sweep, direction, sets, cache_dir = job
+    scene, muscle, sweep, direction, sets, cache_dir, energy = job
     warnings.simplefilter("ignore", RuntimeWarning)
     cfg = resolve(parse_assignments(list(sets))).config
     cfg = dataclasses.replace(cfg, cache_dir=cache_dir, sweep=dataclasses.replace(cfg.sweep, direction=direction))
@@ -55,7 +71,8 @@ def _unit(job: tuple) -> tuple:
     fr = simulate_sweep(sc, sweep, fib, {"default": cfg.sim}, sweep_settings(cfg))[0]
     wall = time.perf_counter() - t
     lengths = np.linalg.norm(np.diff(fr.fibre_nodes, axis=1), axis=-1).sum(axis=1)  # (frames, fibres) [m]
-    return job, np.asarray(fr.angles), lengths, np.asarray(fr.steps), np.asarray(fr.settled), wall
+    e = frame_energies(sc, sweep, muscle, fib[muscle], cfg.sim, fr, sweep_settings(cfg)) if energy else None
+    return job, np.asarray(fr.angles), lengths, np.asarray(fr.steps), np.asarray(fr.settled), wall, e
 
 
 def fibre_mean_moment_arm(angles, lengths) -> np.ndarray:
@@ -81,7 +98,19 @@ def compare(up: tuple, down: tuple) -> dict:
             "substeps_up": int(up[3].sum()), "substeps_down": int(down[3].sum()),
             "settled_up": bool(up[4].all()), "settled_down": bool(down[4].all()),
             "wall_up_s": float(up[5]), "wall_down_s": float(down[5]),
-            "moment_arm_up_cm": mu.tolist(), "moment_arm_down_cm": md.tolist(), "angles_deg": np.degrees(ang).tolist()}
+            "moment_arm_up_cm": mu.tolist(), "moment_arm_down_cm": md.tolist(), "angles_deg": np.degrees(ang).tolist(),
+            **_energy_columns(up[6], down[6])}
+
+
+def _energy_columns(eu, ed) -> dict:
+    """Where both runs' frame energies are known: per frame up - down [mJ], and at how many frames
+    each run's state is the lower one by more than 1e-3 of the energy (else: the same state)."""
+    if eu is None or ed is None:
+        return {}
+    d = 1e3 * (np.asarray(eu) - np.asarray(ed))
+    tie = 1e3 * 1e-3 * np.maximum(np.abs(eu), np.abs(ed))
+    return {"energy_up_minus_down_mJ": d.tolist(), "lower_up": int((d < -tie).sum()),
+            "lower_down": int((d > tie).sum()), "energy_same": int((np.abs(d) <= tie).sum())}
 
 
 def figure(rows: dict, path: str, band: float = 0.04) -> str:
@@ -119,6 +148,8 @@ def main():
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--cache-dir", default=".warpmuscle_cache")
     ap.add_argument("--output", help="write every number (and both moment-arm curves) to this JSON file")
+    ap.add_argument("--energy", action="store_true",
+                    help="also compare the two runs' states by potential energy, frame by frame (which one is lower)")
     ap.add_argument("--figure", help="draw the muscle-sweeps over --band to this PNG")
     ap.add_argument("--band", type=float, default=0.04, help="[cm] RMS difference a muscle-sweep is drawn above")
     ap.add_argument("--replot", nargs="+", metavar="JSON", help="draw --figure from these results; run nothing")
@@ -155,7 +186,7 @@ def main():
         for m in muscles:
             for s in sc.sweeps:
                 if m in sc.muscles and sc.crosses(m, s):
-                    jobs += [(name, m, s, d, sets, args.cache_dir) for d in ("up", "down")]
+                    jobs += [(name, m, s, d, sets, args.cache_dir, args.energy) for d in ("up", "down")]
     if not jobs:
         raise SystemExit("no muscle-sweep to run (check --scene and --muscles)")
     t0 = time.perf_counter()
@@ -170,13 +201,19 @@ def main():
             rows[(scene, m, s)] = compare(got[(scene, m, s, "up")], got[(scene, m, s, "down")])
     print(f"\nsettings: {', '.join(args.set) or 'defaults'}; {len(jobs)} runs in {time.perf_counter() - t0:.0f} s "
           f"on {args.workers} workers\n")
-    print("| scene | muscle | sweep | up - down RMS [cm] | largest [cm] (at deg) | mean fibre length, largest "
-          "difference [mm] (at deg) | moment-arm range [cm] | substeps up / down | all settled |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    head = ("| scene | muscle | sweep | up - down RMS [cm] | largest [cm] (at deg) | mean fibre length, largest "
+            "difference [mm] (at deg) | moment-arm range [cm] | substeps up / down | all settled |")
+    if args.energy:
+        head += " lower energy: up / down / same state (frames) |"
+    print(head)
+    print("|" + "---|" * (head.count("|") - 1))
     for (scene, m, s), r in sorted(rows.items(), key=lambda kv: -kv[1]["rms_cm"]):
-        print(f"| {scene} | {m} | {s} | {r['rms_cm']:.3f} | {r['max_cm']:.3f} ({r['max_at_deg']:.0f}) | "
-              f"{r['mean_length_max_diff_mm']:.2f} ({r['mean_length_diff_at_deg']:.0f}) | {r['moment_arm_range_cm']:.2f} | "
-              f"{r['substeps_up']} / {r['substeps_down']} | {'yes' if r['settled_up'] and r['settled_down'] else 'NO'} |")
+        line = (f"| {scene} | {m} | {s} | {r['rms_cm']:.3f} | {r['max_cm']:.3f} ({r['max_at_deg']:.0f}) | "
+                f"{r['mean_length_max_diff_mm']:.2f} ({r['mean_length_diff_at_deg']:.0f}) | {r['moment_arm_range_cm']:.2f} | "
+                f"{r['substeps_up']} / {r['substeps_down']} | {'yes' if r['settled_up'] and r['settled_down'] else 'NO'} |")
+        if args.energy:
+            line += f" {r['lower_up']} / {r['lower_down']} / {r['energy_same']} |"
+        print(line)
     over = [k for k, r in rows.items() if r["rms_cm"] > 0.1]
     print(f"\nover 0.1 cm RMS: {len(over)} of {len(rows)}" + (f" ({', '.join(f'{m} {s}' for _, m, s in over)})" if over else ""))
     if args.output:

@@ -183,3 +183,70 @@ def test_a_tethered_scene_sweep_gets_its_targets_with_or_without_the_warm_start(
     # the tether moves the equilibrium (towards the blend), the warm start only the way there
     assert np.abs(runs[True].fibre_nodes - plain.fibre_nodes).max() > 1e-4
     assert np.abs(runs[True].fibre_nodes - runs[False].fibre_nodes).max() < 1e-3
+
+
+def test_the_potential_energy_is_the_one_the_simulators_forces_are_the_gradient_of():
+    """Term by term, -dE/dx by central differences equals the force kernel of that term (springs,
+    anchors with the bones turned, pressure with the volume 6% off its rest), at zero velocities (no
+    damping); gravity's term is -m g . x; a bad state is refused."""
+    from scipy.spatial.transform import Rotation
+
+    from warpmuscle.sim.builder import SPRING_KINDS
+    from warpmuscle.sim.energy import ENERGY_TERMS, potential_energy
+
+    model = _model()
+    sol = SolverSemiImplicit(model)
+    rng = np.random.default_rng(7)
+    q = model.particle_q0.numpy().astype(float)
+    free = np.flatnonzero(model.particle_inv_mass.numpy() > 0)
+    c = q.mean(axis=0)
+    q[free] = c + 1.02 * (q[free] - c) + rng.normal(0, 5e-4, (len(free), 3))
+    q = q.astype(np.float32).astype(float)  # the state the kernels see
+    pose = np.tile([0, 0, 0, 0, 0, 0, 1.0], (model.bone_count, 1))
+    pose[1, :3] = [0.002, -0.001, 0.003]
+    pose[1, 3:] = Rotation.from_rotvec([0.2, 0.05, 0.0]).as_quat()
+    control = model.control()
+    control.set_poses(pose, pose)
+    state = model.state()
+    state.particle_q.assign(q.astype(np.float32))
+    sol.bones(control)
+
+    def kernel_force(term):
+        state.particle_f.zero_()
+        if term == "springs":
+            K.launch_eval_spring_forces(model, state, state.particle_f, sol.world_status)
+        elif term == "anchors":
+            K.launch_eval_anchor_forces(model, state, sol.world_status, sol.bone_X, state.particle_f)
+        else:
+            K.launch_eval_world_volume(model, state.particle_q, sol.world_volume)
+            K.launch_eval_pressure_forces(model, state, sol.world_volume, sol.world_status, state.particle_f)
+        return state.particle_f.numpy().astype(float)
+
+    names = {"springs": tuple(SPRING_KINDS), "anchors": ("anchors",), "volume": ("volume",)}
+    ab = model.anchor_bone.numpy()
+    anchored = np.concatenate([model.anchor_particle.numpy()[ab == b][:2] for b in (0, 1)])  # both bones
+    assert len(anchored) == 4
+    v0 = float(model.world_rest_volume.numpy()[0])
+    assert abs(potential_energy(model, q, pose)["volume"][0]) > 0  # the volume is off its rest
+    h = 1e-7
+    for term, keys in names.items():
+        f = kernel_force(term)
+        scale = np.abs(f).max()
+        assert scale > 0, term
+        probe = np.concatenate([rng.choice(free, 5, replace=False), anchored])
+        for i in probe:
+            for d in range(3):
+                a, b = q.copy(), q.copy()
+                a[i, d] += h
+                b[i, d] -= h
+                ea, eb = potential_energy(model, a, pose), potential_energy(model, b, pose)
+                grad = sum(float(ea[k][0] - eb[k][0]) for k in keys) / (2 * h)
+                assert abs(-grad - f[i, d]) < 1e-3 * scale, (term, i, d, -grad, f[i, d])
+    e = potential_energy(model, q, pose)
+    assert set(e) == set(ENERGY_TERMS) | {"total"} and e["total"].shape == (1,) and v0 > 0
+    g = model.world_gravity.numpy()[0]
+    np.testing.assert_allclose(e["gravity"][0], -(model.particle_mass.numpy() * (q @ g)).sum(), rtol=1e-9)
+    with pytest.raises(ParameterError, match="finite"):
+        potential_energy(model, np.full_like(q, np.nan), pose)
+    with pytest.raises(ParameterError, match="bone_poses"):
+        potential_energy(model, q, pose[:1])
