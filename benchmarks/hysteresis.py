@@ -102,15 +102,19 @@ def compare(up: tuple, down: tuple) -> dict:
             **_energy_columns(up[6], down[6])}
 
 
+ENERGY_TIE_MJ = 1.0  #: frames whose two states' energies are within this [mJ] count as one state
+
+
 def _energy_columns(eu, ed) -> dict:
-    """Where both runs' frame energies are known: per frame up - down [mJ], and at how many frames
-    each run's state is the lower one by more than 1e-3 of the energy (else: the same state)."""
+    """Where both runs' frame energies are known: per frame up - down [mJ], the largest difference
+    and at how many frames each run's state is the lower one by more than :data:`ENERGY_TIE_MJ`."""
     if eu is None or ed is None:
         return {}
     d = 1e3 * (np.asarray(eu) - np.asarray(ed))
-    tie = 1e3 * 1e-3 * np.maximum(np.abs(eu), np.abs(ed))
-    return {"energy_up_minus_down_mJ": d.tolist(), "lower_up": int((d < -tie).sum()),
-            "lower_down": int((d > tie).sum()), "energy_same": int((np.abs(d) <= tie).sum())}
+    k = int(np.argmax(np.abs(d)))
+    return {"energy_up_minus_down_mJ": d.tolist(), "energy_largest_mJ": float(d[k]), "energy_largest_at": k,
+            "lower_up": int((d < -ENERGY_TIE_MJ).sum()), "lower_down": int((d > ENERGY_TIE_MJ).sum()),
+            "energy_same": int((np.abs(d) <= ENERGY_TIE_MJ).sum())}
 
 
 def figure(rows: dict, path: str, band: float = 0.04) -> str:
@@ -204,7 +208,8 @@ def main():
     head = ("| scene | muscle | sweep | up - down RMS [cm] | largest [cm] (at deg) | mean fibre length, largest "
             "difference [mm] (at deg) | moment-arm range [cm] | substeps up / down | all settled |")
     if args.energy:
-        head += " lower energy: up / down / same state (frames) |"
+        head += (f" energy up - down, largest [mJ] (at deg) | frames where up / down is the lower state "
+                 f"(/ within {ENERGY_TIE_MJ:g} mJ) |")
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
     for (scene, m, s), r in sorted(rows.items(), key=lambda kv: -kv[1]["rms_cm"]):
@@ -212,7 +217,8 @@ def main():
                 f"{r['mean_length_max_diff_mm']:.2f} ({r['mean_length_diff_at_deg']:.0f}) | {r['moment_arm_range_cm']:.2f} | "
                 f"{r['substeps_up']} / {r['substeps_down']} | {'yes' if r['settled_up'] and r['settled_down'] else 'NO'} |")
         if args.energy:
-            line += f" {r['lower_up']} / {r['lower_down']} / {r['energy_same']} |"
+            line += (f" {r['energy_largest_mJ']:+.1f} ({r['angles_deg'][r['energy_largest_at']]:.0f}) | "
+                     f"{r['lower_up']} / {r['lower_down']} / {r['energy_same']} |")
         print(line)
     over = [k for k, r in rows.items() if r["rms_cm"] > 0.1]
     print(f"\nover 0.1 cm RMS: {len(over)} of {len(rows)}" + (f" ({', '.join(f'{m} {s}' for _, m, s in over)})" if over else ""))
