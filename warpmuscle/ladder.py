@@ -518,7 +518,7 @@ def surface_frames(scene, sweep, worlds, settings, device=None, progress=None, a
     """The ``surface`` rung of ``worlds`` [(MuscleSetup, MuscleFibres, SimParams, label)], all in one
     batch: the surface mass-spring systems without fibres, fibres re-morphed per frame."""
     from .setup import build_scene_model, resolve_bones
-    from .simulate import approach_angles
+    from .simulate import sweep_approach
     from .sim.sweep import poses_array, run_order, run_sweep
 
     t0 = time.perf_counter()
@@ -531,8 +531,7 @@ def surface_frames(scene, sweep, worlds, settings, device=None, progress=None, a
                                      device=device)
     run = run_order(angles, settings)  # settings.direction
     frames = poses_array(poses, order)[run]
-    start = scene.mesh_pose.get(sw.joint, 0.0)
-    app = start + approach_angles(float(angles[run[0]]) - start, settings.approach_step_deg)
+    app = sweep_approach(scene, sweep, settings, angles[run])
     approach = poses_array(scene.skeleton.poses(scene.sweep_q(sweep, app)), order)
     res = run_sweep(model, frames, settings, approach_poses=approach, angles=angles[run],
                     progress=progress).reordered(np.argsort(run))
