@@ -5,8 +5,9 @@ at each pose the order of the frames does not matter; where it can rest in more 
 either side of a bone, caught on a ridge) the state it is found in depends on where it came from.
 This benchmark runs each muscle-sweep of a scene with ``sweep.direction = "up"`` (the study's
 default: from the sweep's first angle) and ``"down"`` (from its last) and prints, per muscle-sweep,
-how far apart the two fibre mean moment arms are (the study's ground truth: thesis eq. 14 on the mean
-fibre length, 4th-order polynomial, OpenSim sign): RMS over the sweep and the largest difference at
+how far apart the two fibre mean moment arms are (the study's ground truth,
+``warpmuscle.ladder.fibre_moment_arm``: thesis eq. 14 per fibre, 4th-order polynomial, the mean over
+the fibres, OpenSim sign): RMS over the sweep and the largest difference at
 one frame, the largest difference of the mean fibre length at one pose, both directions' substeps
 and whether every frame settled. A difference here is not a numerical error that a finer setting
 removes: both runs settle every frame to the same tolerance. It bounds how far any setting's
@@ -51,12 +52,13 @@ def frame_energies(sc, sweep: str, muscle: str, fib, params, fr, settings) -> np
 
 
 def _unit(job: tuple) -> tuple:
-    """In a worker: one muscle-sweep in one direction -> (job, angles, fibre lengths, substeps,
-    settled, wall, potential energy per frame or None)."""
+    """In a worker: one muscle-sweep in one direction -> (job, angles, (fibre mean moment arm [cm],
+    mean fibre length [m]) per frame, substeps, settled, wall, potential energy per frame or None)."""
     import dataclasses
     import warnings
 
     from warpmuscle.config import parse_assignments, resolve
+    from warpmuscle.ladder import fibre_moment_arm
     from warpmuscle.scene import load_scene
     from warpmuscle.simulate import preprocess_scene, simulate_sweep
     from warpmuscle.study import sweep_settings
@@ -70,27 +72,21 @@ def _unit(job: tuple) -> tuple:
     t = time.perf_counter()
     fr = simulate_sweep(sc, sweep, fib, {"default": cfg.sim}, sweep_settings(cfg))[0]
     wall = time.perf_counter() - t
-    lengths = np.linalg.norm(np.diff(fr.fibre_nodes, axis=1), axis=-1).sum(axis=1)  # (frames, fibres) [m]
+    # the study's fibre mean moment arm (eq. 14 per fibre, the 4th-order fit, the mean over fibres)
+    ma = 100.0 * fibre_moment_arm(fr)
+    mean_length = np.linalg.norm(np.diff(fr.fibre_nodes, axis=1), axis=-1).sum(axis=1).mean(axis=1)
     e = frame_energies(sc, sweep, muscle, fib[muscle], cfg.sim, fr, sweep_settings(cfg)) if energy else None
-    return job, np.asarray(fr.angles), lengths, np.asarray(fr.steps), np.asarray(fr.settled), wall, e
-
-
-def fibre_mean_moment_arm(angles, lengths) -> np.ndarray:
-    """The study's fibre mean moment arm [cm]: eq. 14 on the mean fibre length, then the 4th-order fit."""
-    from warpmuscle.lines.moment_arms import moment_arm_fd, smooth_poly
-
-    return 100.0 * smooth_poly(moment_arm_fd(lengths.mean(axis=1), angles), angles)
+    return job, np.asarray(fr.angles), (ma, mean_length), np.asarray(fr.steps), np.asarray(fr.settled), wall, e
 
 
 def compare(up: tuple, down: tuple) -> dict:
     """One muscle-sweep's two directions compared."""
-    ang, Lu, Ld = up[1], up[2], down[2]
+    ang, (mu, Lu), (md, Ld) = up[1], up[2], down[2]
     if not np.allclose(ang, down[1]):
         raise RuntimeError("the two directions' frames are not at the same angles")
-    mu, md = fibre_mean_moment_arm(ang, Lu), fibre_mean_moment_arm(ang, Ld)
     d = mu - md
     k = int(np.argmax(np.abs(d)))
-    dl = 1e3 * np.abs(Lu.mean(axis=1) - Ld.mean(axis=1))
+    dl = 1e3 * np.abs(Lu - Ld)
     return {"rms_cm": float(np.sqrt(np.mean(d ** 2))), "max_cm": float(np.abs(d).max()),
             "max_at_deg": float(np.degrees(ang[k])), "mean_length_max_diff_mm": float(dl.max()),
             "mean_length_diff_at_deg": float(np.degrees(ang[int(np.argmax(dl))])),
