@@ -16,19 +16,13 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ParameterError
+from ..kinematics import quat_to_matrix
 from .builder import SPRING_KINDS
 
 __all__ = ["potential_energy", "ENERGY_TERMS"]
 
 #: the terms :func:`potential_energy` returns, besides ``total``
 ENERGY_TERMS = tuple(SPRING_KINDS) + ("anchors", "volume", "gravity")
-
-
-def _rotate(quat_xyzw: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors ``v`` (n, 3) by unit quaternions (n, 4) (x, y, z, w)."""
-    u, w = quat_xyzw[:, :3], quat_xyzw[:, 3:4]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
 
 
 def potential_energy(model, q, bone_poses) -> dict:
@@ -58,8 +52,8 @@ def potential_energy(model, q, bone_poses) -> dict:
         if len(poses) != max(model.bone_count, 1):
             raise ParameterError(f"bone_poses must hold {model.bone_count} poses, got {len(poses)}")
         ab = model.anchor_bone.numpy()
-        quat = poses[ab, 3:] / np.linalg.norm(poses[ab, 3:], axis=1, keepdims=True)
-        target = _rotate(quat, model.anchor_local.numpy().astype(float)) + poses[ab, :3]
+        R = quat_to_matrix(poses[ab][:, [6, 3, 4, 5]])  # Warp's (x, y, z, w) as (w, x, y, z)
+        target = np.einsum("nij,nj->ni", R, model.anchor_local.numpy().astype(float)) + poses[ab, :3]
         e = 0.5 * model.anchor_stiffness.numpy().astype(float) * np.sum((target - q[ap]) ** 2, axis=1)
         out["anchors"] = np.bincount(pw[ap], weights=e, minlength=W)
     else:
