@@ -14,15 +14,18 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
+
 from warpmuscle import lines as L
 from warpmuscle.errors import WarpMuscleError
 from warpmuscle.h5.run import open_run, read_metrics
 
 
 def by_pair(rows: list, method: str) -> dict:
+    """{(muscle, joint): {line: RMS error [cm]}} of the finite rows of ``method``."""
     out = {}
     for r in rows:
-        if r["method"] == method:
+        if r["method"] == method and np.isfinite(r["rms_cm"]):
             out.setdefault((r["muscle"], r["joint"]), {})[r["line"]] = float(r["rms_cm"])
     return out
 
@@ -42,6 +45,7 @@ def main():
         except WarpMuscleError as exc:
             raise SystemExit(f"compare_lines: {exc}") from None
     A, B = (by_pair(rows[n], args.method) for n in (args.a, args.b))
+    best = {n: L.best_line_grid(rows[n], args.method)[2] for n in (args.a, args.b)}  # as `report` picks them
     ga = {(g["muscle"], g["joint"]): g for g in L.goal_table(rows[args.a], args.threshold, args.method)}
     gb = {(g["muscle"], g["joint"]): g for g in L.goal_table(rows[args.b], args.threshold, args.method)}
     print(f"A = {args.a}, B = {args.b}; {args.method}, RMS error against the fibres [cm]\n")
@@ -50,7 +54,7 @@ def main():
     print("|---|---|---|---|---|---|")
     same = turned = 0
     for k in sorted(set(A) & set(B)):
-        ba, bb = min(A[k], key=A[k].get), min(B[k], key=B[k].get)
+        (ba, ea), (bb, eb) = best[args.a][k], best[args.b][k]
         same += ba == bb
         change = {n: abs(A[k][n] - B[k][n]) for n in A[k] if n in B[k]}
         worst = max(change, key=change.get)
@@ -60,7 +64,7 @@ def main():
             turned += t
             goal = (f"{ga[k]['gap_cm']:+.3f} / {gb[k]['gap_cm']:+.3f} | {'yes' if ga[k]['meets'] else 'no'} / "
                     f"{'yes' if gb[k]['meets'] else 'no'}{' (turns)' if t else ''}")
-        print(f"| {k[0]} {k[1]} | {ba} {A[k][ba]:.3f} | {bb} {B[k][bb]:.3f} | {change[worst]:.3f} ({worst}) | {goal} |")
+        print(f"| {k[0]} {k[1]} | {ba} {ea:.3f} | {bb} {eb:.3f} | {change[worst]:.3f} ({worst}) | {goal} |")
     print(f"\nthe same best line: {same} of {len(set(A) & set(B))} pairs; the goal turns on {turned}")
     ca, cb = L.goal_count(rows[args.a], method=args.method), L.goal_count(rows[args.b], method=args.method)
     print("goal counts (pairs where the improved adaptive line is at most the best common line), A / B: " + ", ".join(
