@@ -42,9 +42,9 @@ def trace(scene: str, muscle: str, sweep: str, windows: int, cache_dir: str) -> 
 
     def block_traced(self, fine=0):
         block(self, fine)
-        s = self.solver
-        fibre, _, speed = (a.numpy()[0] for a in s._window_residuals)
-        frames[-1].append((s.fibre_length.numpy().copy(), float(fibre), float(speed), self._modes[fine][0]))
+        rep = self.solver.settle_report()  # the window just ended (no world settles: every one is reported)
+        frames[-1].append((self.solver.fibre_length.numpy().copy(), float(rep["residual"][0]),
+                           float(rep["window_speed"][0]), self.window))
 
     st = dataclasses.replace(SW.SweepSettings(), settle_length=1e-12, settle_speed=1e-12, refine_substeps=0,
                              max_substeps=windows * SW.SweepSettings().check_interval)
