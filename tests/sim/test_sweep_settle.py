@@ -493,3 +493,56 @@ def test_the_fibre_residual_is_the_rms_or_the_largest_of_the_worlds_fibre_rates(
 def test_settle_fibres_must_be_rms_or_max():
     with pytest.raises(ParameterError, match="settle_fibres"):
         SweepSettings(settle_fibres="mean")
+
+
+def test_frame_leverage_is_each_frames_weight_in_the_smoothed_moment_arm():
+    """Measured the long way: a small change of one frame's length moves the smoothed
+    finite-difference moment arm (the study's fd_poly) by leverage x the median frame's share; the
+    two frames at each end of a uniform sweep weigh several times any other."""
+    from warpmuscle.lines import frame_leverage, moment_arm_fd, smooth_poly
+
+    a = np.deg2rad(np.arange(0.0, 91.0, 5.0))
+    L = 0.3 + 0.02 * np.sin(a) + np.random.default_rng(1).normal(0, 1e-4, len(a))
+    ma = smooth_poly(moment_arm_fd(L, a), a)
+    eps = 1e-6
+    resp = np.array([np.sqrt(np.mean((smooth_poly(moment_arm_fd(L + eps * np.eye(len(a))[k], a), a) - ma) ** 2)) / eps
+                     for k in range(len(a))])
+    lev = frame_leverage(a)
+    np.testing.assert_allclose(lev, resp / np.median(resp), rtol=1e-5)
+    assert lev[[0, 1, -2, -1]].min() > 5 and lev[2:-2].max() < 2, lev
+    np.testing.assert_allclose(frame_leverage(a[::-1]), lev[::-1], rtol=1e-9)  # a sweep run down
+
+
+def test_settle_leverage_holds_each_frame_to_its_share_of_the_length_tolerance():
+    """With ``settle_leverage`` every frame's last window is under its own fibre length tolerance
+    (tighter at the ends), where the plain rule stops the end frames above it, and the end frames
+    step longer for it; the speed tolerance is every frame's (tolerances at which this example's
+    frames stop near them)."""
+    from warpmuscle.sim.sweep import settle_scales
+
+    deg = np.arange(0.0, 41.0, 5.0)
+    tol = {"settle_length": 2e-5, "settle_speed": 0.05, "max_substeps": 3000}
+    st = SweepSettings(**tol, settle_leverage=True)
+    scale = settle_scales(np.deg2rad(deg), st)
+    assert scale[[0, 1, -2, -1]].max() < 0.4 and (scale[2:-2] == 1.0).all(), scale
+    np.testing.assert_array_equal(settle_scales(np.deg2rad(deg), SweepSettings()), 1.0)
+    model = _model()
+    r = run_sweep(model, _frames(model, deg), st, angles=np.deg2rad(deg))
+    plain = run_sweep(_model(), _frames(model, deg), SweepSettings(**tol), angles=np.deg2rad(deg))
+    assert r.settled.all() and plain.settled.all()
+    for res in (r, plain):
+        assert (res.residual[:, 0] < st.settle_length).all() and (res.peak_speed[:, 0] < st.settle_speed).all()
+    assert (r.residual[:, 0] < scale * st.settle_length).all(), (r.residual[:, 0], scale * st.settle_length)
+    ends = [0, 1, -2, -1]
+    assert not (plain.residual[ends, 0] < scale[ends] * st.settle_length).all()  # the plain rule stops them above
+    assert (r.steps[ends] >= plain.steps[ends]).all() and r.steps[ends].sum() > plain.steps[ends].sum()
+
+
+def test_settle_leverage_must_be_a_boolean():
+    from warpmuscle.config import parse_assignments
+    from warpmuscle.errors import ConfigError
+
+    with pytest.raises(ParameterError, match="settle_leverage"):
+        SweepSettings(settle_leverage="yes")
+    with pytest.raises(ConfigError, match="sweep.settle_leverage"):
+        parse_assignments(["sweep.settle_leverage=maybe"])

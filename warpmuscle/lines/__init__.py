@@ -103,7 +103,7 @@ from .inputs import Kinematics, MuscleFrames
 from .metrics import line_metrics, metrics_table, reference_moment_arms
 from .tables import best_line_grid, best_line_table, format_markdown, goal_count, goal_table
 from .moment_arms import (compute_moment_arms, moment_arm_fd, moment_arm_fixed_topology, moment_arm_virtual_work,
-                          smooth_poly)
+                          smooth_poly, frame_leverage)
 
 __all__ = [
     "best_line_table",
@@ -145,6 +145,7 @@ __all__ = [
     "compute_action_lines",
     "moment_arm_fd",
     "smooth_poly",
+    "frame_leverage",
     "moment_arm_fixed_topology",
     "moment_arm_virtual_work",
     "compute_moment_arms",

@@ -12,7 +12,7 @@ from .curves import ActionLine
 from .geometry import _apply_per_body, _unit, polyline_lengths
 from .inputs import Kinematics
 
-__all__ = ["moment_arm_fd", "smooth_poly", "moment_arm_fixed_topology", "moment_arm_virtual_work",
+__all__ = ["moment_arm_fd", "smooth_poly", "frame_leverage", "moment_arm_fixed_topology", "moment_arm_virtual_work",
            "compute_moment_arms"]
 
 
@@ -75,6 +75,24 @@ def smooth_poly(values, angles, degree: int = 4) -> np.ndarray:
             d = min(degree, int(m.sum()) - 1)
             out[:, j] = V[:, :d + 1] @ np.linalg.lstsq(V[m, :d + 1], Y[m, j], rcond=None)[0]
     return out.reshape(y.shape)
+
+
+def frame_leverage(angles, degree: int = 4) -> np.ndarray:
+    """(F,) how much each frame's length weighs in the smoothed finite-difference moment arm
+    (:func:`moment_arm_fd` then :func:`smooth_poly`, the study's ``fd_poly``), relative to the
+    median frame: the RMS over the sweep of the moment arm's change per unit change of that
+    frame's length (the map is linear, so this is exact), divided by the median of those.
+
+    On a uniform sweep the two frames at each end weigh 10-15x the median (19 frames: 9.8, 11.0,
+    then 1.5 and below; 26 frames: 14.7, 15.3, 2.3): the one-sided differences at the ends and the
+    polynomial's ends both lean on them. A length error at the last frame moves the whole curve's
+    end."""
+    a = np.asarray(angles, float)
+    if len(a) < 2:
+        return np.ones(len(a))
+    M = smooth_poly(moment_arm_fd(np.eye(len(a)), a), a, degree)  # column k: the response to frame k
+    s = np.sqrt(np.mean(M ** 2, axis=0))
+    return s / np.median(s)
 
 
 def moment_arm_fixed_topology(line: ActionLine, kin: Kinematics, h: float = 1e-4) -> np.ndarray:

@@ -40,7 +40,7 @@ from ..errors import ParameterError
 from .model import Model
 from .solvers import make_solver
 
-__all__ = ["SweepSettings", "SweepResult", "run_sweep", "run_order", "poses_array", "SweepLoop", "bound_steps", "fixed_step"]
+__all__ = ["SweepSettings", "SweepResult", "run_sweep", "run_order", "settle_scales", "poses_array", "SweepLoop", "bound_steps", "fixed_step"]
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,12 @@ class SweepSettings:
     refine_levels: int = 2
     settle_length: float = 2.0e-3  #: [m/s] fibres' length change rate over a window (2e-5 m per 10 ms; see settle_fibres)
     settle_speed: float = 0.05  #: [m/s] largest mean speed over a window of any particle no bone contact moved in it
+    #: each frame's ``settle_length`` divided by how much more its fibre lengths weigh in the
+    #: study's smoothed moment arm than the median frame's (:func:`warpmuscle.lines.frame_leverage`,
+    #: at least 1): the two frames at each end of a sweep weigh 10-15x (the one-sided differences
+    #: and the polynomial's ends), so the moment arm carries every frame's settle error about
+    #: alike. False: every frame at ``settle_length``
+    settle_leverage: bool = False
     ramp_fraction: float = 1.0  #: fraction of min_substeps over which the bones move to the new frame
     contact_interval: int = 1  #: bone contacts are resolved every this many substeps
     check_interval: int = 100  #: the settle window [substeps]: divergence and settling are tested after each
@@ -97,6 +103,8 @@ class SweepSettings:
         if not 0 <= self.warm_start_secant <= 1:
             raise ParameterError(f"warm_start_secant must be in [0, 1] (0: off, 1: the full secant step), "
                                  f"got {self.warm_start_secant}")
+        if not isinstance(self.settle_leverage, (bool, np.bool_)):
+            raise ParameterError(f"settle_leverage must be True or False, got {self.settle_leverage!r}")
         if self.direction not in ("up", "down"):
             raise ParameterError(f"direction must be 'up' or 'down', got {self.direction!r}")
         if self.settle_fibres not in ("rms", "max"):
@@ -231,7 +239,10 @@ class SweepLoop:
         #: substeps of the smallest repeating piece of a window: a whole number of contact intervals
         #: and of state-buffer swaps (so every repetition is the same launch sequence)
         self.unit = math.lcm(2, int(settings.contact_interval))
-        self._graphs = {}  #: (fine, the active set's sizes) -> captured (unit of substeps, window end)
+        self._graphs = {}  #: (fine, the active set's sizes) -> captured unit of substeps
+        self._ends = {}  #: (fine, the active set's sizes, tolerance scale) -> captured window end
+        #: the fibre length tolerance of the frame being run times this (``frame(..., tolerance_scale)``)
+        self.tolerance_scale = 1.0
         self.blocks = 0
         for _, dt in self._modes:
             solver.damping_factor(dt)  # made before any capture
@@ -239,7 +250,8 @@ class SweepLoop:
     def _tols(self, fine: int) -> tuple:
         st = self.settings
         n, dt = self._modes[fine]
-        return n * dt, st.settle_length, st.settle_speed, st.freeze_settled, st.settle_fibres == "rms"
+        return (n * dt, st.settle_length * self.tolerance_scale, st.settle_speed, st.freeze_settled,
+                st.settle_fibres == "rms")
 
     def _substeps(self, fine: int, count: int) -> None:
         """``count`` (a multiple of :attr:`unit`) substeps: bones ramped on the device, contacts
@@ -280,10 +292,13 @@ class SweepLoop:
             if key not in self._graphs:
                 with wp.ScopedCapture(device=self.model.device) as cap:
                     self._substeps(fine, self.unit)
+                self._graphs[key] = cap.graph
+            ekey = key + (self.tolerance_scale,)  # the tolerances are the end's launch arguments
+            if ekey not in self._ends:
                 with wp.ScopedCapture(device=self.model.device) as end:
                     self._end(fine)
-                self._graphs[key] = (cap.graph, end.graph)
-            unit, end = self._graphs[key]
+                self._ends[ekey] = end.graph
+            unit, end = self._graphs[key], self._ends[ekey]
             for _ in range(self._modes[fine][0] // self.unit):
                 wp.capture_launch(unit)
             wp.capture_launch(end)
@@ -291,13 +306,15 @@ class SweepLoop:
             self._block(fine)  # the first block loads the kernels; uncaptured when capture is off
         self.blocks += 1
 
-    def frame(self, prev: np.ndarray, pose: np.ndarray) -> tuple[int, bool]:
+    def frame(self, prev: np.ndarray, pose: np.ndarray, tolerance_scale: float = 1.0) -> tuple[int, bool]:
         """Move the bones from ``prev`` to ``pose`` (bones, 7) and step until every live world is
         settled or ``max_substeps`` are used; then, if some are not, the frame goes on at dt/2 for
         up to ``refine_substeps``, then at dt/4 for as many more, ... (``refine_levels`` halvings;
-        only the unsettled worlds step: the settled ones are frozen).
+        only the unsettled worlds step: the settled ones are frozen). ``tolerance_scale``: this
+        frame's fibre length tolerance is ``settle_length`` times this.
         Returns (substeps, all settled)."""
         sol, st = self.solver, self.settings
+        self.tolerance_scale = float(tolerance_scale)
         self.control.set_poses(prev, pose)
         sol.begin_frame()
         sol.begin_window(self.s0)
@@ -319,6 +336,18 @@ class SweepLoop:
                 if done:
                     return n, True
         return n, False
+
+
+def settle_scales(angles, settings: SweepSettings) -> np.ndarray:
+    """(frames,) each frame's share of ``settle_length``: 1 everywhere, or with
+    ``settings.settle_leverage`` 1 / max(1, its leverage) (:func:`warpmuscle.lines.frame_leverage`
+    of the frames' angles in the order they are run)."""
+    a = np.asarray(angles, float)
+    if not settings.settle_leverage or len(a) < 3:
+        return np.ones(len(a))
+    from ..lines.moment_arms import frame_leverage
+
+    return 1.0 / np.maximum(1.0, frame_leverage(a))
 
 
 def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = SweepSettings(), *,
@@ -359,6 +388,7 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
         raise ParameterError(f"tether targets for {len(tether)} poses, the sweep has {len(seq)}")
     if solver.tethered and tether is None:
         raise ParameterError("the model has tethers (SimParams.tether_stiffness > 0) but no tether targets were given")
+    scale = settle_scales(angles if angles is not None else np.arange(frames), settings)
     prev = seq[0]
     departure = []  # the last two sweep frames' (settled positions - predicted) [m]
     for k, pose in enumerate(seq):
@@ -370,11 +400,11 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
             solver.set_carry(carry)
         if tether is not None:
             solver.set_tether(tether[max(k - 1, 0)], tether[k])
-        n, _ = loop.frame(prev, pose)
+        f = k - n_approach
+        n, _ = loop.frame(prev, pose, scale[f] if f >= 0 else 1.0)
         s0 = loop.s0
         solver.collide(s0, loop.control)
         prev = pose
-        f = k - n_approach
         if f >= 0:
             rep = solver.settle_report()
             q_out[f] = s0.particle_q.numpy()
