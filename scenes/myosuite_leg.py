@@ -30,6 +30,33 @@ THESIS_MUSCLES = ["bflh_r", "bfsh_r", "grac_r", "psoas_r", "iliacus_r", "gem_r",
                   "quad_fem_r", "recfem_r", "sart_r"]
 
 
+def _generator_options(options: dict, ctx) -> dict:
+    """The generated surfaces' options, checked: whole numbers of vertices around and along (a
+    muscle needs at least a hexagon and 8 sections), a clearance from the bones of 0-20 mm [m], a
+    tendon radius ratio in (0, 1], hold_via_points true or false."""
+    import math
+
+    def integer(key, default, least):
+        v = options.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not float(v).is_integer() or v < least:
+            raise ctx.err(f"[builder] {key}", f"must be a whole number >= {least}, got {v!r}")
+        return int(v)
+
+    def number(key, default, ok, what):
+        v = options.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not ok(v):
+            raise ctx.err(f"[builder] {key}", f"must be {what}, got {v!r}")
+        return float(v)
+
+    hold = options.get("hold_via_points", True)
+    if not isinstance(hold, bool):
+        raise ctx.err("[builder] hold_via_points", f"must be true or false, got {hold!r}")
+    return {"n_around": integer("n_around", 24, 6), "n_along": integer("n_along", 48, 8),
+            "clearance": number("clearance", 0.001, lambda v: 0 <= v <= 0.02, "a distance in [0, 0.02] m"),
+            "tendon_radius_ratio": number("tendon_radius_ratio", 0.25, lambda v: 0 < v <= 1, "in (0, 1]"),
+            "hold_via_points": hold}
+
+
 def build(options: dict, ctx) -> dict:
     """The scene parts of the MyoSuite leg (see the module docstring); ``options`` is the scene's
     ``[builder]`` table, ``ctx`` the loader's context (``ctx.keys``, ``ctx.err``)."""
@@ -57,17 +84,16 @@ def build(options: dict, ctx) -> dict:
                                 units="m", parent=b.parent, pos=b.pos, quat=b.quat, mesh_frame="body",
                                 loader=loader if meshes else None, repair=True)
     names = options.get("muscles", [m.replace("_r", f"_{side}") for m in THESIS_MUSCLES])
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise ctx.err("[builder] muscles", f"must be a list of muscle names, got {names!r}")
+    gen_opts = _generator_options(options, ctx)
     muscles = {}
     for name in names:
         if name not in leg.muscles:
             raise ctx.err("[builder] muscles", f"unknown muscle '{name}'{suggest(name, leg.muscles)}")
         mp = leg.muscles[name]
         path = [(p.body, np.asarray(p.pos, float)) for p in mp.points]
-        gen = {"kind": "fusiform", "volume": mp.volume(SIGMA[mp.source]),
-               "n_around": int(options.get("n_around", 24)), "n_along": int(options.get("n_along", 48)),
-               "clearance": float(options.get("clearance", 0.001)),
-               "tendon_radius_ratio": float(options.get("tendon_radius_ratio", 0.25)),
-               "hold_via_points": bool(options.get("hold_via_points", True))}
+        gen = {"kind": "fusiform", "volume": mp.volume(SIGMA[mp.source]), **gen_opts}
         muscles[name] = MuscleSpec(
             name=name, origin_body=path[0][0], insertion_body=path[-1][0],
             origin={"path_end": "origin", "units": "m"}, insertion={"path_end": "insertion", "units": "m"},

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from . import lines as L
 from .errors import ConfigError, WarpMuscleError, suggest
+from .paths import not_a_file
 from .sim import SimParams
 from .sim.sweep import SweepSettings
 
@@ -125,7 +126,8 @@ _CHECKS = {
                   "must be path, kinematic, surface, full or auto[:tolerance_cm], or 'muscle=rung, ..., default'"),
     "sim.network_scaling": (lambda v: v in ("continuum", "particle"), "must be 'continuum' or 'particle'"),
     "sweep.integrator": (lambda v: v in ("semi_implicit", "xpbd"), "must be 'semi_implicit' or 'xpbd'"),
-    "sweep.dt": (_pos, "must be positive"),
+    "sweep.dt": (lambda v: v >= 1e-7, "must be positive and at least 1e-7 s (smaller steps underflow the damping "
+                 "and the settle rates)"),
     "sweep.dt_bound_fraction": (lambda v: 0 <= v < 1, "must be in [0, 1) (0: off, 0.9: each world at 90% of its explicit stability bound)"),
     "sweep.warm_start_secant": (lambda v: 0 <= v <= 1, "must be in [0, 1] (0: off, 1: the full secant step)"),
     "sweep.min_substeps": (lambda v: v >= 1, "must be >= 1"),
@@ -274,7 +276,7 @@ def flatten(d: dict, prefix: str = "") -> dict:
 def read_toml(path, what: str) -> tuple[dict, str]:
     p = Path(os.fspath(path))
     if not p.is_file():
-        raise ConfigError(f"{p}: {what} not found")
+        raise ConfigError(f"{p}: {not_a_file(p, what)}")
     try:
         raw = p.read_bytes()
     except OSError as exc:

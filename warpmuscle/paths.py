@@ -24,6 +24,11 @@ NAME_CHARS = "A-Z a-z 0-9 _ -"
 MAX_NAME_BYTES = 200
 
 
+def not_a_file(path, what: str = "file") -> str:
+    """Why ``path`` cannot be read as a file: "<what> not found", or that it is a folder."""
+    return "is a folder, not a file" if os.path.isdir(os.fspath(path)) else f"{what} not found"
+
+
 def safe_filename(name: str, max_len: int = 80) -> str:
     """``name`` as a file-name component: ``A-Za-z0-9_-`` kept, other bytes ``%XX``; longer than
     ``max_len`` characters: truncated plus ``-`` and 12 hex digits of its SHA-256."""

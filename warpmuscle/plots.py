@@ -219,8 +219,10 @@ def plot_muscle_sweep(data: dict, muscle: str, sweep: str):
         (axs[1, 1], "Thesis's adaptive line per threshold (smoothed)", thesis, "moment_arm_smoothed"),
     ]:
         f = fibres[ds] * 100
-        ax.fill_between(ang, f.min(axis=1), f.max(axis=1), color="0.85", label="fibres (range)")
-        ax.plot(ang, f.mean(axis=1), "k--", lw=1.5, label="fibres (mean)")
+        with np.errstate(invalid="ignore"), __import__("warnings").catch_warnings():
+            __import__("warnings").simplefilter("ignore", RuntimeWarning)  # all-NaN frames: nothing drawn
+            ax.fill_between(ang, np.nanmin(f, axis=1), np.nanmax(f, axis=1), color="0.85", label="fibres (range)")
+            ax.plot(ang, np.nanmean(f, axis=1), "k--", lw=1.5, label="fibres (mean)")
         adaptive = names is improved or names is thesis
         cmap = viridis if adaptive else __import__("matplotlib").colormaps["tab10"]
         for k, n in enumerate(names):
@@ -233,9 +235,9 @@ def plot_muscle_sweep(data: dict, muscle: str, sweep: str):
         ax.legend(fontsize=6, ncol=2)
     # the thesis's line can run off by metres: the improved panel keeps the fibres' scale
     f = fibres["moment_arm_smoothed"] * 100
-    span = max(float(np.ptp(f)), 1.0)
-    lo, hi = float(f.min()) - span, float(f.max()) + span
-    axs[1, 0].set_ylim(lo, hi)
+    if np.isfinite(f).any():  # (a diverged world's fibres are NaN: its panels stay empty)
+        span = max(float(np.nanmax(f) - np.nanmin(f)), 1.0)
+        axs[1, 0].set_ylim(float(np.nanmin(f)) - span, float(np.nanmax(f)) + span)
     for ax, names, title in [(axs[0, 2], improved, "Via points of the improved adaptive line"),
                              (axs[1, 2], thesis, "Via points of the thesis's adaptive line")]:
         for k, n in enumerate(names):

@@ -84,6 +84,14 @@ def _read_run(path, method):
         for ds in ("moment_arm_smoothed", "moment_arm_fixed_topology"):
             if ds not in d["fibres"]:
                 raise WarpMuscleError(f"{path}: damaged or incomplete run file (muscles/{m}/{sw}/fibres/{ds} missing)")
+        F = len(np.atleast_1d(d["angle"]))
+        arrays = [(f"fibres/{k}", v) for k, v in d["fibres"].items()]
+        arrays += [(f"lines/{n}/{k}", v) for n, g in d["lines"].items() for k, v in g.items()]
+        for name, v in arrays:
+            if np.ndim(v) == 0 or len(v) != F:
+                raise WarpMuscleError(f"{path}: damaged or incomplete run file (muscles/{m}/{sw}/{name} has "
+                                      f"{'no frame axis' if np.ndim(v) == 0 else f'{len(v)} frames'}, its angle "
+                                      f"{F}); rerun `warpmuscle run` to write it again")
     return rows, per, meta, status, geometry
 
 
@@ -103,6 +111,9 @@ def write_report(path: str, out: str, method: str = "fd_poly", frame: int | None
     if os.path.isfile(path) and is_grid_file(path):
         return write_sweep_report(path, out, method=method)
     rows, per, meta, status, geometry = _read_run(path, method)
+    if frame is not None and not geometry:
+        raise WarpMuscleError(f"--frame {frame}: {path} holds no frame geometry; run it with "
+                              "`warpmuscle run --store-geometry` to draw a frame")
     created = not os.path.isdir(out)
     try:
         os.makedirs(out, exist_ok=True)

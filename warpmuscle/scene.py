@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import WarpMuscleError, suggest
+from .paths import not_a_file
 from .kinematics import Body, Joint, Pose, Skeleton
 from .preprocess.mesh import UNITS, Mesh, clean_mesh, load_mesh
 from .preprocess.pipeline import PreprocessParams
@@ -766,8 +767,9 @@ def load_scene(name_or_path, overrides: dict | None = None, mesh_cache=None) -> 
         clear = None
         if "clear_bones" in mt:
             clear = float(ctx.vec(mt["clear_bones"], 1, where + ".clear_bones", UNITS[munits])[0])
-            if clear < 0:
-                raise ctx.err(where + ".clear_bones", "must be a length >= 0")
+            if not 0 <= clear <= 0.01:
+                raise ctx.err(where + ".clear_bones", f"must be a length in [0, 10] mm (the overlap of a "
+                              f"segmentation seam, pushed out at rest), got {clear * 1e3:g} mm")
         muscles[mname] = MuscleSpec(
             name=mname, origin_body=ob, insertion_body=ib, origin=osel, insertion=isel, params=params,
             network_reference=_reference(mt, ctx, where) or _written_counts(written, mname, PreprocessParams(), params),
@@ -833,7 +835,7 @@ def _read(name_or_path):
     p = Path(os.fspath(name_or_path))
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
-            raise SceneError(f"{p}: scene file not found")
+            raise SceneError(f"{p}: {not_a_file(p, 'scene file')}")
         return _text(p), p.resolve()
     cand = scene_dir() / f"{name_or_path}.toml"
     if not cand.is_file():
@@ -918,7 +920,7 @@ def _mesh_path(spec: str, base: Path, ctx: _Ctx, where: str, scene: str) -> str:
         if not p.is_absolute():
             p = base / p
     if not p.is_file():
-        raise ctx.err(where, f"mesh file {p} not found")
+        raise ctx.err(where, f"mesh file {p}: is a folder, not a file" if p.is_dir() else f"mesh file {p} not found")
     return str(p)
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from ..errors import OutputError
 from ..paths import check_output_path, describe_write_error, is_disk_full
 
-__all__ = ["check_output_path", "FORMAT_VERSION", "root_attributes", "write_array", "atomic_h5", "package_versions",
+__all__ = ["check_output_path", "FORMAT_VERSION", "newer_format", "root_attributes", "write_array", "atomic_h5", "package_versions",
            "git_revision", "code_version", "file_format", "text"]
 
 #: version of every file kind's layout; 2: group ``fibres`` (was ``fibers``), British line names
@@ -37,6 +37,16 @@ def text(v) -> str:
 def file_format(h5) -> str:
     """The ``format`` root attribute of an open file (``""`` when absent)."""
     return text(h5.attrs.get("format", ""))
+
+
+def newer_format(h5) -> str | None:
+    """The file's ``format_version`` when it is newer than this code reads (``None`` otherwise, or
+    when it has none or not a number: older files are read as they are)."""
+    v = text(h5.attrs.get("format_version", ""))
+    try:
+        return v if int(v) > int(FORMAT_VERSION) else None
+    except ValueError:
+        return None
 
 
 def package_versions() -> dict:

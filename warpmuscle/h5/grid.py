@@ -13,7 +13,8 @@ import os
 import numpy as np
 
 from ..errors import FileKindError, GridError
-from .common import atomic_h5, file_format, root_attributes, text
+from ..paths import not_a_file
+from .common import FORMAT_VERSION, atomic_h5, file_format, newer_format, root_attributes, text
 from .run import read_moment_arms
 from .schema import FORMATS, put
 
@@ -180,7 +181,7 @@ def open_grid(sweep_file):
 
     if isinstance(sweep_file, (str, os.PathLike)):
         if not os.path.isfile(sweep_file):
-            raise GridError(f"{sweep_file}: file not found")
+            raise GridError(f"{sweep_file}: {not_a_file(sweep_file)}")
         try:
             h5 = h5py.File(sweep_file, "r")
         except OSError as exc:
@@ -188,6 +189,10 @@ def open_grid(sweep_file):
         if not is_grid_file(h5):
             h5.close()
             raise FileKindError(f"{sweep_file}: not a warpmuscle sweep file")
+        if (v := newer_format(h5)) is not None:
+            h5.close()
+            raise FileKindError(f"{sweep_file}: written by a newer warpmuscle (format version {v}; this one reads "
+                                f"up to {FORMAT_VERSION}): update warpmuscle to read it")
         return h5, True
     return sweep_file, False
 

@@ -11,7 +11,8 @@ import numpy as np
 
 from .. import lines as L
 from ..errors import FileKindError, WarpMuscleError
-from .common import atomic_h5, file_format, root_attributes, text
+from ..paths import not_a_file
+from .common import FORMAT_VERSION, atomic_h5, file_format, newer_format, root_attributes, text
 from .schema import FORMATS, METHOD_DATASETS, put
 
 __all__ = ["METRIC_COLUMNS", "write_run", "read_run_key", "write_run_group", "read_geometry", "open_run", "read_metrics", "muscle_sweeps",
@@ -193,7 +194,7 @@ def open_run(path):
 
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise WarpMuscleError(f"{path}: file not found")
+        raise WarpMuscleError(f"{path}: {not_a_file(path)}")
     try:
         h5 = h5py.File(path, "r")
     except OSError as exc:
@@ -202,6 +203,9 @@ def open_run(path):
         fmt = file_format(h5)
         if fmt != FORMATS[KIND]:
             raise FileKindError(f"{path}: not a warpmuscle run file (format {fmt!r})")
+        if (v := newer_format(h5)) is not None:
+            raise FileKindError(f"{path}: written by a newer warpmuscle (format version {v}; this one reads up to "
+                                f"{FORMAT_VERSION}): update warpmuscle to read it")
         yield h5
 
 

@@ -14,7 +14,7 @@ import os
 import numpy as np
 
 from ..errors import CacheError
-from ..paths import safe_filename
+from ..paths import not_a_file, safe_filename
 from ..h5.preprocess import CACHE_FORMAT, read_preprocess, write_preprocess
 from .field import HarmonicField
 from .mesh import IntakeReport, Mesh
@@ -62,11 +62,20 @@ def store(cache_dir, res) -> str:
 def save(res, path) -> None:
     """Write a :class:`~warpmuscle.preprocess.types.MuscleFibres` to ``path`` (atomically; layout in
     :mod:`warpmuscle.h5.preprocess`)."""
+    if not isinstance(res, MuscleFibres):
+        raise CacheError(f"save_preprocessed: expected the MuscleFibres that preprocess() returns, got "
+                         f"{type(res).__name__}")
+    if not isinstance(path, (str, os.PathLike)):
+        raise CacheError(f"save_preprocessed: path must be a path (str or os.PathLike), got {type(path).__name__}")
     write_preprocess(res, path)
 
 
 def load(path) -> MuscleFibres:
     """Read a file written by :func:`save` back into a ``MuscleFibres``."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise CacheError(f"load_preprocessed: path must be a path (str or os.PathLike), got {type(path).__name__}")
+    if not os.path.isfile(path):
+        raise CacheError(f"{os.fspath(path)}: {not_a_file(path, 'preprocessing file')}")
     rec = read_preprocess(path)
     try:
         return _from_record(rec)

@@ -10,6 +10,7 @@ non-manifold edges. Everything it did is recorded in :class:`IntakeReport`.
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 from dataclasses import asdict, dataclass, field
 
@@ -18,6 +19,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from ..errors import MeshError
+from ..paths import not_a_file
 
 __all__ = ["Mesh", "IntakeReport", "load_mesh", "clean_mesh", "UNITS", "edge_topology"]
 
@@ -29,6 +31,7 @@ MAX_COORDINATE_M = 100.0
 UNITS = {"m": 1.0, "mm": 1.0e-3}
 
 _FORMATS = (".obj", ".stl", ".ply", ".off")
+_TEXT_FORMATS = (".obj", ".off")  #: read as text (UTF-8, else Latin-1)
 
 
 @dataclass
@@ -149,20 +152,42 @@ def _read(path: str):
     import trimesh
 
     ext = os.path.splitext(path)[1].lower()
+    if os.path.isdir(path):
+        raise MeshError(f"{path}: {not_a_file(path, 'mesh file')}")
     if ext not in _FORMATS:
         raise MeshError(f"{path}: unsupported mesh format '{ext}' (use one of {', '.join(_FORMATS)})")
     if not os.path.isfile(path):
-        raise MeshError(f"{path}: mesh file not found")
+        raise MeshError(f"{path}: {not_a_file(path, 'mesh file')}")
     if ext == ".stl":
         return _read_stl(path)
+    kind = ext[1:].upper()
     try:
-        loaded = trimesh.load(path, process=False, force="mesh")
+        with open(path, "rb") as fh:
+            data = fh.read()
+        if ext in _TEXT_FORMATS:
+            # text formats: UTF-8, else Latin-1 (every byte is a character: an exporter's accented
+            # comment must not stop the read); a NUL byte means it is not text at all
+            if b"\0" in data:
+                raise MeshError(f"{path}: not a text {kind} file (it holds NUL bytes; a binary file renamed?)")
+            try:
+                data.decode("utf-8")
+            except UnicodeDecodeError:
+                data = data.decode("latin-1").encode("utf-8")
+        loaded = trimesh.load(io.BytesIO(data), file_type=ext[1:], process=False, force="mesh")
+    except MeshError:
+        raise
+    except IndexError as exc:
+        raise MeshError(f"{path}: not a valid {kind} file: a face refers to a vertex the file does not have "
+                        f"({exc})") from None
     except Exception as exc:  # trimesh raises many types for malformed files
-        raise MeshError(f"{path}: cannot read mesh: {type(exc).__name__}: {exc}") from None
+        raise MeshError(f"{path}: not a valid {kind} file ({type(exc).__name__}: {exc})") from None
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
     if len(faces) == 0 or len(vertices) == 0:
         raise MeshError(f"{path}: the file holds no triangles")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise MeshError(f"{path}: not a valid {kind} file: a face refers to vertex {int(faces.max()) + 1} "
+                        f"(1-based) but the file has {len(vertices)} vertices")
     return vertices, faces
 
 
@@ -220,6 +245,8 @@ def load_mesh(path, *, units: str, keep_largest: bool = False, require_closed: b
     require_closed : bool
         Refuse open boundaries and non-manifold edges (muscles need a closed surface; bones need not).
     """
+    if not isinstance(path, (str, os.PathLike)):
+        raise MeshError(f"load_mesh: path must be a path (str or os.PathLike), got {type(path).__name__}")
     path = os.fspath(path)
     vertices, faces = _read(path)
     label = name or os.path.splitext(os.path.basename(path))[0]

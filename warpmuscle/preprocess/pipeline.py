@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
 
-from ..errors import AttachmentError
+from ..errors import AttachmentError, ParameterError
 from . import cache
 from .attachments import attachment_areas
 from .contours import Slice, extract_contours, slice_values
@@ -25,6 +26,7 @@ def preprocess(mesh: Mesh, origin: dict, insertion: dict, params: PreprocessPara
                *, cache_dir=None) -> MuscleFibres:
     """Preprocess a muscle whose attachment areas are given as selections (see
     :mod:`warpmuscle.preprocess.attachments`); with ``cache_dir``, reuse a matching cache file."""
+    _check_inputs("preprocess", mesh, params, cache_dir)
     (params or PreprocessParams()).check_memory(mesh.name)
     t0 = time.perf_counter()
     o, i = attachment_areas(mesh, origin, insertion)
@@ -37,10 +39,11 @@ def preprocess(mesh: Mesh, origin: dict, insertion: dict, params: PreprocessPara
 def preprocess_ids(mesh: Mesh, origin: np.ndarray, insertion: np.ndarray,
                    params: PreprocessParams | None = None, *, cache_dir=None) -> MuscleFibres:
     """Preprocess a muscle whose origin and insertion vertex ids are known."""
+    _check_inputs("preprocess_ids", mesh, params, cache_dir)
     params = params or PreprocessParams()
     params.check_memory(mesh.name)
-    origin = np.unique(np.asarray(origin, np.int64))
-    insertion = np.unique(np.asarray(insertion, np.int64))
+    origin = _vertex_ids(mesh, origin, "origin")
+    insertion = _vertex_ids(mesh, insertion, "insertion")
     _check_attachments_apart(mesh, origin, insertion)
     key = cache.cache_key(mesh, origin, insertion, params)
     if cache_dir is not None:
@@ -85,6 +88,37 @@ def preprocess_ids(mesh: Mesh, origin: np.ndarray, insertion: np.ndarray,
 
 #: origin and insertion areas closer than this fraction of the muscle's size are refused
 MIN_ATTACHMENT_SEPARATION = 0.1
+
+
+def _check_inputs(fn: str, mesh, params, cache_dir=None) -> None:
+    if not isinstance(mesh, Mesh):
+        hint = (" (a path: load it first with warpmuscle.load_mesh(path, units=...))"
+                if isinstance(mesh, (str, os.PathLike)) else "")
+        raise ParameterError(f"{fn}: mesh must be a warpmuscle Mesh, got {type(mesh).__name__}{hint}")
+    if params is not None and not isinstance(params, PreprocessParams):
+        hint = " (a dict: PreprocessParams.from_dict(d))" if isinstance(params, dict) else ""
+        raise ParameterError(f"{fn}: params must be a PreprocessParams, got {type(params).__name__}{hint}")
+    if cache_dir is not None:
+        from ..paths import check_cache_dir
+
+        if not isinstance(cache_dir, (str, os.PathLike)):
+            raise ParameterError(f"{fn}: cache_dir must be a folder path, got {type(cache_dir).__name__}")
+        check_cache_dir(cache_dir)
+
+
+def _vertex_ids(mesh: Mesh, ids, what: str) -> np.ndarray:
+    """Unique vertex ids of ``mesh``, refused with the mesh's name when not whole numbers in range
+    (a negative id would index from the end)."""
+    a = np.asarray(ids)
+    if a.dtype == object or not (np.issubdtype(a.dtype, np.integer) or (np.issubdtype(a.dtype, np.floating)
+                                                                      and np.all(np.mod(a, 1) == 0))):
+        raise AttachmentError(f"{mesh.name}: {what} vertex ids must be whole numbers, got {ids!r:.80}")
+    a = np.unique(a.astype(np.int64).ravel())
+    n = len(mesh.vertices)
+    if len(a) and (a[0] < 0 or a[-1] >= n):
+        bad = int(a[0] if a[0] < 0 else a[-1])
+        raise AttachmentError(f"{mesh.name}: {what} vertex id {bad} is outside the mesh's 0..{n - 1}")
+    return a
 
 
 def _check_attachments_apart(mesh: Mesh, origin, insertion) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -40,10 +41,25 @@ class PreprocessParams:
     mesh_connections: int = 3  #: mesh vertices tied to each outermost node
 
     def __post_init__(self):
+        import numbers
+
+        for f in dataclasses.fields(self):  # the types first: int("a") or int(None) says nothing useful
+            v, typ = getattr(self, f.name), type(f.default)
+            ok = (isinstance(v, bool) if typ is bool else isinstance(v, str) if typ is str
+                  else isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v))
+            if not ok:
+                kind = {"int": "an integer", "float": "a finite number", "bool": "True or False",
+                        "str": "a string"}[typ.__name__]
+                raise ParameterError(f"PreprocessParams: {f.name} must be {kind}, got {v!r}")
         if int(self.n_fibres) != self.n_fibres or self.n_fibres < 1:
             raise ParameterError(f"n_fibres must be a positive integer, got {self.n_fibres!r}")
         if int(self.n_slices) != self.n_slices or self.n_slices < 2:
             raise ParameterError(f"n_slices must be an integer >= 2, got {self.n_slices!r}")
+        from .templates import TEMPLATES
+
+        if self.template not in TEMPLATES:
+            raise ParameterError(f"unknown fibre template {self.template!r}{suggest(self.template, TEMPLATES)}; "
+                                 f"known: {', '.join(TEMPLATES)}")
         if self.weights not in ("clamped_cotan", "cotan", "uniform"):
             raise ParameterError(f"weights must be clamped_cotan, cotan or uniform, got {self.weights!r}")
         if int(self.mesh_connections) != self.mesh_connections or self.mesh_connections < 1:

@@ -93,8 +93,8 @@ class SweepSettings:
     bone_cache: str | None = ".warpmuscle_cache/bones"  #: where the bones' SDFs are cached (None: not on disk)
 
     def __post_init__(self):
-        if not self.dt > 0:
-            raise ParameterError(f"dt must be positive, got {self.dt}")
+        if not self.dt >= 1e-7:
+            raise ParameterError(f"dt must be positive and at least 1e-7 s, got {self.dt}")
         if not 0 <= self.dt_bound_fraction < 1:
             raise ParameterError(f"dt_bound_fraction must be in [0, 1) (0: off; e.g. 0.9 steps each world at "
                                  f"90% of its explicit stability bound), got {self.dt_bound_fraction}")
