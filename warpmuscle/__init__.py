@@ -21,10 +21,26 @@ from .preprocess import (
     save_preprocessed,
 )
 
+def _check_path(value, what: str, fn: str, optional: bool = False) -> None:
+    """A file or folder argument of the Python API must be text or a path (not None, a number...)."""
+    import os
+
+    if value is None and optional:
+        return
+    if not isinstance(value, (str, os.PathLike)):
+        from .errors import ParameterError
+
+        raise ParameterError(f"{fn}: {what} must be a path (str or os.PathLike), got {type(value).__name__}")
+
+
 def load_scene(name_or_path, overrides=None):
     """Load a bundled scene by name (``"lower_limb"``) or a scene TOML by path (see :mod:`warpmuscle.scene`)."""
+    from .errors import ParameterError
     from .scene import load_scene as _load
 
+    _check_path(name_or_path, "the scene (a bundled name or a .toml path)", "load_scene")
+    if overrides is not None and not isinstance(overrides, dict):
+        raise ParameterError(f"load_scene: overrides must be a dict of scene TOML keys, got {type(overrides).__name__}")
     return _load(name_or_path, overrides)
 
 
@@ -41,10 +57,37 @@ def run(scene="lower_limb", output=None, config=None, *, quiet=True, fresh=False
     """
     import dataclasses
 
-    from .config import StudyConfig
+    from .config import StudyConfig, _field_table, check_device, normalize_param
+    from .errors import ConfigError, ParameterError, suggest
+    from .scene import Scene
+    from .sim import SimParams
+    from .sim.sweep import SweepSettings
     from .study import run_study, run_to_file
 
-    cfg = dataclasses.replace(config or StudyConfig(), **config_changes)
+    if not isinstance(scene, Scene):
+        _check_path(scene, "scene (a bundled name, a .toml path or a loaded Scene)", "warpmuscle.run")
+    _check_path(output, "output", "warpmuscle.run", optional=True)
+    if config is not None and not isinstance(config, StudyConfig):
+        raise ParameterError(f"warpmuscle.run: config must be a StudyConfig, got {type(config).__name__}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ParameterError(f"warpmuscle.run: workers must be an integer >= 1, got {workers!r}")
+    # keyword changes are checked as `warpmuscle run --set study.KEY=...` checks them
+    table, changes = _field_table(), {}
+    for k, v in config_changes.items():
+        if k in ("sim", "sweep"):
+            want = SimParams if k == "sim" else SweepSettings
+            if not isinstance(v, want):
+                raise ParameterError(f"warpmuscle.run: {k} must be a {want.__name__}, got {type(v).__name__}")
+            changes[k] = v
+        elif f"study.{k}" in table and k != "scene":
+            changes[k] = normalize_param(f"study.{k}", v, "warpmuscle.run")
+        else:
+            fields = [f.name for f in dataclasses.fields(StudyConfig)]
+            raise ConfigError(f"warpmuscle.run: unknown keyword '{k}'{suggest(k, fields)} (StudyConfig fields: "
+                              f"{', '.join(fields)}; sim and sweep parameters go in sim=SimParams(...), "
+                              "sweep=SweepSettings(...))")
+    cfg = dataclasses.replace(config or StudyConfig(), **changes)
+    check_device(cfg.device, "warpmuscle.run")
     if output is None:
         return run_study(scene, cfg, progress=not quiet)
     return run_to_file(scene, cfg, output, fresh=fresh, progress=not quiet, workers=workers)
@@ -53,7 +96,14 @@ def run(scene="lower_limb", output=None, config=None, *, quiet=True, fresh=False
 def sweep(spec_or_path, output, workers: int = 1, scheduler=None, quiet: bool = True, *, overrides=None,
           fresh: bool = False, command=None):
     """Run a parameter sweep into ``output``; see :func:`warpmuscle.grid.sweep` (docs/sweeps.md)."""
+    from .errors import ParameterError
     from .grid import sweep as _sweep
+
+    if not isinstance(spec_or_path, dict):
+        _check_path(spec_or_path, "the sweep (a sweep TOML path or a dict of its tables)", "warpmuscle.sweep")
+    _check_path(output, "output", "warpmuscle.sweep")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ParameterError(f"warpmuscle.sweep: workers must be an integer >= 1, got {workers!r}")
 
     return _sweep(spec_or_path, output, workers, scheduler, quiet, overrides=overrides, fresh=fresh, command=command)
 

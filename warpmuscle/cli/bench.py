@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import time
 
+from ..errors import WarpMuscleError
 from ..paths import check_output_folder
 from ..plots import save_figure
 from ..report import write_text_file
@@ -39,7 +40,15 @@ def _accuracy(args, log):
     from ..bench import accuracy as A
 
     scenes = _scene_args(args)
-    factors = args.factors.split(",") if args.factors else None
+    factors = [f.strip() for f in args.factors.split(",") if f.strip()] if args.factors is not None else None
+    if factors is not None:
+        from ..errors import suggest
+
+        bad = [f for f in factors if f not in A.FACTORS]
+        if bad or not factors:
+            raise WarpMuscleError(f"--factors {args.factors!r}: " + (
+                f"unknown factor '{bad[0]}'{suggest(bad[0], list(A.FACTORS))}" if bad else "is empty")
+                + f"; factors: {', '.join(A.FACTORS)}")
     res = A.run(quick=args.quick, scenes=scenes, step_deg=args.step_deg, output=args.output,
                 cache_dir=args.cache_dir, factors=factors, max_minutes=args.max_minutes, log=log)
     print(A.format_table(res))
@@ -135,13 +144,21 @@ def add_parser(sub) -> None:
                     help="accuracy: start no new cell after this many minutes (done cells are kept in "
                          "<output>/accuracy_cells.json; the same command goes on from there)")
     bp.add_argument("--factors", default=None,
-                    help="accuracy: comma-separated subset of dt,settle,n_fibres,n_slices,mesh,stiffness,contact,model")
+                    help="accuracy: comma-separated subset of dt,settle,n_fibres,n_slices,mesh,stiffness,contact,model,direction")
     bp.set_defaults(func=handle)
 
 
 def handle(args) -> int:
     from ..bench import machine_info, save_json
 
+    from ..config import check_device, normalize_param
+
+    args.device = normalize_param("study.device", args.device, "--device")
+    check_device(args.device, "--device")
+    if getattr(args, "max_minutes", None) is not None and not args.max_minutes > 0:
+        raise WarpMuscleError(f"--max-minutes {args.max_minutes}: must be positive")
+    if getattr(args, "step_deg", None) is not None and not args.step_deg > 0:
+        raise WarpMuscleError(f"--step-deg {args.step_deg}: must be positive (degrees between frames)")
     check_output_folder(args.output)
     os.makedirs(args.output, exist_ok=True)
     kinds = list(BENCHMARKS) if args.what == "all" else [args.what]

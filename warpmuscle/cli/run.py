@@ -61,15 +61,19 @@ def run_params(args) -> dict:
     if getattr(args, "config", None):
         params.update(load_config_file(args.config))
     flags = {}
-    if args.thresholds:
+    for flag in ("thresholds", "muscles", "sweeps", "scene", "cache_dir", "device"):
+        # an empty value (e.g. an unset shell variable) is refused: leaving it out means "all"
+        if getattr(args, flag, None) is not None and not str(getattr(args, flag)).strip(" ,"):
+            raise WarpMuscleError(f"--{flag.replace('_', '-')} is empty (leave the flag out for the default)")
+    if getattr(args, "thresholds", None) is not None:
         try:
-            flags["study.thresholds_deg"] = [float(t) for t in args.thresholds.split(",")]
+            flags["study.thresholds_deg"] = [float(t) for t in args.thresholds.split(",") if t.strip()]
         except ValueError:
             raise WarpMuscleError(f"--thresholds must be numbers, got {args.thresholds!r}") from None
     for flag, key in (("scene", "study.scene"), ("muscles", "study.muscles"), ("sweeps", "study.sweeps"),
                       ("integrator", "sweep.integrator"), ("dt", "sweep.dt"), ("device", "study.device"),
                       ("cache_dir", "study.cache_dir")):
-        if getattr(args, flag, None):
+        if getattr(args, flag, None) is not None:  # (--dt 0 is checked, not dropped)
             flags[key] = getattr(args, flag)
     if getattr(args, "seed", None) is not None:
         flags["study.seed"] = args.seed

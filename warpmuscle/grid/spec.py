@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import json
 import os
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ SPEC_TABLES = NAMESPACES + ("grid", "cells", "options")
 #: the line of /cells summary_rms_cm (British spelling once warpmuscle.lines has it)
 _SUMMARY_LINE = "fibre_centroid"
 OPTION_DEFAULTS = {"pack": True, "max_batch": 8, "summary_line": _SUMMARY_LINE, "summary_method": "fd_poly",
-                   "name": ""}
+                   "name": "", "max_cells": 10000}
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,8 @@ def load_spec(spec, overrides=None) -> SweepSpec:
     else:
         data, text = read_toml(spec, "sweep file")
         src, base_dir = str(spec), str(Path(os.fspath(spec)).resolve().parent)
+    if not isinstance(data, dict):
+        raise GridError(f"{src}: a sweep is a table of tables, got {type(data).__name__}")
     for k in data:
         if k not in SPEC_TABLES:
             raise GridError(f"{src}: unknown table '{k}'{suggest(k, SPEC_TABLES)}; tables: {', '.join(SPEC_TABLES)}")
@@ -98,6 +101,9 @@ def load_spec(spec, overrides=None) -> SweepSpec:
     if overrides:
         for k, v in overrides.items():
             base[k] = normalize_param(k, v, "--set")
+    for table in ("grid", "options"):
+        if not isinstance(data.get(table, {}), dict):
+            raise GridError(f"{src}: '{table}' must be a table ([{table}] with keys), got {data[table]!r:.60}")
     grid = {}
     for k, vals in flatten(data.get("grid", {})).items():
         where = f"{src} [grid]"
@@ -120,6 +126,15 @@ def load_spec(spec, overrides=None) -> SweepSpec:
             raise GridError(f"{src} [options]: unknown option '{k}'{suggest(k, OPTION_DEFAULTS)}")
         options[k] = v
     _check_options(options, src)
+    if not grid and not cases:
+        raise GridError(f"{src}: nothing to sweep: no [grid] entry and no [[cells]] (one run of the base "
+                        "parameters is `warpmuscle run`)")
+    count = math.prod(len(v) for v in grid.values()) * max(1, len(cases))
+    if count > options["max_cells"]:
+        raise GridError(f"{src}: {count} cells ({' x '.join(str(len(v)) for v in grid.values()) or '1'}"
+                        f"{f' x {len(cases)} [[cells]]' if cases else ''}) is more than [options] max_cells = "
+                        f"{options['max_cells']} (at seconds to minutes per cell, days of work); raise max_cells "
+                        "in [options] if that is meant")
     cells, seen = [], {}
     points = [dict(zip(grid, combo)) for combo in itertools.product(*grid.values())] if grid else [{}]
     for point in points:
@@ -143,6 +158,8 @@ def _check_options(o, src):
         raise GridError(f"{where}: pack = {o['pack']!r}: must be true or false")
     if isinstance(o["max_batch"], bool) or not isinstance(o["max_batch"], int) or o["max_batch"] < 1:
         raise GridError(f"{where}: max_batch = {o['max_batch']!r}: must be an integer >= 1")
+    if isinstance(o["max_cells"], bool) or not isinstance(o["max_cells"], int) or o["max_cells"] < 1:
+        raise GridError(f"{where}: max_cells = {o['max_cells']!r}: must be an integer >= 1")
     if o["summary_method"] not in L.MOMENT_ARM_METHODS:
         raise GridError(f"{where}: summary_method = {o['summary_method']!r}: must be one of "
                          f"{', '.join(L.MOMENT_ARM_METHODS)}{suggest(str(o['summary_method']), L.MOMENT_ARM_METHODS)}")
