@@ -364,3 +364,120 @@ def test_a_dropped_mesh_component_is_said_in_the_run_output(tmp_path, capsys):
                "-o", str(tmp_path / "r.h5"), "-q", "--set", "sweep.max_substeps=400"])
     out = capsys.readouterr().out
     assert rc in (0, 1) and "note: m: its mesh had 2 connected components" in out, out
+
+
+# ------------------------------------------------------------------------------------------ hostile use (15th session)
+
+@pytest.mark.parametrize("args, needles", [
+    (["run", "--dt", "0"], ["--dt", "must be positive"]),  # was dropped silently (the default used)
+    (["run", "--muscles", ""], ["--muscles is empty"]),  # was "every muscle"
+    (["run", "--thresholds", ","], ["--thresholds is empty"]),
+    (["bench", "throughput", "--quick", "--device", "tpu"], ["study.device = 'tpu'"]),
+    (["bench", "accuracy", "--quick", "--factors", "nope"], ["unknown factor 'nope'", "direction"]),
+    (["bench", "accuracy", "--quick", "--max-minutes", "-1"], ["--max-minutes", "must be positive"]),
+    (["run", "--set", "scene.builder.n_around=2"], ["[builder] n_around", "whole number >= 6"]),
+    (["run", "--set", "scene.builder.clearance=-1"], ["[builder] clearance"]),
+    (["run", "--scene", "adir"], ["adir: is a folder, not a file"]),
+    (["report", "adir"], ["adir: is a folder, not a file"]),
+])
+def test_hostile_arguments_are_one_line(args, needles, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "adir").mkdir()
+    assert main([*args, *(["-o", str(tmp_path / "out")] if args[0] == "bench" else
+                          ["-o", "x.h5"] if args[0] == "run" else [])]) == 2
+    _one_error(capsys, *needles)
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_a_text_mesh_in_latin1_loads_and_a_binary_or_broken_one_says_what_is_wrong(tmp_path):
+    from warpmuscle import load_mesh
+
+    v, f = capsule(length=100.0, radius=10.0, n_around=16, n_along=20)
+    text = "".join(f"v {a} {b} {c}\n" for a, b, c in v) + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in f)
+    good = tmp_path / "accents.obj"
+    good.write_bytes("# modèle exporté\n".encode("latin-1") + text.encode())
+    m = load_mesh(good, units="mm")
+    assert len(m.faces) == len(f)
+    binary = tmp_path / "binary.obj"
+    binary.write_bytes(bytes(range(256)) * 8)
+    with pytest.raises(MeshError, match="binary.obj: not a text OBJ file"):
+        load_mesh(binary, units="mm")
+    broken = tmp_path / "broken.obj"
+    broken.write_text(text + "f 1 2 99999\n")
+    with pytest.raises(MeshError, match="broken.obj: not a valid OBJ file: a face refers to"):
+        load_mesh(broken, units="mm")
+    with pytest.raises(MeshError, match="is a folder, not a file"):
+        load_mesh(tmp_path, units="mm")
+
+
+def test_sweep_files_with_nothing_to_sweep_or_days_of_cells_are_refused(tmp_path, capsys):
+    empty = tmp_path / "empty.toml"
+    empty.write_text("")
+    assert main(["sweep", str(empty), "-o", str(tmp_path / "e.h5")]) == 2
+    _one_error(capsys, "nothing to sweep")
+    huge = tmp_path / "huge.toml"
+    huge.write_text('[grid]\n"sim.stiffness_frequency" = [' + ", ".join(str(1000 + k) for k in range(201)) + "]\n"
+                    '"sim.global_damping" = [' + ", ".join(str(100 + k) for k in range(60)) + "]\n")
+    assert main(["sweep", str(huge), "-o", str(tmp_path / "h.h5")]) == 2
+    _one_error(capsys, "12060 cells (201 x 60)", "max_cells = 10000")
+    assert not (tmp_path / "e.h5").exists() and not (tmp_path / "h.h5").exists()
+
+
+def test_report_draws_nan_fibres_and_refuses_arrays_of_the_wrong_length(tmp_path, capsys, cache):
+    run = tmp_path / "r.h5"
+    assert main(["run", *SMALL, "--cache-dir", cache, "-o", str(run), "-q"]) == 0
+    nan = tmp_path / "nan.h5"
+    nan.write_bytes(run.read_bytes())
+    with h5py.File(nan, "a") as h5:
+        d = h5["muscles/gem_r/hip_flexion/fibres/moment_arm_smoothed"]
+        d[...] = np.nan
+    capsys.readouterr()
+    assert main(["report", str(nan), "-o", str(tmp_path / "rep_nan")]) == 0  # (was a matplotlib traceback)
+    assert (tmp_path / "rep_nan" / "gem_r_hip_flexion.png").exists()
+    short = tmp_path / "short.h5"
+    short.write_bytes(run.read_bytes())
+    with h5py.File(short, "a") as h5:
+        a = h5["muscles/gem_r/hip_flexion/angle"][()]
+        del h5["muscles/gem_r/hip_flexion/angle"]
+        h5["muscles/gem_r/hip_flexion/angle"] = a[:3]
+    assert main(["report", str(short), "-o", str(tmp_path / "rep_short")]) == 2
+    _one_error(capsys, "damaged or incomplete run file", "its angle 3")
+    assert main(["report", str(run), "-o", str(tmp_path / "rep_frame"), "--frame", "2"]) == 2  # (was ignored)
+    _one_error(capsys, "--frame 2", "--store-geometry")
+    newer = tmp_path / "newer.h5"
+    newer.write_bytes(run.read_bytes())
+    with h5py.File(newer, "a") as h5:
+        h5.attrs["format_version"] = "99"
+    assert main(["report", str(newer), "-o", str(tmp_path / "rep_newer")]) == 2
+    _one_error(capsys, "newer warpmuscle", "format version 99")
+
+
+def test_the_python_api_checks_its_arguments_as_the_command_line_does(tmp_path):
+    import warpmuscle as wm
+    from warpmuscle.errors import WarpMuscleError
+
+    mesh = wm.example_muscle() if callable(getattr(wm, "example_muscle", None)) else None
+    cases = [
+        (lambda: wm.load_scene(None), "must be a path"),
+        (lambda: wm.load_scene("lower_limb", overrides="x"), "overrides must be a dict"),
+        (lambda: wm.run(workers=0), "workers must be an integer >= 1"),
+        (lambda: wm.run(seed=-1), "study.seed = -1"),
+        (lambda: wm.run(dt=1e-4), "unknown keyword 'dt'"),
+        (lambda: wm.run(thresholds_deg="5"), "study.thresholds_deg"),
+        (lambda: wm.run(config="x"), "config must be a StudyConfig"),
+        (lambda: wm.run(device="tpu"), "study.device = 'tpu'"),
+        (lambda: wm.sweep({}, tmp_path / "s.h5"), "nothing to sweep"),
+        (lambda: wm.sweep({"grid": 5}, tmp_path / "s.h5"), "'grid' must be a table"),
+        (lambda: wm.sweep(tmp_path / "x.toml", None), "output must be a path"),
+        (lambda: wm.preprocess("muscle.obj", {}, {}), "load it first with warpmuscle.load_mesh"),
+        (lambda: wm.PreprocessParams(n_fibres="a"), "n_fibres must be an integer"),
+        (lambda: wm.save_preprocessed(None, tmp_path / "p.h5"), "expected the MuscleFibres"),
+        (lambda: wm.load_preprocessed(tmp_path / "nope.h5"), "preprocessing file not found"),
+    ]
+    if mesh is not None and isinstance(mesh, wm.Mesh):
+        n = len(mesh.vertices)
+        cases += [(lambda: wm.preprocess_ids(mesh, [-1, 0], [n - 1]), "origin vertex id -1 is outside"),
+                  (lambda: wm.preprocess(mesh, {}, {}, {"n_fibres": 8}), "params must be a PreprocessParams")]
+    for call, needle in cases:
+        with pytest.raises(WarpMuscleError, match=__import__("re").escape(needle)):
+            call()

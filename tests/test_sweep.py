@@ -193,17 +193,18 @@ def test_sigkill_then_rerun_resumes(reference, spec, work):
 def test_a_failing_cell_is_recorded_and_the_rest_complete(work, capsys):
     """A value only the preprocessing rejects fails its cell; the sweep goes on; exit status 1."""
     p = work / "fail.toml"
-    p.write_text(_base(work / "cache") + '\n[grid]\n"scene.muscles.gem_r.template" = ["parallel", "bogus"]\n')
+    # (k_max equal to k_min: the harmonic field's range is empty, found when the muscle is preprocessed)
+    p.write_text(_base(work / "cache") + '\n[grid]\n"scene.muscles.gem_r.k_max" = [2.0, 1.0]\n')
     out = work / "fail.h5"
     assert main(["sweep", str(p), "-o", str(out), "-q"]) == 1
     text = capsys.readouterr().out
-    assert "1 ok, 1 failed" in text and "FAILED" in text and "bogus" in text
-    rows = {r["params"]["scene.muscles.gem_r.template"]: r for r in G.read_cells(out)}
-    assert rows["parallel"]["status"] == "ok" and rows["bogus"]["status"] == "failed"
-    assert "template" in rows["bogus"]["error"]
+    assert "1 ok, 1 failed" in text and "FAILED" in text and "k_max" in text
+    rows = {r["params"]["scene.muscles.gem_r.k_max"]: r for r in G.read_cells(out)}
+    assert rows[2.0]["status"] == "ok" and rows[1.0]["status"] == "failed"
+    assert "k_max (1.0) must be greater than k_min" in rows[1.0]["error"]
     with h5py.File(out, "r") as h5:
-        assert "muscles" in h5["cell"][rows["parallel"]["id"]]
-        assert "Traceback" in h5["cell"][rows["bogus"]["id"]].attrs["traceback"]
+        assert "muscles" in h5["cell"][rows[2.0]["id"]]
+        assert "Traceback" in h5["cell"][rows[1.0]["id"]].attrs["traceback"]
 
 
 def test_a_dying_worker_is_retried_once_then_failed(work, monkeypatch):
