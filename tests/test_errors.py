@@ -377,6 +377,7 @@ def test_a_dropped_mesh_component_is_said_in_the_run_output(tmp_path, capsys):
     (["bench", "accuracy", "--quick", "--max-minutes", "-1"], ["--max-minutes", "must be positive"]),
     (["run", "--set", "scene.builder.n_around=2"], ["[builder] n_around", "whole number >= 6"]),
     (["run", "--set", "scene.builder.clearance=-1"], ["[builder] clearance"]),
+    (["run", "--thresholds", "1e9"], ["study.thresholds_deg", "(0, 180] deg"]),
     (["run", "--scene", "adir"], ["adir: is a folder, not a file"]),
     (["report", "adir"], ["adir: is a folder, not a file"]),
 ])
@@ -481,3 +482,22 @@ def test_the_python_api_checks_its_arguments_as_the_command_line_does(tmp_path):
     for call, needle in cases:
         with pytest.raises(WarpMuscleError, match=__import__("re").escape(needle)):
             call()
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("end:max", "no distance"),
+    ("end:max:abc", "the distance 'abc' is not a number"),
+    ("ids:1,2,x", "the id 'x' is not a whole number"),
+    ("point:1,2:3", "needs 3 coordinates, got 2"),
+    ("ids:@adir", "adir: is a folder, not a file"),
+    ("ids:@nope.txt", "nope.txt: file not found"),
+])
+def test_a_bad_selection_says_which_part_is_wrong_and_the_form(text, needle, tmp_path, monkeypatch):
+    from warpmuscle.errors import AttachmentError
+    from warpmuscle.preprocess.attachments import parse_selection
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "adir").mkdir()
+    with pytest.raises(AttachmentError) as e:
+        parse_selection(text)
+    assert needle in str(e.value) and "the form is" in str(e.value), str(e.value)

@@ -140,7 +140,7 @@ _CHECKS = {
     "sweep.check_interval": (lambda v: v >= 1, "must be >= 1"),
     "sweep.xpbd_iterations": (lambda v: v >= 1, "must be >= 1"),
     "sweep.approach_step_deg": (_pos, "must be positive"),
-    "study.thresholds_deg": (lambda v: len(v) > 0 and all(t > 0 for t in v), "must be positive angles [deg]"),
+    "study.thresholds_deg": (lambda v: len(v) > 0 and all(0 < t <= 180 for t in v), "must be angles in (0, 180] deg"),
     "study.muscles": (lambda v: len(v) > 0, "must name at least one muscle"),
     "study.sweeps": (lambda v: len(v) > 0, "must name at least one sweep"),
     "study.fd_step": (_pos, "must be positive"),

@@ -18,6 +18,8 @@ these as ``ids:0,1,2``, ``point:X,Y,Z:R``, ``bone:PATH:D`` and ``end:min:D`` (se
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from ..errors import AttachmentError
@@ -153,28 +155,60 @@ def attachment_areas(mesh: Mesh, origin: dict, insertion: dict):
     return o, i
 
 
+def _parses(kind_of, t) -> bool:
+    try:
+        kind_of(t)
+        return True
+    except ValueError:
+        return False
+
+
 def parse_selection(text: str, *, units: str = "m") -> dict:
     """Parse a command-line selection: ``ids:0,1,2``, ``ids:@file.txt``, ``point:X,Y,Z:R``,
     ``bone:PATH:D`` or ``end:min|max:D`` (lengths in ``units``)."""
     kind, _, rest = text.partition(":")
-    try:
-        if kind == "ids":
-            if rest.startswith("@"):
-                with open(rest[1:]) as fh:
-                    ids = [int(t) for t in fh.read().replace(",", " ").split()]
-            else:
-                ids = [int(t) for t in rest.split(",") if t.strip()]
-            return {"ids": ids}
-        if kind == "point":
-            xyz, _, r = rest.rpartition(":")
-            return {"point": [float(t) for t in xyz.split(",")], "radius": float(r), "units": units}
-        if kind == "bone":
-            path, _, d = rest.rpartition(":")
-            return {"bone": path, "distance": float(d), "units": units, "bone_units": units}
-        if kind == "end":
-            which, _, d = rest.partition(":")
-            return {"end": which, "distance": float(d), "units": units}
-    except (ValueError, OSError) as exc:
-        raise AttachmentError(f"cannot parse selection {text!r}: {exc}") from None
+    forms = {"ids": "ids:0,1,2 or ids:@FILE (whole numbers)", "point": "point:X,Y,Z:R (numbers)",
+             "bone": "bone:PATH:D (D a number)", "end": "end:min:D or end:max:D (D a number)"}
+
+    def bad(what):
+        return AttachmentError(f"cannot parse selection {text!r}: {what}; the form is {forms[kind]}")
+
+    def numbers(items, kind_of, what):
+        try:
+            return [kind_of(t) for t in items]
+        except ValueError:
+            bad_item = next(t for t in items if not _parses(kind_of, t))
+            raise bad(f"{what} {bad_item.strip()!r} is not {'a whole number' if kind_of is int else 'a number'}") \
+                from None
+
+    if kind == "ids":
+        if rest.startswith("@"):
+            path = rest[1:]
+            if not os.path.isfile(path):
+                raise bad(f"{path}: is a folder, not a file" if os.path.isdir(path) else f"{path}: file not found")
+            try:
+                with open(path, encoding="utf-8") as fh:
+                    words = fh.read().replace(",", " ").split()
+            except (UnicodeDecodeError, OSError) as exc:
+                raise bad(f"{path}: not a text file of vertex ids ({type(exc).__name__})") from None
+            return {"ids": numbers(words, int, f"{path}: the entry")}
+        return {"ids": numbers([t for t in rest.split(",") if t.strip()], int, "the id")}
+    if kind == "point":
+        xyz, _, r = rest.rpartition(":")
+        p = numbers(xyz.split(","), float, "the coordinate") if xyz else []
+        if len(p) != 3:
+            raise bad(f"needs 3 coordinates, got {len(p)}")
+        return {"point": p, "radius": numbers([r], float, "the radius")[0], "units": units}
+    if kind == "bone":
+        path, _, d = rest.rpartition(":")
+        if not path:
+            raise bad("no bone file")
+        return {"bone": path, "distance": numbers([d], float, "the distance")[0], "units": units,
+                "bone_units": units}
+    if kind == "end":
+        which, _, d = rest.partition(":")
+        if not d.strip():
+            raise bad("no distance")
+        return {"end": which, "distance": numbers([d], float, "the distance")[0], "units": units}
     raise AttachmentError(f"unknown selection {text!r}: use ids:0,1,2 | ids:@file | point:X,Y,Z:R | "
                           "bone:PATH:D | end:min|max:D")
