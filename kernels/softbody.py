@@ -1264,6 +1264,25 @@ def eval_fibre_residual_rate(
 
 
 @wp.kernel
+def fold_touched(
+    # State in:
+    particle_touched: wp.array(dtype=wp.int32),
+    # Out (read and written):
+    particle_touched_since_out: wp.array(dtype=wp.int32),
+):
+    """A sliding settle window's contact marks: a particle a bone contact moved since the last test
+    is marked in every set of the ring (each set's marks then cover its whole window)."""
+    i = wp.tid()
+    if particle_touched[i] != 0:
+        particle_touched_since_out[i] = 1
+
+
+def launch_fold_touched(model, particle_touched, particle_touched_since):
+    launch(fold_touched, model.particle_count, model.device, particle_touched=particle_touched,
+           particle_touched_since_out=particle_touched_since)
+
+
+@wp.kernel
 def copy_window_alpha(
     # Control:
     bone_alpha: wp.array(dtype=float),

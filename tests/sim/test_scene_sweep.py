@@ -44,7 +44,7 @@ def test_frames_settle_and_the_settled_flag_matches_the_residuals(psoas_sweep):
     ok = (r.residual[:, 0] < st.settle_length) & (r.peak_speed[:, 0] < st.settle_speed)
     np.testing.assert_array_equal(r.settled[:, 0], ok)
     assert r.settled[angles <= 60, 0].all(), np.c_[angles, r.residual[:, 0], r.peak_speed[:, 0], r.steps][~r.settled[:, 0]]
-    assert (r.steps >= 2 * st.check_interval).all()
+    assert (r.steps >= st.ramp + st.check_interval).all()
     assert not any(w["diverged"] for w in r.status)
 
 

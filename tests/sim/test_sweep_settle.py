@@ -45,7 +45,8 @@ def test_settled_frames_have_small_residual_and_stay_put():
     r = run_sweep(model, _frames(model, [0, 5, 10]), st)
     assert r.settled.all(), r.residual
     assert (r.residual < st.settle_length).all() and (r.peak_speed < st.settle_speed).all()
-    assert (r.steps >= 2 * st.check_interval).all()  # never in the window that holds the bones' move
+    # never in a window that holds part of the bones' move (they arrive after the ramp)
+    assert (r.steps >= st.ramp + st.check_interval).all()
     # independent check: keep stepping at the last pose and measure how much the fibres still move
     loop = SweepLoop(model, st)
     prev = _frames(model, [0])[0]
@@ -97,7 +98,7 @@ def test_frames_unsettled_at_half_dt_go_on_at_a_quarter():
     # at a fixed dt 1e-4 (each world at its own bound settles this example within the budget), the
     # largest fibre's rate bounded (the default; under "rms" its frames settle in one dt/2 window)
     kw = dict(dt=1e-4, dt_bound_fraction=0.0, min_substeps=100, max_substeps=100, check_interval=100,
-              refine_substeps=200, settle_fibres="max")
+              refine_substeps=200, settle_fibres="max", settle_tests=1)
     one = run_sweep(model, frames, SweepSettings(refine_levels=1, **kw))
     two = run_sweep(model, frames, SweepSettings(**kw))
     late = ~one.settled[:, 0]
@@ -546,3 +547,42 @@ def test_settle_leverage_must_be_a_boolean():
         SweepSettings(settle_leverage="yes")
     with pytest.raises(ConfigError, match="sweep.settle_leverage"):
         parse_assignments(["sweep.settle_leverage=maybe"])
+
+
+def test_a_sliding_settle_window_tests_every_stride_over_the_whole_window():
+    """Two settle tests per 100-substep window: a test every 50 substeps, each measured over
+    the last 100 (the residual a settled frame reports is its fibres' length change since 100
+    substeps before, per window time), and the frame stops no later than under one test per window
+    (the same measurement at every time both test)."""
+    frames = None
+    got = {}
+    for stride in (0, 50):
+        model = _model()
+        frames = _frames(model, [0, 5])
+        loop = SweepLoop(model, SweepSettings(max_substeps=3000, settle_tests=2 if stride else 1))
+        n, ok = loop.frame(frames[0], frames[1])
+        assert ok
+        got[stride] = (n, loop, _fibre_lengths(model, loop.s0.particle_q.numpy())[0])
+    n_plain, n_slide = got[0][0], got[50][0]
+    assert n_slide % 50 == 0 and n_slide <= n_plain and n_slide >= 150, (n_slide, n_plain)
+    # the same frame stepped to 100 substeps before the sliding test that settled it (a budget it cannot settle in)
+    model = _model()
+    early = SweepLoop(model, SweepSettings(max_substeps=n_slide - 100, refine_substeps=0, settle_tests=2))
+    _, ok = early.frame(frames[0], frames[1])
+    assert not ok
+    L_before = _fibre_lengths(model, early.s0.particle_q.numpy())[0]
+    loop, L_after = got[50][1], got[50][2]
+    want = np.abs(L_after - L_before).max() / (100 * loop.world_dt[0])
+    np.testing.assert_allclose(loop.solver.settle_report()["residual"][0], want, rtol=2e-3)
+
+
+def test_settle_tests_split_the_window_into_whole_units():
+    with pytest.raises(ParameterError, match="settle_tests = 3"):
+        SweepSettings(settle_tests=3)  # 100 / 3
+    with pytest.raises(ParameterError, match="settle_tests = 2"):
+        SweepSettings(check_interval=50, settle_tests=2)  # 25 substeps: odd
+    with pytest.raises(ParameterError, match="settle_tests = 2"):
+        SweepSettings(check_interval=60, contact_interval=4, settle_tests=2)  # 30: not a multiple of 4
+    with pytest.raises(ParameterError, match="settle_tests must be"):
+        SweepSettings(settle_tests=0)
+    assert SweepSettings(check_interval=120, contact_interval=3, settle_tests=2).settle_tests == 2

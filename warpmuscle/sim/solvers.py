@@ -268,27 +268,65 @@ class _Solver:
         arrive after ``ramp`` substeps, smoothly)."""
         K.launch_eval_ramp_alpha(self.model, self.substep, ramp, control.bone_alpha)
 
+    def set_settle_ring(self, count: int) -> None:
+        """Keep ``count`` sets of settle references (fibre lengths, positions, contact marks, the
+        bones' alpha), one per test of a window tested ``count`` times (a sliding window:
+        :meth:`end_window` with ``slot`` k measures against the references set ``count`` tests ago).
+        1 (the default): one set, each window after the last."""
+        count = int(count)
+        if count < 1:
+            raise ParameterError(f"the settle ring needs at least one set, got {count}")
+        m = self.model
+        nf = max(m.fibre_count, 1)
+        self._ring = [(self.fibre_length_ref, self.particle_q_ref, self.window_alpha)] + [
+            (wp.zeros(nf, dtype=float, device=m.device), wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device),
+             wp.zeros(1, dtype=float, device=m.device)) for _ in range(count - 1)]
+        #: with more than one set, the contact marks since each set's test (folded in at every test)
+        self._ring_touched = [wp.zeros(m.particle_count, dtype=wp.int32, device=m.device)
+                              for _ in range(count)] if count > 1 else []
+
+    @property
+    def settle_ring(self) -> int:
+        return len(getattr(self, "_ring", ())) or 1
+
     def begin_window(self, state: State) -> None:
-        """Start a settling window: fibre lengths and positions of ``state`` become the references."""
+        """Start a settling window: fibre lengths and positions of ``state`` become the references
+        (of every set of the settle ring)."""
         m = self.model
         K.launch_eval_fibre_lengths(m, state.particle_q, self.fibre_length_ref)
         wp.copy(self.particle_q_ref, state.particle_q)
         self.window_alpha.zero_()  # a new frame's bones are about to move
+        for lengths, q, alpha in getattr(self, "_ring", [])[1:]:
+            wp.copy(lengths, self.fibre_length_ref)
+            wp.copy(q, state.particle_q)
+            alpha.zero_()
+        for t in self._ring_touched if hasattr(self, "_ring") else ():
+            t.zero_()
 
     def end_window(self, state: State, control: Control, window_time: float, tol_length: float,
-                   tol_speed: float, freeze: bool = True, rms: bool = False) -> None:
+                   tol_speed: float, freeze: bool = True, rms: bool = False, slot: int = 0) -> None:
         """End a window of ``window_time`` [s]: flag diverged worlds, measure each world's residuals
         over the window (largest change rate of a fibre's length, or with ``rms`` the root mean square
         of its fibres' rates; largest mean speed of a surface vertex and of any particle [m/s]),
         decide which worlds are settled and count the live ones
         that are not (:meth:`unsettled`); the references move to ``state``, so windows follow. With
-        ``freeze`` a settled world stops stepping until the next :meth:`begin_frame`."""
+        ``freeze`` a settled world stops stepping until the next :meth:`begin_frame`. With a settle
+        ring of more than one set (:meth:`set_settle_ring`), the window is the one since the
+        references of set ``slot`` were taken, and only they move to ``state``."""
         self.world_peak_speed.zero_()
         self.check_divergence(state)
-        K.launch_eval_settle_window(self.model, state.particle_q, self.particle_touched, self.world_status,
+        lengths, q_ref, alpha = self._ring[slot] if hasattr(self, "_ring") else (
+            self.fibre_length_ref, self.particle_q_ref, self.window_alpha)
+        touched = self.particle_touched
+        if getattr(self, "_ring_touched", None):
+            for t in self._ring_touched:  # every set's marks gather this test's contacts
+                K.launch_fold_touched(self.model, self.particle_touched, t)
+            self.particle_touched.zero_()
+            touched = self._ring_touched[slot]
+        K.launch_eval_settle_window(self.model, state.particle_q, touched, self.world_status,
                                     control.bone_alpha,
-                                    self.window_alpha, window_time, tol_length, tol_speed, freeze, self.substep,
-                                    self.fibre_length, self.fibre_length_ref, self.particle_q_ref,
+                                    alpha, window_time, tol_length, tol_speed, freeze, self.substep,
+                                    self.fibre_length, lengths, q_ref,
                                     self._window_residuals, self.world_residual, self.world_residual_surface,
                                     self.world_window_speed, self.world_frame_substeps, self.world_settled,
                                     self.unsettled_count, world_fibre_count=self.world_fibre_count, rms=rms)

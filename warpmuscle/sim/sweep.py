@@ -67,6 +67,10 @@ class SweepSettings:
     ramp_fraction: float = 1.0  #: fraction of min_substeps over which the bones move to the new frame
     contact_interval: int = 1  #: bone contacts are resolved every this many substeps
     check_interval: int = 100  #: the settle window [substeps]: divergence and settling are tested after each
+    #: settle tests per window, each over the last check_interval substeps (2: a sliding window, the
+    #: same average, a frame stops up to half a window sooner; with min_substeps 50 the default
+    #: study takes 11% fewer substeps: an option, docs/simulator.md); 1: once per window
+    settle_tests: int = 1
     xpbd_iterations: int = 8
     approach_step_deg: float = 10.0  #: rest pose -> first frame in steps of at most this
     capture: bool = True  #: replay each window from a captured graph (False: launch it kernel by kernel)
@@ -114,6 +118,14 @@ class SweepSettings:
         lv = self.refine_levels
         if isinstance(lv, bool) or not (isinstance(lv, int) and 0 <= lv <= 4):
             raise ParameterError(f"refine_levels must be an integer in 0..4 (halvings of dt), got {self.refine_levels!r}")
+        n = self.settle_tests
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ParameterError(f"settle_tests must be a whole number >= 1 (1: once per window), got {n!r}")
+        if self.check_interval % n or (self.check_interval // n) % math.lcm(2, self.contact_interval):
+            raise ParameterError(f"settle_tests = {n} splits check_interval ({self.check_interval}) into pieces "
+                                 f"that are not whole multiples of {math.lcm(2, self.contact_interval)} substeps "
+                                 f"(an even number and a multiple of contact_interval {self.contact_interval}); "
+                                 "use 1, or a check_interval it divides")
         if self.check_interval < 2 or self.check_interval % 2 or self.check_interval % self.contact_interval:
             raise ParameterError(f"check_interval ({self.check_interval}) must be even and a multiple of "
                                  f"contact_interval ({self.contact_interval}), e.g. 50")
@@ -232,10 +244,16 @@ class SweepLoop:
         self.s0, self.s1 = model.state(), model.state()
         self.control = model.control()
         self.window = int(settings.check_interval)
-        # (substeps per window, dt): the normal window, then the refined ones (dt/2, dt/4, ...: the
-        # same window time)
+        #: substeps between two settle tests; a window of ``window`` is tested ``ring`` times
+        self.stride = self.window // settings.settle_tests
+        self.ring = self.window // self.stride
+        if self.ring > 1:
+            solver.set_settle_ring(self.ring)
+        self._test = 0  #: settle tests so far in this frame
+        # (substeps per test, dt): the normal stride, then the refined ones (dt/2, dt/4, ...: the
+        # same time between tests)
         levels = settings.refine_levels if settings.refine_substeps > 0 else 0
-        self._modes = tuple((self.window * 2 ** k, settings.dt / 2 ** k) for k in range(levels + 1))
+        self._modes = tuple((self.stride * 2 ** k, settings.dt / 2 ** k) for k in range(levels + 1))
         #: substeps of the smallest repeating piece of a window: a whole number of contact intervals
         #: and of state-buffer swaps (so every repetition is the same launch sequence)
         self.unit = math.lcm(2, int(settings.contact_interval))
@@ -250,7 +268,7 @@ class SweepLoop:
     def _tols(self, fine: int) -> tuple:
         st = self.settings
         n, dt = self._modes[fine]
-        return (n * dt, st.settle_length * self.tolerance_scale, st.settle_speed, st.freeze_settled,
+        return (n * self.ring * dt, st.settle_length * self.tolerance_scale, st.settle_speed, st.freeze_settled,
                 st.settle_fibres == "rms")
 
     def _substeps(self, fine: int, count: int) -> None:
@@ -269,8 +287,13 @@ class SweepLoop:
                 sol.collide(a, c)
 
     def _end(self, fine: int) -> None:
-        """The window's divergence and settle tests (on the device)."""
-        self.solver.end_window(self.s0, self.control, *self._tols(fine))
+        """The window's divergence and settle tests (on the device); with a sliding window, against
+        the references of the ring's set for this test (taken ``ring`` tests ago)."""
+        self.solver.end_window(self.s0, self.control, *self._tols(fine), slot=self._slot)
+
+    @property
+    def _slot(self) -> int:
+        return (self._test + 1) % self.ring  # the test about to end
 
     def _block(self, fine: int = 0) -> None:
         """One window of substeps, then the window's divergence and settle tests, launched kernel
@@ -293,7 +316,7 @@ class SweepLoop:
                 with wp.ScopedCapture(device=self.model.device) as cap:
                     self._substeps(fine, self.unit)
                 self._graphs[key] = cap.graph
-            ekey = key + (self.tolerance_scale,)  # the tolerances are the end's launch arguments
+            ekey = key + (self.tolerance_scale, self._slot)  # the end's launch arguments
             if ekey not in self._ends:
                 with wp.ScopedCapture(device=self.model.device) as end:
                     self._end(fine)
@@ -305,6 +328,7 @@ class SweepLoop:
         else:
             self._block(fine)  # the first block loads the kernels; uncaptured when capture is off
         self.blocks += 1
+        self._test += 1
 
     def frame(self, prev: np.ndarray, pose: np.ndarray, tolerance_scale: float = 1.0) -> tuple[int, bool]:
         """Move the bones from ``prev`` to ``pose`` (bones, 7) and step until every live world is
@@ -318,6 +342,7 @@ class SweepLoop:
         self.control.set_poses(prev, pose)
         sol.begin_frame()
         sol.begin_window(self.s0)
+        self._test = 0
         states = (self.s0, self.s1)
         if st.compact:
             sol.set_active(states)  # every live world steps again
