@@ -404,3 +404,36 @@ def test_peers_run_and_report_on_the_tiny_job():
     assert res["warpmuscle_stable_dt_s"] == 2.5e-4 and res["warpmuscle_best"]["settled_frames"] == 2
     assert [t["dt_s"] for t in res["warpmuscle_tried"]] == [1e-3, 5e-4, 2.5e-4]
     assert res["ratio_per_sweep_pybullet_best_dt"] > 0 and "at its largest stable dt" in text
+
+
+def _settle_check():
+    import importlib.util
+    from pathlib import Path
+
+    p = Path(__file__).resolve().parents[1] / "benchmarks" / "settle_check.py"
+    spec = importlib.util.spec_from_file_location("settle_check", p)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_settle_check_tightens_the_given_tolerances_and_compares_fibre_mean_moment_arms(tmp_path):
+    import h5py
+
+    sc = _settle_check()
+    tight = sc._tight(["sweep.settle_length=1e-3", "sweep.settle_tests=2"], 10)
+    assert "sweep.settle_tests=2" in tight and "sweep.max_substeps=6000" in tight
+    assert "sweep.settle_length=0.0001" in tight and "sweep.settle_speed=0.005" in tight
+    assert not any(t == "sweep.settle_length=1e-3" for t in tight)
+    files = []
+    for k, shift in enumerate((0.0, 0.001)):  # 0.1 cm at one frame of four
+        f = tmp_path / f"r{k}.h5"
+        with h5py.File(f, "w") as h5:
+            ma = np.full((4, 3), 0.02)
+            ma[2] += shift
+            h5["muscles/m/hip/fibres/moment_arm_smoothed"] = ma
+            h5["muscles/m/hip/simulation/steps"] = np.full(4, 100 * (k + 1))
+        files.append(str(f))
+    (row,) = sc.compare(*files)
+    assert row["at_frame"] == 2 and row["substeps"] == 400 and row["substeps_tight"] == 800
+    np.testing.assert_allclose([row["max_cm"], row["rms_cm"]], [0.1, 0.05], rtol=1e-9)
