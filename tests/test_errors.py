@@ -379,6 +379,9 @@ def test_a_dropped_mesh_component_is_said_in_the_run_output(tmp_path, capsys):
     (["run", "--set", "scene.builder.clearance=-1"], ["[builder] clearance"]),
     (["run", "--thresholds", "1e9"], ["study.thresholds_deg", "(0, 180] deg"]),
     (["run", "--scene", "adir"], ["adir: is a folder, not a file"]),
+    (["run", "--scene", "bp3d_knee", "--set", "scene.joints.knee_flexion.anchor=[0, 0, 1e12]"],
+     ["joints.knee_flexion.anchor", "more than 100 m"]),  # (was accepted, then the run diverged)
+    (["run", "--set", "scene.muscles.gem_r.mesh_connections=100000"], ["mesh_connections", "1..64"]),
     (["report", "adir"], ["adir: is a folder, not a file"]),
 ])
 def test_hostile_arguments_are_one_line(args, needles, capsys, tmp_path, monkeypatch):

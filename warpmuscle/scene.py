@@ -551,7 +551,11 @@ class _Ctx:
             raise self.err(where, f"must be {n} numbers, got {val!r}") from None
         if not np.isfinite(a).all():
             raise self.err(where, f"must be finite, got {val!r}")
-        return a * scale
+        a = a * scale
+        if where.endswith((".pos", ".anchor", ".landmark")) and np.abs(a).max() > 100.0:
+            raise self.err(where, f"lies {np.abs(a).max():.3g} m from the scene's origin (more than 100 m, "
+                           f"as a mesh vertex may not): the units look wrong, got {val!r}")
+        return a
 
 
 def load_scene(name_or_path, overrides: dict | None = None, mesh_cache=None) -> Scene:

@@ -62,8 +62,9 @@ class PreprocessParams:
                                  f"known: {', '.join(TEMPLATES)}")
         if self.weights not in ("clamped_cotan", "cotan", "uniform"):
             raise ParameterError(f"weights must be clamped_cotan, cotan or uniform, got {self.weights!r}")
-        if int(self.mesh_connections) != self.mesh_connections or self.mesh_connections < 1:
-            raise ParameterError(f"mesh_connections must be a positive integer, got {self.mesh_connections!r}")
+        if int(self.mesh_connections) != self.mesh_connections or not 1 <= self.mesh_connections <= 64:
+            raise ParameterError(f"mesh_connections must be an integer in 1..64 (mesh vertices tied to each "
+                                 f"outermost fibre node; the thesis ties 3), got {self.mesh_connections!r}")
 
     @classmethod
     def from_dict(cls, values: dict, where: str = "parameters") -> "PreprocessParams":
