@@ -167,6 +167,9 @@ class _Solver:
         self._window_residuals = tuple(wp.zeros(m.world_count, dtype=float, device=m.device) for _ in range(3))
         self.unsettled_count = wp.zeros(1, dtype=wp.int32, device=m.device)
         self.window_alpha = wp.zeros(1, dtype=float, device=m.device)  #: alpha when the current window began
+        #: the settle references, one set per test of a window (set_settle_ring; one set by default)
+        self._ring = [(self.fibre_length_ref, self.particle_q_ref, self.window_alpha)]
+        self._ring_touched = []  #: with more than one set, the contact marks since each set's test
         self.world_clearance = wp.zeros((m.world_count, 2), dtype=float, device=m.device)
         #: where each particle was last queried and how free of the bones, per particle and per (particle, bone)
         self.particle_contact_ref, self.particle_contact_free = K.contact_memory(m)
@@ -281,13 +284,8 @@ class _Solver:
         self._ring = [(self.fibre_length_ref, self.particle_q_ref, self.window_alpha)] + [
             (wp.zeros(nf, dtype=float, device=m.device), wp.zeros(m.particle_count, dtype=wp.vec3, device=m.device),
              wp.zeros(1, dtype=float, device=m.device)) for _ in range(count - 1)]
-        #: with more than one set, the contact marks since each set's test (folded in at every test)
         self._ring_touched = [wp.zeros(m.particle_count, dtype=wp.int32, device=m.device)
                               for _ in range(count)] if count > 1 else []
-
-    @property
-    def settle_ring(self) -> int:
-        return len(getattr(self, "_ring", ())) or 1
 
     def begin_window(self, state: State) -> None:
         """Start a settling window: fibre lengths and positions of ``state`` become the references
@@ -296,11 +294,11 @@ class _Solver:
         K.launch_eval_fibre_lengths(m, state.particle_q, self.fibre_length_ref)
         wp.copy(self.particle_q_ref, state.particle_q)
         self.window_alpha.zero_()  # a new frame's bones are about to move
-        for lengths, q, alpha in getattr(self, "_ring", [])[1:]:
+        for lengths, q, alpha in self._ring[1:]:
             wp.copy(lengths, self.fibre_length_ref)
             wp.copy(q, state.particle_q)
             alpha.zero_()
-        for t in self._ring_touched if hasattr(self, "_ring") else ():
+        for t in self._ring_touched:
             t.zero_()
 
     def end_window(self, state: State, control: Control, window_time: float, tol_length: float,
@@ -315,10 +313,9 @@ class _Solver:
         references of set ``slot`` were taken, and only they move to ``state``."""
         self.world_peak_speed.zero_()
         self.check_divergence(state)
-        lengths, q_ref, alpha = self._ring[slot] if hasattr(self, "_ring") else (
-            self.fibre_length_ref, self.particle_q_ref, self.window_alpha)
+        lengths, q_ref, alpha = self._ring[slot]
         touched = self.particle_touched
-        if getattr(self, "_ring_touched", None):
+        if self._ring_touched:
             for t in self._ring_touched:  # every set's marks gather this test's contacts
                 K.launch_fold_touched(self.model, self.particle_touched, t)
             self.particle_touched.zero_()

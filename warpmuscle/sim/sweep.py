@@ -52,7 +52,7 @@ class SweepSettings:
     #: safely can and no further than dt; 0: every world at dt x its dt_scale (semi-implicit only)
     dt_bound_fraction: float = 0.9
     min_substeps: int = 100  #: the bones arrive after ramp_fraction x this many substeps of a frame
-    max_substeps: int = 3000  #: per frame (rounded up to whole check windows)
+    max_substeps: int = 3000  #: per frame (rounded up to whole settle tests: check_interval / settle_tests)
     refine_substeps: int = 8000  #: a frame still unsettled after max_substeps goes on at dt/2 for up to this many (0: off)
     #: then, still unsettled, at dt/4 for up to refine_substeps more, ... (this many halvings of dt)
     refine_levels: int = 2
@@ -244,9 +244,10 @@ class SweepLoop:
         self.s0, self.s1 = model.state(), model.state()
         self.control = model.control()
         self.window = int(settings.check_interval)
-        #: substeps between two settle tests; a window of ``window`` is tested ``ring`` times
-        self.stride = self.window // settings.settle_tests
-        self.ring = self.window // self.stride
+        #: settle tests per window (each against the references of ``ring`` tests ago) and the
+        #: substeps between two of them
+        self.ring = int(settings.settle_tests)
+        self.stride = self.window // self.ring
         if self.ring > 1:
             solver.set_settle_ring(self.ring)
         self._test = 0  #: settle tests so far in this frame
@@ -296,8 +297,8 @@ class SweepLoop:
         return (self._test + 1) % self.ring  # the test about to end
 
     def _block(self, fine: int = 0) -> None:
-        """One window of substeps, then the window's divergence and settle tests, launched kernel
-        by kernel (no host round trip). ``fine``: the refinement level (2**fine times the substeps
+        """One test's substeps (a window, or its share with ``settle_tests`` > 1), then the divergence
+        and settle tests, launched kernel by kernel (no host round trip). ``fine``: the refinement level (2**fine times the substeps
         at dt / 2**fine, the same window time)."""
         self._substeps(fine, self._modes[fine][0])
         self._end(fine)
