@@ -22,15 +22,9 @@ from .preprocess import (
 )
 
 def _check_path(value, what: str, fn: str, optional: bool = False) -> None:
-    """A file or folder argument of the Python API must be text or a path (not None, a number...)."""
-    import os
+    from .paths import check_path_arg
 
-    if value is None and optional:
-        return
-    if not isinstance(value, (str, os.PathLike)):
-        from .errors import ParameterError
-
-        raise ParameterError(f"{fn}: {what} must be a path (str or os.PathLike), got {type(value).__name__}")
+    check_path_arg(value, fn, what, optional=optional)
 
 
 def load_scene(name_or_path, overrides=None):

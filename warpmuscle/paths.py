@@ -24,6 +24,16 @@ NAME_CHARS = "A-Z a-z 0-9 _ -"
 MAX_NAME_BYTES = 200
 
 
+def check_path_arg(value, fn: str, what: str, error=None, optional: bool = False) -> None:
+    """An argument of the Python API that names a file or folder must be text or a path (not None,
+    a number, a loaded object): ``fn: what must be a path (str or os.PathLike), got int``."""
+    if (value is None and optional) or isinstance(value, (str, os.PathLike)):
+        return
+    from .errors import ParameterError
+
+    raise (error or ParameterError)(f"{fn}: {what} must be a path (str or os.PathLike), got {type(value).__name__}")
+
+
 def not_a_file(path, what: str = "file") -> str:
     """Why ``path`` cannot be read as a file: "<what> not found", or that it is a folder."""
     return "is a folder, not a file" if os.path.isdir(os.fspath(path)) else f"{what} not found"

@@ -14,7 +14,7 @@ import os
 import numpy as np
 
 from ..errors import CacheError
-from ..paths import not_a_file, safe_filename
+from ..paths import check_path_arg, not_a_file, safe_filename
 from ..h5.preprocess import CACHE_FORMAT, read_preprocess, write_preprocess
 from .field import HarmonicField
 from .mesh import IntakeReport, Mesh
@@ -65,15 +65,13 @@ def save(res, path) -> None:
     if not isinstance(res, MuscleFibres):
         raise CacheError(f"save_preprocessed: expected the MuscleFibres that preprocess() returns, got "
                          f"{type(res).__name__}")
-    if not isinstance(path, (str, os.PathLike)):
-        raise CacheError(f"save_preprocessed: path must be a path (str or os.PathLike), got {type(path).__name__}")
+    check_path_arg(path, "save_preprocessed", "path", CacheError)
     write_preprocess(res, path)
 
 
 def load(path) -> MuscleFibres:
     """Read a file written by :func:`save` back into a ``MuscleFibres``."""
-    if not isinstance(path, (str, os.PathLike)):
-        raise CacheError(f"load_preprocessed: path must be a path (str or os.PathLike), got {type(path).__name__}")
+    check_path_arg(path, "load_preprocessed", "path", CacheError)
     if not os.path.isfile(path):
         raise CacheError(f"{os.fspath(path)}: {not_a_file(path, 'preprocessing file')}")
     rec = read_preprocess(path)

@@ -19,7 +19,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from ..errors import MeshError
-from ..paths import not_a_file
+from ..paths import check_path_arg, not_a_file
 
 __all__ = ["Mesh", "IntakeReport", "load_mesh", "clean_mesh", "UNITS", "edge_topology"]
 
@@ -245,8 +245,7 @@ def load_mesh(path, *, units: str, keep_largest: bool = False, require_closed: b
     require_closed : bool
         Refuse open boundaries and non-manifold edges (muscles need a closed surface; bones need not).
     """
-    if not isinstance(path, (str, os.PathLike)):
-        raise MeshError(f"load_mesh: path must be a path (str or os.PathLike), got {type(path).__name__}")
+    check_path_arg(path, "load_mesh", "path", MeshError)
     path = os.fspath(path)
     vertices, faces = _read(path)
     label = name or os.path.splitext(os.path.basename(path))[0]

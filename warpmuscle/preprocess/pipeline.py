@@ -99,10 +99,9 @@ def _check_inputs(fn: str, mesh, params, cache_dir=None) -> None:
         hint = " (a dict: PreprocessParams.from_dict(d))" if isinstance(params, dict) else ""
         raise ParameterError(f"{fn}: params must be a PreprocessParams, got {type(params).__name__}{hint}")
     if cache_dir is not None:
-        from ..paths import check_cache_dir
+        from ..paths import check_cache_dir, check_path_arg
 
-        if not isinstance(cache_dir, (str, os.PathLike)):
-            raise ParameterError(f"{fn}: cache_dir must be a folder path, got {type(cache_dir).__name__}")
+        check_path_arg(cache_dir, fn, "cache_dir")
         check_cache_dir(cache_dir)
 
 
