@@ -235,8 +235,10 @@ def _coerce(key, value, default, ann, optional, where):
             raise _bad(where, key, value, "must be an integer")
         return int(value)
     if kind == "float":
+        if "bool" in ann and isinstance(value, bool):  # a number or a switch (sweep.settle_leverage)
+            return value
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise _bad(where, key, value, "must be a number")
+            raise _bad(where, key, value, "must be a number or true/false" if "bool" in ann else "must be a number")
         if not math.isfinite(value):
             raise _bad(where, key, value, "must be finite")
         return float(value)

@@ -61,6 +61,37 @@ def test_settled_frames_have_small_residual_and_stay_put():
     assert np.abs(L1 - L0).max() < 20 * window_tol, np.abs(L1 - L0).max()
 
 
+def test_a_tightened_frame_is_held_to_the_plain_tolerance_at_its_last_test():
+    """A frame held to a tolerance it cannot meet (``tolerance_scale`` 1e-9) steps its whole
+    ``max_substeps`` and is then judged as every other frame is, at ``settle_length``: settled, with
+    its residual under the plain tolerance, where the plain rule stops it sooner; at dt/2 after the
+    budget the plain tolerance holds too; a frame that meets neither stays unsettled."""
+    deg = [0.0, 5.0]
+    for refine in (0, 8000):
+        st = SweepSettings(max_substeps=1000, refine_substeps=refine)
+        got = {}
+        for scale in (1.0, 1e-9):
+            model = _model()
+            loop = SweepLoop(model, st)
+            frames = _frames(model, deg)
+            loop.frame(frames[0], frames[0])
+            got[scale] = loop.frame(frames[0], frames[1], tolerance_scale=scale)
+        assert got[1.0][1] and got[1.0][0] < 1000, got
+        assert got[1e-9] == (1000, True), got  # the whole budget, then the plain test passes
+    st = SweepSettings(min_substeps=100, max_substeps=100, check_interval=100, refine_substeps=8000)
+    got = {}
+    for scale in (1.0, 1e-9):  # the one window holds the bones' move: both go on at dt/2
+        model = _model()
+        loop = SweepLoop(model, st)
+        frames = _frames(model, [0.0, 20.0])
+        loop.frame(frames[0], frames[0])
+        got[scale] = loop.frame(frames[0], frames[1], tolerance_scale=scale)
+    assert got[1e-9] == got[1.0] and got[1.0][1] and 100 < got[1.0][0] < 100 + 8000, got
+    st = SweepSettings(min_substeps=100, max_substeps=100, check_interval=100, refine_substeps=0)
+    loop = SweepLoop(_model(), st)
+    assert loop.frame(frames[0], frames[1], tolerance_scale=1e-9) == (100, False)  # the window holds the move
+
+
 def test_too_few_substeps_leave_frames_unsettled():
     """With a budget of one window, the window holds the bones' move, so no frame can be settled,
     and the residual says why (a fibre length changing faster than the tolerance)."""
@@ -526,10 +557,11 @@ def test_settle_leverage_holds_each_frame_to_its_share_of_the_length_tolerance()
     st = SweepSettings(**tol, settle_leverage=True)
     scale = settle_scales(np.deg2rad(deg), st)
     assert scale[[0, 1, -2, -1]].max() < 0.4 and (scale[2:-2] == 1.0).all(), scale
-    np.testing.assert_array_equal(settle_scales(np.deg2rad(deg), SweepSettings()), 1.0)
+    np.testing.assert_array_equal(settle_scales(np.deg2rad(deg), SweepSettings(settle_leverage=1)), 1.0)
+    np.testing.assert_array_equal(settle_scales(np.deg2rad(deg), SweepSettings(settle_leverage=False)), 1.0)
     model = _model()
     r = run_sweep(model, _frames(model, deg), st, angles=np.deg2rad(deg))
-    plain = run_sweep(_model(), _frames(model, deg), SweepSettings(**tol), angles=np.deg2rad(deg))
+    plain = run_sweep(_model(), _frames(model, deg), SweepSettings(**tol, settle_leverage=1), angles=np.deg2rad(deg))
     assert r.settled.all() and plain.settled.all()
     for res in (r, plain):
         assert (res.residual[:, 0] < st.settle_length).all() and (res.peak_speed[:, 0] < st.settle_speed).all()
@@ -539,14 +571,37 @@ def test_settle_leverage_holds_each_frame_to_its_share_of_the_length_tolerance()
     assert (r.steps[ends] >= plain.steps[ends]).all() and r.steps[ends].sum() > plain.steps[ends].sum()
 
 
-def test_settle_leverage_must_be_a_boolean():
+def test_the_default_holds_the_end_frames_at_most_three_times_tighter():
+    """The default ``settle_leverage`` 3 caps each frame's leverage at 3: the two frames at each
+    end of a sweep (leverage 10-15) at a third of ``settle_length``, their neighbours at their own
+    leverage (1.5-2.3), the rest at the plain tolerance; True is the whole leverage, 1 and False
+    the plain rule."""
+    from warpmuscle.lines import frame_leverage
+    from warpmuscle.sim.sweep import settle_scales
+
+    for deg in (np.arange(0.0, 91.0, 5.0), np.arange(-30.0, 96.0, 5.0)):
+        a = np.deg2rad(deg)
+        lev = np.maximum(1.0, frame_leverage(a))
+        got = settle_scales(a, SweepSettings())
+        assert SweepSettings().settle_leverage == 3
+        np.testing.assert_allclose(got[[0, 1, -2, -1]], 1 / 3)
+        np.testing.assert_allclose(got[2:-2], 1 / lev[2:-2])
+        assert 0.4 < got[2] < 0.7 and (got[4:-4] > 0.95).all(), got
+        np.testing.assert_allclose(settle_scales(a, SweepSettings(settle_leverage=True)), 1 / lev)
+        np.testing.assert_allclose(settle_scales(a, SweepSettings(settle_leverage=2)), 1 / np.minimum(2, lev))
+
+
+def test_settle_leverage_must_be_a_number_of_at_least_one_or_a_switch():
     from warpmuscle.config import parse_assignments
     from warpmuscle.errors import ConfigError
 
-    with pytest.raises(ParameterError, match="settle_leverage"):
-        SweepSettings(settle_leverage="yes")
-    with pytest.raises(ConfigError, match="sweep.settle_leverage"):
+    for bad in ("yes", 0.5, 0, -3, float("nan")):
+        with pytest.raises(ParameterError, match="settle_leverage must be a number >= 1"):
+            SweepSettings(settle_leverage=bad)
+    with pytest.raises(ConfigError, match="sweep.settle_leverage.*must be a number or true/false"):
         parse_assignments(["sweep.settle_leverage=maybe"])
+    assert parse_assignments(["sweep.settle_leverage=true"]) == {"sweep.settle_leverage": True}
+    assert parse_assignments(["sweep.settle_leverage=2"]) == {"sweep.settle_leverage": 2.0}
 
 
 def test_a_sliding_settle_window_tests_every_stride_over_the_whole_window():

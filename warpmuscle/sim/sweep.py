@@ -59,11 +59,14 @@ class SweepSettings:
     settle_length: float = 2.0e-3  #: [m/s] fibres' length change rate over a window (2e-5 m per 10 ms; see settle_fibres)
     settle_speed: float = 0.05  #: [m/s] largest mean speed over a window of any particle no bone contact moved in it
     #: each frame's ``settle_length`` divided by how much more its fibre lengths weigh in the
-    #: study's smoothed moment arm than the median frame's (:func:`warpmuscle.lines.frame_leverage`,
-    #: at least 1): the two frames at each end of a sweep weigh 10-15x (the one-sided differences
-    #: and the polynomial's ends), so the moment arm carries every frame's settle error about
-    #: alike. False: every frame at ``settle_length``
-    settle_leverage: bool = False
+    #: study's smoothed moment arm than the median frame's (:func:`warpmuscle.lines.frame_leverage`),
+    #: at least 1 and at most this: the two frames at each end of a sweep weigh 10-15x (the one-sided
+    #: differences and the polynomial's ends), so left at the plain tolerance they stop early and
+    #: move the curve's end (the default study's sartorius at the knee 0.052 cm from a 10x tighter
+    #: run); 3 holds them 3x tighter (the frames next to them 1.5-2.3x), which the 10x check needs
+    #: (2 is not enough: docs/simulator.md). 1 (or False): every frame at ``settle_length``, the
+    #: plain rule; True (or inf): each frame's whole leverage (+36% substeps on the default study)
+    settle_leverage: float | bool = 3.0
     ramp_fraction: float = 1.0  #: fraction of min_substeps over which the bones move to the new frame
     contact_interval: int = 1  #: bone contacts are resolved every this many substeps
     check_interval: int = 100  #: the settle window [substeps]: divergence and settling are tested after each
@@ -107,8 +110,11 @@ class SweepSettings:
         if not 0 <= self.warm_start_secant <= 1:
             raise ParameterError(f"warm_start_secant must be in [0, 1] (0: off, 1: the full secant step), "
                                  f"got {self.warm_start_secant}")
-        if not isinstance(self.settle_leverage, (bool, np.bool_)):
-            raise ParameterError(f"settle_leverage must be True or False, got {self.settle_leverage!r}")
+        lev = self.settle_leverage
+        if isinstance(lev, str) or not (isinstance(lev, (bool, np.bool_)) or (np.isreal(lev) and lev >= 1)):
+            raise ParameterError(f"settle_leverage must be a number >= 1 (how much tighter a sweep's end frames may "
+                                 f"be held: 1 = every frame at settle_length, 3 the default), true (no limit) or "
+                                 f"false (1), got {lev!r}")
         if self.direction not in ("up", "down"):
             raise ParameterError(f"direction must be 'up' or 'down', got {self.direction!r}")
         if self.settle_fibres not in ("rms", "max"):
@@ -336,7 +342,8 @@ class SweepLoop:
         settled or ``max_substeps`` are used; then, if some are not, the frame goes on at dt/2 for
         up to ``refine_substeps``, then at dt/4 for as many more, ... (``refine_levels`` halvings;
         only the unsettled worlds step: the settled ones are frozen). ``tolerance_scale``: this
-        frame's fibre length tolerance is ``settle_length`` times this.
+        frame's fibre length tolerance is ``settle_length`` times this at every test within
+        ``max_substeps`` but the last, and ``settle_length`` from the last on (the refinements).
         Returns (substeps, all settled)."""
         sol, st = self.solver, self.settings
         self.tolerance_scale = float(tolerance_scale)
@@ -349,11 +356,16 @@ class SweepLoop:
             sol.set_active(states)  # every live world steps again
         n = 0
         # the normal windows up to max_substeps, then the refined ones (dt/2, dt/4, ...) up to
-        # refine_substeps more each
+        # refine_substeps more each. A frame held tighter than settle_length (settle_leverage) is
+        # held to the plain tolerance at its last test within max_substeps and after it, as every
+        # other frame is: the tightening refines what the budget allows and never fails a frame
+        tight = self.tolerance_scale
         for fine in range(len(self._modes)):
             extra = st.max_substeps if fine == 0 else st.refine_substeps
             budget = n + extra
             while n < budget:
+                last = n + self._modes[fine][0] >= budget
+                self.tolerance_scale = tight if fine == 0 and not last else 1.0
                 self.block(fine)
                 n += self._modes[fine][0]
                 done = sol.unsettled() == 0  # the host's one look per block
@@ -365,15 +377,23 @@ class SweepLoop:
 
 
 def settle_scales(angles, settings: SweepSettings) -> np.ndarray:
-    """(frames,) each frame's share of ``settle_length``: 1 everywhere, or with
-    ``settings.settle_leverage`` 1 / max(1, its leverage) (:func:`warpmuscle.lines.frame_leverage`
-    of the frames' angles in the order they are run)."""
+    """(frames,) each frame's share of ``settle_length``: 1 / min(``settings.settle_leverage``,
+    max(1, its leverage)) (:func:`warpmuscle.lines.frame_leverage` of the frames' angles in the
+    order they are run); 1 everywhere with ``settle_leverage`` 1 (or False)."""
     a = np.asarray(angles, float)
-    if not settings.settle_leverage or len(a) < 3:
+    cap = leverage_cap(settings.settle_leverage)
+    if cap <= 1.0 or len(a) < 3:
         return np.ones(len(a))
     from ..lines.moment_arms import frame_leverage
 
-    return 1.0 / np.maximum(1.0, frame_leverage(a))
+    return 1.0 / np.minimum(cap, np.maximum(1.0, frame_leverage(a)))
+
+
+def leverage_cap(value) -> float:
+    """``SweepSettings.settle_leverage`` as a number: True -> inf, False -> 1."""
+    if isinstance(value, (bool, np.bool_)):
+        return np.inf if value else 1.0
+    return float(value)
 
 
 def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = SweepSettings(), *,
