@@ -36,9 +36,9 @@ def trace(scene: str, muscle: str, sweep: str, windows: int, cache_dir: str) -> 
     frames: list = []
     block, frame = SW.SweepLoop.block, SW.SweepLoop.frame
 
-    def frame_traced(self, prev, pose):
+    def frame_traced(self, prev, pose, tolerance_scale=1.0):
         frames.append([])
-        return frame(self, prev, pose)
+        return frame(self, prev, pose, tolerance_scale)
 
     def block_traced(self, fine=0):
         block(self, fine)
@@ -63,11 +63,12 @@ def trace(scene: str, muscle: str, sweep: str, windows: int, cache_dir: str) -> 
             "window": int(frames[0][0][3])}
 
 
-def stops(t: dict, tol_length: float, tol_speed: float) -> tuple[np.ndarray, int]:
+def stops(t: dict, tol_length, tol_speed: float) -> tuple[np.ndarray, int]:
     """(the window each frame would stop at under the rule, from the second window on as the sweep
     tests, since the bones move during the first; the last window where it never would, and how
-    many frames never would)."""
-    ok = (t["fibre_rate"] < tol_length) & (t["speed"] < tol_speed)
+    many frames never would). ``tol_length``: one value or one per frame (``settle_leverage``)."""
+    tol = np.broadcast_to(np.asarray(tol_length, float), (len(t["fibre_rate"]),))[:, None]
+    ok = (t["fibre_rate"] < tol) & (t["speed"] < tol_speed)
     ok[:, 0] = False
     last = ok.shape[1] - 1
     return np.array([int(np.argmax(r)) if r.any() else last for r in ok]), int((~ok.any(axis=1)).sum())
@@ -95,9 +96,8 @@ def main():
     ap.add_argument("--cache-dir", default=".warpmuscle_cache")
     ap.add_argument("--output", help="write the table to this JSON file")
     args = ap.parse_args()
-    from warpmuscle.sim.sweep import SweepSettings
-
     from warpmuscle.errors import WarpMuscleError
+    from warpmuscle.sim.sweep import SweepSettings, settle_scales
     from warpmuscle.scene import load_scene
 
     try:
@@ -112,15 +112,19 @@ def main():
         raise SystemExit("settle_trace: --windows must be >= 2 (the bones move during the first)")
     t = trace(args.scene, args.muscle, args.sweep, args.windows, args.cache_dir)
     d = SweepSettings()
-    rules = [("default", 1.0), ("tolerances / 2", 0.5), ("tolerances / 10", 0.1)]
+    # each frame's length tolerance as the sweep sets it: the default holds the end frames tighter
+    # (settle_leverage), the plain rule every frame at settle_length
+    lev = settle_scales(t["angles"], d)
+    rules = [("default", 1.0, lev), ("plain (settle_leverage 1)", 1.0, 1.0), ("tolerances / 2", 0.5, lev),
+             ("tolerances / 10", 0.1, lev)]
     print(f"\n{args.scene} {args.muscle} {args.sweep}: {len(t['angles'])} frames x {args.windows} windows of "
           f"{t['window']} substeps; each rule against every frame's last window\n")
     print("| rule (settle_length, settle_speed) | fibre mean moment arm RMS [cm] | largest mean fibre length "
           "difference [mm] | substeps the rule uses | frames it never stops |")
     print("|---|---|---|---|---|")
     out = []
-    for name, f in rules:
-        s, never = stops(t, f * d.settle_length, f * d.settle_speed)
+    for name, f, scale in rules:
+        s, never = stops(t, f * d.settle_length * np.asarray(scale), f * d.settle_speed)
         e, n, dl = evaluate(t, s)
         out.append({"rule": name, "settle_length": f * d.settle_length, "settle_speed": f * d.settle_speed,
                     "rms_cm": e, "substeps": n, "mean_length_max_diff_mm": dl, "never_stops": never})

@@ -406,15 +406,30 @@ def test_peers_run_and_report_on_the_tiny_job():
     assert res["ratio_per_sweep_pybullet_best_dt"] > 0 and "at its largest stable dt" in text
 
 
-def _settle_check():
+def _settle_check(name="settle_check"):
     import importlib.util
     from pathlib import Path
 
-    p = Path(__file__).resolve().parents[1] / "benchmarks" / "settle_check.py"
-    spec = importlib.util.spec_from_file_location("settle_check", p)
+    p = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, p)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def test_the_settle_trace_runs_the_sweeps_loop_and_applies_each_frames_tolerance():
+    """benchmarks/settle_trace.py wraps the loop ``warpmuscle run`` uses (its frames take a
+    tolerance scale): every frame of a muscle-sweep runs the given windows and is recorded, and a
+    rule's per-frame length tolerance stops a frame where a single value would not."""
+    st = _settle_check("settle_trace")
+    t = st.trace("lower_limb", "gem_r", "hip_flexion", 2, ".warpmuscle_cache")
+    F = len(t["angles"])
+    assert t["lengths"].shape[:2] == (F, 2) and t["fibre_rate"].shape == (F, 2) and t["window"] == 100
+    fake = {"fibre_rate": np.array([[1.0, 0.5, 0.2], [1.0, 0.5, 0.2]]), "speed": np.zeros((2, 3))}
+    np.testing.assert_array_equal(st.stops(fake, 0.6, 1.0)[0], [1, 1])
+    stop, never = st.stops(fake, np.array([0.6, 0.3]), 1.0)  # the second frame held tighter
+    np.testing.assert_array_equal(stop, [1, 2])
+    assert never == 0 and st.stops(fake, np.array([0.6, 0.1]), 1.0)[1] == 1
 
 
 def test_the_settle_check_tightens_the_given_tolerances_and_compares_fibre_mean_moment_arms(tmp_path):
