@@ -595,7 +595,7 @@ def test_settle_leverage_must_be_a_number_of_at_least_one_or_a_switch():
     from warpmuscle.config import parse_assignments
     from warpmuscle.errors import ConfigError
 
-    for bad in ("yes", 0.5, 0, -3, float("nan")):
+    for bad in ("yes", 0.5, 0, -3, float("nan"), [3], None):
         with pytest.raises(ParameterError, match="settle_leverage must be a number >= 1"):
             SweepSettings(settle_leverage=bad)
     with pytest.raises(ConfigError, match="sweep.settle_leverage.*must be a number or true/false"):

@@ -111,7 +111,7 @@ class SweepSettings:
             raise ParameterError(f"warm_start_secant must be in [0, 1] (0: off, 1: the full secant step), "
                                  f"got {self.warm_start_secant}")
         lev = self.settle_leverage
-        if isinstance(lev, str) or not (isinstance(lev, (bool, np.bool_)) or (np.isreal(lev) and lev >= 1)):
+        if not (isinstance(lev, (bool, np.bool_)) or (isinstance(lev, (int, float, np.integer, np.floating)) and lev >= 1)):
             raise ParameterError(f"settle_leverage must be a number >= 1 (how much tighter a sweep's end frames may "
                                  f"be held: 1 = every frame at settle_length, 3 the default), true (no limit) or "
                                  f"false (1), got {lev!r}")
