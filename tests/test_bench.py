@@ -417,12 +417,12 @@ def _settle_check(name="settle_check"):
     return mod
 
 
-def test_the_settle_trace_runs_the_sweeps_loop_and_applies_each_frames_tolerance():
+def test_the_settle_trace_runs_the_sweeps_loop_and_applies_each_frames_tolerance(tmp_path):
     """benchmarks/settle_trace.py wraps the loop ``warpmuscle run`` uses (its frames take a
     tolerance scale): every frame of a muscle-sweep runs the given windows and is recorded, and a
     rule's per-frame length tolerance stops a frame where a single value would not."""
     st = _settle_check("settle_trace")
-    t = st.trace("lower_limb", "gem_r", "hip_flexion", 2, ".warpmuscle_cache")
+    t = st.trace("lower_limb", "gem_r", "hip_flexion", 2, str(tmp_path / "cache"))
     F = len(t["angles"])
     assert t["lengths"].shape[:2] == (F, 2) and t["fibre_rate"].shape == (F, 2) and t["window"] == 100
     fake = {"fibre_rate": np.array([[1.0, 0.5, 0.2], [1.0, 0.5, 0.2]]), "speed": np.zeros((2, 3))}
