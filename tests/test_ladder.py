@@ -104,6 +104,74 @@ def test_screw_power_ends_and_halves():
     np.testing.assert_allclose(LD.relative_power(R, t, np.full(7, 0.5), half)[0], p @ R[0].T + t[0], atol=1e-14)
 
 
+def test_screw_blend_kernel_equals_the_numpy_formula():
+    """The kernel's D^w p, moved by an outer motion, against the formula in numpy (float64), with a
+    rotation below the series' switch (1e-4 rad) and one above; a segment with no relative motion
+    moves its points rigidly with the outer motion (to rounding)."""
+    from scipy.spatial.transform import Rotation
+
+    from warpmuscle.kernels.blend import screw_blend
+
+    rng = np.random.default_rng(1)
+    F, n = 3, 40
+    phi = np.array([[0.0, 0.0, 0.0], [3e-5, -2e-5, 1e-5], [0.4, 1.3, -0.7]])
+    R, t = Rotation.from_rotvec(phi).as_matrix(), rng.normal(size=(F, 3)) * 0.05
+    Ro, to = Rotation.from_rotvec(rng.normal(size=(F, 3))).as_matrix(), rng.normal(size=(F, 3))
+    p, w = rng.normal(size=(n, 3)) * 0.1, rng.uniform(size=n)
+    seg = np.arange(n) % 2
+    got = screw_blend(p, seg, w, [(Ro, to), (Ro, to)], [(R, t), None])
+
+    def power(f, wi, x):  # exp(w log D) by the matrix exponential of the twist
+        from scipy.linalg import expm, logm
+
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R[f], t[f]
+        L = np.real(logm(T)) if np.ptp(phi[f]) or t[f].any() else np.zeros((4, 4))
+        return (expm(wi * L) @ np.append(x, 1.0))[:3]
+
+    for f in range(F):
+        for i in range(n):
+            want = Ro[f] @ (power(f, w[i], p[i]) if seg[i] == 0 else p[i]) + to[f]
+            np.testing.assert_allclose(got[f, i], want, rtol=0, atol=1e-12)
+    rigid = np.einsum("fij,nj->fni", Ro, p) + to[:, None]
+    np.testing.assert_allclose(got[:, seg == 1], rigid[:, seg == 1], rtol=0, atol=1e-15)
+
+
+def test_surface_volumes_kernel_equals_the_divergence_sum():
+    """Enclosed volume per frame: a unit cube scaled by frame, and a capsule against the numpy sum."""
+    from warpmuscle.kernels.blend import surface_volumes
+
+    box = trimesh.creation.box(extents=(1.0, 2.0, 3.0))
+    x = np.stack([box.vertices * s for s in (1.0, 0.5, 2.0)])
+    np.testing.assert_allclose(surface_volumes(x, box.faces), [6.0, 0.75, 48.0], rtol=1e-12)
+    v, f = capsule(length=100.0, radius=6.0, n_around=16, n_along=24)
+    want = np.einsum("ni,ni->n", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0
+    np.testing.assert_allclose(surface_volumes(v[None], f), [want], rtol=1e-12)
+
+
+def test_kinematic_rest_references_are_cached_and_change_nothing(scene, tmp_path):
+    """The projection's rest references kept in the bone cache: the second call reads them, and
+    every output equals a call that searches them afresh (and one with the cache cold)."""
+    sc, fibres, _ = scene
+    setup, fib = resolve_muscle(sc, "inner"), fibres["inner"]
+    fresh = LD.kinematic_frames(sc, "flexion", setup, fib, SimParams(), "inner/default")
+    cold = LD.kinematic_frames(sc, "flexion", setup, fib, SimParams(), "inner/default", cache_dir=tmp_path)
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert len(files) == 2 and all(f.startswith("kinematic-rest-") for f in files)  # surface, inner nodes
+    warm = LD.kinematic_frames(sc, "flexion", setup, fib, SimParams(), "inner/default", cache_dir=tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == files
+    for fr in (cold, warm):
+        assert fr.stats["projected_point_frames"] == fresh.stats["projected_point_frames"] > 0
+        assert np.array_equal(fr.surface, fresh.surface) and np.array_equal(fr.fibre_nodes, fresh.fibre_nodes)
+    # the warm call reads the file: references claiming every point far from the bones skip them all
+    for name in files:
+        with np.load(tmp_path / name) as z:
+            d = dict(z)
+        np.savez(tmp_path / name, key=d["key"], d=np.full_like(d["d"], 1.0))
+    tampered = LD.kinematic_frames(sc, "flexion", setup, fib, SimParams(), "inner/default", cache_dir=tmp_path)
+    assert tampered.stats["projected_point_frames"] < fresh.stats["projected_point_frames"]
+
+
 def test_kinematic_is_exactly_rigid_on_one_moving_body(scene):
     """Origin and insertion on the same moving body: every node and vertex moves rigidly with it."""
     sc, fibres, _ = scene

@@ -112,16 +112,6 @@ def rung_of(params, muscle: str):
 
 # ============================================================================ the kinematic blend
 
-def _series(theta):
-    """c1 = (1 - cos t) / t^2, c2 = (t - sin t) / t^3 (Taylor series near 0)."""
-    t = np.asarray(theta, float)
-    small = t < 1e-4
-    ts = np.where(small, 1.0, t)
-    c1 = np.where(small, 0.5 - t ** 2 / 24, (1 - np.cos(ts)) / ts ** 2)
-    c2 = np.where(small, 1 / 6 - t ** 2 / 120, (ts - np.sin(ts)) / ts ** 3)
-    return c1, c2
-
-
 def relative_power(R: np.ndarray, t: np.ndarray, w: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``D^w p`` for a rigid motion ``D = (R (F, 3, 3), t (F, 3))`` raised to powers ``w`` (n,) in
     [0, 1], applied to points ``p`` (n, 3) [m] -> (F, n, 3).
@@ -129,39 +119,15 @@ def relative_power(R: np.ndarray, t: np.ndarray, w: np.ndarray, points: np.ndarr
     ``D^w = exp(w log D)``: the screw motion a fraction ``w`` of the way (rotation ``w theta`` about
     the same screw axis, ``w`` of the translation along it), so ``D^0 = I`` and ``D^1 = D`` exactly.
     With ``D = (exp[phi], t)`` the twist is ``v = V(phi)^-1 t``, ``V(phi) = I + c1 [phi] + c2 [phi]^2``,
-    and ``D^w p = exp(w [phi]) p + V(w phi) w v``.
+    and ``D^w p = exp(w [phi]) p + V(w phi) w v`` (:func:`warpmuscle.kernels.blend.apply_screw_blend`,
+    float64, a thread per point and frame).
     """
-    from scipy.spatial.transform import Rotation
+    from .kernels.blend import screw_blend
 
-    from .lines.geometry import cross3
-
-    R = np.asarray(R, float)
-    t = np.asarray(t, float)
-    phi = Rotation.from_matrix(R).as_rotvec()  # (F, 3)
-    theta = np.linalg.norm(phi, axis=1)
-    c1, c2 = _series(theta)
-    K = np.zeros((len(phi), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
-    V = np.eye(3)[None] + c1[:, None, None] * K + c2[:, None, None] * (K @ K)
-    v = np.linalg.solve(V, t[..., None])[..., 0]  # (F, 3)
-    # per frame: the unit axis k, the twist v and its cross products with phi (all (F, 3)); per
-    # point only the scalars of w theta (the axis is the same for every point: w phi / |w phi| = k)
-    k = np.divide(phi, theta[:, None], out=np.zeros_like(phi), where=theta[:, None] > 1e-300)
-    pv = cross3(phi, v)
-    ppv = cross3(phi, pv)
-    w = np.asarray(w, float)[None, :]  # (1, n)
-    p = np.asarray(points, float)  # (n, 3)
-    th = w * theta[:, None]  # (F, n) rotation angles
-    cos, sin = np.cos(th), np.sin(th)
-    kxp = cross3(k[:, None, :], p[None])  # (F, n, 3)
-    kp = p @ k.T  # (n, F): k . p
-    rot = p[None] * cos[..., None] + kxp * sin[..., None] + k[:, None, :] * (kp.T * (1 - cos))[..., None]
-    c1w, c2w = _series(th)
-    # V(w phi) w v = w v + c1(w theta) w^2 (phi x v) + c2(w theta) w^3 (phi x (phi x v))
-    trans = (w[..., None] * v[:, None, :] + (c1w * w ** 2)[..., None] * pv[:, None, :]
-             + (c2w * w ** 3)[..., None] * ppv[:, None, :])
-    return rot + trans
+    F = np.asarray(R).shape[0]
+    n = len(np.asarray(points))
+    return screw_blend(points, np.zeros(n, int), w, [(np.broadcast_to(np.eye(3), (F, 3, 3)), np.zeros((F, 3)))],
+                       [(R, t)])
 
 
 def body_motion(poses: dict, rest: dict, body: str):
@@ -196,24 +162,21 @@ def blend_points(points, values, controls, motions) -> np.ndarray:
     ``values`` (n,), blended between ``controls`` (see :func:`blend_weights`); ``motions`` maps each
     body to its motion (R (F, 3, 3), t (F, 3)) (:func:`body_motion`). Exact rigid motion where the
     two bodies of a segment are one body (``A^-1 A = I``)."""
-    p = np.asarray(points, float)
     seg, s = blend_weights(values, controls)
-    F = next(iter(motions.values()))[0].shape[0]
-    out = np.empty((F, len(p), 3))
-    for j in np.unique(seg):
-        idx = np.flatnonzero(seg == j)
+    outer, relative = [], []
+    for j in range(len(controls) - 1):
         Ra, ta = motions[controls[j][1]]
-        Rb, tb = motions[controls[j + 1][1]]
+        outer.append((Ra, ta))
         if controls[j][1] == controls[j + 1][1]:
-            local = np.broadcast_to(p[idx], (F, len(idx), 3))
+            relative.append(None)  # one body: rigid, exactly
         else:
             # D = A_a^-1 A_b (world at rest -> world at rest)
+            Rb, tb = motions[controls[j + 1][1]]
             RaT = np.swapaxes(Ra, 1, 2)
-            RD = RaT @ Rb
-            tD = np.einsum("fij,fj->fi", RaT, tb - ta)
-            local = relative_power(RD, tD, s[idx], p[idx])
-        out[:, idx] = local @ np.swapaxes(Ra, 1, 2) + ta[:, None, :]  # R x + t, batched
-    return out
+            relative.append((RaT @ Rb, np.einsum("fij,fj->fi", RaT, tb - ta)))
+    from .kernels.blend import screw_blend
+
+    return screw_blend(points, seg, s, outer, relative)
 
 
 def _chain(skeleton, a: str, b: str) -> list:
@@ -273,6 +236,56 @@ def _bone_surfaces(scene, names):
     return {n: memo[n] for n in names if n in memo}
 
 
+_SURFACE_KEYS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _bone_keys(scene, surfaces: dict) -> dict:
+    """{body: SHA-256 of the bone's vertices, faces and sign mode} of :func:`_bone_surfaces`'s bones
+    (once per scene): what a cached rest reference of :func:`project_out` is keyed by."""
+    import hashlib
+
+    from .setup import resolve_bones
+
+    memo = _SURFACE_KEYS.setdefault(scene, {})
+    missing = [n for n in surfaces if n not in memo]
+    if missing:
+        bones = {b.name: b for b in resolve_bones(scene)}
+        for n in missing:
+            h = hashlib.sha256()
+            for part in (np.asarray(bones[n].vertices, np.float64), np.asarray(bones[n].faces, np.int64)):
+                h.update(repr((part.dtype.str, part.shape)).encode())
+                h.update(np.ascontiguousarray(part).tobytes())
+            h.update(b"normal" if surfaces[n][1] else b"winding")
+            memo[n] = h.hexdigest()
+    return {n: memo[n] for n in surfaces}
+
+
+def _rest_reference(surfaces: dict, bodies: list, rest_points: np.ndarray, rest: dict, cache_dir=None,
+                    bone_keys=None):
+    """(ref_local (B, n, 3), ref_d (B, n)): the rest points in each bone's frame and their signed
+    distances to it searched up to 5 cm (beyond: 0.05, a lower bound), the reference the projection
+    skips from. ``cache_dir`` and ``bone_keys`` (:func:`_bone_keys`): the distances are kept there
+    (``kinematic-rest-*.npz``) under the code version, the points, each bone's key and rest pose, since
+    every sweep and every run of a muscle asks the same (on lhdl_hip 70% of the rung's time)."""
+    ref_local = np.zeros((len(bodies), len(rest_points), 3))
+    for k, body in enumerate(bodies):
+        P0 = rest[body]
+        ref_local[k] = (np.asarray(rest_points, float) - P0.t[0]) @ P0.R[0]  # R0^T (x - t0)
+
+    def build():
+        return {"d": np.stack([_distance(surfaces[b], ref_local[k], 0.05)[0] for k, b in enumerate(bodies)])}
+
+    if cache_dir is None or bone_keys is None:
+        return ref_local, build()["d"]
+    from .h5.common import code_version
+    from .scene import cached_arrays
+
+    key = [code_version(), "rest-reference", np.asarray(rest_points, np.float64), 0.05]
+    for k, b in enumerate(bodies):
+        key += [b, bone_keys[b], np.asarray(rest[b].R[0], float), np.asarray(rest[b].t[0], float)]
+    return ref_local, np.asarray(cached_arrays(cache_dir, "kinematic-rest", key, build)["d"], np.float64)
+
+
 def _distance(bone, points, max_dist):
     """Signed distance and closest point: the face-normal sign on a watertight bone (cheap), the
     winding-number sign otherwise (robust to holes)."""
@@ -284,7 +297,7 @@ def _distance(bone, points, max_dist):
 
 def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, poses: dict, rest: dict, margin: float,
                 iterations: int = 6, wedge_steps: int = 12, search: float | None = None, counts: dict | None = None,
-                skip: bool = True) -> int:
+                skip: bool = True, cache_dir=None, bone_keys=None) -> int:
     """Move world points (F, n, 3) (in place) that lie inside a bone, or closer than ``margin`` [m]
     to it, onto its surface plus ``margin`` outwards (the bone in the frame's pose). Returns how
     many point-frames moved. Each frame is projected on its own: each bone in turn, then again
@@ -308,7 +321,8 @@ def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, pos
     per point, frames in order; a moved point's new place is float32, as every bone query, and
     every other point keeps its place exactly). ``counts``: a dict that
     gets "queries" added (bone queries made, the rest references' included); ``skip=False``:
-    every point queried at every pass (the reference the skipping is tested against)."""
+    every point queried at every pass (the reference the skipping is tested against). ``cache_dir``
+    and ``bone_keys``: where the rest references are kept (:func:`_rest_reference`)."""
     import warp as wp
 
     from .kernels.sdf import project_out_frames
@@ -318,11 +332,7 @@ def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, pos
         return 0
     bodies = list(surfaces)
     device = surfaces[bodies[0]][0].device
-    ref_local, ref_d = np.zeros((len(bodies), n, 3)), np.zeros((len(bodies), n))
-    for k, body in enumerate(bodies):
-        P0 = rest[body]
-        ref_local[k] = (np.asarray(rest_points, float) - P0.t[0]) @ P0.R[0]  # R0^T (x - t0)
-        ref_d[k], _ = _distance(surfaces[body], ref_local[k], 0.05)  # beyond 5 cm: a lower bound
+    ref_local, ref_d = _rest_reference(surfaces, bodies, rest_points, rest, cache_dir, bone_keys)
     R = np.stack([np.broadcast_to(poses[b].R, (F, 3, 3)) for b in bodies], axis=1)
     t = np.stack([np.broadcast_to(poses[b].t, (F, 3)) for b in bodies], axis=1)
 
@@ -364,10 +374,9 @@ def _contours(fib, surf):
 
 def _volume(surf, faces):
     """(F,) enclosed volume [m^3] of surfaces (F, V, 3)."""
-    a, b, c = surf[:, faces[:, 0]], surf[:, faces[:, 1]], surf[:, faces[:, 2]]
-    from .lines.geometry import cross3
+    from .kernels.blend import surface_volumes
 
-    return np.einsum("fni,fni->f", a, cross3(b, c)) / 6.0
+    return surface_volumes(surf, faces)
 
 
 def _ok_status(label):
@@ -409,8 +418,10 @@ def _attachment_centroids(setup, fib, poses, rest):
 
 # ============================================================================ the rungs
 
-def kinematic_frames(scene, sweep, setup, fib, params, label, angles=None):
-    """The ``kinematic`` rung of one muscle (no dynamics; see the module docstring)."""
+def kinematic_frames(scene, sweep, setup, fib, params, label, angles=None, cache_dir=None):
+    """The ``kinematic`` rung of one muscle (no dynamics; see the module docstring). ``cache_dir``:
+    where the rest references of the bone projection are kept (:func:`project_out`; the run's bone
+    cache, ``sweep.bone_cache``), None: computed every call."""
     t0 = time.perf_counter()
     sw, angles, poses, rest = _sweep_poses(scene, sweep, angles)
     ctl = _controls(setup, fib, rest, scene.skeleton)
@@ -425,10 +436,13 @@ def kinematic_frames(scene, sweep, setup, fib, params, label, angles=None):
     bones = _bone_surfaces(scene, setup.reachable_bones)
     margin = float(params.contact_margin)
     sub = surf[:, free_v].copy()
-    moved = project_out(sub, fib.mesh.vertices[free_v], bones, poses, rest, margin)
+    keys = _bone_keys(scene, bones)
+    moved = project_out(sub, fib.mesh.vertices[free_v], bones, poses, rest, margin, cache_dir=cache_dir,
+                        bone_keys=keys)
     surf[:, free_v] = sub
     inner = nodes[:, n:(S - 1) * n].copy()
-    moved += project_out(inner, fib.fibre_nodes[1:S - 1].reshape(-1, 3), bones, poses, rest, margin)
+    moved += project_out(inner, fib.fibre_nodes[1:S - 1].reshape(-1, 3), bones, poses, rest, margin,
+                         cache_dir=cache_dir, bone_keys=keys)
     nodes[:, n:(S - 1) * n] = inner
     nodes = nodes.reshape(len(angles), S, n, 3)
     contours, centre = _contours(fib, surf)
@@ -624,7 +638,7 @@ def _one(scene, sweep, rung, setup, fib, params, label, settings, device=None, p
     if rung == "path":
         return path_frames(scene, sweep, setup, fib, params, label)
     if rung == "kinematic":
-        return kinematic_frames(scene, sweep, setup, fib, params, label)
+        return kinematic_frames(scene, sweep, setup, fib, params, label, cache_dir=settings.bone_cache)
     if rung == "surface":
         return surface_frames(scene, sweep, [(setup, fib, params, label)], settings, device, progress)[0]
     return _full_frames(scene, sweep, [(setup, fib, params, label)], settings, device, progress)[0]
@@ -656,7 +670,7 @@ def simulate_rungs(scene, sweep, worlds, settings, device=None, progress=None):
     for w in groups["path"]:
         out.append(path_frames(scene, sweep, *w))
     for w in groups["kinematic"]:
-        out.append(kinematic_frames(scene, sweep, *w))
+        out.append(kinematic_frames(scene, sweep, *w, cache_dir=settings.bone_cache))
     if groups["surface"]:
         out += surface_frames(scene, sweep, groups["surface"], settings, device=device, progress=progress)
     for w, tol in autos:

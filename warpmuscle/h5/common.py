@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import functools
 import os
 import subprocess
 import sys
@@ -61,7 +62,11 @@ def package_versions() -> dict:
     return out
 
 
+@functools.lru_cache(maxsize=1)
 def git_revision() -> str:
+    """The checkout's short revision, ``-dirty`` with uncommitted changes to tracked files; asked
+    once per process (two git calls, ~8 ms: the code a process runs is the code it imported, and
+    the caches key every cached muscle, bone and rest reference by it)."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
         out = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True,
