@@ -236,37 +236,14 @@ def _bone_surfaces(scene, names):
     return {n: memo[n] for n in names if n in memo}
 
 
-_SURFACE_KEYS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
-
-
-def _bone_keys(scene, surfaces: dict) -> dict:
-    """{body: SHA-256 of the bone's vertices, faces and sign mode} of :func:`_bone_surfaces`'s bones
-    (once per scene): what a cached rest reference of :func:`project_out` is keyed by."""
-    import hashlib
-
-    from .setup import resolve_bones
-
-    memo = _SURFACE_KEYS.setdefault(scene, {})
-    missing = [n for n in surfaces if n not in memo]
-    if missing:
-        bones = {b.name: b for b in resolve_bones(scene)}
-        for n in missing:
-            h = hashlib.sha256()
-            for part in (np.asarray(bones[n].vertices, np.float64), np.asarray(bones[n].faces, np.int64)):
-                h.update(repr((part.dtype.str, part.shape)).encode())
-                h.update(np.ascontiguousarray(part).tobytes())
-            h.update(b"normal" if surfaces[n][1] else b"winding")
-            memo[n] = h.hexdigest()
-    return {n: memo[n] for n in surfaces}
-
-
 def _rest_reference(surfaces: dict, bodies: list, rest_points: np.ndarray, rest: dict, cache_dir=None,
-                    bone_keys=None):
+                    bones_key=None):
     """(ref_local (B, n, 3), ref_d (B, n)): the rest points in each bone's frame and their signed
     distances to it searched up to 5 cm (beyond: 0.05, a lower bound), the reference the projection
-    skips from. ``cache_dir`` and ``bone_keys`` (:func:`_bone_keys`): the distances are kept there
-    (``kinematic-rest-*.npz``) under the code version, the points, each bone's key and rest pose, since
-    every sweep and every run of a muscle asks the same (on lhdl_hip 70% of the rung's time)."""
+    skips from. ``cache_dir`` and ``bones_key`` (the scene's ``_rest_bones_key``: the code version
+    and every bone's rest geometry): the distances are kept there (``kinematic-rest-*.npz``) under
+    that key, the points, the bones and their sign modes, since every sweep and every run of a
+    muscle asks the same (on lhdl_hip 70% of the rung's time)."""
     ref_local = np.zeros((len(bodies), len(rest_points), 3))
     for k, body in enumerate(bodies):
         P0 = rest[body]
@@ -275,14 +252,12 @@ def _rest_reference(surfaces: dict, bodies: list, rest_points: np.ndarray, rest:
     def build():
         return {"d": np.stack([_distance(surfaces[b], ref_local[k], 0.05)[0] for k, b in enumerate(bodies)])}
 
-    if cache_dir is None or bone_keys is None:
+    if cache_dir is None or bones_key is None:
         return ref_local, build()["d"]
-    from .h5.common import code_version
     from .scene import cached_arrays
 
-    key = [code_version(), "rest-reference", np.asarray(rest_points, np.float64), 0.05]
-    for k, b in enumerate(bodies):
-        key += [b, bone_keys[b], np.asarray(rest[b].R[0], float), np.asarray(rest[b].t[0], float)]
+    key = [bones_key, "rest-reference", np.asarray(rest_points, np.float64), 0.05,
+           [[b, bool(surfaces[b][1])] for b in bodies]]
     return ref_local, np.asarray(cached_arrays(cache_dir, "kinematic-rest", key, build)["d"], np.float64)
 
 
@@ -297,7 +272,7 @@ def _distance(bone, points, max_dist):
 
 def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, poses: dict, rest: dict, margin: float,
                 iterations: int = 6, wedge_steps: int = 12, search: float | None = None, counts: dict | None = None,
-                skip: bool = True, cache_dir=None, bone_keys=None) -> int:
+                skip: bool = True, cache_dir=None, bones_key=None) -> int:
     """Move world points (F, n, 3) (in place) that lie inside a bone, or closer than ``margin`` [m]
     to it, onto its surface plus ``margin`` outwards (the bone in the frame's pose). Returns how
     many point-frames moved. Each frame is projected on its own: each bone in turn, then again
@@ -322,7 +297,7 @@ def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, pos
     every other point keeps its place exactly). ``counts``: a dict that
     gets "queries" added (bone queries made, the rest references' included); ``skip=False``:
     every point queried at every pass (the reference the skipping is tested against). ``cache_dir``
-    and ``bone_keys``: where the rest references are kept (:func:`_rest_reference`)."""
+    and ``bones_key``: where and under what the rest references are kept (:func:`_rest_reference`)."""
     import warp as wp
 
     from .kernels.sdf import project_out_frames
@@ -332,7 +307,7 @@ def project_out(points: np.ndarray, rest_points: np.ndarray, surfaces: dict, pos
         return 0
     bodies = list(surfaces)
     device = surfaces[bodies[0]][0].device
-    ref_local, ref_d = _rest_reference(surfaces, bodies, rest_points, rest, cache_dir, bone_keys)
+    ref_local, ref_d = _rest_reference(surfaces, bodies, rest_points, rest, cache_dir, bones_key)
     R = np.stack([np.broadcast_to(poses[b].R, (F, 3, 3)) for b in bodies], axis=1)
     t = np.stack([np.broadcast_to(poses[b].t, (F, 3)) for b in bodies], axis=1)
 
@@ -436,13 +411,15 @@ def kinematic_frames(scene, sweep, setup, fib, params, label, angles=None, cache
     bones = _bone_surfaces(scene, setup.reachable_bones)
     margin = float(params.contact_margin)
     sub = surf[:, free_v].copy()
-    keys = _bone_keys(scene, bones)
+    from .scene import _rest_bones_key
+
+    keys = _rest_bones_key(scene) if cache_dir is not None else None
     moved = project_out(sub, fib.mesh.vertices[free_v], bones, poses, rest, margin, cache_dir=cache_dir,
-                        bone_keys=keys)
+                        bones_key=keys)
     surf[:, free_v] = sub
     inner = nodes[:, n:(S - 1) * n].copy()
     moved += project_out(inner, fib.fibre_nodes[1:S - 1].reshape(-1, 3), bones, poses, rest, margin,
-                         cache_dir=cache_dir, bone_keys=keys)
+                         cache_dir=cache_dir, bones_key=keys)
     nodes[:, n:(S - 1) * n] = inner
     nodes = nodes.reshape(len(angles), S, n, 3)
     contours, centre = _contours(fib, surf)
