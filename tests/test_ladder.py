@@ -126,8 +126,7 @@ def test_screw_blend_kernel_equals_the_numpy_formula():
 
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R[f], t[f]
-        L = np.real(logm(T)) if np.ptp(phi[f]) or t[f].any() else np.zeros((4, 4))
-        return (expm(wi * L) @ np.append(x, 1.0))[:3]
+        return (expm(wi * np.real(logm(T))) @ np.append(x, 1.0))[:3]
 
     for f in range(F):
         for i in range(n):
