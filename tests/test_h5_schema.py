@@ -79,3 +79,34 @@ def test_a_preprocessing_file_follows_the_schema(tmp_path):
     back = P.load_preprocessed(path)
     np.testing.assert_array_equal(back.fibre_nodes, res.fibre_nodes)
     np.testing.assert_array_equal(back.network.springs, res.network.springs)
+
+
+def test_source_digest_follows_the_code_only(tmp_path):
+    """The caches' code version changes with any Python source and with nothing else: an edit of a
+    module or a new module changes it, a Markdown or TOML file does not, nor does byte code."""
+    from warpmuscle.h5.common import code_version, source_digest
+
+    pkg = tmp_path / "pkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "a.py").write_text("x = 1\n")
+    (pkg / "sub" / "b.py").write_text("y = 2\n")
+    base = source_digest([pkg])
+    assert source_digest([pkg]) == base
+    (pkg / "notes.md").write_text("docs\n")
+    (pkg / "scene.toml").write_text("[scene]\n")
+    (pkg / "__pycache__").mkdir()
+    (pkg / "__pycache__" / "a.cpython-311.py").write_text("cached\n")
+    assert source_digest([pkg]) == base
+    (pkg / "sub" / "b.py").write_text("y = 3\n")
+    edited = source_digest([pkg])
+    assert edited != base
+    (pkg / "c.py").write_text("")
+    assert source_digest([pkg]) not in (base, edited)
+    (pkg / "c.py").unlink()
+    assert source_digest([pkg]) == edited
+    # a file moved between folders, or the library versions, change it too
+    (pkg / "sub" / "b.py").rename(pkg / "b.py")
+    assert source_digest([pkg]) != edited
+    assert source_digest([pkg], "warp-lang=1.0") != source_digest([pkg], "warp-lang=1.1")
+    v = code_version()
+    assert v.split("+")[0] and len(v.split("+")[1]) == 12

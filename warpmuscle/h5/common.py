@@ -80,12 +80,54 @@ def git_revision() -> str:
     return "unknown"
 
 
-def code_version() -> str:
-    """``warpmuscle.__version__ + "+" + git revision``: checkpoints and sweep cells are reused only
-    under the same."""
-    from .. import __version__
+#: the libraries whose versions enter :func:`code_version` (the numbers are computed by them)
+_COMPUTING_PACKAGES = ("warp-lang", "numpy", "scipy", "trimesh")
 
-    return f"{__version__}+{git_revision()}"
+
+def source_digest(roots, extra: str = "") -> str:
+    """A 12-hex digest of every ``.py`` file under ``roots`` (relative path and bytes, in sorted
+    order; ``__pycache__`` left out) and ``extra``."""
+    import hashlib
+
+    h = hashlib.sha256(extra.encode())
+    for k, root in enumerate(roots):
+        files = []
+        for folder, dirs, names in os.walk(root):
+            dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+            files += [os.path.join(folder, n) for n in names if n.endswith(".py")]
+        for f in sorted(files):
+            with open(f, "rb") as fh:
+                data = fh.read()
+            h.update(f"{k}:{os.path.relpath(f, root)}:{len(data)}:".encode())
+            h.update(data)
+    return h.hexdigest()[:12]
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """``warpmuscle.__version__ + "+" +`` a digest of the code that computes the numbers: every
+    Python source file of the package (``warpmuscle``, its kernels and scene builders, read from
+    where they are installed) and the versions of the libraries in ``_COMPUTING_PACKAGES``.
+    Checkpoints, sweep cells and every cached muscle, bone and rest reference are reused only under
+    the same. A digest of the sources, not the git revision: a commit of docs or benchmarks keeps
+    the caches, an uncommitted edit of the code does not (a revision's ``-dirty`` named one key for
+    every edit), and an install without git (``unknown``) no longer shares one key across code
+    versions. The git revision stays in each file's attributes (provenance). Asked once per process
+    (the code a process runs is the code it imported)."""
+    from importlib import metadata
+
+    from .. import __version__, kernels, scenes
+
+    pkg = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    roots = [pkg] + [os.path.dirname(os.path.abspath(m.__file__)) for m in (kernels, scenes)]
+    roots = list(dict.fromkeys(roots))
+    versions = []
+    for name in _COMPUTING_PACKAGES:
+        try:
+            versions.append(f"{name}={metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            versions.append(f"{name}=none")
+    return f"{__version__}+{source_digest(roots, ';'.join(versions))}"
 
 
 def root_attributes(h5, *, kind: str, seed=None, device: str = "cpu", command=None) -> None:

@@ -131,7 +131,7 @@ def _grid_entries():
     return (
         Attrs("", ("first_created_utc", "spec", "spec_source", "base", "grid", "options", "code_version"),
               "when the file was first made; the sweep file's text and path; JSON of the base parameters, the grid "
-              "and the options; warpmuscle version + git revision of this run"),
+              "and the options; warpmuscle version + digest of its Python sources and the computing libraries' versions (code_version)"),
         Dataset("cells", ("cell",), "s (wall_time_s); cm (summary_rms_cm)",
                 "compound: index, id, status (ok / diverged / failed / pending), wall_time_s, summary_rms_cm, "
                 "batch_size, in_spec, params (JSON), error, computed_utc; one row per cell"),
