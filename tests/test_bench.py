@@ -175,6 +175,29 @@ def test_model_factor_is_the_ladder_on_the_speed_accuracy_chart():
     # worst errors: path 2 cm, kinematic 1, surface 3 (slower and worse than kinematic), full 0
     assert lad["points"]["surface"] == (5.0, pytest.approx(3.0))
     assert lad["pareto"] == ["path", "kinematic", "full"]
+    assert "full_band_cm" not in lad["muscles"]["a/hip"]  # no direction or settle cells: no band
+    # full against itself: a run down 1.2 cm apart for a (more than one equilibrium), 0.05 for b;
+    # the 10x settle check 0.3 cm for a: the band is the larger, and a rung within it is named
+    for factor, v, fin, dflt, m in (("direction", "down", False, False, {"a/hip": 0.012, "b/hip": 0.0005}),
+                                    ("direction", "up", True, True, {"a/hip": 0.0, "b/hip": 0.0}),
+                                    ("settle", 1.0, False, True, {"a/hip": 0.003}),
+                                    ("settle", 0.1, True, False, {"a/hip": 0.0})):
+        rows = {k: {"fibre_moment_arm_m": (base + o).tolist(), "diverged": False, "steps_per_frame": 1.0,
+                    "settled_frames": 5, "frames": 5, "volume_change": 0.0, "n_fibres": 1, "n_slices": 1,
+                    "surface_vertices": 1} for k, o in m.items()}
+        cells.append({"scene": "s", "factor": factor, "value": v, "finest": fin, "default": dflt,
+                      "result": {"rows": rows, "wall_s": 1.0}})
+    table = convergence_table(cells)
+    lad = ladder_summary(table)["s"]
+    a, b = lad["muscles"]["a/hip"], lad["muscles"]["b/hip"]
+    assert a["full_band_cm"] == {"direction": pytest.approx(1.2), "settle_10x": pytest.approx(0.3)}
+    assert a["cheapest_within_full_band"] == "kinematic"  # 1.0 cm against full's own 1.2
+    assert b["full_band_cm"] == {"direction": pytest.approx(0.05)} and b["cheapest_within_full_band"] == "surface"
+    from warpmuscle.bench.accuracy import format_table, summary
+
+    text = format_table({"scenes": ["s"], "rows": table, "summary": summary(table), "step_deg": {"s": 5},
+                         "ladder": {"s": lad}, "settle_check": {"max_cm": None}, "supported_defaults": {}})
+    assert "full's own band direction 1.200, settle 10x 0.300 cm, within it: kinematic" in text
 
 
 def test_fibre_moment_arm_is_the_tendon_excursion_of_each_fibre():

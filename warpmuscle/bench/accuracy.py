@@ -64,7 +64,7 @@ import time
 import numpy as np
 
 __all__ = ["FACTORS", "factor_values", "cells_for", "fibre_moment_arms", "convergence_table", "summary", "run",
-           "ladder_summary", "LADDER_TOLERANCES_CM",
+           "ladder_summary", "full_band", "LADDER_TOLERANCES_CM",
            "figure", "format_table", "TOLERANCE_CM", "SETTLE_CHECK_CM"]
 
 TOLERANCE_CM = 0.1  #: a factor is converged where every muscle is within this of its finest value
@@ -467,7 +467,27 @@ def ladder_summary(rows: list[dict]) -> dict:
             per[ms] = {"errors_cm": err} | {
                 f"cheapest_within_{t:g}_cm": next((v for v in rungs if err.get(v) is not None and err[v] <= t), None)
                 for t in LADDER_TOLERANCES_CM}
+            band = full_band(rows, scene, ms)
+            if band:
+                b = max(band.values())
+                per[ms] |= {"full_band_cm": band, "cheapest_within_full_band": next(
+                    (v for v in rungs if err.get(v) is not None and err[v] <= b), None)}
         out[scene] = {"rungs": rungs, "points": points, "pareto": pareto(points), "muscles": per}
+    return out
+
+
+def full_band(rows: list[dict], scene: str, muscle_sweep: str) -> dict:
+    """How far ``full`` at the defaults is from itself [cm], where the run measured it: the same
+    sweep run down (``direction`` factor: a muscle with more than one equilibrium) and the settle
+    tolerance 10x tighter (``settle`` factor, the default against the finest). A rung closer to
+    full than that is as close as full's own answer is defined; {} if neither factor ran."""
+    out = {}
+    for factor, key, pick in (("direction", "direction", lambda r: r["value"] == "down"),
+                              ("settle", "settle_10x", lambda r: r["default"])):
+        v = [r["vs_finest_cm"] for r in rows if r["factor"] == factor and r["scene"] == scene
+             and r["muscle_sweep"] == muscle_sweep and pick(r) and r["vs_finest_cm"] is not None]
+        if v:
+            out[key] = float(v[0])
     return out
 
 
@@ -512,8 +532,13 @@ def format_table(res: dict) -> str:
                      + ", ".join(f"{v} {c:.1f} s / {e:.3f} cm" for v, (c, e) in lad["points"].items())
                      + f"; Pareto front: {', '.join(lad['pareto'])}")
         for ms, p in lad["muscles"].items():
+            band = ""
+            if p.get("full_band_cm"):
+                band = ("; full's own band " + ", ".join(f"{k.replace('_', ' ')} {v:.3f}" for k, v in
+                                                          p["full_band_cm"].items())
+                        + f" cm, within it: {p['cheapest_within_full_band'] or '-'}")
             lines.append(f"  {ms:28s} cheapest rung " + ", ".join(
-                f"within {t:g} cm: {p[f'cheapest_within_{t:g}_cm'] or '-'}" for t in LADDER_TOLERANCES_CM))
+                f"within {t:g} cm: {p[f'cheapest_within_{t:g}_cm'] or '-'}" for t in LADDER_TOLERANCES_CM) + band)
         lines.append("")
     lines.append(f"converged within {TOLERANCE_CM} cm of the finest value (every muscle):")
     for s in res["summary"]:
