@@ -198,6 +198,14 @@ def test_model_factor_is_the_ladder_on_the_speed_accuracy_chart():
     text = format_table({"scenes": ["s"], "rows": table, "summary": summary(table), "step_deg": {"s": 5},
                          "ladder": {"s": lad}, "settle_check": {"max_cm": None}, "supported_defaults": {}})
     assert "full's own band direction 1.200, settle 10x 0.300 cm, within it: kinematic" in text
+    # the figure: a panel per factor that ran (not eight empty ones), full's worst band drawn dashed
+    from warpmuscle.bench.accuracy import figure
+
+    fig = figure({"summary": summary(table), "ladder": {"s": lad}})
+    shown = [ax for ax in fig.axes if ax.get_visible()]
+    assert sorted(ax.get_title().split(" ")[0] for ax in shown) == ["direction", "model", "settle"]
+    model_ax = next(ax for ax in shown if ax.get_title().startswith("model"))
+    assert any(ln.get_linestyle() == "--" and ln.get_ydata()[0] == pytest.approx(1.2) for ln in model_ax.lines)
 
 
 def test_fibre_moment_arm_is_the_tendon_excursion_of_each_fibre():

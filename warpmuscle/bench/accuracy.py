@@ -691,15 +691,20 @@ def _atomic_json(obj, path):
 
 
 def figure(res: dict):
-    """One panel per factor: the worst muscle's error against the factor's value (coarse to fine,
-    the finest itself left out: zero by definition), one curve per scene, with the 0.1 cm line."""
+    """One panel per factor the run measured: the worst muscle's error against the factor's value
+    (coarse to fine, the finest itself left out: zero by definition), one curve per scene, with the
+    0.1 cm line; the model factor as the ladder's speed-accuracy chart."""
     from ..plots import _figure
 
-    fig = _figure(figsize=(16, 7), layout="constrained")
-    axes = fig.subplots(2, 4).ravel()
-    for ax in axes[len(FACTORS):]:
+    ran = [f for f in FACTORS if any(s["factor"] == f for s in res["summary"]) or (f == "model" and res.get("ladder"))]
+    ran = ran or list(FACTORS)  # nothing ran: the empty panels say which factors there are
+    cols = min(4, len(ran))
+    rows = -(-len(ran) // cols)
+    fig = _figure(figsize=(4 * cols, 3.5 * rows), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
+    for ax in axes[len(ran):]:
         ax.set_visible(False)
-    for ax, f in zip(axes, FACTORS):
+    for ax, f in zip(axes, ran):
         if f == "model":
             _ladder_panel(ax, res.get("ladder", {}))
             continue
@@ -729,7 +734,8 @@ def figure(res: dict):
 
 def _ladder_panel(ax, ladder: dict) -> None:
     """The model factor as a speed-accuracy chart: each rung at (cell wall time, worst muscle's error
-    against full), one curve per scene, the Pareto front drawn bold."""
+    against full), one curve per scene, the Pareto front drawn bold; dashed, the largest of full's
+    own bands over the scene's muscles (:func:`full_band`) where the run measured them."""
     for scene, lad in ladder.items():
         pts = lad["points"]
         xs = [pts[v][0] for v in pts]
@@ -737,6 +743,9 @@ def _ladder_panel(ax, ladder: dict) -> None:
         (h,) = ax.plot(xs, ys, "o:", label=scene)
         front = lad["pareto"]
         ax.plot([pts[v][0] for v in front], [max(pts[v][1], 1e-4) for v in front], "-", color=h.get_color(), lw=2)
+        bands = [max(p["full_band_cm"].values()) for p in lad["muscles"].values() if p.get("full_band_cm")]
+        if bands:  # full against itself (run down, settle 10x): the worst muscle's
+            ax.axhline(max(bands), color=h.get_color(), lw=0.8, ls="--", label=f"{scene}: full's own band, worst")
         for v, x, y in zip(pts, xs, ys):
             ax.annotate(v, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
     ax.axhline(TOLERANCE_CM, color="r", lw=0.8, ls=":", label=f"{TOLERANCE_CM} cm")
