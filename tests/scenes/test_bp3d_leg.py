@@ -199,13 +199,33 @@ def test_bp3d_leg_reduced_run_is_healthy(small_run):
     ("gracilis", "knee_flexion", 1),
     pytest.param("sartorius", "knee_flexion", 1, marks=pytest.mark.xfail(
         strict=True, reason="in the BodyParts3D standing pose the sartorius runs 12-21 mm anterior of the "
-        "fitted knee flexion axis at the joint line, so its fibres extend the knee from 0 to about 40 deg")),
+        "fitted knee flexion axis at the joint line and in front of the medial epicondyle (the data's: "
+        "test_bp3d_leg_sartorius_lies_in_front_of_the_medial_epicondyle), so its fibres extend the knee "
+        "from 0 to about 40 deg")),
     ("rectus_femoris", "knee_flexion", -1),
 ])
 def test_bp3d_leg_anatomical_signs(small_run, muscle, sweep, sign):
     """The clear cases have the anatomical sign (OpenSim convention, positive = flexion): the
     fibres' median moment arm, averaged over the sweep."""
     assert sign * _mean_fibre_moment_arm(small_run, muscle, sweep) > 0
+
+
+def test_bp3d_leg_sartorius_lies_in_front_of_the_medial_epicondyle(leg):
+    """Why the sartorius's knee sign fails (the xfail above): in this data set the muscle itself lies
+    in front of the femur's medial epicondyle (its most medial point in the distal 4 cm) at that
+    height, independent of any fitted axis, where in the body its tendon passes behind it; the
+    biceps femoris long head lies behind it (+y is posterior)."""
+    v = leg.bone_mesh("femur").vertices
+    low = v[:, 2] < v[:, 2].min() + 0.04
+    epi = v[low][np.argmax(v[low, 0])]  # +x is medial for this right leg
+
+    def band(muscle):
+        mv = leg.muscle_mesh(muscle).vertices
+        return mv[np.abs(mv[:, 2] - epi[2]) < 0.01, 1] - epi[1]
+
+    assert band("sartorius").max() < -0.010  # every vertex at least 1 cm in front
+    assert band("gracilis").mean() < 0
+    assert band("biceps_femoris_long_head").min() > 0
 
 
 @pytest.mark.parametrize("muscle", ["sartorius", "iliacus", "gracilis"])
