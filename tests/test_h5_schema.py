@@ -108,5 +108,16 @@ def test_source_digest_follows_the_code_only(tmp_path):
     (pkg / "sub" / "b.py").rename(pkg / "b.py")
     assert source_digest([pkg]) != edited
     assert source_digest([pkg], "warp-lang=1.0") != source_digest([pkg], "warp-lang=1.1")
+    # the parts that compute nothing cached are left out when asked: an edit there keeps the digest
+    (pkg / "bench").mkdir()
+    (pkg / "bench" / "timing.py").write_text("t = 1\n")
+    (pkg / "plots.py").write_text("p = 1\n")
+    kept = source_digest([pkg], exclude=("bench", "plots.py"))
+    (pkg / "bench" / "timing.py").write_text("t = 2\n")
+    (pkg / "plots.py").write_text("p = 2\n")
+    assert source_digest([pkg], exclude=("bench", "plots.py")) == kept
+    assert source_digest([pkg]) != source_digest([pkg], exclude=("bench", "plots.py"))
+    (pkg / "benchmark.py").write_text("b = 1\n")  # a prefix of a name is not the name
+    assert source_digest([pkg], exclude=("bench", "plots.py")) != kept
     v = code_version()
     assert v.split("+")[0] and len(v.split("+")[1]) == 12

@@ -84,9 +84,16 @@ def git_revision() -> str:
 _COMPUTING_PACKAGES = ("warp-lang", "numpy", "scipy", "trimesh")
 
 
-def source_digest(roots, extra: str = "") -> str:
+#: parts of the package that compute nothing a cache or checkpoint holds (the benchmark harness, the
+#: command line, the report and its figures: they read results, they do not make them); an edit
+#: of them keeps every cache
+_NOT_COMPUTING = ("bench", "cli", "plots.py", "report.py")
+
+
+def source_digest(roots, extra: str = "", exclude=()) -> str:
     """A 12-hex digest of every ``.py`` file under ``roots`` (relative path and bytes, in sorted
-    order; ``__pycache__`` left out) and ``extra``."""
+    order; ``__pycache__`` left out, and paths relative to the first root that start with one of
+    ``exclude``) and ``extra``."""
     import hashlib
 
     h = hashlib.sha256(extra.encode())
@@ -95,6 +102,9 @@ def source_digest(roots, extra: str = "") -> str:
         for folder, dirs, names in os.walk(root):
             dirs[:] = sorted(d for d in dirs if d != "__pycache__")
             files += [os.path.join(folder, n) for n in names if n.endswith(".py")]
+        if k == 0 and exclude:
+            files = [f for f in files if not any(os.path.relpath(f, root) == e or
+                                                 os.path.relpath(f, root).startswith(e + os.sep) for e in exclude)]
         for f in sorted(files):
             with open(f, "rb") as fh:
                 data = fh.read()
@@ -107,7 +117,8 @@ def source_digest(roots, extra: str = "") -> str:
 def code_version() -> str:
     """``warpmuscle.__version__ + "+" +`` a digest of the code that computes the numbers: every
     Python source file of the package (``warpmuscle``, its kernels and scene builders, read from
-    where they are installed) and the versions of the libraries in ``_COMPUTING_PACKAGES``.
+    where they are installed; not those of ``_NOT_COMPUTING``) and the versions of the libraries in
+    ``_COMPUTING_PACKAGES``.
     Checkpoints, sweep cells and every cached muscle, bone and rest reference are reused only under
     the same. A digest of the sources, not the git revision: a commit of docs or benchmarks keeps
     the caches, an uncommitted edit of the code does not (a revision's ``-dirty`` named one key for
@@ -127,7 +138,7 @@ def code_version() -> str:
             versions.append(f"{name}={metadata.version(name)}")
         except metadata.PackageNotFoundError:
             versions.append(f"{name}=none")
-    return f"{__version__}+{source_digest(roots, ';'.join(versions))}"
+    return f"{__version__}+{source_digest(roots, ';'.join(versions), exclude=_NOT_COMPUTING)}"
 
 
 def root_attributes(h5, *, kind: str, seed=None, device: str = "cpu", command=None) -> None:
