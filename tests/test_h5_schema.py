@@ -119,5 +119,11 @@ def test_source_digest_follows_the_code_only(tmp_path):
     assert source_digest([pkg]) != source_digest([pkg], exclude=("bench", "plots.py"))
     (pkg / "benchmark.py").write_text("b = 1\n")  # a prefix of a name is not the name
     assert source_digest([pkg], exclude=("bench", "plots.py")) != kept
+    # a root that is one file is that file's name and bytes
+    (pkg / "single.py").write_text("s = 1\n")
+    one = source_digest([pkg / "single.py"])
+    assert source_digest([pkg / "single.py"]) == one
+    (pkg / "single.py").write_text("s = 2\n")
+    assert source_digest([pkg / "single.py"]) != one
     v = code_version()
     assert v.split("+")[0] and len(v.split("+")[1]) == 12

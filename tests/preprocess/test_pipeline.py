@@ -78,6 +78,23 @@ def test_cache_round_trip_is_identical(tmp_path, capsule_mesh, capsule_areas):
     assert len(list(tmp_path.glob("capsule-*.h5"))) == 2
 
 
+def test_cache_misses_when_the_preprocessing_code_changes(tmp_path, capsule_mesh, capsule_areas, monkeypatch):
+    """A cached result is reused only under the code that computed it: with the preprocessing's
+    source digest changed (as an edit of the contours would) the same inputs recompute; back under
+    the first digest the first file is read again. The digest follows the subpackage's sources."""
+    from warpmuscle.preprocess import cache
+
+    params = PreprocessParams(n_fibres=16, n_slices=6)
+    first = preprocess_ids(capsule_mesh, *capsule_areas, params, cache_dir=tmp_path)
+    version = cache.preprocess_version()
+    assert len(version) == 12
+    monkeypatch.setattr(cache, "preprocess_version", lambda: "edited-code")
+    edited = preprocess_ids(capsule_mesh, *capsule_areas, params, cache_dir=tmp_path)
+    assert not edited.from_cache and edited.key != first.key
+    monkeypatch.setattr(cache, "preprocess_version", lambda: version)
+    assert preprocess_ids(capsule_mesh, *capsule_areas, params, cache_dir=tmp_path).from_cache
+
+
 def test_the_same_input_gives_the_same_output(capsule_mesh, capsule_areas):
     """Preprocessing is deterministic."""
     a = preprocess_ids(capsule_mesh, *capsule_areas, PreprocessParams(n_fibres=16, n_slices=6))

@@ -23,7 +23,7 @@ from ..errors import OutputError
 from ..paths import check_output_path, describe_write_error, is_disk_full
 
 __all__ = ["check_output_path", "FORMAT_VERSION", "newer_format", "root_attributes", "write_array", "atomic_h5", "package_versions",
-           "git_revision", "code_version", "file_format", "text"]
+           "git_revision", "code_version", "source_digest", "library_versions", "file_format", "text"]
 
 #: version of every file kind's layout; 2: group ``fibres`` (was ``fibers``), British line names
 #: (contour_centre, fibre_centroid, template_centre)
@@ -93,11 +93,17 @@ _NOT_COMPUTING = ("bench", "cli", "plots.py", "report.py")
 def source_digest(roots, extra: str = "", exclude=()) -> str:
     """A 12-hex digest of every ``.py`` file under ``roots`` (relative path and bytes, in sorted
     order; ``__pycache__`` left out, and paths relative to the first root that start with one of
-    ``exclude``) and ``extra``."""
+    ``exclude``; a root that is a file is that file) and ``extra``."""
     import hashlib
 
     h = hashlib.sha256(extra.encode())
     for k, root in enumerate(roots):
+        if os.path.isfile(root):  # one file: its name and bytes
+            with open(root, "rb") as fh:
+                data = fh.read()
+            h.update(f"{k}:{os.path.basename(root)}:{len(data)}:".encode())
+            h.update(data)
+            continue
         files = []
         for folder, dirs, names in os.walk(root):
             dirs[:] = sorted(d for d in dirs if d != "__pycache__")
@@ -125,20 +131,25 @@ def code_version() -> str:
     every edit), and an install without git (``unknown``) no longer shares one key across code
     versions. The git revision stays in each file's attributes (provenance). Asked once per process
     (the code a process runs is the code it imported)."""
-    from importlib import metadata
-
     from .. import __version__, kernels, scenes
 
     pkg = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     roots = [pkg] + [os.path.dirname(os.path.abspath(m.__file__)) for m in (kernels, scenes)]
     roots = list(dict.fromkeys(roots))
-    versions = []
+    return f"{__version__}+{source_digest(roots, library_versions(), exclude=_NOT_COMPUTING)}"
+
+
+def library_versions() -> str:
+    """The versions of ``_COMPUTING_PACKAGES``, as one string (``none`` for one not installed)."""
+    from importlib import metadata
+
+    out = []
     for name in _COMPUTING_PACKAGES:
         try:
-            versions.append(f"{name}={metadata.version(name)}")
+            out.append(f"{name}={metadata.version(name)}")
         except metadata.PackageNotFoundError:
-            versions.append(f"{name}=none")
-    return f"{__version__}+{source_digest(roots, ';'.join(versions), exclude=_NOT_COMPUTING)}"
+            out.append(f"{name}=none")
+    return ";".join(out)
 
 
 def root_attributes(h5, *, kind: str, seed=None, device: str = "cpu", command=None) -> None:

@@ -1,12 +1,14 @@
 """HDF5 cache of preprocessing results.
 
-A result is keyed by the SHA-256 of the cleaned mesh, the attachment vertex ids, every parameter and
-the cache format; ``lookup`` returns the stored result only when the key matches, so a changed mesh
-or parameter recomputes. The same file format is what ``warpmuscle preprocess --output`` writes.
+A result is keyed by the SHA-256 of the cleaned mesh, the attachment vertex ids, every parameter,
+the cache format and the code that computes it (:func:`preprocess_version`); ``lookup`` returns the
+stored result only when the key matches, so a changed mesh, parameter or preprocessing code
+recomputes. The same file format is what ``warpmuscle preprocess --output`` writes.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -24,9 +26,26 @@ from .types import MuscleFibres, PreprocessParams
 __all__ = ["cache_key", "cache_path", "lookup", "store", "save", "load"]
 
 
+@functools.lru_cache(maxsize=1)
+def preprocess_version() -> str:
+    """A digest of the code the fibres come from: this subpackage's sources, the geometry helpers it
+    uses, the cache's file layout, and the numpy, scipy, warp-lang and trimesh versions (the field's
+    sparse solve is scipy's). Not the whole package's :func:`~warpmuscle.h5.common.code_version`:
+    an edit of the simulator keeps the cached fibres; an edit of the preprocessing does not (before,
+    only a hand-bumped ``CACHE_FORMAT`` did, and a change of the contours kept stale fibres)."""
+    from .. import geometry
+    from ..h5 import preprocess as layout
+    from ..h5.common import library_versions, source_digest
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    return source_digest([here, os.path.abspath(geometry.__file__), os.path.abspath(layout.__file__)],
+                         library_versions())
+
+
 def cache_key(mesh: Mesh, origin, insertion, params) -> str:
     h = hashlib.sha256()
     h.update(CACHE_FORMAT.encode())
+    h.update(preprocess_version().encode())
     h.update(mesh.digest().encode())
     h.update(np.asarray(origin, np.int64).tobytes())
     h.update(b"|")
