@@ -208,6 +208,18 @@ def test_model_factor_is_the_ladder_on_the_speed_accuracy_chart():
     assert any(ln.get_linestyle() == "--" and ln.get_ydata()[0] == pytest.approx(1.2) for ln in model_ax.lines)
 
 
+def test_accuracy_cells_are_keyed_by_the_computing_code(monkeypatch):
+    """A cell is reused only under the same computing code (the package's code version, which
+    leaves the harness out) and the same scene files: another code version gives another digest."""
+    from warpmuscle.bench.accuracy import physics_digest
+    from warpmuscle.h5 import common
+
+    d = physics_digest()
+    assert len(d) == 12 and physics_digest() == d
+    monkeypatch.setattr(common, "code_version", lambda: "0.1.0+edited")
+    assert physics_digest() != d
+
+
 def test_fibre_moment_arm_is_the_tendon_excursion_of_each_fibre():
     """Fibres wrapped on pulleys of radius R about the joint axis (S nodes on the circle, the last
     turning with the joint): the mean moment arm equals -dL/dq of the analytic polyline length

@@ -125,5 +125,9 @@ def test_source_digest_follows_the_code_only(tmp_path):
     assert source_digest([pkg / "single.py"]) == one
     (pkg / "single.py").write_text("s = 2\n")
     assert source_digest([pkg / "single.py"]) != one
+    # other suffixes when asked (the scenes' TOML files for the benchmark cells)
+    toml_only = source_digest([pkg], suffixes=(".toml",))
+    (pkg / "scene.toml").write_text("[scene]\nname = 'x'\n")
+    assert source_digest([pkg], suffixes=(".toml",)) != toml_only
     v = code_version()
     assert v.split("+")[0] and len(v.split("+")[1]) == 12

@@ -14,8 +14,8 @@ The moment arms are computed here from the fibre nodes themselves, so the study 
 on the action-line code. Every cell (one scene at one setting) is a simulation of all the scene's
 chosen muscles through their sweeps; cells shared between factors (the all-defaults cell) run
 once. Cells are written to ``<output>/accuracy_cells.json`` as they finish, keyed by the setting
-and a digest of the physics sources (:func:`physics_digest`; each cell also records the git
-revision it ran at), so an interrupted study resumes where it stopped and a rerun after the
+and a digest of the computing code and the scenes (:func:`physics_digest`; each cell also records
+the git revision it ran at), so an interrupted study resumes where it stopped and a rerun after the
 simulator, the preprocessing or a scene changed starts afresh.
 
 What each factor changes:
@@ -136,28 +136,14 @@ def cells_for(scene, quick: bool = False) -> list[tuple[str, object, dict]]:
     return out
 
 
-#: the sources whose content decides the numbers of a cell (the benchmark's own code excluded, so
-#: that a cell is reused while only the harness changes)
-PHYSICS_SOURCES = ("warpmuscle/sim", "warpmuscle/preprocess", "warpmuscle/lines/moment_arms.py", "warpmuscle/setup.py",
-                   "warpmuscle/simulate.py", "warpmuscle/scene.py", "warpmuscle/anatomy.py", "warpmuscle/geometry.py",
-                   "warpmuscle/kinematics.py", "kernels", "scenes")
-
-
 def physics_digest() -> str:
-    """SHA-1 (12 hex digits) of the contents of :data:`PHYSICS_SOURCES` (``*.py``, ``*.toml``)."""
-    import hashlib
-    from pathlib import Path
+    """What decides a cell's numbers: the package's computing code (:func:`~warpmuscle.h5.common.
+    code_version`, which leaves this benchmark harness out, so a cell is reused while only the
+    harness changes) and the bundled scenes' TOML files (12 hex digits)."""
+    from .. import scenes
+    from ..h5.common import code_version, source_digest
 
-    root = Path(__file__).resolve().parents[2]
-    h = hashlib.sha1()
-    for src in PHYSICS_SOURCES:
-        p = root / src
-        files = sorted(p.rglob("*")) if p.is_dir() else [p]
-        for f in files:
-            if f.is_file() and f.suffix in (".py", ".toml") and "__pycache__" not in f.parts:
-                h.update(str(f.relative_to(root)).encode())
-                h.update(f.read_bytes())
-    return h.hexdigest()[:12]
+    return source_digest([os.path.dirname(os.path.abspath(scenes.__file__))], code_version(), suffixes=(".toml",))
 
 
 def _key(scene_name, setting, muscles, step_deg, revision) -> str:

@@ -90,10 +90,10 @@ _COMPUTING_PACKAGES = ("warp-lang", "numpy", "scipy", "trimesh")
 _NOT_COMPUTING = ("bench", "cli", "plots.py", "report.py")
 
 
-def source_digest(roots, extra: str = "", exclude=()) -> str:
-    """A 12-hex digest of every ``.py`` file under ``roots`` (relative path and bytes, in sorted
-    order; ``__pycache__`` left out, and paths relative to the first root that start with one of
-    ``exclude``; a root that is a file is that file) and ``extra``."""
+def source_digest(roots, extra: str = "", exclude=(), suffixes=(".py",)) -> str:
+    """A 12-hex digest of every file ending in one of ``suffixes`` under ``roots`` (relative path and
+    bytes, in sorted order; ``__pycache__`` left out, and paths relative to the first root that
+    start with one of ``exclude``; a root that is a file is that file) and ``extra``."""
     import hashlib
 
     h = hashlib.sha256(extra.encode())
@@ -107,7 +107,7 @@ def source_digest(roots, extra: str = "", exclude=()) -> str:
         files = []
         for folder, dirs, names in os.walk(root):
             dirs[:] = sorted(d for d in dirs if d != "__pycache__")
-            files += [os.path.join(folder, n) for n in names if n.endswith(".py")]
+            files += [os.path.join(folder, n) for n in names if n.endswith(tuple(suffixes))]
         if k == 0 and exclude:
             files = [f for f in files if not any(os.path.relpath(f, root) == e or
                                                  os.path.relpath(f, root).startswith(e + os.sep) for e in exclude)]
