@@ -99,3 +99,59 @@ def test_slice_values_and_empty_level_sets(capsule_mesh):
     u = capsule_mesh.vertices[:, 2]
     with pytest.raises(ContourError, match="empty"):
         extract_contours(capsule_mesh, u, np.array([5.0]), edge_topology(capsule_mesh.faces)[:2])
+
+
+def _trefoil(m: int, phase: float) -> np.ndarray:
+    """m points, counter-clockwise about +z, of the closed curve r = 1 + 0.2 cos 3 phi, the first at
+    angle ``phase`` (the same curve sampled at other points)."""
+    phi = phase + 2 * np.pi * np.arange(m) / m
+    r = 1.0 + 0.2 * np.cos(3 * phi)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), np.zeros(m)], axis=1)
+
+
+def test_first_mode_start_faces_the_reference_and_does_not_snap():
+    """The first-mode start is where the loop faces the reference and moves continuously with the
+    loop: sampling the same curve at other points moves it by a small fraction of a segment, while
+    the farthest point along the reference (the ``support`` rule) jumps by up to a whole segment."""
+    from warpmuscle.preprocess.contours import first_mode_start
+    from warpmuscle.preprocess.matching import arc_parameters
+
+    n, ref, m = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), 24
+    seg = 2 * np.pi / m
+    fm, sup = [], []
+    for phase in np.linspace(0.0, seg, 7, endpoint=False):
+        p = _trefoil(m, phase)
+        t0 = first_mode_start(p, n, ref)
+        # the point at arc parameter t0 on the polygon
+        t = np.append(arc_parameters(p), 1.0)
+        k = np.searchsorted(t, t0, side="right") - 1
+        s = (t0 - t[k]) / (t[k + 1] - t[k])
+        q = (1 - s) * p[k] + s * p[(k + 1) % m]
+        fm.append(np.arctan2(q[1], q[0]))
+        s_pt = p[int(np.argmax(p @ ref))]
+        sup.append(np.arctan2(s_pt[1], s_pt[0]))
+    fm, sup = np.unwrap(fm), np.unwrap(sup)
+    assert np.abs(fm).max() < 0.05 * seg  # faces +x, wherever the samples fall
+    assert np.ptp(fm) < 0.05 * seg
+    assert np.ptp(sup) > 0.5 * seg  # the rule it replaced snaps
+    # a loop without a first mode (every point at one place) has no start: the caller falls back
+    assert np.isnan(first_mode_start(np.ones((5, 3)), n, ref))
+
+
+def test_a_first_mode_start_is_a_point_on_the_contour_at_the_sample_value(capsule_mesh, capsule_areas):
+    """The inserted start point is a combination of its segment's edge points: on the level set,
+    on the polyline (the loop's shape and length unchanged) and first in the loop."""
+    fld = harmonic_field(capsule_mesh, *capsule_areas)
+    topo = edge_topology(capsule_mesh.faces)[:2]
+    samples = slice_values(1.0, 2.0, 9)
+    sup = extract_contours(capsule_mesh, fld.values, samples, topo, start="support")
+    fm = extract_contours(capsule_mesh, fld.values, samples, topo)
+    for a, b in zip(sup, fm):
+        u = (b.contour.vertex_weights * fld.values[b.contour.vertex_ids]).sum(axis=1)
+        np.testing.assert_allclose(u, b.value, atol=1e-12)
+        assert len(a.contour) <= len(b.contour) <= len(a.contour) + 1
+        assert abs(a.contour.perimeter - b.contour.perimeter) < 1e-12
+        np.testing.assert_allclose(polygon_area_normal(a.contour.points), polygon_area_normal(b.contour.points),
+                                   atol=1e-15)
+    with pytest.raises(ContourError, match="contour start"):
+        extract_contours(capsule_mesh, fld.values, samples, topo, start="farthest")

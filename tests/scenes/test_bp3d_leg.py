@@ -245,3 +245,32 @@ def test_bp3d_leg_handles_are_handled_by_the_contour_stage(leg, muscle):
         assert res.contour_offsets[k + 1] - res.contour_offsets[k] >= 4
     assert np.isfinite(res.fibre_nodes).all()
     assert res.outside.mean() < 0.3
+
+
+def test_bp3d_leg_fibres_do_not_lengthen_with_the_slice_count(leg):
+    """On a real mesh the fibres' rest length grows with the slice count no faster than the centre
+    line's (a polyline through finer samples of one curve): each contour starts where it faces the
+    transported reference by its first Fourier mode. The rule it replaced (the farthest contour
+    point along the reference, which snaps from point to point) gave the short head's fibres 7 mm
+    more from 20 to 40 slices against 0.4 mm of centre line; the test checks that it still fails."""
+    import dataclasses
+
+    from warpmuscle.preprocess import preprocess
+    from warpmuscle.setup import resolve_muscle
+
+    su = resolve_muscle(leg, "biceps_femoris_short_head")
+
+    def growth(start):
+        out = []
+        for n in (20, 40):
+            f = preprocess(su.mesh, {"ids": su.origin_ids}, {"ids": su.insertion_ids},
+                           dataclasses.replace(su.params, n_slices=n, contour_start=start), cache_dir=None)
+            nodes = np.asarray(f.fibre_nodes, float)
+            fibre = np.linalg.norm(np.diff(nodes, axis=0), axis=-1).sum(axis=0).mean()
+            centre = np.linalg.norm(np.diff(nodes.mean(axis=1), axis=0), axis=-1).sum()
+            out.append((fibre, centre))
+        (f20, c20), (f40, c40) = out
+        return (f40 - f20) - (c40 - c20)
+
+    assert growth("first_mode") < 2e-3
+    assert growth("support") > 4e-3

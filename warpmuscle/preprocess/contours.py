@@ -13,7 +13,10 @@ Each contour point is stored as a fixed linear combination of at most four mesh 
 Loops are oriented consistently (counter-clockwise seen from the insertion side, i.e. their vector
 area points from origin towards insertion) and their first point is chosen consistently from slice
 to slice along a parallel-transported reference direction, so that the template's corner ``Q_0``
-maps to the same side of the muscle in every slice.
+maps to the same side of the muscle in every slice: where the loop faces that direction by the
+phase of its first Fourier mode (:func:`first_mode_start`, continuous in the loop's shape), or,
+with ``start="support"``, at its point farthest along it (which snaps from point to point and made
+the fibres on real meshes longer the more slices they had: docs/preprocessing.md).
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ from ..errors import ContourError
 from ..geometry import polygon_area_normal
 from .mesh import Mesh
 
-__all__ = ["Loop", "Slice", "level_set_loops", "extract_contours", "slice_values", "loop_points"]
+__all__ = ["Loop", "Slice", "level_set_loops", "extract_contours", "slice_values", "loop_points",
+           "first_mode_start", "CONTOUR_STARTS"]
 
 
 @dataclass
@@ -163,14 +167,82 @@ def _reorder(loop: Loop, start: int, reverse: bool) -> Loop:
     return Loop(loop.vertex_ids[idx], loop.vertex_weights[idx], loop.points[idx])
 
 
+CONTOUR_STARTS = ("first_mode", "support")
+
+
+def first_mode_start(points: np.ndarray, normal: np.ndarray, ref: np.ndarray) -> float:
+    """The arc-length parameter (in [0, 1) from point 0) at which a closed loop, oriented
+    counter-clockwise about ``normal``, faces ``ref``, read from its first Fourier mode.
+
+    With ``z(t) = (x(t) - c) . e1 + i (x(t) - c) . e2`` (``e1 = ref``, ``e2 = normal x ref``) along the
+    normalised arc length ``t``, ``c1 = int_0^1 z(t) exp(-2 pi i t) dt`` is ``r exp(i phi0)`` for a circle
+    ``z = r exp(i (2 pi t + phi0))``, which faces ``ref`` at ``t = -phi0 / 2 pi``. The integral is exact
+    for the polygon (piecewise-linear ``z``) and, unlike the loop's farthest point along ``ref``, moves
+    continuously with the loop's shape: a point of the loop cannot take over from another.
+    Returns NaN for a loop without a first mode (``|c1|`` below 1e-9 of its perimeter).
+    """
+    p = np.asarray(points, float)
+    e1 = np.asarray(ref, float)
+    e2 = np.cross(normal, e1)
+    q = np.vstack([p, p[:1]]) - p.mean(axis=0)
+    z = q @ e1 + 1j * (q @ e2)
+    seg = np.linalg.norm(np.diff(q, axis=0), axis=1)
+    perimeter = seg.sum()
+    if not perimeter > 0:
+        return float("nan")
+    t = np.concatenate([[0.0], np.cumsum(seg)]) / perimeter
+    a, b, za, zb = t[:-1], t[1:], z[:-1], z[1:]
+    w = -2j * np.pi
+    Ea, Eb = np.exp(w * a), np.exp(w * b)
+    keep = b > a
+    slope = np.where(keep, (zb - za) / np.where(keep, b - a, 1.0), 0.0)
+    # int_a^b z E dt by parts, z linear on [a, b], E = exp(w t)
+    c1 = np.sum(np.where(keep, (zb * Eb - za * Ea) / w - slope * (Eb - Ea) / w ** 2, 0.0))
+    if abs(c1) <= 1e-9 * perimeter:
+        return float("nan")
+    return float((-np.angle(c1) / (2 * np.pi)) % 1.0)
+
+
+def _start_at(loop: Loop, t0: float) -> Loop:
+    """The loop started at arc-length parameter ``t0``: a point is inserted there on its segment
+    (a combination of the segment's two edge points, four mesh vertices) unless a loop point lies
+    within 1e-9 of it, or the segment's ends are themselves inserted midpoints (then the nearest
+    point starts it)."""
+    from .matching import arc_parameters
+
+    ids, w, p = loop.vertex_ids, loop.vertex_weights, loop.points
+    m = len(p)
+    t = arc_parameters(p)
+    k = int(np.clip(np.searchsorted(t, t0, side="right") - 1, 0, m - 1))
+    k1 = (k + 1) % m
+    tb = t[k1] if k1 else 1.0
+    s = (t0 - t[k]) / (tb - t[k]) if tb > t[k] else 0.0
+    two = lambda j: bool((ids[j, :2] == ids[j, 2:]).all())  # noqa: E731 (an edge point)
+    if s < 1e-9 or s > 1 - 1e-9 or not (two(k) and two(k1)):
+        d = np.abs(((t - t0 + 0.5) % 1.0) - 0.5)
+        return _reorder(loop, int(np.argmin(d)), False)
+    nid = np.concatenate([ids[k, :2], ids[k1, :2]])
+    nw = np.concatenate([(1 - s) * (w[k, :2] + w[k, 2:]), s * (w[k1, :2] + w[k1, 2:])])
+    ids = np.insert(ids, k + 1, nid, axis=0)
+    w = np.insert(w, k + 1, nw, axis=0)
+    p = np.insert(p, k + 1, (1 - s) * p[k] + s * p[k1], axis=0)
+    return _reorder(Loop(ids, w, p), k + 1, False)
+
+
 def extract_contours(mesh: Mesh, values: np.ndarray, samples: np.ndarray, topology,
-                     all_loops: bool = False) -> list[Slice]:
+                     all_loops: bool = False, start: str = "first_mode") -> list[Slice]:
     """Contours for every sample value, oriented and started consistently (see module docstring).
 
     ``topology`` is ``(edges, face_edges)`` from :func:`~warpmuscle.preprocess.mesh.edge_topology`.
     With ``all_loops`` the extra loops of branching level sets are kept in ``Slice.loops`` (they are
     always reported); the loop the template maps to is the one with the largest perimeter.
+    ``start`` places each loop's first point where it faces the transported reference direction:
+    ``"first_mode"`` by the phase of its first Fourier mode (:func:`first_mode_start`, continuous in
+    the loop's shape), ``"support"`` at its point farthest along the direction (which snaps from
+    point to point as the level sets change shape: docs/preprocessing.md).
     """
+    if start not in CONTOUR_STARTS:
+        raise ContourError(f"muscle '{mesh.name}': unknown contour start {start!r}; known: {', '.join(CONTOUR_STARTS)}")
     edges, face_edges = topology
     ef = _edge_faces(face_edges, len(edges))
     slices = []
@@ -204,8 +276,12 @@ def extract_contours(mesh: Mesh, values: np.ndarray, samples: np.ndarray, topolo
             raise ContourError(f"muscle '{mesh.name}': contour {k} turns a full right angle away from its "
                                "neighbour; use more slices")
         ref /= np.linalg.norm(ref)
-        start = int(np.argmax((loop.points - c) @ ref))
-        new = _reorder(loop, start, reverse)
+        oriented = _reorder(loop, 0, reverse)
+        t0 = first_mode_start(oriented.points, n, ref) if start == "first_mode" else float("nan")
+        if np.isfinite(t0):
+            new = _start_at(oriented, t0)
+        else:
+            new = _reorder(oriented, int(np.argmax((oriented.points - c) @ ref)), False)
         sl.loops[sl.main] = new
         sl.normal = n
         if not all_loops:

@@ -58,7 +58,7 @@ def preprocess_ids(mesh: Mesh, origin: np.ndarray, insertion: np.ndarray,
 
     t = time.perf_counter()
     samples = slice_values(params.k_min, params.k_max, params.n_slices, params.end_offset)
-    slices = extract_contours(mesh, fld.values, samples, topo, params.all_loops)
+    slices = extract_contours(mesh, fld.values, samples, topo, params.all_loops, params.contour_start)
     timings["contours"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -33,6 +33,10 @@ class PreprocessParams:
     weights: str = "clamped_cotan"  #: harmonic weights: clamped_cotan | cotan | uniform
     end_offset: float = 0.01  #: first/last slice offset from the attachment values (fraction)
     all_loops: bool = False  #: keep every loop of branching level sets (the template maps to the largest)
+    #: where each contour's first point (template corner Q_0) goes: first_mode (the phase of the
+    #: contour's first Fourier mode, continuous from slice to slice) | support (its farthest point
+    #: along the transported reference, which snaps; before the nineteenth session)
+    contour_start: str = "first_mode"
     c_d: float = 0.00003  #: node damping coefficient (eq. 9)
     c_s: float = 0.05  #: spring damping coefficient (eq. 10)
     c_min: float = 1.0  #: stiffness of the outermost in-slice springs
@@ -60,6 +64,8 @@ class PreprocessParams:
         if self.template not in TEMPLATES:
             raise ParameterError(f"unknown fibre template {self.template!r}{suggest(self.template, TEMPLATES)}; "
                                  f"known: {', '.join(TEMPLATES)}")
+        if self.contour_start not in ("first_mode", "support"):
+            raise ParameterError(f"contour_start must be first_mode or support, got {self.contour_start!r}")
         if self.weights not in ("clamped_cotan", "cotan", "uniform"):
             raise ParameterError(f"weights must be clamped_cotan, cotan or uniform, got {self.weights!r}")
         if int(self.mesh_connections) != self.mesh_connections or not 1 <= self.mesh_connections <= 64:
