@@ -143,6 +143,8 @@ def test_unknown_and_invalid_parameters():
         PreprocessParams.from_dict({"n_fibers": 10})
     with pytest.raises(ParameterError, match="n_slices"):
         PreprocessParams(n_slices=1)
+    with pytest.raises(ParameterError, match="did you mean 'first_mode'.*known: first_mode, support"):
+        PreprocessParams.from_dict({"contour_start": "first_mod"})
     with pytest.raises(ParameterError, match="must be an integer"):
         PreprocessParams.from_dict({"n_fibres": "many"})
     for loose in (16.5, True, "16.5"):  # no silent rounding, no bool read as a number

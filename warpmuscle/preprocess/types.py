@@ -64,8 +64,11 @@ class PreprocessParams:
         if self.template not in TEMPLATES:
             raise ParameterError(f"unknown fibre template {self.template!r}{suggest(self.template, TEMPLATES)}; "
                                  f"known: {', '.join(TEMPLATES)}")
-        if self.contour_start not in ("first_mode", "support"):
-            raise ParameterError(f"contour_start must be first_mode or support, got {self.contour_start!r}")
+        from .contours import CONTOUR_STARTS
+
+        if self.contour_start not in CONTOUR_STARTS:
+            raise ParameterError(f"unknown contour_start {self.contour_start!r}{suggest(self.contour_start, CONTOUR_STARTS)}; "
+                                 f"known: {', '.join(CONTOUR_STARTS)}")
         if self.weights not in ("clamped_cotan", "cotan", "uniform"):
             raise ParameterError(f"weights must be clamped_cotan, cotan or uniform, got {self.weights!r}")
         if int(self.mesh_connections) != self.mesh_connections or not 1 <= self.mesh_connections <= 64:
