@@ -4,13 +4,15 @@ Issue 11 item 1: tightening the settle tolerances 10x must move no muscle's fibr
 (the study's ground truth: thesis eq. 14 per fibre, 4th-order polynomial, the mean over the fibres)
 by more than 0.05 cm, RMS over the sweep. This runs ``warpmuscle run`` twice per scene, as given and
 with ``sweep.settle_length`` and ``sweep.settle_speed`` divided by ``--factor`` (and
-``sweep.max_substeps`` raised to 6000, as the earlier measurements did), and prints per muscle-sweep
-the RMS and largest difference, at which frame, and both runs' substeps; the tight run's unsettled
-frames are named (its frames at the budget are the reference's own limit).
+``sweep.max_substeps`` raised to ``--reference-substeps``, 6000 by default, as the earlier
+measurements did), and prints per muscle-sweep the RMS and largest difference, at which frame, and
+both runs' substeps; the tight run's unsettled frames are named (its frames at the budget are the
+reference's own limit: a frame it leaves moving starts its next frames from another place, so
+where it names frames, rerun with a larger ``--reference-substeps``).
 
     python benchmarks/settle_check.py [--scene lower_limb] [--scene lhdl_hip] [--workers 2]
         [--muscles a,b] [--set sweep.settle_tests=2] [--factor 10] [--aim 0.05]
-        [--folder settle_check] [--output results.json]
+        [--reference-substeps 6000] [--folder settle_check] [--output results.json]
 
 ``--set`` goes to both runs (the rule being checked); the run files stay in ``--folder``, so a
 second call with the same arguments reuses them (``warpmuscle run`` resumes a finished run file).
@@ -59,15 +61,16 @@ def compare(base: str, tight: str) -> list[dict]:
     return sorted(rows, key=lambda r: -r["rms_cm"])
 
 
-def _tight(assignments: list, factor: float) -> list:
-    """``--set`` items with the settle tolerances (given or default) divided by ``factor``."""
+def _tight(assignments: list, factor: float, budget: int = 6000) -> list:
+    """``--set`` items with the settle tolerances (given or default) divided by ``factor`` and the
+    substep budget per frame ``budget``."""
     from warpmuscle.config import parse_assignments
 
     given = parse_assignments(assignments, "--set")
     out = [a for a in assignments if a.split("=", 1)[0].strip() not in DEFAULTS]
     for key, default in DEFAULTS.items():
         out.append(f"{key}={float(given.get(key, default)) / factor!r}")
-    out.append("sweep.max_substeps=6000")
+    out.append(f"sweep.max_substeps={int(budget)}")
     return out
 
 
@@ -92,20 +95,22 @@ def main():
                     help="a setting of the rule being checked (both runs)")
     ap.add_argument("--factor", type=float, default=10.0, help="how much tighter the reference is (default 10)")
     ap.add_argument("--aim", type=float, default=0.05, help="[cm] largest RMS difference allowed (default 0.05)")
+    ap.add_argument("--reference-substeps", type=int, default=6000,
+                    help="the tight run's substep budget per frame before its refinements (default 6000)")
     ap.add_argument("--workers", "-j", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--folder", default="settle_check", help="where the run files are kept")
     ap.add_argument("--output", help="results JSON")
     args = ap.parse_args()
     if not args.factor > 1:
         raise SystemExit(f"settle_check: --factor {args.factor}: must be above 1")
-    if not args.aim > 0 or args.workers < 1:
-        raise SystemExit("settle_check: --aim must be positive and --workers at least 1")
+    if not args.aim > 0 or args.workers < 1 or args.reference_substeps < 1:
+        raise SystemExit("settle_check: --aim must be positive, --workers and --reference-substeps at least 1")
     from warpmuscle.config import parse_assignments
     from warpmuscle.errors import WarpMuscleError
 
     try:
         parse_assignments(args.assignments, "--set")
-        tight = _tight(args.assignments, args.factor)
+        tight = _tight(args.assignments, args.factor, args.reference_substeps)
     except WarpMuscleError as exc:
         raise SystemExit(f"settle_check: {exc}") from None
     os.makedirs(args.folder, exist_ok=True)
@@ -131,6 +136,7 @@ def main():
     if args.output:
         with open(args.output, "w") as fh:
             json.dump({"results": results, "set": args.assignments, "factor": args.factor, "aim_cm": args.aim,
+                       "reference_substeps": args.reference_substeps,
                        "wall_s": time.perf_counter() - t0, "machine": platform.processor() or platform.machine(),
                        "command": " ".join(sys.argv)}, fh, indent=1)
     return 1 if over else 0

@@ -483,6 +483,7 @@ def test_the_settle_check_tightens_the_given_tolerances_and_compares_fibre_mean_
     assert "sweep.settle_tests=2" in tight and "sweep.max_substeps=6000" in tight
     assert "sweep.settle_length=0.0001" in tight and "sweep.settle_speed=0.005" in tight
     assert not any(t == "sweep.settle_length=1e-3" for t in tight)
+    assert "sweep.max_substeps=40000" in sc._tight([], 10, 40000)  # --reference-substeps
     files = []
     for k, shift in enumerate((0.0, 0.001)):  # 0.1 cm at one frame of four
         f = tmp_path / f"r{k}.h5"
