@@ -30,10 +30,13 @@ THESIS_MUSCLES = ["bflh_r", "bfsh_r", "grac_r", "psoas_r", "iliacus_r", "gem_r",
                   "quad_fem_r", "recfem_r", "sart_r"]
 
 
-def _generator_options(options: dict, ctx) -> dict:
+def _generator_options(options: dict, ctx, bodies) -> dict:
     """The generated surfaces' options, checked: whole numbers of vertices around and along (a
     muscle needs at least a hexagon and 8 sections), a clearance from the bones of 0-20 mm [m], a
-    tendon radius ratio in (0, 1], hold_via_points true or false."""
+    tendon radius ratio in (0, 1], hold_via_points true or false, sesamoid_bodies a list of the
+    leg's bodies (default: its patella). A muscle held at a via point on a sesamoid bone (one inside
+    its tendon: the patella in the quadriceps tendon) is held there by its whole section, fibres
+    included; at any other via point (retinacula, ligaments) by the surface nearest the point."""
     import math
 
     def integer(key, default, least):
@@ -51,16 +54,24 @@ def _generator_options(options: dict, ctx) -> dict:
     hold = options.get("hold_via_points", True)
     if not isinstance(hold, bool):
         raise ctx.err("[builder] hold_via_points", f"must be true or false, got {hold!r}")
+    side = options.get("side", "r")
+    ses = options.get("sesamoid_bodies", [b for b in (f"patella_{side}",) if b in bodies])
+    if not isinstance(ses, list) or not all(isinstance(b, str) for b in ses):
+        raise ctx.err("[builder] sesamoid_bodies", f"must be a list of body names, got {ses!r}")
+    for b in ses:
+        if b not in bodies:
+            raise ctx.err("[builder] sesamoid_bodies", f"unknown body '{b}'{suggest(b, bodies)}")
     return {"n_around": integer("n_around", 24, 6), "n_along": integer("n_along", 48, 8),
             "clearance": number("clearance", 0.001, lambda v: 0 <= v <= 0.02, "a distance in [0, 0.02] m"),
             "tendon_radius_ratio": number("tendon_radius_ratio", 0.25, lambda v: 0 < v <= 1, "in (0, 1]"),
-            "hold_via_points": hold}
+            "hold_via_points": hold, "sesamoid_bodies": list(ses)}
 
 
 def build(options: dict, ctx) -> dict:
     """The scene parts of the MyoSuite leg (see the module docstring); ``options`` is the scene's
     ``[builder]`` table, ``ctx`` the loader's context (``ctx.keys``, ``ctx.err``)."""
-    allowed = {"side", "muscles", "n_around", "n_along", "clearance", "tendon_radius_ratio", "hold_via_points"}
+    allowed = {"side", "muscles", "n_around", "n_along", "clearance", "tendon_radius_ratio", "hold_via_points",
+               "sesamoid_bodies"}
     ctx.keys(options, allowed, "[builder]")
     side = options.get("side", "r")
     try:
@@ -86,7 +97,7 @@ def build(options: dict, ctx) -> dict:
     names = options.get("muscles", [m.replace("_r", f"_{side}") for m in THESIS_MUSCLES])
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise ctx.err("[builder] muscles", f"must be a list of muscle names, got {names!r}")
-    gen_opts = _generator_options(options, ctx)
+    gen_opts = _generator_options(options, ctx, leg.skeleton.bodies)
     muscles = {}
     for name in names:
         if name not in leg.muscles:

@@ -377,6 +377,8 @@ def test_a_dropped_mesh_component_is_said_in_the_run_output(tmp_path, capsys):
     (["bench", "accuracy", "--quick", "--max-minutes", "-1"], ["--max-minutes", "must be positive"]),
     (["run", "--set", "scene.builder.n_around=2"], ["[builder] n_around", "whole number >= 6"]),
     (["run", "--set", "scene.builder.clearance=-1"], ["[builder] clearance"]),
+    (["run", "--set", 'scene.builder.sesamoid_bodies=["patela_r"]'],
+     ["[builder] sesamoid_bodies", "unknown body 'patela_r'", "patella_r"]),
     (["run", "--thresholds", "1e9"], ["study.thresholds_deg", "(0, 180] deg"]),
     (["run", "--scene", "adir"], ["adir: is a folder, not a file"]),
     (["run", "--scene", "bp3d_knee", "--set", "scene.joints.knee_flexion.anchor=[0, 0, 1e12]"],

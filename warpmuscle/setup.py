@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["BoneSetup", "MuscleSetup", "resolve_bones", "resolve_muscle", "resolve_muscles", "fibre_nodes_outside_bones",
-           "build_scene_model"]
+           "build_scene_model", "preprocess_setup", "held_slices"]
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,9 @@ class MuscleSetup:
     params: object  #: :class:`~warpmuscle.preprocess.PreprocessParams`
     rest_poses: dict  #: {body: (R (3, 3), t (3,))} rest poses of the bodies named here
     holds: tuple = ()  #: ((vertex ids, body), ...) soft zero-length anchors to bones (via points)
+    #: indices into ``holds`` of those on a sesamoid bone (the patella in the quadriceps tendon): there
+    #: the fibres of the slice through the ring are held too (:func:`held_slices`), not only the surface
+    section_holds: tuple = ()
     reachable_bones: tuple = ()  #: bodies (with meshes) the muscle may touch, in scene order
     reach_sweeps: dict = field(default_factory=dict)  #: {body: first sweep where it is in reach}
     reach_boxes: dict = field(default_factory=dict)  #: {body: (lo (3,), hi (3,))} the muscle's swept box in that body's frame [m]
@@ -74,19 +77,23 @@ def resolve_muscle(scene, name: str) -> MuscleSetup:
     o, i = attachment_ids(scene, name)
     rest = scene.skeleton.poses()
     reach = scene.reachable_bones(name)
-    holds = []
+    holds, sections = [], []
     if spec.generator is not None and spec.generator.get("hold_via_points", False):
         # a generated muscle is held at its model's via points (as tendons are by retinacula and
-        # ligaments): the ring of surface vertices nearest each via point follows its bone
+        # ligaments): the ring of surface vertices nearest each via point follows its bone; on a
+        # sesamoid bone (one inside the tendon: the patella) the whole section does, fibres included
         k = int(spec.generator.get("n_around", 24))
+        sesamoids = set(spec.generator.get("sesamoid_bodies", ()))
         for body, pos in spec.via_points:
             pw = rest[body].apply(np.asarray(pos)[None])[0, 0]
             ring = np.argsort(np.linalg.norm(mesh.vertices - pw, axis=1))[:k]
+            if body in sesamoids:
+                sections.append(len(holds))
             holds.append((ring, body))
     bodies = {spec.origin_body, spec.insertion_body} | {b for _, b in holds} | set(reach)
     setup = MuscleSetup(name=name, mesh=mesh, origin_body=spec.origin_body, insertion_body=spec.insertion_body,
                         origin_ids=np.asarray(o), insertion_ids=np.asarray(i), params=spec.params,
-                        rest_poses={b: _rest(rest[b]) for b in bodies}, holds=tuple(holds),
+                        rest_poses={b: _rest(rest[b]) for b in bodies}, holds=tuple(holds), section_holds=tuple(sections),
                         reachable_bones=tuple(reach), reach_sweeps=dict(reach),
                         reach_boxes=_reach_boxes(scene, spec, mesh.vertices, reach),
                         network_reference=spec.network_reference, surface_reference=spec.surface_reference)
@@ -181,6 +188,9 @@ def build_scene_model(bones, worlds: list, device=None, collision: str = "mesh",
             att += [(nv + np.arange(nf), index[setup.origin_body], po),
                     (nv + (ns - 1) * nf + np.arange(nf), index[setup.insertion_body], pi)]
         holds = [(ids, index[body], setup.rest_poses[body]) for ids, body in setup.holds]
+        if fibres is not None:
+            for k, body in held_slices(setup, fibres):  # the fibres through a sesamoid bone's rings
+                holds.append((nv + k * nf + np.arange(nf), index[body], setup.rest_poses[body]))
         params = params or SimParams()
         nodes = None
         if fibres is not None and params.collide_fibres:
@@ -195,6 +205,33 @@ def build_scene_model(bones, worlds: list, device=None, collision: str = "mesh",
                               spring_damping_ratio=fibres.network.c_s if fibres is not None else 0.05,
                               node_damping_ratio=fibres.network.c_d if fibres is not None else 3e-5))
     return b.finalize(device), [bone.name for bone in bones]
+
+
+def preprocess_setup(setup: MuscleSetup, params=None, cache_dir=None):
+    """The fibres of a resolved muscle (:func:`warpmuscle.preprocess.preprocess` of its surface,
+    attachment areas and ``params``, default its own), with a slice through each ring it is held by
+    on a sesamoid bone (``slice_through``): the one way every part of the package preprocesses a
+    scene's muscle."""
+    from .preprocess import preprocess
+
+    through = [setup.holds[k][0] for k in setup.section_holds]
+    return preprocess(setup.mesh, {"ids": setup.origin_ids}, {"ids": setup.insertion_ids},
+                      setup.params if params is None else params, cache_dir=cache_dir, slice_through=through)
+
+
+def held_slices(setup: MuscleSetup, fibres) -> list:
+    """[(slice index, body)] whose fibre nodes are held to a sesamoid bone: for each such ring of
+    ``setup.section_holds``, the inner slice nearest its mean field value (the slice passes through
+    it when the fibres come from :func:`preprocess_setup`); each slice once."""
+    out = []
+    values = np.asarray(fibres.slice_values, float)
+    for k in setup.section_holds:
+        ids, body = setup.holds[k]
+        u = float(np.asarray(fibres.field.values)[np.asarray(ids)].mean())
+        s = int(np.clip(np.argmin(np.abs(values - u)), 1, len(values) - 2))
+        if (s, body) not in out:
+            out.append((s, body))
+    return out
 
 
 def fibre_nodes_outside_bones(nodes: np.ndarray, setup: MuscleSetup, bones, margin: float, surfaces=None,

@@ -9,9 +9,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .preprocess import preprocess
 from .scene import Scene
-from .setup import build_scene_model, resolve_bones, resolve_muscle
+from .setup import build_scene_model, preprocess_setup, resolve_bones, resolve_muscle
 from .sim import SimParams
 from .sim.sweep import SweepSettings, poses_array, run_order, run_sweep
 
@@ -54,7 +53,7 @@ def preprocess_scene(scene: Scene, muscles=None, cache_dir=".warpmuscle_cache", 
     names = list(muscles or scene.muscles)
     for k, name in enumerate(names):
         m = resolve_muscle(scene, name)
-        out[name] = preprocess(m.mesh, {"ids": m.origin_ids}, {"ids": m.insertion_ids}, m.params, cache_dir=cache_dir)
+        out[name] = preprocess_setup(m, cache_dir=cache_dir)
         if progress:
             progress(k + 1, len(names), name)
     return out

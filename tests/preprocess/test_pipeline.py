@@ -156,3 +156,39 @@ def test_unknown_and_invalid_parameters():
         PreprocessParams(n_fibres=25, k_mesh=0.5, all_loops=False)
     with pytest.raises(ParameterError, match="GiB to preprocess"):
         PreprocessParams(n_fibres=100_000_000).check_memory()
+
+
+def test_slices_through_moves_the_nearest_inner_slice_to_each_value():
+    """A value becomes the slice nearest it (values sharing a slice: their mean); the end slices
+    (attachment outlines) and values beyond the second or second-last slice leave the slices as
+    they are."""
+    from warpmuscle.preprocess import slices_through
+
+    s = np.linspace(1.0, 2.0, 11)
+    np.testing.assert_allclose(slices_through(s, [1.33]), np.r_[s[:3], 1.33, s[4:]])
+    np.testing.assert_allclose(slices_through(s, [1.32, 1.28]), np.r_[s[:3], 1.30, s[4:]])
+    np.testing.assert_allclose(slices_through(s, [1.02, 1.99, 0.5, 3.0]), s)  # nearest the end slices / outside
+    out = slices_through(s, [1.34, 1.46])
+    assert np.all(np.diff(out) > 0) and 1.34 in out and 1.46 in out
+
+
+def test_preprocess_puts_a_slice_through_each_group_and_keys_the_cache_by_them(tmp_path, capsule_mesh, capsule_areas):
+    """``slice_through``: a slice passes through the mean field value of each vertex group; the
+    cache keeps muscles with and without groups apart; an empty group or a bad id is refused by name."""
+    o, i = capsule_areas
+    p = PreprocessParams(n_fibres=9, n_slices=8)
+    plain = preprocess_ids(capsule_mesh, o, i, p, cache_dir=tmp_path)
+    z = capsule_mesh.vertices[:, 2]
+    group = np.argsort(np.abs(z - (z.min() + 0.37 * np.ptp(z))))[:12]
+    held = preprocess_ids(capsule_mesh, o, i, p, cache_dir=tmp_path, slice_through=[group])
+    u = held.field.values[group].mean()
+    assert np.isclose(held.slice_values, u, rtol=0, atol=1e-12).sum() == 1
+    assert not np.isclose(plain.slice_values, u, rtol=0, atol=1e-6).any()
+    assert held.key != plain.key and not held.from_cache
+    assert preprocess_ids(capsule_mesh, o, i, p, cache_dir=tmp_path).from_cache
+    assert preprocess_ids(capsule_mesh, o, i, p, cache_dir=tmp_path, slice_through=[group]).from_cache
+    name = capsule_mesh.name
+    with pytest.raises(AttachmentError, match=f"{name}: a slice_through group holds no vertex id"):
+        preprocess_ids(capsule_mesh, o, i, p, slice_through=[[]])
+    with pytest.raises(AttachmentError, match=f"{name}: slice_through vertex id"):
+        preprocess_ids(capsule_mesh, o, i, p, slice_through=[[10 ** 6]])

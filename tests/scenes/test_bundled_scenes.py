@@ -131,3 +131,57 @@ def test_bp3d_knee_flexes_the_tibia_backwards():
     Rp = poses["patella"].R[1]
     ang = lambda R: np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))  # noqa: E731
     assert ang(Rk) == pytest.approx(90, abs=1e-6) and ang(Rp) == pytest.approx(63, abs=1e-6)
+
+
+def test_the_rectus_femoris_is_held_through_the_patella_by_its_whole_section(lower_limb, tmp_path):
+    """The quadriceps tendon carries the patella (a sesamoid bone): the generated rectus femoris's
+    rings on the patella hold the fibres of a slice that passes through each ring, not only the
+    surface nearest the via point; no other muscle of the scene holds fibres anywhere between its
+    ends, and a via point on the femur or tibia holds the surface alone."""
+    from warpmuscle.setup import held_slices, preprocess_setup, resolve_muscle
+
+    for name in lower_limb.muscles:
+        su = resolve_muscle(lower_limb, name)
+        bodies = {su.holds[k][1] for k in su.section_holds}
+        assert bodies == ({"patella_r"} if name == "recfem_r" else set()), name
+    su = resolve_muscle(lower_limb, "recfem_r")
+    assert len(su.section_holds) == 3 and len(su.holds) == 3
+    fib = preprocess_setup(su, su.params.replace(n_fibres=9), cache_dir=str(tmp_path))
+    held = held_slices(su, fib)
+    assert {b for _, b in held} == {"patella_r"} and 1 <= len(held) <= 3
+    u = np.asarray(fib.field.values)
+    for k in su.section_holds:  # each ring's mean field value is a slice's exactly
+        ring_u = u[su.holds[k][0]].mean()
+        assert np.min(np.abs(fib.slice_values - ring_u)) < 0.02 * np.ptp(fib.slice_values)
+    assert any(np.isclose(fib.slice_values, u[su.holds[k][0]].mean(), rtol=0, atol=1e-12).any()
+               for k in su.section_holds)
+
+
+def _rectus_knee_fibre_moment_arm(tmp_path, sesamoids):
+    from warpmuscle.study import StudyConfig, run_study
+
+    s = load_scene("lower_limb", {"builder.sesamoid_bodies": sesamoids, "muscles.recfem_r.n_fibres": 25,
+                                  "sweeps.knee_flexion.step_deg": 15})
+    res = run_study(s, StudyConfig(thresholds_deg=(5,), cache_dir=str(tmp_path / "cache"), muscles=("recfem_r",),
+                                   sweeps=("knee_flexion",)))
+    angles, ma = res.moment_arms("recfem_r", "knee_flexion", "fibres")
+    assert res.frames[("recfem_r", "knee_flexion")].settled.all()
+    return np.asarray(angles), np.nanmean(ma, axis=1)
+
+
+def test_the_rectus_femoris_extends_the_knee_as_mujocos_tendon_does(tmp_path):
+    """Through knee flexion 0..90 deg the generated rectus femoris's fibres (mean moment arm) stay
+    within 0.7-1.4x of MuJoCo's exact tendon moment arm of the same muscle at every frame (the
+    MyoSuite path through the patella, -4.4 .. -2.5 cm). Held at the patella by a surface patch
+    alone (no sesamoid bodies) its fibres slid off the patella laterally and fell to about a tenth
+    of it at 60 deg (checked here: the old rule fails)."""
+    from warpmuscle import myosuite as ms
+
+    pytest.importorskip("myo_sim")
+    angles, ours = _rectus_knee_fibre_moment_arm(tmp_path / "new", ["patella_r"])
+    ref = ms.mujoco_moment_arms("recfem_r", "knee_angle_r", angles, convention="opensim")
+    assert np.all(ref < -0.02)  # an extensor (OpenSim sign) at every frame
+    ratio = ours / ref
+    assert np.all((ratio > 0.7) & (ratio < 1.4)), (np.round(ours * 100, 2), np.round(ref * 100, 2))
+    _, old = _rectus_knee_fibre_moment_arm(tmp_path / "old", [])
+    assert np.min(old / ref) < 0.5

@@ -293,8 +293,7 @@ def _write_resampled(mesh, ratio: float, path: str, unit: float = 1.0) -> None:
 
 
 def _fibres(scene, muscles, setting, cache_dir):
-    from ..preprocess import preprocess
-    from ..setup import resolve_muscle
+    from ..setup import preprocess_setup, resolve_muscle
 
     out = {}
     for m in muscles:
@@ -305,8 +304,7 @@ def _fibres(scene, muscles, setting, cache_dir):
             kw["n_fibres"] = int(setting["n_fibres"])
         if setting.get("n_slices") is not None:
             kw["n_slices"] = max(3, int(round(setting["n_slices"] * p.n_slices / 20)))
-        out[m] = preprocess(su.mesh, {"ids": su.origin_ids}, {"ids": su.insertion_ids},
-                            dataclasses.replace(p, **kw) if kw else p, cache_dir=cache_dir)
+        out[m] = preprocess_setup(su, dataclasses.replace(p, **kw) if kw else p, cache_dir=cache_dir)
     return out
 
 

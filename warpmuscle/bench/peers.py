@@ -93,9 +93,8 @@ def _centre_fn(fib):
 def lhdl_psoas_job(step_deg: float | None = None, cache_dir: str = ".warpmuscle_cache", muscle: str = "psoas",
                    scene: str = "lhdl_hip") -> Job:
     """The LHDL psoas on pelvis and femur through the scene's hip sweep (every ``step_deg``)."""
-    from ..preprocess import preprocess
     from ..scene import load_scene
-    from ..setup import resolve_muscle
+    from ..setup import preprocess_setup, resolve_muscle
     from ..sim.sweep import SweepSettings, poses_array
     from ..simulate import approach_angles
 
@@ -110,7 +109,7 @@ def lhdl_psoas_job(step_deg: float | None = None, cache_dir: str = ".warpmuscle_
     frames = poses_array(sc.skeleton.poses({sw.joint: sw.angles}), bodies)
     app = approach_angles(float(sw.angles[0]), SweepSettings().approach_step_deg)
     approach = poses_array(sc.skeleton.poses({sw.joint: app}), bodies)
-    fib = preprocess(su.mesh, {"ids": su.origin_ids}, {"ids": su.insertion_ids}, su.params, cache_dir=cache_dir)
+    fib = preprocess_setup(su, cache_dir=cache_dir)
     # the muscle's rest frame is the world at the rest pose (bones' rest poses carry the offsets)
     return Job(name=f"{scene}:{muscle}", vertices=np.asarray(su.mesh.vertices, float), faces=np.asarray(su.mesh.faces),
                origin_ids=np.asarray(su.origin_ids), insertion_ids=np.asarray(su.insertion_ids), rest_poses=rest,

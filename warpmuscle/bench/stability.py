@@ -23,14 +23,13 @@ FREQS = [500.0, 1000.0, 1500.0, 3000.0, 6000.0]
 
 
 def _psoas_model(params_list, n_fibres: int = 25):
-    from ..preprocess import preprocess
     from ..scene import load_scene
-    from ..setup import build_scene_model, resolve_bones, resolve_muscle
+    from ..setup import build_scene_model, preprocess_setup, resolve_bones, resolve_muscle
     from ..sim.sweep import poses_array
 
     s = load_scene("lower_limb")
     m = resolve_muscle(s, "psoas_r")
-    res = preprocess(m.mesh, {"ids": m.origin_ids}, {"ids": m.insertion_ids}, m.params.replace(n_fibres=n_fibres))
+    res = preprocess_setup(m, m.params.replace(n_fibres=n_fibres))
     model, order = build_scene_model(resolve_bones(s), [(m, res, p, f"w{k}") for k, p in enumerate(params_list)])
     poses = poses_array(s.skeleton.poses({"hip_flexion_r": np.deg2rad([0.0, 10.0])}), order)
     return model, poses

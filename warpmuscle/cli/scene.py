@@ -125,8 +125,8 @@ def handle_info(args) -> int:
 
 def handle_render(args) -> int:
     from ..plots import plot_scene
-    from ..preprocess import preprocess
-    from ..scene import attachment_ids, load_scene
+    from ..scene import load_scene
+    from ..setup import preprocess_setup, resolve_muscle
 
     check_figure_path(args.output)
     if args.preprocess:
@@ -135,9 +135,8 @@ def handle_render(args) -> int:
     pre = None
     if args.preprocess:
         pre = {}
-        for name, m in s.muscles.items():
-            o, i = attachment_ids(s, name)
-            pre[name] = preprocess(s.muscle_mesh(name), {"ids": o}, {"ids": i}, m.params, cache_dir=args.cache_dir)
+        for name in s.muscles:
+            pre[name] = preprocess_setup(resolve_muscle(s, name), cache_dir=args.cache_dir)
     save_figure(plot_scene(s, pre), args.output, dpi=110)
     print(f"wrote {args.output}")
     return 0

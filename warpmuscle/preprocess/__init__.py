@@ -10,7 +10,7 @@ from .matching import Matching, arc_parameters, match_contour
 from .mesh import IntakeReport, Mesh, clean_mesh, edge_topology, load_mesh
 from .morph import mean_value_coordinates, morph_points, points_in_polygon
 from .network import Network, build_network
-from .pipeline import MuscleFibres, PreprocessParams, preprocess, preprocess_ids
+from .pipeline import MuscleFibres, PreprocessParams, preprocess, preprocess_ids, slices_through
 from .templates import FibreTemplate, fanned_template, make_template, parallel_template
 
 __all__ = [
@@ -22,6 +22,6 @@ __all__ = [
     "mean_value_coordinates", "morph_points", "points_in_polygon",
     "FibreTemplate", "fanned_template", "make_template", "parallel_template",
     "Network", "build_network",
-    "MuscleFibres", "PreprocessParams", "preprocess", "preprocess_ids",
+    "MuscleFibres", "PreprocessParams", "preprocess", "preprocess_ids", "slices_through",
     "load_preprocessed", "save_preprocessed",
 ]

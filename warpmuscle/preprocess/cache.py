@@ -42,7 +42,7 @@ def preprocess_version() -> str:
                          library_versions())
 
 
-def cache_key(mesh: Mesh, origin, insertion, params) -> str:
+def cache_key(mesh: Mesh, origin, insertion, params, slice_through=()) -> str:
     h = hashlib.sha256()
     h.update(CACHE_FORMAT.encode())
     h.update(preprocess_version().encode())
@@ -51,6 +51,9 @@ def cache_key(mesh: Mesh, origin, insertion, params) -> str:
     h.update(b"|")
     h.update(np.asarray(insertion, np.int64).tobytes())
     h.update(params.to_json().encode())
+    for g in slice_through:  # none: the key of a muscle preprocessed without them
+        h.update(b"|through|")
+        h.update(np.asarray(g, np.int64).tobytes())
     return h.hexdigest()
 
 

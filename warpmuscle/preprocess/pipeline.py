@@ -19,33 +19,44 @@ from .network import build_network
 from .templates import make_template
 from .types import MuscleFibres, PreprocessParams
 
-__all__ = ["PreprocessParams", "MuscleFibres", "preprocess", "preprocess_ids"]
+__all__ = ["PreprocessParams", "MuscleFibres", "preprocess", "preprocess_ids", "slices_through"]
 
 
 def preprocess(mesh: Mesh, origin: dict, insertion: dict, params: PreprocessParams | None = None,
-               *, cache_dir=None) -> MuscleFibres:
+               *, cache_dir=None, slice_through=()) -> MuscleFibres:
     """Preprocess a muscle whose attachment areas are given as selections (see
-    :mod:`warpmuscle.preprocess.attachments`); with ``cache_dir``, reuse a matching cache file."""
+    :mod:`warpmuscle.preprocess.attachments`); with ``cache_dir``, reuse a matching cache file.
+    ``slice_through``: see :func:`preprocess_ids`."""
     _check_inputs("preprocess", mesh, params, cache_dir)
     (params or PreprocessParams()).check_memory(mesh.name)
     t0 = time.perf_counter()
     o, i = attachment_areas(mesh, origin, insertion)
     t_att = time.perf_counter() - t0
-    res = preprocess_ids(mesh, o, i, params, cache_dir=cache_dir)
+    res = preprocess_ids(mesh, o, i, params, cache_dir=cache_dir, slice_through=slice_through)
     res.timings = {"attachments": t_att, **res.timings}
     return res
 
 
 def preprocess_ids(mesh: Mesh, origin: np.ndarray, insertion: np.ndarray,
-                   params: PreprocessParams | None = None, *, cache_dir=None) -> MuscleFibres:
-    """Preprocess a muscle whose origin and insertion vertex ids are known."""
+                   params: PreprocessParams | None = None, *, cache_dir=None, slice_through=()) -> MuscleFibres:
+    """Preprocess a muscle whose origin and insertion vertex ids are known.
+
+    ``slice_through``: groups of vertex ids (the rings a generated muscle is held by at a sesamoid
+    bone, :mod:`warpmuscle.setup`) through whose mean field value a slice must pass: the inner slice
+    nearest each group's value moves there (:func:`slices_through`), so that what is held there is
+    the same material section whatever the slice count (with evenly spaced slices the held section
+    sat up to half a slice spacing off the via point, and the rectus femoris's knee moment arm moved
+    0.35 cm RMS from 20 to 40 slices; benchmarks/README.md, twentieth session)."""
     _check_inputs("preprocess_ids", mesh, params, cache_dir)
     params = params or PreprocessParams()
     params.check_memory(mesh.name)
     origin = _vertex_ids(mesh, origin, "origin")
     insertion = _vertex_ids(mesh, insertion, "insertion")
     _check_attachments_apart(mesh, origin, insertion)
-    key = cache.cache_key(mesh, origin, insertion, params)
+    through = [_vertex_ids(mesh, g, "slice_through") for g in slice_through]
+    if any(len(g) == 0 for g in through):
+        raise AttachmentError(f"{mesh.name}: a slice_through group holds no vertex id")
+    key = cache.cache_key(mesh, origin, insertion, params, through)
     if cache_dir is not None:
         hit = cache.lookup(cache_dir, mesh.name, key)
         if hit is not None:
@@ -58,6 +69,8 @@ def preprocess_ids(mesh: Mesh, origin: np.ndarray, insertion: np.ndarray,
 
     t = time.perf_counter()
     samples = slice_values(params.k_min, params.k_max, params.n_slices, params.end_offset)
+    if through:
+        samples = slices_through(samples, [float(fld.values[g].mean()) for g in through])
     slices = extract_contours(mesh, fld.values, samples, topo, params.all_loops, params.contour_start)
     timings["contours"] = time.perf_counter() - t
 
@@ -83,6 +96,22 @@ def preprocess_ids(mesh: Mesh, origin: np.ndarray, insertion: np.ndarray,
         t = time.perf_counter()
         cache.store(cache_dir, out)
         timings["cache_write"] = time.perf_counter() - t
+    return out
+
+
+def slices_through(samples: np.ndarray, values) -> np.ndarray:
+    """``samples`` (increasing slice values) with the inner slice nearest each of ``values`` moved to
+    it (the mean of the values that share one slice). A value no nearer to an inner slice than half
+    the spacing on either side (beyond the second or the second-last slice) leaves the slices as they
+    are: the end slices are the attachment outlines."""
+    out = np.array(samples, float)
+    picks: dict = {}
+    for u in values:
+        k = int(np.argmin(np.abs(out - u)))
+        if 1 <= k <= len(out) - 2 and out[k - 1] < u < out[k + 1]:
+            picks.setdefault(k, []).append(float(u))
+    for k, us in picks.items():
+        out[k] = float(np.mean(us))
     return out
 
 
