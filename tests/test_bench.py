@@ -496,3 +496,30 @@ def test_the_settle_check_tightens_the_given_tolerances_and_compares_fibre_mean_
     (row,) = sc.compare(*files)
     assert row["at_frame"] == 2 and row["substeps"] == 400 and row["substeps_tight"] == 800
     np.testing.assert_allclose([row["max_cm"], row["rms_cm"]], [0.1, 0.05], rtol=1e-9)
+
+
+def test_body_contact_counts_fibre_nodes_near_a_body_in_its_own_frame(tmp_path):
+    """benchmarks/body_contact.py: the nodes within the distance of the body's surface, measured in
+    the body's frame (a body moved with the nodes keeps them), and a missing body named."""
+    import h5py
+    import trimesh
+
+    bc = _settle_check("body_contact")
+    box = trimesh.creation.box(extents=(0.02, 0.02, 0.02))
+    f = tmp_path / "run.h5"
+    R = np.stack([np.eye(3), np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])])
+    t = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    local = np.array([[[0.012, 0.0, 0.0], [0.0, 0.0, 0.013]], [[0.05, 0.0, 0.0], [0.0, 0.05, 0.0]]])  # (S, n, 3)
+    nodes = np.stack([local, np.einsum("ij,snj->sni", R[1], local) + t[1]])  # frame 1: moved with the body
+    nodes[1, 0, 0] += 0.03  # ...but one node left behind
+    with h5py.File(f, "w") as h5:
+        g = h5.create_group("muscles/m/knee")
+        g["angle"] = np.array([0.0, 0.5])
+        g["fibres/length"] = np.full((2, 2), 0.1)
+        g["geometry/fibre_nodes"] = nodes
+        b = g.create_group("geometry/bones/pat")
+        b["vertices"], b["faces"], b["rotation"], b["translation"] = box.vertices, box.faces, R, t
+    rows = bc.contact_rows(str(f), "m", "knee", "pat", within_mm=4)
+    assert [r["nodes_within"] for r in rows] == [2, 1] and rows[0]["slices"] == [0]
+    with pytest.raises(SystemExit, match="no body 'patella'.*pat"):
+        bc.contact_rows(str(f), "m", "knee", "patella")

@@ -246,6 +246,14 @@ class MuscleSpec:
     #: a resampled mesh of the same muscle (``bench accuracy``'s mesh factor) keeps every spring's
     #: stiffness instead of softening them all as vertices are added; None: the mesh's own count
     surface_reference: int | None = None
+    #: bodies inside the muscle's tendon (the patella in the quadriceps tendon): the muscle's surface
+    #: within ``SESAMOID_DISTANCE`` of each at rest and the fibres of the slice through it follow that
+    #: body (warpmuscle.setup); generated muscles name them in their builder's options instead
+    sesamoid_bodies: tuple = ()
+
+
+#: [m] surface vertices of a muscle this close to a sesamoid body at rest are held to it
+SESAMOID_DISTANCE = 3e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -524,7 +532,7 @@ _ATTACH_KEYS = {"body", "bone_distance", "end_fraction", "tip_fraction", "path_e
 _ANATOMY = ("femur", "hip_bone", "tibia", "fibula", "patella", "sacrum", "vertebra")
 _PARAM_KEYS = {f.name for f in dataclasses.fields(PreprocessParams)}
 _MUSCLE_KEYS = {"mesh", "units", "keep_largest", "repair", "generator", "origin", "insertion", "via_points",
-                "path", "clear_bones", "network_reference", "surface_reference"} | _PARAM_KEYS
+                "path", "clear_bones", "network_reference", "surface_reference", "sesamoid_bodies"} | _PARAM_KEYS
 _TOP_KEYS = {"scene", "builder", "bodies", "joints", "sweeps", "muscles", "defaults"}
 
 
@@ -748,6 +756,8 @@ def load_scene(name_or_path, overrides: dict | None = None, mesh_cache=None) -> 
                                                                                          params)
             if "surface_reference" in mt:
                 changes["surface_reference"] = _surface_reference(mt, ctx, where)
+            if "sesamoid_bodies" in mt:
+                changes["sesamoid_bodies"] = _sesamoids(mt, bodies, ctx, where)
             muscles[mname] = dataclasses.replace(prev, **changes)
             continue
         for k in ("origin", "insertion"):
@@ -780,8 +790,12 @@ def load_scene(name_or_path, overrides: dict | None = None, mesh_cache=None) -> 
             mesh=_mesh_path(mt["mesh"], base, ctx, where + ".mesh", name) if "mesh" in mt else None,
             units=munits, keep_largest=bool(mt.get("keep_largest", True)), repair=bool(mt.get("repair", False)),
             generator=mt.get("generator"), path=path_pts, via_points=vias, source="scene", clear_bones=clear,
-            surface_reference=_surface_reference(mt, ctx, where))
+            surface_reference=_surface_reference(mt, ctx, where), sesamoid_bodies=_sesamoids(mt, bodies, ctx, where))
     for mname, m in muscles.items():
+        for b in m.sesamoid_bodies:
+            if b in (m.origin_body, m.insertion_body):
+                raise ctx.err(f"muscles.{mname}.sesamoid_bodies", f"'{b}' is the muscle's origin or insertion body; "
+                              "a sesamoid body lies between them")
         for k in ("origin_body", "insertion_body"):
             if getattr(m, k) not in bodies:
                 raise ctx.err(f"muscles.{mname}", f"{k.replace('_', ' ')} '{getattr(m, k)}' does not exist"
@@ -861,6 +875,19 @@ def _reference(mt: dict, ctx, where: str) -> tuple | None:
     if not ok:
         raise ctx.err(where + ".network_reference", f"must be [n_fibres, n_slices], integers >= 1 and >= 2, got {v!r}")
     return int(v[0]), int(v[1])
+
+
+def _sesamoids(mt: dict, bodies: dict, ctx, where: str) -> tuple:
+    """``sesamoid_bodies``: a list of the scene's bodies with a mesh (the surface near each is held)."""
+    ses = mt.get("sesamoid_bodies", [])
+    if not isinstance(ses, list) or not all(isinstance(b, str) for b in ses):
+        raise ctx.err(where + ".sesamoid_bodies", f"must be a list of body names, got {ses!r}")
+    for b in ses:
+        if b not in bodies:
+            raise ctx.err(where + ".sesamoid_bodies", f"unknown body '{b}'{suggest(b, bodies)}")
+        if bodies[b].mesh is None:
+            raise ctx.err(where + ".sesamoid_bodies", f"body '{b}' has no mesh to hold the muscle to")
+    return tuple(ses)
 
 
 def _surface_reference(mt: dict, ctx, where: str) -> int | None:

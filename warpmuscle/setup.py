@@ -90,6 +90,10 @@ def resolve_muscle(scene, name: str) -> MuscleSetup:
             if body in sesamoids:
                 sections.append(len(holds))
             holds.append((ring, body))
+    if spec.generator is None:
+        for body in spec.sesamoid_bodies:  # a real mesh: the surface near the bone at rest
+            sections.append(len(holds))
+            holds.append((_sesamoid_ring(scene, name, mesh, body, rest, np.concatenate([o, i])), body))
     bodies = {spec.origin_body, spec.insertion_body} | {b for _, b in holds} | set(reach)
     setup = MuscleSetup(name=name, mesh=mesh, origin_body=spec.origin_body, insertion_body=spec.insertion_body,
                         origin_ids=np.asarray(o), insertion_ids=np.asarray(i), params=spec.params,
@@ -205,6 +209,24 @@ def build_scene_model(bones, worlds: list, device=None, collision: str = "mesh",
                               spring_damping_ratio=fibres.network.c_s if fibres is not None else 0.05,
                               node_damping_ratio=fibres.network.c_d if fibres is not None else 3e-5))
     return b.finalize(device), [bone.name for bone in bones]
+
+
+def _sesamoid_ring(scene, name, mesh, body, rest, attached) -> np.ndarray:
+    """Vertex ids of ``mesh`` (the muscle at rest, world frame) within ``SESAMOID_DISTANCE`` of
+    ``body``'s bone at rest, attachment areas left out; refused by name when there are none."""
+    from .preprocess import Mesh
+    from .preprocess.attachments import distance_to_surface
+    from .scene import SESAMOID_DISTANCE, SceneError
+
+    bm = scene.bone_mesh(body)
+    bone = Mesh(rest[body].apply(bm.vertices)[0], bm.faces, body, bm.report)
+    d = distance_to_surface(bone, mesh.vertices, max_distance=0.05)
+    ring = np.setdiff1d(np.flatnonzero(d <= SESAMOID_DISTANCE), attached)
+    if not len(ring):
+        raise SceneError(f"scene '{scene.name}', muscle '{name}': no vertex of its surface lies within "
+                         f"{SESAMOID_DISTANCE * 1e3:g} mm of its sesamoid body '{body}' at rest (nearest "
+                         f"{float(np.min(d)) * 1e3:.1f} mm); a sesamoid bone lies inside the muscle's tendon")
+    return ring
 
 
 def preprocess_setup(setup: MuscleSetup, params=None, cache_dir=None):

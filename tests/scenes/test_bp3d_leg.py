@@ -274,3 +274,46 @@ def test_bp3d_leg_fibres_do_not_lengthen_with_the_slice_count(leg):
 
     assert growth("first_mode") < 2e-3
     assert growth("support") > 4e-3
+
+
+def test_bp3d_leg_rectus_femoris_is_held_by_the_patella_with_its_fibres(leg, tmp_path):
+    """The quadriceps tendon carries the patella: the real rectus femoris's surface within 3 mm of
+    the patella at rest (no attachment vertex) is held to it, a slice passes through that patch and
+    its fibre nodes are anchored to the patella in the built model; no other muscle holds anything."""
+    from warpmuscle.preprocess import Mesh
+    from warpmuscle.preprocess.attachments import distance_to_surface
+    from warpmuscle.setup import build_scene_model, held_slices, preprocess_setup, resolve_bones, resolve_muscle
+
+    for name in leg.muscles:
+        su = resolve_muscle(leg, name)
+        assert bool(su.holds) == (name == "rectus_femoris"), name
+    su = resolve_muscle(leg, "rectus_femoris")
+    (ring, body), = su.holds
+    assert body == "patella" and su.section_holds == (0,) and len(ring) > 50
+    assert not np.intersect1d(ring, np.r_[su.origin_ids, su.insertion_ids]).size
+    rest = leg.skeleton.poses()
+    bm = leg.bone_mesh("patella")
+    bone = Mesh(rest["patella"].apply(bm.vertices)[0], bm.faces, "patella", bm.report)
+    assert distance_to_surface(bone, su.mesh.vertices[ring]).max() <= 3e-3 + 1e-9
+    fib = preprocess_setup(su, su.params.replace(n_fibres=9, n_slices=8), cache_dir=str(tmp_path))
+    (k, b), = held_slices(su, fib)
+    assert b == "patella" and 1 <= k <= fib.n_slices - 2
+    assert np.isclose(fib.slice_values[k], fib.field.values[ring].mean(), rtol=0, atol=1e-12)
+    bones = resolve_bones(leg)
+    model, order = build_scene_model(bones, [(su, fib, None, "rf")])
+    nodes = len(su.mesh.vertices) + k * fib.n_fibres + np.arange(fib.n_fibres)
+    part, bone_of = model.anchor_particle.numpy(), model.anchor_bone.numpy()
+    held = np.isin(part, nodes)
+    assert held.sum() == fib.n_fibres and set(bone_of[held]) == {order.index("patella")}
+
+
+def test_a_sesamoid_body_is_checked_by_name():
+    """An unknown body, a body without a mesh, or the muscle's own origin or insertion body is
+    refused with the muscle and the key named."""
+    from warpmuscle.scene import SceneError
+
+    with pytest.raises(SceneError, match=r"muscles\.rectus_femoris\.sesamoid_bodies.*unknown body 'patela'.*patella"):
+        load_scene("bp3d_leg", {"muscles.rectus_femoris.sesamoid_bodies": ["patela"]})
+    with pytest.raises(SceneError, match=r"muscles\.rectus_femoris\.sesamoid_bodies.*'tibia' is the muscle's origin "
+                                         r"or insertion body"):
+        load_scene("bp3d_leg", {"muscles.rectus_femoris.sesamoid_bodies": ["tibia"]})
