@@ -194,7 +194,11 @@ def build_scene_model(bones, worlds: list, device=None, collision: str = "mesh",
         holds = [(ids, index[body], setup.rest_poses[body]) for ids, body in setup.holds]
         if fibres is not None:
             for k, body in held_slices(setup, fibres):  # the fibres through a sesamoid bone's rings
-                holds.append((nv + k * nf + np.arange(nf), index[body], setup.rest_poses[body]))
+                # the section's hold is as strong at any fibre count: each node's anchor carries the
+                # share of the reference count's (as the network's coefficients do; 100 against 200
+                # fibres moved the knee moment arm 0.126 cm with one stiffness per node, 0.004 so)
+                ref = int((setup.network_reference or (nf,))[0])
+                holds.append((nv + k * nf + np.arange(nf), index[body], setup.rest_poses[body], ref / nf))
         params = params or SimParams()
         nodes = None
         if fibres is not None and params.collide_fibres:

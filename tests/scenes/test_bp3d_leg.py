@@ -305,6 +305,12 @@ def test_bp3d_leg_rectus_femoris_is_held_by_the_patella_with_its_fibres(leg, tmp
     part, bone_of = model.anchor_particle.numpy(), model.anchor_bone.numpy()
     held = np.isin(part, nodes)
     assert held.sum() == fib.n_fibres and set(bone_of[held]) == {order.index("patella")}
+    # the section's hold is as strong at any fibre count: the reference count's share per node
+    k_anchor = model.anchor_stiffness.numpy()
+    ref = su.network_reference[0]
+    assert ref != fib.n_fibres
+    np.testing.assert_allclose(k_anchor[held], k_anchor[~held][0] * ref / fib.n_fibres, rtol=1e-6)
+    np.testing.assert_allclose(k_anchor[~held], k_anchor[~held][0], rtol=0)
 
 
 def test_a_sesamoid_body_is_checked_by_name():

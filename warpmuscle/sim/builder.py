@@ -35,7 +35,9 @@ class WorldSpec:
     extra_rest: np.ndarray | None = None
     extra_stiffness: np.ndarray | None = None
     particle_mass: float | None = None  #: override: every particle this mass [kg] (tests)
-    holds: list = field(default_factory=list)  #: [(vertex ids, bone, (R, t))] soft zero-length anchors to bones
+    #: [(particle ids, bone, (R, t)[, stiffness factor])] soft zero-length anchors to bones (the factor
+    #: scales ``anchor_stiffness`` for those particles; default 1)
+    holds: list = field(default_factory=list)
     fibre_nodes: np.ndarray | None = None  #: (S * F, 3) rest positions replacing the network's nodes (e.g. moved out of bones)
     #: (n_fibres, n_slices) at which the network's coefficients hold as given (the muscle's own
     #: preprocessing parameters); None: the network's own counts. Used by ``network_scaling = "continuum"``
@@ -293,10 +295,13 @@ class ModelBuilder:
                 anchor_p.append(nb)
                 anchor_b.append(np.full(len(nb), b))
                 anchor_l.append((q0[nb] - t) @ np.asarray(R))
-        for ids, b, (R, t) in w.holds:
+        kfac = [np.ones(len(a)) for a in anchor_p]
+        for h in w.holds:
+            ids, b, (R, t) = h[:3]
             ids = np.asarray(ids, np.int64)
             ids = ids[bone[ids] < 0]
             anchor_p.append(ids)
+            kfac.append(np.full(len(ids), h[3] if len(h) > 3 else 1.0))
             anchor_b.append(np.full(len(ids), b))
             anchor_l.append((q0[ids] - t) @ np.asarray(R))
         anchor_p = np.concatenate(anchor_p) if anchor_p else np.zeros(0, np.int64)
@@ -328,7 +333,7 @@ class ModelBuilder:
             "tris": F, "volume": max(vol, 1e-30),
             "volume_stiffness": volume_stiffness(p, q0, F, mass, inv_mass, max(vol, 1e-30)),
             "anchor_particle": anchor_p, "anchor_bone": anchor_b, "anchor_local": anchor_l,
-            "anchor_stiffness": np.full(len(anchor_p), p.anchor_stiffness * scale),
+            "anchor_stiffness": p.anchor_stiffness * scale * (np.concatenate(kfac) if kfac else np.zeros(0)),
             "node_damping": w.node_damping_ratio * 2.0 * np.sqrt(scale * mass[0]), "scale": scale,
             "tether": float(p.tether_stiffness) * scale,
         }
