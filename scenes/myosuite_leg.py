@@ -30,12 +30,13 @@ THESIS_MUSCLES = ["bflh_r", "bfsh_r", "grac_r", "psoas_r", "iliacus_r", "gem_r",
                   "quad_fem_r", "recfem_r", "sart_r"]
 
 
-def _generator_options(options: dict, ctx, bodies) -> dict:
+def _generator_options(options: dict, ctx, bodies) -> tuple:
     """The generated surfaces' options, checked: whole numbers of vertices around and along (a
     muscle needs at least a hexagon and 8 sections), a clearance from the bones of 0-20 mm [m], a
-    tendon radius ratio in (0, 1], hold_via_points true or false, sesamoid_bodies a list of the
-    leg's bodies (default: its patella). A muscle held at a via point on a sesamoid bone (one inside
-    its tendon: the patella in the quadriceps tendon) is held there by its whole section, fibres
+    tendon radius ratio in (0, 1], hold_via_points true or false; and sesamoid_bodies, a list of
+    the leg's bodies (default: its patella). Returns (generator options, sesamoid bodies). A muscle
+    with a via point on a sesamoid bone (one inside its tendon: the patella in the quadriceps
+    tendon) gets it as its ``MuscleSpec.sesamoid_bodies``: held there by its whole section, fibres
     included; at any other via point (retinacula, ligaments) by the surface nearest the point."""
     import math
 
@@ -64,7 +65,7 @@ def _generator_options(options: dict, ctx, bodies) -> dict:
     return {"n_around": integer("n_around", 24, 6), "n_along": integer("n_along", 48, 8),
             "clearance": number("clearance", 0.001, lambda v: 0 <= v <= 0.02, "a distance in [0, 0.02] m"),
             "tendon_radius_ratio": number("tendon_radius_ratio", 0.25, lambda v: 0 < v <= 1, "in (0, 1]"),
-            "hold_via_points": hold, "sesamoid_bodies": list(ses)}
+            "hold_via_points": hold}, tuple(ses)
 
 
 def build(options: dict, ctx) -> dict:
@@ -97,7 +98,7 @@ def build(options: dict, ctx) -> dict:
     names = options.get("muscles", [m.replace("_r", f"_{side}") for m in THESIS_MUSCLES])
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise ctx.err("[builder] muscles", f"must be a list of muscle names, got {names!r}")
-    gen_opts = _generator_options(options, ctx, leg.skeleton.bodies)
+    gen_opts, sesamoids = _generator_options(options, ctx, leg.skeleton.bodies)
     muscles = {}
     for name in names:
         if name not in leg.muscles:
@@ -109,7 +110,8 @@ def build(options: dict, ctx) -> dict:
             name=name, origin_body=path[0][0], insertion_body=path[-1][0],
             origin={"path_end": "origin", "units": "m"}, insertion={"path_end": "insertion", "units": "m"},
             params=PreprocessParams(), generator=gen, path=path, via_points=path[1:-1], source=mp.source,
-            wrapping=list(mp.wrap_geoms))
+            wrapping=list(mp.wrap_geoms),
+            sesamoid_bodies=tuple(b for b in sesamoids if any(vb == b for vb, _ in path[1:-1])))
     joints = list(leg.skeleton.joints.values())
     credits = ("Bones, joints and muscle paths: MyoSuite leg (myo-sim, Apache-2.0), after Rajagopal et al. "
                "2016; bone meshes: OpenSim gait2392 (CC BY 3.0); gem/pect/quad_fem paths: OpenSim gait2392.")

@@ -246,9 +246,10 @@ class MuscleSpec:
     #: a resampled mesh of the same muscle (``bench accuracy``'s mesh factor) keeps every spring's
     #: stiffness instead of softening them all as vertices are added; None: the mesh's own count
     surface_reference: int | None = None
-    #: bodies inside the muscle's tendon (the patella in the quadriceps tendon): the muscle's surface
-    #: within ``SESAMOID_DISTANCE`` of each at rest and the fibres of the slice through it follow that
-    #: body (warpmuscle.setup); generated muscles name them in their builder's options instead
+    #: bodies inside the muscle's tendon (the patella in the quadriceps tendon): the muscle is held
+    #: to each by its whole section, fibres included, at its via points' rings on it or else where its
+    #: surface lies within ``SESAMOID_DISTANCE`` of it at rest (warpmuscle.setup); the lower_limb
+    #: builder fills it in from its ``sesamoid_bodies`` option for the muscles with via points there
     sesamoid_bodies: tuple = ()
 
 

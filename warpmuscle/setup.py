@@ -80,20 +80,20 @@ def resolve_muscle(scene, name: str) -> MuscleSetup:
     holds, sections = [], []
     if spec.generator is not None and spec.generator.get("hold_via_points", False):
         # a generated muscle is held at its model's via points (as tendons are by retinacula and
-        # ligaments): the ring of surface vertices nearest each via point follows its bone; on a
-        # sesamoid bone (one inside the tendon: the patella) the whole section does, fibres included
+        # ligaments): the ring of surface vertices nearest each via point follows its bone
         k = int(spec.generator.get("n_around", 24))
-        sesamoids = set(spec.generator.get("sesamoid_bodies", ()))
         for body, pos in spec.via_points:
             pw = rest[body].apply(np.asarray(pos)[None])[0, 0]
-            ring = np.argsort(np.linalg.norm(mesh.vertices - pw, axis=1))[:k]
-            if body in sesamoids:
-                sections.append(len(holds))
-            holds.append((ring, body))
-    if spec.generator is None:
-        for body in spec.sesamoid_bodies:  # a real mesh: the surface near the bone at rest
-            sections.append(len(holds))
+            holds.append((np.argsort(np.linalg.norm(mesh.vertices - pw, axis=1))[:k], body))
+    for body in spec.sesamoid_bodies:
+        # a sesamoid bone (inside the tendon: the patella) holds the whole section, fibres included:
+        # at the rings of its via points, or (no via point on it) the surface within
+        # SESAMOID_DISTANCE of it at rest
+        on = [j for j, (_, b) in enumerate(holds) if b == body]
+        if not on:
+            on = [len(holds)]
             holds.append((_sesamoid_ring(scene, name, mesh, body, rest, np.concatenate([o, i])), body))
+        sections += on
     bodies = {spec.origin_body, spec.insertion_body} | {b for _, b in holds} | set(reach)
     setup = MuscleSetup(name=name, mesh=mesh, origin_body=spec.origin_body, insertion_body=spec.insertion_body,
                         origin_ids=np.asarray(o), insertion_ids=np.asarray(i), params=spec.params,

@@ -146,6 +146,10 @@ def test_the_rectus_femoris_is_held_through_the_patella_by_its_whole_section(low
         assert bodies == ({"patella_r"} if name == "recfem_r" else set()), name
     su = resolve_muscle(lower_limb, "recfem_r")
     assert len(su.section_holds) == 3 and len(su.holds) == 3
+    assert lower_limb.muscle("recfem_r").sesamoid_bodies == ("patella_r",)
+    # the muscle's own key overrides the builder's option (one field for generated and real muscles)
+    off = resolve_muscle(load_scene("lower_limb", {"muscles.recfem_r.sesamoid_bodies": []}), "recfem_r")
+    assert off.section_holds == () and len(off.holds) == 3
     fib = preprocess_setup(su, su.params.replace(n_fibres=9), cache_dir=str(tmp_path))
     held = held_slices(su, fib)
     assert {b for _, b in held} == {"patella_r"} and 1 <= len(held) <= 3
