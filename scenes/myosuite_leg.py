@@ -33,7 +33,10 @@ THESIS_MUSCLES = ["bflh_r", "bfsh_r", "grac_r", "psoas_r", "iliacus_r", "gem_r",
 def _generator_options(options: dict, ctx, bodies) -> tuple:
     """The generated surfaces' options, checked: whole numbers of vertices around and along (a
     muscle needs at least a hexagon and 8 sections), a clearance from the bones of 0-20 mm [m], a
-    tendon radius ratio in (0, 1], hold_via_points true or false; and sesamoid_bodies, a list of
+    tendon radius ratio in (0, 1], hold_via_points and through_via_points true or false (the tube's
+    centre line put back through the via points its smoothing left outside the tube; false: the
+    smoothed line, which left the sartorius's tibia via points 11-14 mm outside its tendon); and
+    sesamoid_bodies, a list of
     the leg's bodies (default: its patella). Returns (generator options, sesamoid bodies). A muscle
     with a via point on a sesamoid bone (one inside its tendon: the patella in the quadriceps
     tendon) gets it as its ``MuscleSpec.sesamoid_bodies``: held there by its whole section, fibres
@@ -52,9 +55,13 @@ def _generator_options(options: dict, ctx, bodies) -> tuple:
             raise ctx.err(f"[builder] {key}", f"must be {what}, got {v!r}")
         return float(v)
 
-    hold = options.get("hold_via_points", True)
-    if not isinstance(hold, bool):
-        raise ctx.err("[builder] hold_via_points", f"must be true or false, got {hold!r}")
+    def flag(key):
+        v = options.get(key, True)
+        if not isinstance(v, bool):
+            raise ctx.err(f"[builder] {key}", f"must be true or false, got {v!r}")
+        return v
+
+    hold, through = flag("hold_via_points"), flag("through_via_points")
     side = options.get("side", "r")
     ses = options.get("sesamoid_bodies", [b for b in (f"patella_{side}",) if b in bodies])
     if not isinstance(ses, list) or not all(isinstance(b, str) for b in ses):
@@ -65,14 +72,14 @@ def _generator_options(options: dict, ctx, bodies) -> tuple:
     return {"n_around": integer("n_around", 24, 6), "n_along": integer("n_along", 48, 8),
             "clearance": number("clearance", 0.001, lambda v: 0 <= v <= 0.02, "a distance in [0, 0.02] m"),
             "tendon_radius_ratio": number("tendon_radius_ratio", 0.25, lambda v: 0 < v <= 1, "in (0, 1]"),
-            "hold_via_points": hold}, tuple(ses)
+            "hold_via_points": hold, "through_path": through}, tuple(ses)
 
 
 def build(options: dict, ctx) -> dict:
     """The scene parts of the MyoSuite leg (see the module docstring); ``options`` is the scene's
     ``[builder]`` table, ``ctx`` the loader's context (``ctx.keys``, ``ctx.err``)."""
     allowed = {"side", "muscles", "n_around", "n_along", "clearance", "tendon_radius_ratio", "hold_via_points",
-               "sesamoid_bodies"}
+               "through_via_points", "sesamoid_bodies"}
     ctx.keys(options, allowed, "[builder]")
     side = options.get("side", "r")
     try:

@@ -377,6 +377,7 @@ def test_a_dropped_mesh_component_is_said_in_the_run_output(tmp_path, capsys):
     (["bench", "accuracy", "--quick", "--max-minutes", "-1"], ["--max-minutes", "must be positive"]),
     (["run", "--set", "scene.builder.n_around=2"], ["[builder] n_around", "whole number >= 6"]),
     (["run", "--set", "scene.builder.clearance=-1"], ["[builder] clearance"]),
+    (["run", "--set", "scene.builder.through_via_points=1"], ["[builder] through_via_points", "true or false"]),
     (["run", "--set", 'scene.builder.sesamoid_bodies=["patela_r"]'],
      ["[builder] sesamoid_bodies", "unknown body 'patela_r'", "patella_r"]),
     (["run", "--thresholds", "1e9"], ["study.thresholds_deg", "(0, 180] deg"]),

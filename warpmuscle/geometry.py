@@ -153,8 +153,16 @@ def bent_tube(bend_radius: float = 0.06, angle: float = np.pi / 2, radius: float
 
 
 def fusiform_profile(path, volume: float | None = None, max_radius: float | None = None,
-                     tendon_radius_ratio: float = 0.25, n_along: int = 64, smoothing: int = 20):
+                     tendon_radius_ratio: float = 0.25, n_along: int = 64, smoothing: int = 20,
+                     through_path: bool = True, outside: float = 1.0):
     """Centre line and section radii of a fusiform muscle along ``path`` (see :func:`fusiform_muscle`).
+
+    The centre line is the path resampled at ``n_along + 1`` points by arc length and smoothed by
+    ``smoothing`` Laplacian passes. The smoothing cuts the corners the path turns at its interior
+    points (via points); with ``through_path`` the line is then put through every via point that the
+    smoothed line leaves farther than ``outside`` x the section's radius (1: outside the tube; 0:
+    every via point), by an offset linear in arc length between the via points and zero at the ends.
+    A tube that contains its via points is left as it was.
 
     Returns ``(centres (n_along + 1, 3), radii (n_along + 1,))``.
     """
@@ -166,11 +174,7 @@ def fusiform_profile(path, volume: float | None = None, max_radius: float | None
     total = s[-1]
     if total <= 0:
         raise ValueError("path has zero length")
-    # smooth the polyline: resample by arc length, then a few passes of Laplacian smoothing
     u = np.linspace(0, total, n_along + 1)
-    c = np.stack([np.interp(u, s, p[:, k]) for k in range(3)], axis=1)
-    for _ in range(smoothing):
-        c[1:-1] = 0.5 * c[1:-1] + 0.25 * (c[:-2] + c[2:])
     frac = u / total
     shape = tendon_radius_ratio + (1 - tendon_radius_ratio) * np.sin(np.pi * frac) ** 2
     integral = float(np.trapezoid(shape ** 2, u))
@@ -184,7 +188,23 @@ def fusiform_profile(path, volume: float | None = None, max_radius: float | None
             r_end = max_radius * tendon_radius_ratio
             caps = 2 * (2.0 / 3.0) * np.pi * r_end ** 2 * (0.5 * r_end)
             max_radius = float(np.sqrt(max(volume - caps, 1e-30) / (np.pi * integral)))
-    return c, max_radius * shape
+    radii = max_radius * shape
+    # smooth the polyline: resample by arc length, then a few passes of Laplacian smoothing
+    c = np.stack([np.interp(u, s, p[:, k]) for k in range(3)], axis=1)
+    for _ in range(smoothing):
+        c[1:-1] = 0.5 * c[1:-1] + 0.25 * (c[:-2] + c[2:])
+    if through_path and len(p) > 2:
+        # the sartorius's smoothed centre line passed 15 mm from its tibia via points where its
+        # radius is 5 mm. Repeated: the offset is applied at the samples, the via points lie between
+        def _at(c):
+            return np.stack([np.interp(s[1:-1], u, c[:, k]) for k in range(3)], axis=1)
+
+        knots = np.concatenate([[0.0], s[1:-1], [total]])
+        pull = np.linalg.norm(p[1:-1] - _at(c), axis=1) > float(outside) * np.interp(s[1:-1], u, radii)
+        for _ in range(4 if pull.any() else 0):
+            offsets = np.concatenate([np.zeros((1, 3)), (p[1:-1] - _at(c)) * pull[:, None], np.zeros((1, 3))])
+            c = c + np.stack([np.interp(u, knots, offsets[:, k]) for k in range(3)], axis=1)
+    return c, radii
 
 
 def fusiform_surface(centres, radii, n_around: int = 32, n_cap: int = 6):

@@ -1143,7 +1143,8 @@ def generate_muscle_mesh(scene: Scene, spec: MuscleSpec) -> Mesh:
     path = scene.path_world(spec.name)[0]
     centres, radii = fusiform_profile(path, volume=float(g.get("volume", 0)) or None, max_radius=g.get("max_radius"),
                                       tendon_radius_ratio=float(g.get("tendon_radius_ratio", 0.25)),
-                                      n_along=int(g.get("n_along", 48)))
+                                      n_along=int(g.get("n_along", 48)),
+                                      through_path=bool(g.get("through_path", True)))
     clearance = float(g.get("clearance", 0.001))
     bones = _rest_bones(scene, exclude=g.get("ignore_bones", ()))
     pad = radii.max() + 0.05

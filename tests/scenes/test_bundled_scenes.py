@@ -83,6 +83,67 @@ def test_generated_muscles_are_closed_outside_the_bones_and_deterministic(lower_
         np.testing.assert_array_equal(again.muscle_mesh(name).vertices, s.muscle_mesh(name).vertices)
 
 
+def test_fusiform_centre_line_goes_through_the_via_points():
+    """The smoothing alone cuts a knee-like corner by more than the tube's radius; the centre line is
+    then put through the interior path points it left outside the tube (``outside=0``: through every
+    one); a path whose via points lie inside the smoothed tube is unchanged."""
+    from warpmuscle.geometry import fusiform_profile
+
+    path = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -0.40], [0.03, 0.0, -0.46], [0.035, 0.0, -0.52]])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+
+    def miss(c):
+        a, ab = c[:-1], np.diff(c, axis=0)
+        out = []
+        for p in path[1:-1]:
+            t = np.clip(((p - a) * ab).sum(1) / (ab * ab).sum(1), 0, 1)
+            out.append(np.linalg.norm(a + t[:, None] * ab - p, axis=1).min())
+        return np.array(out)
+
+    c, r = fusiform_profile(path, max_radius=0.01, n_along=48)
+    exact, _ = fusiform_profile(path, max_radius=0.01, n_along=48, outside=0.0)
+    cut, _ = fusiform_profile(path, max_radius=0.01, n_along=48, through_path=False)
+    r_via = np.interp(s[1:-1], np.linspace(0, s[-1], 49), r)
+    assert np.all(miss(cut) > r_via)  # the smoothing alone leaves the via points outside the tube
+    assert miss(c).max() < 1e-5
+    assert miss(exact).max() < 1e-5
+    for line in (c, exact):
+        np.testing.assert_allclose(line[[0, -1]], path[[0, -1]])  # the ends are the path's ends
+        assert np.linalg.norm(np.diff(line, axis=0), axis=1).max() < 2 * s[-1] / 48  # no sample jumps
+    straight = np.array([[0.0, 0.0, 0.0], [0.0, 0.001, -0.2], [0.0, 0.0, -0.4]])
+    np.testing.assert_array_equal(fusiform_profile(straight, max_radius=0.01)[0],
+                                  fusiform_profile(straight, max_radius=0.01, through_path=False)[0])
+
+
+def test_generated_tubes_hold_their_via_points(lower_limb):
+    """Every via point of a generated muscle lies inside its tube or within 1.5 mm of its surface
+    (where the bones' clearance pushed the tube off it: the gracilis's tibia via point and the rectus
+    femoris's on the patella, 0.4 and 1.2 mm), so the ring
+    that holds the muscle there is a section of the tube; the smoothed profile alone left the
+    sartorius's tibia via points 11-14 mm outside its 4-5 mm tendon."""
+    import trimesh
+
+    s = lower_limb
+    checked = 0
+    for name, spec in s.muscles.items():
+        if not spec.generator or len(spec.path) < 3:
+            continue
+        m = s.muscle_mesh(name)
+        tm = trimesh.Trimesh(m.vertices, m.faces)
+        vias = s.path_world(name)[0][1:-1]
+        _, d, _ = trimesh.proximity.closest_point(tm, vias)
+        assert np.all(tm.contains(vias) | (d < 1.5e-3)), f"{name}: via points {d * 1e3} mm from the surface"
+        checked += len(vias)
+    assert checked >= 10
+    old = load_scene("lower_limb", {"builder.through_via_points": False})  # the builder's option
+    assert old.muscles["sart_r"].generator["through_path"] is False
+    m = old.muscle_mesh("sart_r")
+    tm = trimesh.Trimesh(m.vertices, m.faces)
+    vias = s.path_world("sart_r")[0][1:-1]
+    _, d, _ = trimesh.proximity.closest_point(tm, vias)
+    assert (~tm.contains(vias) & (d > 5e-3)).any()
+
+
 def test_via_point_lengths_equal_mujoco_tendon_lengths(lower_limb):
     """For muscles whose MuJoCo path has no wrapping, the length through the scene's path points
     equals MuJoCo's tendon length over both sweeps (1e-6 m)."""
