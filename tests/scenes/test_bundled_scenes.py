@@ -54,12 +54,13 @@ def test_every_bundled_scene_loads_and_renders(name, tmp_path):
 
 
 def test_lower_limb_has_the_thesis_muscles_and_sweeps(lower_limb):
-    """Eleven muscles, hip flexion -30..95 deg and knee flexion 0..90 deg, thesis overrides."""
+    """Eleven muscles, hip flexion -30..95 deg and knee flexion 0..90 deg, thesis overrides (but the
+    quadratus femoris's slice count)."""
     s = lower_limb
     assert len(s.muscles) == 11
     assert s.sweeps["hip_flexion"].range_deg == pytest.approx((-30.0, 95.0))
     assert s.sweeps["knee_flexion"].range_deg == pytest.approx((0.0, 90.0))
-    assert s.muscle("quad_fem_r").params.n_slices == 5
+    assert s.muscle("quad_fem_r").params.n_slices == 20  # not the thesis's 5: converged at 20 (docs/simulator.md)
     assert s.muscle("gem_r").params.n_slices == 6 and s.muscle("gem_r").params.mesh_connections == 12
     assert s.muscle("psoas_r").params.n_slices == 20 and s.muscle("psoas_r").params.n_fibres == 100
     knee = {m for m in s.muscles if s.crosses(m, "knee_flexion")}
