@@ -140,22 +140,27 @@ def test_scene_defaults_reach_every_muscle_and_keep_the_written_reference():
     over = load_scene("lower_limb", {"defaults.n_fibres": 50})
     for m in written.muscles:
         s0, s1 = resolve_muscle(written, m), resolve_muscle(over, m)
-        assert s1.params.n_fibres == (200 if m == "sart_r" else 50), m  # the sartorius's own table wins
+        assert s1.params.n_fibres == 50, m
         assert s1.params.n_slices == s0.params.n_slices, m
         own = (100, 20) if m == "sart_r" else (s0.params.n_fibres, s0.params.n_slices)  # its network_reference
         assert s1.network_reference == s0.network_reference == own, m
+    # a muscle's own table wins over [defaults]: the slice counts written for three muscles stay
+    over = load_scene("lower_limb", {"defaults.n_slices": 10})
+    own = {"sart_r": 40, "quad_fem_r": 20, "gem_r": 6}
+    for m in written.muscles:
+        assert resolve_muscle(over, m).params.n_slices == own.get(m, 10), m
 
 
 def test_a_muscle_table_names_the_counts_its_network_holds_at():
     """``network_reference = [n_fibres, n_slices]`` in a muscle's table: the muscle is simulated at
     its own counts with the coefficients of the network at the reference counts (lower_limb's
-    sartorius: 200 fibres of the thesis's 100-fibre muscle), so the model equals the one an override
+    sartorius: 40 slices of the thesis's 20-slice muscle), so the model equals the one an override
     of the written 100-fibre muscle gives; bad values are refused by name."""
     from warpmuscle.scene import SceneError, load_scene
     from warpmuscle.setup import build_scene_model, resolve_bones, resolve_muscle
 
     sart = resolve_muscle(load_scene("lower_limb"), "sart_r")
-    assert (sart.params.n_fibres, sart.network_reference) == (200, (100, 20))
+    assert (sart.params.n_fibres, sart.params.n_slices, sart.network_reference) == (100, 40, (100, 20))
     named = load_scene("lower_limb", {"muscles.gem_r.n_fibres": 9, "muscles.gem_r.network_reference": [16, 6]})
     s1 = resolve_muscle(named, "gem_r")
     assert (s1.params.n_fibres, s1.network_reference) == (9, (16, 6))
