@@ -36,11 +36,11 @@ def _generator_options(options: dict, ctx, bodies) -> tuple:
     tendon radius ratio in (0, 1], hold_via_points and through_via_points true or false (the tube's
     centre line put back through the via points its smoothing left outside the tube; false: the
     smoothed line, which left the sartorius's tibia via points 11-14 mm outside its tendon); and
-    sesamoid_bodies, a list of
-    the leg's bodies (default: its patella). Returns (generator options, sesamoid bodies). A muscle
-    with a via point on a sesamoid bone (one inside its tendon: the patella in the quadriceps
-    tendon) gets it as its ``MuscleSpec.sesamoid_bodies``: held there by its whole section, fibres
-    included; at any other via point (retinacula, ligaments) by the surface nearest the point."""
+    sesamoid_bodies, a list of the leg's bodies (default: its patella). Returns (generator options,
+    sesamoid bodies). A muscle with a via point on a sesamoid bone (one inside its tendon: the
+    patella in the quadriceps tendon) gets it as its ``MuscleSpec.sesamoid_bodies``: held there by
+    its whole section, fibres included; at any other via point (retinacula, ligaments) by the
+    surface nearest the point."""
     import math
 
     def integer(key, default, least):
