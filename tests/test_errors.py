@@ -385,6 +385,10 @@ def test_a_dropped_mesh_component_is_said_in_the_run_output(tmp_path, capsys):
     (["run", "--scene", "bp3d_knee", "--set", "scene.joints.knee_flexion.anchor=[0, 0, 1e12]"],
      ["joints.knee_flexion.anchor", "more than 100 m"]),  # (was accepted, then the run diverged)
     (["run", "--set", "scene.muscles.gem_r.mesh_connections=100000"], ["mesh_connections", "1..64"]),
+    (["run", "--set", "scene.muscles.sart_r.generator.n_around=2"],  # (was a traceback in the tube's construction)
+     ["muscles.sart_r.generator.n_around", "whole number >= 6", "got 2"]),
+    (["run", "--set", "scene.muscles.bfsh_r.generator.n_along=2.5"],
+     ["muscles.bfsh_r.generator.n_along", "whole number >= 8"]),
     (["report", "adir"], ["adir: is a folder, not a file"]),
 ])
 def test_hostile_arguments_are_one_line(args, needles, capsys, tmp_path, monkeypatch):

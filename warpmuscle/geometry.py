@@ -154,11 +154,15 @@ def bent_tube(bend_radius: float = 0.06, angle: float = np.pi / 2, radius: float
 
 def fusiform_profile(path, volume: float | None = None, max_radius: float | None = None,
                      tendon_radius_ratio: float = 0.25, n_along: int = 64, smoothing: int = 20,
-                     through_path: bool = True, outside: float = 1.0):
+                     through_path: bool = True, outside: float = 1.0, smoothing_reference: int | None = None):
     """Centre line and section radii of a fusiform muscle along ``path`` (see :func:`fusiform_muscle`).
 
     The centre line is the path resampled at ``n_along + 1`` points by arc length and smoothed by
-    ``smoothing`` Laplacian passes. The smoothing cuts the corners the path turns at its interior
+    ``smoothing`` Laplacian passes. Each pass diffuses the line by about one sample spacing squared,
+    so the same passes smooth a finer sampling over a shorter length; with ``smoothing_reference``
+    the passes are those of that many intervals, scaled by ``(n_along / smoothing_reference)**2``,
+    so every ``n_along`` gives (a discretisation of) the same line and a finer surface is the same
+    muscle, not a less smoothed one. The smoothing cuts the corners the path turns at its interior
     points (via points); with ``through_path`` the line is then put through every via point that the
     smoothed line leaves farther than ``outside`` x the section's radius (1: outside the tube; 0:
     every via point), by an offset linear in arc length between the via points and zero at the ends.
@@ -191,7 +195,9 @@ def fusiform_profile(path, volume: float | None = None, max_radius: float | None
     radii = max_radius * shape
     # smooth the polyline: resample by arc length, then a few passes of Laplacian smoothing
     c = np.stack([np.interp(u, s, p[:, k]) for k in range(3)], axis=1)
-    for _ in range(smoothing):
+    passes = int(smoothing) if smoothing_reference is None else \
+        int(round(smoothing * (n_along / float(smoothing_reference)) ** 2))
+    for _ in range(passes):
         c[1:-1] = 0.5 * c[1:-1] + 0.25 * (c[:-2] + c[2:])
     if through_path and len(p) > 2:
         # the sartorius's smoothed centre line passed 15 mm from its tibia via points where its

@@ -752,7 +752,7 @@ def load_scene(name_or_path, overrides: dict | None = None, mesh_cache=None) -> 
                     ob, sel = _attachment(mt[k], bodies, ctx, f"{where}.{k}", units, base, name)
                     changes[f"{k}_body"], changes[k] = ob, sel
             if "generator" in mt:
-                changes["generator"] = {**(prev.generator or {}), **mt["generator"]}
+                changes["generator"] = {**(prev.generator or {}), **_generator(mt, ctx, where)}
             changes["network_reference"] = _reference(mt, ctx, where) or _written_counts(written, mname, prev.params,
                                                                                          params)
             if "surface_reference" in mt:
@@ -790,7 +790,7 @@ def load_scene(name_or_path, overrides: dict | None = None, mesh_cache=None) -> 
             network_reference=_reference(mt, ctx, where) or _written_counts(written, mname, PreprocessParams(), params),
             mesh=_mesh_path(mt["mesh"], base, ctx, where + ".mesh", name) if "mesh" in mt else None,
             units=munits, keep_largest=bool(mt.get("keep_largest", True)), repair=bool(mt.get("repair", False)),
-            generator=mt.get("generator"), path=path_pts, via_points=vias, source="scene", clear_bones=clear,
+            generator=_generator(mt, ctx, where) if "generator" in mt else None, path=path_pts, via_points=vias, source="scene", clear_bones=clear,
             surface_reference=_surface_reference(mt, ctx, where), sesamoid_bodies=_sesamoids(mt, bodies, ctx, where))
     for mname, m in muscles.items():
         for b in m.sesamoid_bodies:
@@ -889,6 +889,20 @@ def _sesamoids(mt: dict, bodies: dict, ctx, where: str) -> tuple:
         if bodies[b].mesh is None:
             raise ctx.err(where + ".sesamoid_bodies", f"body '{b}' has no mesh to hold the muscle to")
     return tuple(ses)
+
+
+def _generator(mt: dict, ctx, where: str) -> dict:
+    """A muscle table's ``generator`` (a table; its surface resolution ``n_around`` / ``n_along``
+    whole numbers >= 6 / 8, as the builder's), checked so that a bad value is named here rather
+    than failing inside the tube's construction."""
+    g = mt["generator"]
+    if not isinstance(g, dict):
+        raise ctx.err(where + ".generator", f"must be a table such as {{ n_around = 48, n_along = 128 }}, got {g!r}")
+    for key, least in (("n_around", 6), ("n_along", 8)):
+        v = g.get(key, least)
+        if isinstance(v, bool) or not isinstance(v, int) or v < least:
+            raise ctx.err(f"{where}.generator.{key}", f"must be a whole number >= {least}, got {v!r}")
+    return dict(g)
 
 
 def _surface_reference(mt: dict, ctx, where: str) -> int | None:
@@ -1144,7 +1158,8 @@ def generate_muscle_mesh(scene: Scene, spec: MuscleSpec) -> Mesh:
     centres, radii = fusiform_profile(path, volume=float(g.get("volume", 0)) or None, max_radius=g.get("max_radius"),
                                       tendon_radius_ratio=float(g.get("tendon_radius_ratio", 0.25)),
                                       n_along=int(g.get("n_along", 48)),
-                                      through_path=bool(g.get("through_path", True)))
+                                      through_path=bool(g.get("through_path", True)),
+                                      smoothing_reference=SMOOTHING_REFERENCE)
     clearance = float(g.get("clearance", 0.001))
     bones = _rest_bones(scene, exclude=g.get("ignore_bones", ()))
     pad = radii.max() + 0.05
@@ -1163,6 +1178,13 @@ def generate_muscle_mesh(scene: Scene, spec: MuscleSpec) -> Mesh:
                                    "largest_move_m": float(max_move), **g}
     return mesh
 
+
+#: A generated tube's centre line is smoothed as at this many sections whatever its ``n_along``
+#: (``geometry.fusiform_profile``'s ``smoothing_reference``), so the surface resolution changes
+#: the discretisation, not the line: until the twenty-second session the same 20 passes smoothed a
+#: 192-section sartorius over a quarter of the 48-section one's length (its corner at the knee cut
+#: far less), and the mesh factor's finer rows were partly another muscle.
+SMOOTHING_REFERENCE = 48
 
 #: Defaults of the ``bone_distance`` rule (see :func:`attachment_ids`).
 END_FRACTION = 0.35

@@ -62,7 +62,13 @@ def test_lower_limb_has_the_thesis_muscles_and_sweeps(lower_limb):
     assert s.sweeps["knee_flexion"].range_deg == pytest.approx((0.0, 90.0))
     assert s.muscle("quad_fem_r").params.n_slices == 20  # not the thesis's 5: converged at 20 (docs/simulator.md)
     assert s.muscle("gem_r").params.n_slices == 6 and s.muscle("gem_r").params.mesh_connections == 12
-    assert s.muscle("psoas_r").params.n_slices == 20 and s.muscle("psoas_r").params.n_fibres == 100
+    assert s.muscle("psoas_r").params.n_fibres == 100 and s.muscle("pect_r").params.n_slices == 20
+    # converged finer than the thesis's network and the builder's surface (docs/simulator.md)
+    for m, res in (("sart_r", (48, 192)), ("bfsh_r", (24, 96)), ("psoas_r", (24, 48)), ("iliacus_r", (32, 64))):
+        g = s.muscle(m).generator
+        assert (g["n_around"], g["n_along"], s.muscle(m).params.n_slices) == (*res, 40), m
+        assert s.muscle(m).network_reference == (100, 20), m
+    assert s.muscle("psoas_r").generator["n_along"] == 48
     knee = {m for m in s.muscles if s.crosses(m, "knee_flexion")}
     assert knee == {"bflh_r", "bfsh_r", "grac_r", "recfem_r", "sart_r"}
     assert not s.crosses("bfsh_r", "hip_flexion")
@@ -114,6 +120,32 @@ def test_fusiform_centre_line_goes_through_the_via_points():
     straight = np.array([[0.0, 0.0, 0.0], [0.0, 0.001, -0.2], [0.0, 0.0, -0.4]])
     np.testing.assert_array_equal(fusiform_profile(straight, max_radius=0.01)[0],
                                   fusiform_profile(straight, max_radius=0.01, through_path=False)[0])
+
+
+def test_a_finer_tube_is_the_same_line_not_a_less_smoothed_one():
+    """With ``smoothing_reference`` the passes scale with the sampling's square, so a knee-like
+    corner sampled at 48, 96 and 192 intervals is smoothed to (a discretisation of) the same line;
+    the same 20 passes at 192 intervals left the corner 4x sharper (the default scene's sartorius:
+    5.3 mm from its 48-section line before the twenty-second session, 1.0 mm since)."""
+    from scipy.spatial import cKDTree
+
+    from warpmuscle.geometry import fusiform_profile
+
+    path = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -0.40], [0.03, 0.0, -0.46], [0.035, 0.0, -0.52]])
+
+    def dense(c):
+        t = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))])
+        u = np.linspace(0, t[-1], 4000)
+        return cKDTree(np.stack([np.interp(u, t, c[:, k]) for k in range(3)], axis=1))
+
+    ref = dense(fusiform_profile(path, max_radius=0.01, n_along=48, through_path=False)[0])
+    for n in (96, 192):
+        same = fusiform_profile(path, max_radius=0.01, n_along=n, through_path=False, smoothing_reference=48)[0]
+        sharper = fusiform_profile(path, max_radius=0.01, n_along=n, through_path=False)[0]
+        assert ref.query(same)[0].max() < 0.5e-3, n  # measured 0.12 mm
+        assert ref.query(sharper)[0].max() > 2.5e-3, n  # 3.1 and 4.7 mm
+    np.testing.assert_array_equal(fusiform_profile(path, max_radius=0.01, n_along=48, smoothing_reference=48)[0],
+                                  fusiform_profile(path, max_radius=0.01, n_along=48)[0])
 
 
 def test_generated_tubes_hold_their_via_points(lower_limb):
@@ -251,3 +283,24 @@ def test_the_rectus_femoris_extends_the_knee_as_mujocos_tendon_does(tmp_path):
     assert np.all((ratio > 0.7) & (ratio < 1.4)), (np.round(ours * 100, 2), np.round(ref * 100, 2))
     _, old = _rectus_knee_fibre_moment_arm(tmp_path / "old", [])
     assert np.min(old / ref) < 0.5
+
+
+def test_a_finer_default_surface_keeps_the_springs_of_the_builders(lower_limb):
+    """The sartorius and the short head run a finer surface than the builder's 24 x 48: their
+    ``surface_reference`` is the vertex count of the same muscle at the builder's resolution, so the
+    springs keep that surface's N/m (the mesh factor's rule) and the finer surface re-discretises
+    the same muscle; the bench's mesh factor scales their own resolution."""
+    from warpmuscle.bench.accuracy import generated_resolution
+    from warpmuscle.scene import load_scene
+
+    coarse = load_scene("lower_limb", {f"muscles.{m}.generator": {"n_around": 24, "n_along": 48}
+                                       for m in ("sart_r", "bfsh_r", "iliacus_r")})
+    for m in ("sart_r", "bfsh_r", "iliacus_r"):
+        assert lower_limb.muscle(m).surface_reference == len(coarse.muscle_mesh(m).vertices), m
+        assert len(lower_limb.muscle_mesh(m).vertices) > 1.5 * len(coarse.muscle_mesh(m).vertices), m
+    assert lower_limb.muscle("psoas_r").surface_reference is None
+    over = generated_resolution(lower_limb, (48, 96))
+    assert over["muscles.sart_r.generator"] == {"n_around": 96, "n_along": 384}
+    assert over["muscles.bfsh_r.generator"] == {"n_around": 48, "n_along": 192}
+    assert over["muscles.psoas_r.generator"] == {"n_around": 48, "n_along": 96}
+    assert generated_resolution(lower_limb, (24, 48))["muscles.sart_r.generator"] == {"n_around": 48, "n_along": 192}

@@ -142,11 +142,12 @@ def test_scene_defaults_reach_every_muscle_and_keep_the_written_reference():
         s0, s1 = resolve_muscle(written, m), resolve_muscle(over, m)
         assert s1.params.n_fibres == 50, m
         assert s1.params.n_slices == s0.params.n_slices, m
-        own = (100, 20) if m == "sart_r" else (s0.params.n_fibres, s0.params.n_slices)  # its network_reference
+        finer = ("sart_r", "bfsh_r", "psoas_r", "iliacus_r")  # 40 slices of the 20-slice muscle: network_reference
+        own = (100, 20) if m in finer else (s0.params.n_fibres, s0.params.n_slices)
         assert s1.network_reference == s0.network_reference == own, m
-    # a muscle's own table wins over [defaults]: the slice counts written for three muscles stay
+    # a muscle's own table wins over [defaults]: the slice counts written for six muscles stay
     over = load_scene("lower_limb", {"defaults.n_slices": 10})
-    own = {"sart_r": 40, "quad_fem_r": 20, "gem_r": 6}
+    own = {"sart_r": 40, "bfsh_r": 40, "psoas_r": 40, "iliacus_r": 40, "quad_fem_r": 20, "gem_r": 6}
     for m in written.muscles:
         assert resolve_muscle(over, m).params.n_slices == own.get(m, 10), m
 

@@ -27,7 +27,9 @@ What each factor changes:
   "ten times tighter" check.
 - ``n_fibres`` / ``n_slices``: the preprocessing of every muscle (a muscle whose scene default is
   not 20 slices gets the value scaled by its default / 20, at least 3).
-- ``mesh``: generated scenes (``[builder] n_around x n_along``); real meshes are decimated
+- ``mesh``: generated scenes (``[builder] n_around x n_along``; a muscle whose own table names a
+  finer surface, ``generator = { n_around, n_along }``, is scaled by the same ratio of its own:
+  :func:`generated_resolution`); real meshes are decimated
   (``fast_simplification``) or subdivided at the midpoints (``trimesh``), a face-count ratio. Every
   spring keeps its N/m at another resolution (each muscle's ``surface_reference`` is set to the
   default surface's vertex count), so the factor changes the discretisation only; a finer surface
@@ -63,7 +65,7 @@ import time
 
 import numpy as np
 
-__all__ = ["FACTORS", "factor_values", "cells_for", "fibre_moment_arms", "convergence_table", "summary", "run",
+__all__ = ["FACTORS", "factor_values", "cells_for", "generated_resolution", "fibre_moment_arms", "convergence_table", "summary", "run",
            "ladder_summary", "full_band", "LADDER_TOLERANCES_CM",
            "figure", "format_table", "TOLERANCE_CM", "SETTLE_CHECK_CM"]
 
@@ -252,12 +254,15 @@ class _Scenes:
         vals, d = factor_values("mesh", base)
         # the same muscles at another resolution: every spring keeps its N/m (the unit held at the
         # default surface's vertex count), so the factor changes the discretisation, not the stiffness
-        ref = {f"muscles.{m}.surface_reference": len(base.muscle_mesh(m).vertices) for m in base.muscles}
+        # (a muscle's own ``surface_reference`` where its table names one: a muscle whose default
+        # surface is finer than the scene's keeps the N/m of the scene's resolution)
+        ref = {f"muscles.{m}.surface_reference": base.muscle(m).surface_reference or len(base.muscle_mesh(m).vertices)
+               for m in base.muscles}
         if mesh == vals[d]:
             sc = base
         elif _generated(base):
             sc = load_scene(self.name, {**over, **ref, "builder.n_around": int(mesh[0]),
-                                        "builder.n_along": int(mesh[1])})
+                                        "builder.n_along": int(mesh[1]), **generated_resolution(base, mesh)})
         else:
             extra = dict(ref)
             for m in base.muscles:
@@ -272,6 +277,22 @@ class _Scenes:
                 sc._bone_cache.update(base._bone_cache)
         self._cache[key] = sc
         return sc
+
+
+def generated_resolution(base, mesh) -> dict:
+    """Scene overrides that put every generated muscle of ``base`` at the mesh factor's value
+    ``mesh`` (n_around, n_along) scaled by the muscle's own default against the builder's: a muscle
+    at the builder's resolution gets ``mesh`` itself, one whose table names a finer surface (the
+    default scene's sartorius, 48 x 192 of the builder's 24 x 48) the same ratio of its own, so
+    every row of the factor halves or doubles each muscle's own edge lengths."""
+    vals, d = factor_values("mesh", base)
+    (a0, l0), out = vals[d], {}
+    for m in base.muscles:
+        g = base.muscle(m).generator
+        a, l = int(g.get("n_around", a0)), int(g.get("n_along", l0))
+        out[f"muscles.{m}.generator"] = {"n_around": max(6, int(round(a * mesh[0] / a0))),
+                                         "n_along": max(8, int(round(l * mesh[1] / l0)))}
+    return out
 
 
 def _write_resampled(mesh, ratio: float, path: str, unit: float = 1.0) -> None:
@@ -510,6 +531,11 @@ def format_table(res: dict) -> str:
                 lines.append(f"  {s['factor']:10s} {_fmt_value(s['factor'], v):>12s} {rv[0]['wall_s']:7.1f} "
                              f"{np.mean([r['steps_per_frame'] for r in rv]):6.0f}  {errs}   "
                              + ("-" if w is None else f"{w:.3f}") + tag)
+            own = res.get("own_resolution", {}).get(scene)
+            if s["factor"] == "mesh" and own:
+                lines.append("  (mesh values are the builder's; by default " + ", ".join(
+                    f"{m} runs {a}x{n}" for m, (a, n) in sorted(own.items()))
+                    + ", and each row scales them by the same ratio)")
         lines.append("")
     for scene, lad in res.get("ladder", {}).items():
         lines.append(f"{scene}: the ladder of fibre models against full (cell wall s, worst muscle cm): "
@@ -588,7 +614,7 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
     workdir = tempfile.mkdtemp(prefix="wm_accuracy_")
     from ..scene import SceneUnavailable
 
-    cells, skipped, unavailable = [], [], []
+    cells, skipped, unavailable, own_res = [], [], [], {}
     t_run = time.perf_counter()
     for name, muscles in scenes.items():
         S = _Scenes(name, step_deg[name], workdir)
@@ -599,6 +625,11 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
             log(f"  {name} skipped: {exc}")
             continue
         muscles = list(muscles or base.muscles)
+        if _generated(base):  # muscles whose own surface is not the builder's (the mesh rows scale them)
+            vals, d = factor_values("mesh", base)
+            own = {m: [int(base.muscle(m).generator.get(k, v)) for k, v in zip(("n_around", "n_along"), vals[d])]
+                   for m in muscles}
+            own_res[name] = {m: r for m, r in own.items() if tuple(r) != tuple(vals[d])}
         step_deg[name] = step_deg[name] or {s: float(np.rad2deg(np.ptp(w.angles) / max(1, len(w.angles) - 1)))
                                             for s, w in base.sweeps.items()}
         plan = list(enumerate(c for c in cells_for(base, quick) if factors is None or c[0] in factors))
@@ -655,7 +686,8 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
             "settle_check": sc, "supported_defaults": supported, "ladder": ladder_summary(rows),
             "cells": [{k: c[k] for k in ("scene", "factor", "value", "finest", "default")} | {
                 "settings": c["result"]["settings"], "wall_s": c["result"]["wall_s"]} for c in cells],
-            "cells_file": store_path, "not_run": skipped, "complete": not skipped}
+            "cells_file": store_path, "not_run": skipped, "complete": not skipped,
+            "own_resolution": {n: r for n, r in own_res.items() if r}}
 
 
 def _load_base(S: _Scenes):
