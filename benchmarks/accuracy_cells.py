@@ -5,7 +5,7 @@
 
 Each ``LABEL:SETTING`` is one cell: ``SETTING`` is ``key=value`` pairs joined by ``;`` with the keys
 of ``warpmuscle bench accuracy``'s factors (``n_fibres``, ``n_slices``, ``mesh=AxB``, ``dt``,
-``settle``, ``stiffness``); an empty setting is the scene's defaults. As in the bench, ``n_slices``
+``settle``, ``stiffness``, ``contact``, ``direction=down``, ``model=kinematic``); an empty setting is the scene's defaults. As in the bench, ``n_slices``
 is scaled by the muscle's own default / 20 and ``mesh`` is the builder's resolution (a muscle with a
 surface of its own is scaled by the same ratio: ``warpmuscle.bench.accuracy.generated_resolution``).
 Unlike the bench, a finer mesh keeps the default dt cap (each muscle still steps at 0.9 x its own
@@ -33,8 +33,9 @@ def parse_setting(text: str, base: dict) -> dict:
         if not sep or key not in st:
             raise SystemExit(f"accuracy_cells: '{item}': expected key=value with a key of {sorted(st)}")
         try:
-            st[key] = (tuple(int(x) for x in val.split("x")) if key == "mesh"
-                       else int(val) if key.startswith("n_") else float(val))
+            st[key] = (tuple(int(x) for x in val.split("x")) if key == "mesh" else
+                       val if key in ("direction", "model") else
+                       int(val) if key.startswith("n_") or key == "contact" else float(val))
         except ValueError:
             raise SystemExit(f"accuracy_cells: '{item}': not a number (mesh as AxB, e.g. 48x96)") from None
     return st
