@@ -5,9 +5,10 @@
 
 Each ``LABEL:SETTING`` is one cell: ``SETTING`` is ``key=value`` pairs joined by ``;`` with the keys
 of ``warpmuscle bench accuracy``'s factors (``n_fibres``, ``n_slices``, ``mesh=AxB``, ``dt``,
-``settle``, ``stiffness``, ``contact``, ``direction=down``, ``model=kinematic``); an empty setting is the scene's defaults. As in the bench, ``n_slices``
-is scaled by the muscle's own default / 20 and ``mesh`` is the builder's resolution (a muscle with a
-surface of its own is scaled by the same ratio: ``warpmuscle.bench.accuracy.generated_resolution``).
+``settle``, ``stiffness``, ``contact``, ``direction=down``, ``model=kinematic``); an empty setting
+is the scene's defaults. As in the bench, ``n_slices`` is scaled by the muscle's own default / 20
+and ``mesh`` is the builder's resolution (a muscle with a surface of its own is scaled by the same
+ratio: ``warpmuscle.bench.accuracy.generated_resolution``).
 Unlike the bench, a finer mesh keeps the default dt cap (each muscle still steps at 0.9 x its own
 stability bound), which the twenty-first session measured to move the fibres 0.01-0.04 cm.
 

@@ -146,6 +146,25 @@ def test_direction_factor_runs_the_sweep_down_and_is_reported_as_a_band():
     assert "run down moves the worst muscle by 0.840 cm" in text and "NOT converged" not in text
 
 
+def test_mesh_table_names_the_muscles_that_run_their_own_surface():
+    """The mesh rows' values are the builder's resolution; a muscle whose own table names another
+    (lower_limb's sartorius, short head and iliacus) is scaled by the row's ratio, and the printed
+    table says which run their own, so a reader does not take "24x48" for every muscle's surface."""
+    from warpmuscle.bench.accuracy import format_table, own_resolution, summary
+    from warpmuscle.scene import load_scene
+
+    own = {m: list(r) for m, r in own_resolution(load_scene("lower_limb")).items() if r != (24, 48)}
+    assert own == {"sart_r": [48, 192], "bfsh_r": [24, 96], "iliacus_r": [32, 64]}
+    rows = [{"scene": "x", "factor": "mesh", "value": v, "muscle_sweep": "a knee", "vs_finest_cm": e,
+             "default": v == [24, 48], "finest": v == [48, 96], "wall_s": 1.0, "steps_per_frame": 400,
+             "diverged": False} for v, e in (([24, 48], 0.05), ([48, 96], 0.0))]
+    res = {"scenes": ["x"], "rows": rows, "summary": summary(rows), "step_deg": {"x": 5}, "ladder": {},
+           "settle_check": {"max_cm": None}, "supported_defaults": {}}
+    assert "by default" not in format_table(res)
+    text = format_table({**res, "own_resolution": {"x": own}})
+    assert "by default bfsh_r runs 24x96, iliacus_r runs 32x64, sart_r runs 48x192" in text
+
+
 def test_model_factor_is_the_ladder_on_the_speed_accuracy_chart():
     """The model factor's rows against full: per muscle the cheapest rung within 0.1 and 0.5 cm, per
     scene the Pareto front of (cell wall time, worst error); a rung both slower and worse than

@@ -790,7 +790,8 @@ def load_scene(name_or_path, overrides: dict | None = None, mesh_cache=None) -> 
             network_reference=_reference(mt, ctx, where) or _written_counts(written, mname, PreprocessParams(), params),
             mesh=_mesh_path(mt["mesh"], base, ctx, where + ".mesh", name) if "mesh" in mt else None,
             units=munits, keep_largest=bool(mt.get("keep_largest", True)), repair=bool(mt.get("repair", False)),
-            generator=_generator(mt, ctx, where) if "generator" in mt else None, path=path_pts, via_points=vias, source="scene", clear_bones=clear,
+            generator=_generator(mt, ctx, where) if "generator" in mt else None, path=path_pts, via_points=vias,
+            source="scene", clear_bones=clear,
             surface_reference=_surface_reference(mt, ctx, where), sesamoid_bodies=_sesamoids(mt, bodies, ctx, where))
     for mname, m in muscles.items():
         for b in m.sesamoid_bodies:

@@ -68,7 +68,6 @@ def test_lower_limb_has_the_thesis_muscles_and_sweeps(lower_limb):
         g = s.muscle(m).generator
         assert (g["n_around"], g["n_along"], s.muscle(m).params.n_slices) == (*res, 40), m
         assert s.muscle(m).network_reference == (100, 20), m
-    assert s.muscle("psoas_r").generator["n_along"] == 48
     knee = {m for m in s.muscles if s.crosses(m, "knee_flexion")}
     assert knee == {"bflh_r", "bfsh_r", "grac_r", "recfem_r", "sart_r"}
     assert not s.crosses("bfsh_r", "hip_flexion")
@@ -286,7 +285,7 @@ def test_the_rectus_femoris_extends_the_knee_as_mujocos_tendon_does(tmp_path):
 
 
 def test_a_finer_default_surface_keeps_the_springs_of_the_builders(lower_limb):
-    """The sartorius and the short head run a finer surface than the builder's 24 x 48: their
+    """The sartorius, the short head and the iliacus run a finer surface than the builder's 24 x 48: their
     ``surface_reference`` is the vertex count of the same muscle at the builder's resolution, so the
     springs keep that surface's N/m (the mesh factor's rule) and the finer surface re-discretises
     the same muscle; the bench's mesh factor scales their own resolution."""

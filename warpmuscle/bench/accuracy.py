@@ -65,8 +65,8 @@ import time
 
 import numpy as np
 
-__all__ = ["FACTORS", "factor_values", "cells_for", "generated_resolution", "fibre_moment_arms", "convergence_table", "summary", "run",
-           "ladder_summary", "full_band", "LADDER_TOLERANCES_CM",
+__all__ = ["FACTORS", "factor_values", "cells_for", "own_resolution", "generated_resolution", "fibre_moment_arms",
+           "convergence_table", "summary", "run", "ladder_summary", "full_band", "LADDER_TOLERANCES_CM",
            "figure", "format_table", "TOLERANCE_CM", "SETTLE_CHECK_CM"]
 
 TOLERANCE_CM = 0.1  #: a factor is converged where every muscle is within this of its finest value
@@ -256,8 +256,8 @@ class _Scenes:
         # default surface's vertex count), so the factor changes the discretisation, not the stiffness
         # (a muscle's own ``surface_reference`` where its table names one: a muscle whose default
         # surface is finer than the scene's keeps the N/m of the scene's resolution)
-        ref = {f"muscles.{m}.surface_reference": base.muscle(m).surface_reference or len(base.muscle_mesh(m).vertices)
-               for m in base.muscles}
+        ref = {f"muscles.{m}.surface_reference":
+               base.muscle(m).surface_reference or len(base.muscle_mesh(m).vertices) for m in base.muscles}
         if mesh == vals[d]:
             sc = base
         elif _generated(base):
@@ -279,6 +279,14 @@ class _Scenes:
         return sc
 
 
+def own_resolution(base) -> dict:
+    """{muscle: (n_around, n_along)} of every generated muscle of ``base`` (its own table's, else
+    the builder's, which is the mesh factor's default value)."""
+    vals, d = factor_values("mesh", base)
+    return {m: (int(base.muscle(m).generator.get("n_around", vals[d][0])),
+                int(base.muscle(m).generator.get("n_along", vals[d][1]))) for m in base.muscles}
+
+
 def generated_resolution(base, mesh) -> dict:
     """Scene overrides that put every generated muscle of ``base`` at the mesh factor's value
     ``mesh`` (n_around, n_along) scaled by the muscle's own default against the builder's: a muscle
@@ -286,13 +294,10 @@ def generated_resolution(base, mesh) -> dict:
     default scene's sartorius, 48 x 192 of the builder's 24 x 48) the same ratio of its own, so
     every row of the factor halves or doubles each muscle's own edge lengths."""
     vals, d = factor_values("mesh", base)
-    (a0, l0), out = vals[d], {}
-    for m in base.muscles:
-        g = base.muscle(m).generator
-        a, l = int(g.get("n_around", a0)), int(g.get("n_along", l0))
-        out[f"muscles.{m}.generator"] = {"n_around": max(6, int(round(a * mesh[0] / a0))),
-                                         "n_along": max(8, int(round(l * mesh[1] / l0)))}
-    return out
+    a0, l0 = vals[d]
+    return {f"muscles.{m}.generator": {"n_around": max(6, int(round(a * mesh[0] / a0))),
+                                       "n_along": max(8, int(round(l * mesh[1] / l0)))}
+            for m, (a, l) in own_resolution(base).items()}
 
 
 def _write_resampled(mesh, ratio: float, path: str, unit: float = 1.0) -> None:
@@ -627,9 +632,8 @@ def run(quick: bool = False, scenes: dict | None = None, step_deg: dict | float 
         muscles = list(muscles or base.muscles)
         if _generated(base):  # muscles whose own surface is not the builder's (the mesh rows scale them)
             vals, d = factor_values("mesh", base)
-            own = {m: [int(base.muscle(m).generator.get(k, v)) for k, v in zip(("n_around", "n_along"), vals[d])]
-                   for m in muscles}
-            own_res[name] = {m: r for m, r in own.items() if tuple(r) != tuple(vals[d])}
+            own_res[name] = {m: list(r) for m, r in own_resolution(base).items()
+                             if m in muscles and r != tuple(vals[d])}
         step_deg[name] = step_deg[name] or {s: float(np.rad2deg(np.ptp(w.angles) / max(1, len(w.angles) - 1)))
                                             for s, w in base.sweeps.items()}
         plan = list(enumerate(c for c in cells_for(base, quick) if factors is None or c[0] in factors))
