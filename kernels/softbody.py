@@ -455,7 +455,8 @@ def launch_eval_pressure_forces(model, state, world_volume, world_status, partic
 def integrate_semi_implicit(
     active: wp.array(dtype=wp.int32),
     # Model:
-    particle_inv_mass: wp.array(dtype=float),
+    particle_inv_inertia: wp.array(dtype=float),
+    particle_gravity_scale: wp.array(dtype=float),
     particle_world: wp.array(dtype=wp.int32),
     particle_bone: wp.array(dtype=wp.int32),
     particle_local: wp.array(dtype=wp.vec3),
@@ -476,7 +477,8 @@ def integrate_semi_implicit(
 ):
     """Symplectic Euler: v' = v + dt (f/m + g - c_d v / m) (eq. 8, 9, 11), x' = x + dt v'; bone-attached
     particles follow their bone rigidly, their velocity the finite difference. A world's step is
-    dt x world_dt_scale [s]."""
+    dt x world_dt_scale [s]. ``m`` is the particle's inertia (its mass unless mass scaling raised
+    it); gravity's pull stays its own mass's: g x mass / inertia (``particle_gravity_scale``)."""
     i = active[wp.tid()]
     if i < 0:
         return
@@ -492,11 +494,26 @@ def integrate_semi_implicit(
         particle_qd_out[i] = (x - particle_q[i]) / h
         particle_q_out[i] = x
         return
-    im = particle_inv_mass[i]
+    im = particle_inv_inertia[i]
     c = world_node_damping[w % world_node_damping.shape[0]]
-    v = particle_qd[i] + h * (particle_f[i] * im + world_gravity[w % world_gravity.shape[0]] - particle_qd[i] * (c * im))
+    g = world_gravity[w % world_gravity.shape[0]]
+    gs = particle_gravity_scale[i]
+    if gs != 1.0:  # (a branch, not g * gs: an unscaled particle steps exactly as without scaling)
+        g = g * gs
+    v = particle_qd[i] + h * (particle_f[i] * im + g - particle_qd[i] * (c * im))
     particle_qd_out[i] = v
     particle_q_out[i] = particle_q[i] + h * v
+
+
+def inertia_arrays(model) -> tuple:
+    """(inverse inertia, gravity scale) of every particle, as the semi-implicit step reads them:
+    ``particle_inv_inertia`` and ``particle_gravity_scale``, or without mass scaling the inverse masses
+    and ones (made once and kept on the model)."""
+    m = model
+    if m.particle_gravity_scale is None:
+        m.particle_gravity_scale = wp.ones(m.particle_count, dtype=float, device=m.device)
+    inv = m.particle_inv_inertia if m.particle_inv_inertia is not None else m.particle_inv_mass
+    return inv, m.particle_gravity_scale
 
 
 def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bone_X, dt, active=None):
@@ -504,8 +521,10 @@ def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bon
     (with ``active``, of its worlds only: the others' particles in ``state_out`` are left as they are)."""
     m = model
     act = active or full_set(m)
+    inv_inertia, gravity_scale = inertia_arrays(m)
     launch(integrate_semi_implicit, act.count["particle"], m.device, active=act.index["particle"],
-           particle_inv_mass=m.particle_inv_mass, particle_world=m.particle_world, particle_bone=m.particle_bone,
+           particle_inv_inertia=inv_inertia, particle_gravity_scale=gravity_scale,
+           particle_world=m.particle_world, particle_bone=m.particle_bone,
            particle_local=m.particle_local, world_gravity=m.world_gravity, world_node_damping=m.world_node_damping,
            world_dt_scale=m.world_dt_scale, particle_q=state_in.particle_q, particle_qd=state_in.particle_qd,
            particle_f=state_in.particle_f, world_status=world_status, bone_X=bone_X, dt=float(dt),

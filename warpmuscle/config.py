@@ -129,6 +129,8 @@ _CHECKS = {
     "sweep.dt": (lambda v: v >= 1e-7, "must be positive and at least 1e-7 s (smaller steps underflow the damping "
                  "and the settle rates)"),
     "sweep.dt_bound_fraction": (lambda v: 0 <= v < 1, "must be in [0, 1) (0: off, 0.9: each world at 90% of its explicit stability bound)"),
+    "sweep.mass_scaling": (lambda v: 0 < v <= 1, "must be in (0, 1] (the quantile of a world's particles' explicit "
+                           "bounds its step is set by; 0.99: all but the stiffest 1%; 1: the physical masses)"),
     "sweep.warm_start_secant": (lambda v: 0 <= v <= 1, "must be in [0, 1] (0: off, 1: the full secant step)"),
     "sweep.min_substeps": (lambda v: v >= 1, "must be >= 1"),
     "sweep.max_substeps": (lambda v: v >= 1, "must be >= 1"),

@@ -138,7 +138,8 @@ def simulate_sweep(scene: Scene, sweep: str, fibres: dict, variants: dict | None
                    "springs": int(model.spring_world_start[w + 1] - model.spring_world_start[w]),
                    "worlds_in_batch": model.world_count, "batch_wall_time_s": res.wall_time,
                    "stability_dt_max_s": float(res.stability.dt_max) if res.stability else None,
-                   "dt_s": float(res.world_dt[w]) if res.world_dt is not None else None},
+                   "dt_s": float(res.world_dt[w]) if res.world_dt is not None else None,
+                   **({f"inertia_{k}": v[w] for k, v in res.inertia.items()} if res.inertia else {})},
             residual=res.residual[:, w], residual_surface=res.residual_surface[:, w], peak_speed=res.peak_speed[:, w],
             clearance_surface=res.clearance[:, w, 0], clearance_fibres=res.clearance[:, w, 1]))
     return out + other

@@ -407,3 +407,71 @@ def test_an_anchored_particle_is_collided_with_other_bones_not_with_its_own():
     far = anchored[np.linalg.norm(mesh.vertices[anchored] - centre(k), axis=1) > 4e-3]
     assert (inside_own[far] < -1.5e-3).all()
     np.testing.assert_array_equal(x[far], mesh.vertices[far].astype(np.float32))
+
+
+def _stiff_link_chain(n=5, k=50.0, k_stiff=2000.0, m=0.002, L=0.02):
+    """A hanging chain whose third spring is ``k_stiff / k`` times stiffer: its two nodes alone set
+    the explicit bound."""
+    b = ModelBuilder()
+    bone = _anchor_bone(b)
+    pts = np.array([[0, 0, -L * i] for i in range(n + 1)], float)
+    springs = np.array([[i, i + 1] for i in range(n)])
+    coef = np.ones(n)
+    coef[2] = k_stiff / k
+    p = SimParams(stiffness_frequency=None, stiffness_scale=k, gravity=(0, 0, -9.81), global_damping=30.0)
+    b.add_world(WorldSpec("chain", NO_VERTS, NO_FACES, attachments=[([0], bone, (np.eye(3), np.zeros(3)))],
+                          params=p, extra_particles=pts, extra_springs=springs, extra_rest=np.full(n, L),
+                          extra_stiffness=coef, particle_mass=m, spring_damping_ratio=0.0))
+    return b.finalize("cpu")
+
+
+def test_mass_scaling_raises_the_bound_and_keeps_the_equilibrium():
+    """Mass scaling gives the two nodes of the stiff link more inertia, so the chain's bound is set
+    by the others; the chain stepped at 0.9 x that bound (above the physical masses' bound) comes to
+    rest at the same analytic equilibrium (gravity pulls on the physical masses), while the same
+    step without scaling diverges."""
+    from warpmuscle.sim.solvers import scale_inertia, world_stability_bounds
+
+    n, k, m, L = 5, 50.0, 0.002, 0.02
+    model = _stiff_link_chain(n, k, 2000.0, m, L)
+    plain = float(world_stability_bounds(model)[0])
+    info = scale_inertia(model, 0.5)  # the stiffest 2 of 5 free nodes
+    scaled = float(world_stability_bounds(model)[0])
+    assert info["scaled"] == [2] and info["largest"][0] > 10 and scaled > 3 * plain
+    gs = model.particle_gravity_scale.numpy()
+    inv = model.particle_inv_inertia.numpy()
+    assert np.sum(gs < 1) == 2 and np.all(gs[gs < 1] * (1 / inv[gs < 1]) == pytest.approx(m, rel=1e-5))
+    dt = 0.9 * scaled
+    z = _settle(model, SolverSemiImplicit(model), dt, int(4.0 / dt)).particle_q.numpy()[:, 2]
+    ext = -np.diff(z) - L
+    expected = (n - np.arange(n)) * m * 9.81 / (k * np.where(np.arange(n) == 2, 40.0, 1.0))
+    np.testing.assert_allclose(ext, expected, rtol=3e-4, atol=2e-8)
+    scale_inertia(model, 1.0)  # back to the physical masses: the same step diverges
+    assert model.particle_inv_inertia is None and model.particle_gravity_scale is None
+    q = _settle(model, SolverSemiImplicit(model), dt, 2000).particle_q.numpy()
+    assert not (np.isfinite(q).all() and np.abs(q[1:, 2] + L * np.arange(1, n + 1)).max() < 0.01)
+
+
+def test_mass_scaling_steps_as_the_numpy_reference():
+    """The semi-implicit step with scaled inertia equals its plain-numpy reference (which reads the
+    same inverse inertia and gravity scale)."""
+    from warpmuscle.bench.numpy_ref import numpy_check
+    from warpmuscle.sim.solvers import scale_inertia
+
+    model = _stiff_link_chain()
+    scale_inertia(model, 0.5)
+    r = numpy_check(model, 1e-4, steps=20)
+    assert r["ok"] and r["moved_m"] > 1e-6, r
+
+
+def test_mass_scaling_rejects_a_quantile_out_of_range():
+    from warpmuscle.errors import ParameterError
+    from warpmuscle.sim.solvers import scale_inertia
+    from warpmuscle.sim.sweep import SweepSettings
+
+    with pytest.raises(ParameterError, match="mass_scaling must be in"):
+        SweepSettings(mass_scaling=0.0)
+    with pytest.raises(ParameterError, match="mass_scaling must be in"):
+        SweepSettings(mass_scaling=1.5)
+    with pytest.raises(ParameterError, match="quantile must be in"):
+        scale_inertia(_stiff_link_chain(), -0.1)

@@ -414,13 +414,38 @@ def test_each_world_steps_at_a_fraction_of_its_own_stability_bound():
 
     model = _build([SimParams(), SimParams(stiffness_frequency=2000.0), SimParams(dt_scale=0.5)])
     bounds = world_stability_bounds(model)
-    st = SweepSettings(dt=4e-4, dt_bound_fraction=0.9, max_substeps=3000)
+    st = SweepSettings(dt=4e-4, dt_bound_fraction=0.9, max_substeps=3000, mass_scaling=1.0)
     r = run_sweep(model, _frames(model, [0, 5]), st)
     want = np.minimum(st.dt * np.array([1.0, 1.0, 0.5]), 0.9 * bounds)
     np.testing.assert_allclose(r.world_dt, want, rtol=1e-6)
     assert r.world_dt[1] < r.world_dt[0]  # the stiffer world: a smaller step
     assert (r.world_dt < bounds).all() and r.settled.all()
     assert all(s["status"] == "ok" for s in r.status), r.status
+    assert r.inertia["scaled"] == [0, 0, 0]
+
+
+def test_mass_scaling_lets_a_world_step_further_to_the_same_equilibrium():
+    """With mass scaling (``sweep.mass_scaling``, 0.99 by default) each world's stiffest 1% of
+    particles get the inertia that lifts their bound to the rest's: the worlds step further (the
+    result says how many particles were scaled and by how much) and rest where the physical masses
+    do (within the settle tolerance's reach, 0.1 mm)."""
+    from warpmuscle.sim.solvers import world_stability_bounds
+
+    from .test_solvers import _build
+
+    params = [SimParams(), SimParams(stiffness_frequency=2000.0)]
+    runs = {}
+    for q in (1.0, 0.9):
+        model = _build(params)
+        plain = world_stability_bounds(model)
+        st = SweepSettings(dt=4e-4, dt_bound_fraction=0.9, max_substeps=3000, mass_scaling=q)
+        runs[q] = (run_sweep(model, _frames(model, [0, 5, 10]), st), plain, world_stability_bounds(model))
+    (a, plain, _), (b, _, scaled) = runs[1.0], runs[0.9]
+    assert (scaled > 1.05 * plain).all() and (b.world_dt > a.world_dt).all()
+    np.testing.assert_allclose(b.world_dt, np.minimum(4e-4, 0.9 * scaled), rtol=1e-6)
+    assert all(n > 0 for n in b.inertia["scaled"]) and min(b.inertia["largest"]) > 1.0
+    assert a.settled.all() and b.settled.all()
+    assert np.abs(b.particle_q - a.particle_q).max() < 1e-4
 
 
 def test_a_worlds_own_step_sets_its_damping_and_its_settle_window():

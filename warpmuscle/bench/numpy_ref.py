@@ -61,12 +61,16 @@ class NumpySemiImplicit:
         kv = m.world_volume_stiffness.numpy()
         self.Kv = kv[np.arange(self.W) % len(kv)].astype(f32)
         pw = m.particle_world.numpy()
-        self.im = m.particle_inv_mass.numpy().astype(f32)[:, None]
+        from ..kernels.softbody import inertia_arrays
+
+        inv_inertia, gravity_scale = inertia_arrays(m)  # (the inverse masses and ones without mass scaling)
+        self.im = inv_inertia.numpy().astype(f32)[:, None]
+        self.gs = gravity_scale.numpy().astype(f32)[:, None]
         self.bone = m.particle_bone.numpy()
         self.attached = np.flatnonzero(self.bone >= 0)
         self.local = m.particle_local.numpy().astype(f32)
         g = m.world_gravity.numpy()
-        self.g = g[pw % len(g)].astype(f32)
+        self.g = np.where(self.gs != 1, g[pw % len(g)] * self.gs, g[pw % len(g)]).astype(f32)
         c = m.world_node_damping.numpy()
         self.cim = (c[pw % len(c)][:, None] * self.im).astype(f32)
         ds = m.world_dt_scale.numpy()

@@ -113,7 +113,9 @@ def _run_entries():
         Dataset(f"{_MJ}/geometry/bones/<body>/translation", ("frame", "xyz"), "m", "(see rotation)"),
         Attrs(f"{_MJ}/simulation", ("rest_volume_m3", "status", "contact_bones", "stats"),
               "rest volume; JSON: ok / NaN or inf / runaway velocity, step; JSON: the bones the muscle may touch; "
-              "JSON: particles, springs, batch"),
+              "JSON: particles, springs, batch, `dt_s` (its step), `inertia_scaled`, `inertia_largest`, "
+              "`inertia_added` (mass scaling: particles given more inertia, the largest inertia / mass, the inertia "
+              "added / the muscle's mass)"),
         Attrs(f"{_MJ}/simulation", ("model", "model_probe"),
               "the fibre model that made these frames (`path`, `kinematic`, `surface` or `full`, docs/ladder.md); "
               "JSON: with `sim.model = auto`, the tolerance [cm], probe angles [deg] and each rung's probe error "

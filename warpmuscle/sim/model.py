@@ -133,6 +133,13 @@ class Model:
     fibre_world: wp.array | None = None  #: (fibre_count,) int32
     fibre_segment_indices: wp.array | None = None  #: (segment_count, 2) int32 consecutive nodes of a fibre
     fibre_segment_fibre: wp.array | None = None  #: (segment_count,) int32 the fibre of each segment
+    #: (particle_count,) [1/kg] the inverse inertia the semi-implicit step accelerates a particle
+    #: with: its inverse mass, except where mass scaling (:func:`~warpmuscle.sim.solvers.scale_inertia`)
+    #: gave the stiffest particles more inertia (None: ``particle_inv_mass``)
+    particle_inv_inertia: wp.array | None = None
+    #: (particle_count,) mass / inertia, what gravity's acceleration is multiplied by, so a particle's
+    #: weight stays its own mass's (None: all 1)
+    particle_gravity_scale: wp.array | None = None
 
     @property
     def spring_count(self) -> int:

@@ -18,7 +18,7 @@ from ..kernels import softbody as K
 from .model import Control, Model, State
 
 __all__ = ["SolverSemiImplicit", "SolverXPBD", "stability_bound", "world_stability_bounds", "StabilityReport", "make_solver",
-           "STATUS_NAMES"]
+           "STATUS_NAMES", "scale_inertia"]
 
 STATUS_NAMES = {K.STATUS_OK: "ok", K.STATUS_NAN: "NaN or inf", K.STATUS_VELOCITY: "runaway velocity",
                 K.STATUS_SETTLED: "ok"}
@@ -44,14 +44,22 @@ class StabilityReport:
                 f"at particle {self.node}); semi-implicit Euler will likely diverge: lower dt or use XPBD")
 
 
-def _particle_bounds(model: Model) -> tuple:
-    """Per particle: omega^2 <= 2 sum(k) / m + its world's volume mode omega_p^2 (0 where fixed),
-    the damping bound m / sum(c) (inf where none) and the free mask, on the particle's world's own step."""
+def _inertia(model: Model) -> np.ndarray:
+    """(particle_count,) what the semi-implicit step accelerates each particle with [kg]: its mass, or
+    the inertia mass scaling gave it (:func:`scale_inertia`)."""
+    m = model.particle_mass.numpy().astype(float)
+    if model.particle_inv_inertia is None:
+        return m
+    inv = model.particle_inv_inertia.numpy().astype(float)
+    return np.where(inv > 0, 1.0 / np.where(inv > 0, inv, 1.0), m)
+
+
+def _node_sums(model: Model) -> tuple:
+    """Per particle: the stiffness sum(k) of its springs, anchors and tether [N/m], the damping sum(c)
+    of its springs [N s/m], and the free mask."""
     idx = model.spring_indices.numpy()
     k = model.spring_stiffness.numpy().astype(float)
     c = model.spring_damping.numpy().astype(float)
-    m = model.particle_mass.numpy().astype(float)
-    inv = model.particle_inv_mass.numpy()
     N = model.particle_count
     ksum = np.zeros(N)
     csum = np.zeros(N)
@@ -61,14 +69,86 @@ def _particle_bounds(model: Model) -> tuple:
     np.add.at(csum, idx[:, 1], c)
     ap = model.anchor_particle.numpy()
     np.add.at(ksum, ap, model.anchor_stiffness.numpy())
-    free = inv > 0
+    free = model.particle_inv_mass.numpy() > 0
     pw = model.particle_world.numpy()
     kt = model.world_tether_stiffness.numpy().astype(float)
     ksum += kt[pw % len(kt)]
+    return ksum, csum, free
+
+
+def _particle_bounds(model: Model) -> tuple:
+    """Per particle: omega^2 <= 2 sum(k) / m + its world's volume mode omega_p^2 (0 where fixed),
+    the damping bound m / sum(c) (inf where none) and the free mask, on the particle's world's own
+    step; m is the particle's inertia (its mass unless mass scaling raised it)."""
+    ksum, csum, free = _node_sums(model)
+    m = _inertia(model)
+    pw = model.particle_world.numpy()
     w2 = np.where(free, 2.0 * ksum / m + _volume_omega2(model)[pw], 0.0)
     with np.errstate(divide="ignore"):
         dmp = np.where(free & (csum > 0), m / np.maximum(csum, 1e-300), np.inf)
     return w2, dmp, free, pw
+
+
+def scale_inertia(model: Model, quantile: float) -> dict:
+    """Mass scaling of the stiffest particles (as explicit finite-element codes do): in every world,
+    each free particle whose own explicit bound (the smaller of 2 / omega, Gershgorin's, and of
+    m / sum(c)) is below the ``quantile`` of its world's free particles' bounds counted from the
+    largest (0.99: all but the 1% with the smallest bound) steps with the inertia that brings its
+    bound up to that value, so the world's step is set by that quantile, not by its few stiffest
+    particles (the default scene's iliacus: one cap vertex of 65 springs held the whole muscle at
+    0.6x the step its next stiffest particle allows). Forces are unchanged and gravity pulls on the
+    particle's own mass (``Model.particle_gravity_scale``), so every equilibrium is the same; only
+    the way to it changes (the semi-implicit step reads the inertia; XPBD does not use it). 1 (or
+    more): no scaling, the physical masses. Sets ``Model.particle_inv_inertia`` and
+    ``particle_gravity_scale`` (from the physical masses, whatever was set before) and returns
+    {"scaled": particles given more inertia, "largest": the largest inertia / mass, "added": the
+    inertia added / the free particles' mass} per world, as lists."""
+    m = model
+    mass = m.particle_mass.numpy().astype(np.float64)
+    inv_mass = m.particle_inv_mass.numpy()
+    W = m.world_count
+    out = {"scaled": [0] * W, "largest": [1.0] * W, "added": [0.0] * W}
+    m.particle_inv_inertia = None  # bounds from the physical masses
+    if not quantile < 1.0:
+        m.particle_gravity_scale = None
+        return out
+    if not quantile > 0.0:
+        raise ParameterError(f"mass scaling's quantile must be in (0, 1] (1: off; 0.99: the step of all but the "
+                             f"stiffest 1% of each world's particles), got {quantile}")
+    ksum, csum, free = _node_sums(m)
+    pw = m.particle_world.numpy()
+    wp2 = _volume_omega2(m)
+    spring2 = np.where(free, 2.0 * ksum / mass, 0.0)  # omega^2 of the springs alone
+    w2 = spring2 + wp2[pw]
+    with np.errstate(divide="ignore"):
+        own = np.minimum(np.where(w2 > 0, 2.0 / np.sqrt(np.maximum(w2, 1e-300)), np.inf),
+                         np.where(csum > 0, mass / np.maximum(csum, 1e-300), np.inf))
+    factor = np.ones(len(mass))
+    for w in range(W):
+        sel = np.flatnonzero(free & (pw == w))
+        if not len(sel):
+            continue
+        b = float(np.quantile(own[sel], 1.0 - quantile))
+        if not np.isfinite(b):
+            continue
+        low = sel[own[sel] < b]
+        if not len(low):
+            continue
+        # the springs' omega^2 may be 4 / b^2 less the volume mode's (which more inertia only lowers)
+        room = 4.0 / b ** 2 - wp2[w]
+        f_spring = np.where(room > 0, spring2[low] / max(room, 1e-300), 1.0)
+        f_damp = np.where(csum[low] > 0, b * csum[low] / mass[low], 1.0)
+        factor[low] = np.maximum(1.0, np.maximum(f_spring, f_damp))
+        out["scaled"][w] = int(np.sum(factor[low] > 1.0))
+        out["largest"][w] = float(factor[low].max())
+        out["added"][w] = float(np.sum((factor[low] - 1.0) * mass[low]) / mass[sel].sum())
+    scaled = factor > 1.0
+    inertia = (mass * factor).astype(np.float32)
+    inv = np.where(scaled, np.where(inv_mass > 0, 1.0 / inertia, 0.0), inv_mass).astype(np.float32)
+    m.particle_inv_inertia = wp.array(inv, dtype=float, device=m.device)
+    m.particle_gravity_scale = wp.array(np.where(scaled, 1.0 / factor, 1.0).astype(np.float32), dtype=float,
+                                        device=m.device)
+    return out
 
 
 def stability_bound(model: Model, dt: float, world: int | None = None) -> StabilityReport:
@@ -106,7 +186,8 @@ def world_stability_bounds(model: Model) -> np.ndarray:
 
 
 def _volume_omega2(model: Model) -> np.ndarray:
-    """(world_count,) omega_p^2 of each world's volume mode at rest [rad^2/s^2]."""
+    """(world_count,) omega_p^2 of each world's volume mode at rest [rad^2/s^2], with the particles'
+    inertia (their masses unless mass scaling raised them)."""
     from .builder import volume_frequency
 
     out = np.zeros(model.world_count)
@@ -115,7 +196,7 @@ def _volume_omega2(model: Model) -> np.ndarray:
     q = model.particle_q0.numpy().astype(float)
     tri = model.tri_indices.numpy()
     tw = model.tri_world.numpy()
-    m = model.particle_mass.numpy().astype(float)
+    m = _inertia(model)
     inv = model.particle_inv_mass.numpy()
     K = model.world_volume_stiffness.numpy()
     V0 = model.world_rest_volume.numpy()

@@ -38,7 +38,7 @@ import numpy as np
 
 from ..errors import ParameterError
 from .model import Model
-from .solvers import make_solver
+from .solvers import make_solver, scale_inertia
 
 __all__ = ["SweepSettings", "SweepResult", "run_sweep", "run_order", "settle_scales", "poses_array", "SweepLoop", "bound_steps", "fixed_step"]
 
@@ -51,6 +51,11 @@ class SweepSettings:
     #: (:func:`~warpmuscle.sim.solvers.world_stability_bounds`), so each muscle steps as far as it
     #: safely can and no further than dt; 0: every world at dt x its dt_scale (semi-implicit only)
     dt_bound_fraction: float = 0.9
+    #: with ``dt_bound_fraction``: the stiffest particles of each world, all but this quantile of
+    #: its particles' own explicit bounds, step with the inertia that brings theirs up to it, so the
+    #: world's step is that quantile's (mass scaling; forces and weights unchanged, so the same
+    #: equilibria: :func:`~warpmuscle.sim.solvers.scale_inertia`); 1: the physical masses
+    mass_scaling: float = 0.99
     min_substeps: int = 100  #: the bones arrive after ramp_fraction x this many substeps of a frame
     max_substeps: int = 3000  #: per frame (rounded up to whole settle tests: check_interval / settle_tests)
     refine_substeps: int = 8000  #: a frame still unsettled after max_substeps goes on at dt/2 for up to this many (0: off)
@@ -105,6 +110,9 @@ class SweepSettings:
         if not 0 <= self.dt_bound_fraction < 1:
             raise ParameterError(f"dt_bound_fraction must be in [0, 1) (0: off; e.g. 0.9 steps each world at "
                                  f"90% of its explicit stability bound), got {self.dt_bound_fraction}")
+        if not 0 < self.mass_scaling <= 1:
+            raise ParameterError(f"mass_scaling must be in (0, 1] (the quantile of a world's particles' explicit "
+                                 f"bounds its step is set by; 1: the physical masses), got {self.mass_scaling}")
         if not 1 <= self.min_substeps <= self.max_substeps:
             raise ParameterError(f"need 1 <= min_substeps ({self.min_substeps}) <= max_substeps ({self.max_substeps})")
         if not 0 <= self.warm_start_secant <= 1:
@@ -163,6 +171,8 @@ class SweepResult:
     clearance: np.ndarray | None = None  #: (frames, world_count, 2) deepest signed distance into a bone of
     #: a surface vertex [:, :, 0] and of a fibre node [:, :, 1] [m], negative inside
     world_dt: np.ndarray | None = None  #: (world_count,) each world's time step [s] (dt x its dt_scale)
+    #: mass scaling per world (:func:`~warpmuscle.sim.solvers.scale_inertia`): {"scaled", "largest", "added"}
+    inertia: dict | None = None
 
     def reordered(self, order) -> "SweepResult":
         """The same result with its frames in ``order`` (indices into the frames as run)."""
@@ -226,8 +236,9 @@ def fixed_step(settings: SweepSettings, model: Model, world: int = 0) -> SweepSe
 
     if settings.dt_bound_fraction <= 0 or settings.integrator != "semi_implicit":
         return settings
+    scale_inertia(model, 1.0)  # a fixed dt steps the physical masses: their bound
     h, scale = _bounded_steps(model, settings.dt, settings.dt_bound_fraction)
-    return dataclasses.replace(settings, dt=float(h[world] / scale[world]), dt_bound_fraction=0.0)
+    return dataclasses.replace(settings, dt=float(h[world] / scale[world]), dt_bound_fraction=0.0, mass_scaling=1.0)
 
 
 class SweepLoop:
@@ -241,8 +252,10 @@ class SweepLoop:
             kw = {"iterations": settings.xpbd_iterations} if settings.integrator == "xpbd" else {}
             solver = make_solver(model, settings.integrator, **kw)
         self.solver = solver
-        #: (world_count,) each world's step [s]
-        if settings.dt_bound_fraction > 0 and solver.explicit:
+        #: (world_count,) each world's step [s]; the mass scaling of its stiffest particles
+        bounded = settings.dt_bound_fraction > 0 and solver.explicit
+        self.inertia = scale_inertia(model, settings.mass_scaling if bounded else 1.0)
+        if bounded:
             self.world_dt = bound_steps(model, settings.dt, settings.dt_bound_fraction)
         else:
             self.world_dt = settings.dt * np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64),
@@ -472,4 +485,4 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
                        rest_volume=model.world_rest_volume.numpy().astype(float),
                        wall_time=time.perf_counter() - t0, contacts=solver.contact_counts(), stability=stab,
                        residual=residual, residual_surface=residual_surface, peak_speed=peak, clearance=clearance,
-                       world_steps=world_steps, world_dt=loop.world_dt)
+                       world_steps=world_steps, world_dt=loop.world_dt, inertia=loop.inertia)
