@@ -76,17 +76,25 @@ def _node_sums(model: Model) -> tuple:
     return ksum, csum, free
 
 
+def _particle_terms(model: Model) -> tuple:
+    """Per particle: the springs' omega^2 <= 2 sum(k) / m (0 where fixed), the damping bound
+    m / sum(c) (inf where none), the free mask and the world; per world its volume mode omega_p^2.
+    m is the particle's inertia (its mass unless mass scaling raised it)."""
+    ksum, csum, free = _node_sums(model)
+    m = _inertia(model)
+    pw = model.particle_world.numpy()
+    spring2 = np.where(free, 2.0 * ksum / m, 0.0)
+    with np.errstate(divide="ignore"):
+        dmp = np.where(free & (csum > 0), m / np.maximum(csum, 1e-300), np.inf)
+    return spring2, _volume_omega2(model), dmp, free, pw
+
+
 def _particle_bounds(model: Model) -> tuple:
     """Per particle: omega^2 <= 2 sum(k) / m + its world's volume mode omega_p^2 (0 where fixed),
     the damping bound m / sum(c) (inf where none) and the free mask, on the particle's world's own
     step; m is the particle's inertia (its mass unless mass scaling raised it)."""
-    ksum, csum, free = _node_sums(model)
-    m = _inertia(model)
-    pw = model.particle_world.numpy()
-    w2 = np.where(free, 2.0 * ksum / m + _volume_omega2(model)[pw], 0.0)
-    with np.errstate(divide="ignore"):
-        dmp = np.where(free & (csum > 0), m / np.maximum(csum, 1e-300), np.inf)
-    return w2, dmp, free, pw
+    spring2, wp2, dmp, free, pw = _particle_terms(model)
+    return np.where(free, spring2 + wp2[pw], 0.0), dmp, free, pw
 
 
 def scale_inertia(model: Model, quantile: float) -> dict:
@@ -98,31 +106,26 @@ def scale_inertia(model: Model, quantile: float) -> dict:
     particles (the default scene's iliacus: one cap vertex of 65 springs held the whole muscle at
     0.6x the step its next stiffest particle allows). Forces are unchanged and gravity pulls on the
     particle's own mass (``Model.particle_gravity_scale``), so every equilibrium is the same; only
-    the way to it changes (the semi-implicit step reads the inertia; XPBD does not use it). 1 (or
-    more): no scaling, the physical masses. Sets ``Model.particle_inv_inertia`` and
+    the way to it changes (the semi-implicit step reads the inertia; XPBD does not use it). 1: no
+    scaling, the physical masses. Sets ``Model.particle_inv_inertia`` and
     ``particle_gravity_scale`` (from the physical masses, whatever was set before) and returns
     {"scaled": particles given more inertia, "largest": the largest inertia / mass, "added": the
     inertia added / the free particles' mass} per world, as lists."""
-    m = model
-    mass = m.particle_mass.numpy().astype(np.float64)
-    inv_mass = m.particle_inv_mass.numpy()
-    W = m.world_count
-    out = {"scaled": [0] * W, "largest": [1.0] * W, "added": [0.0] * W}
-    m.particle_inv_inertia = None  # bounds from the physical masses
-    if not quantile < 1.0:
-        m.particle_gravity_scale = None
-        return out
-    if not quantile > 0.0:
+    if not 0.0 < quantile <= 1.0:
         raise ParameterError(f"mass scaling's quantile must be in (0, 1] (1: off; 0.99: the step of all but the "
                              f"stiffest 1% of each world's particles), got {quantile}")
-    ksum, csum, free = _node_sums(m)
-    pw = m.particle_world.numpy()
-    wp2 = _volume_omega2(m)
-    spring2 = np.where(free, 2.0 * ksum / mass, 0.0)  # omega^2 of the springs alone
+    m = model
+    W = m.world_count
+    out = {"scaled": [0] * W, "largest": [1.0] * W, "added": [0.0] * W}
+    m.particle_inv_inertia = None  # the bounds below from the physical masses
+    if quantile == 1.0:
+        m.particle_gravity_scale = None
+        return out
+    mass = m.particle_mass.numpy().astype(np.float64)
+    spring2, wp2, dmp, free, pw = _particle_terms(m)
     w2 = spring2 + wp2[pw]
     with np.errstate(divide="ignore"):
-        own = np.minimum(np.where(w2 > 0, 2.0 / np.sqrt(np.maximum(w2, 1e-300)), np.inf),
-                         np.where(csum > 0, mass / np.maximum(csum, 1e-300), np.inf))
+        own = np.minimum(np.where(w2 > 0, 2.0 / np.sqrt(np.maximum(w2, 1e-300)), np.inf), dmp)
     factor = np.ones(len(mass))
     for w in range(W):
         sel = np.flatnonzero(free & (pw == w))
@@ -137,13 +140,14 @@ def scale_inertia(model: Model, quantile: float) -> dict:
         # the springs' omega^2 may be 4 / b^2 less the volume mode's (which more inertia only lowers)
         room = 4.0 / b ** 2 - wp2[w]
         f_spring = np.where(room > 0, spring2[low] / max(room, 1e-300), 1.0)
-        f_damp = np.where(csum[low] > 0, b * csum[low] / mass[low], 1.0)
+        f_damp = b / dmp[low]  # (0 where no damping)
         factor[low] = np.maximum(1.0, np.maximum(f_spring, f_damp))
         out["scaled"][w] = int(np.sum(factor[low] > 1.0))
         out["largest"][w] = float(factor[low].max())
         out["added"][w] = float(np.sum((factor[low] - 1.0) * mass[low]) / mass[sel].sum())
     scaled = factor > 1.0
     inertia = (mass * factor).astype(np.float32)
+    inv_mass = m.particle_inv_mass.numpy()
     inv = np.where(scaled, np.where(inv_mass > 0, 1.0 / inertia, 0.0), inv_mass).astype(np.float32)
     m.particle_inv_inertia = wp.array(inv, dtype=float, device=m.device)
     m.particle_gravity_scale = wp.array(np.where(scaled, 1.0 / factor, 1.0).astype(np.float32), dtype=float,
