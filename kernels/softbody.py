@@ -239,10 +239,8 @@ def launch_begin_frame(model, substep_out, world_status_out):
 def eval_spring_forces(
     active: wp.array(dtype=wp.int32),
     # Model:
-    spring_indices: wp.array(dtype=wp.int32, ndim=2),
-    spring_rest: wp.array(dtype=float),
-    spring_stiffness: wp.array(dtype=float),
-    spring_damping: wp.array(dtype=float),
+    spring_indices: wp.array(dtype=wp.vec2i),
+    spring_params: wp.array(dtype=wp.vec3),
     particle_world: wp.array(dtype=wp.int32),
     # State in:
     particle_q: wp.array(dtype=wp.vec3),
@@ -252,20 +250,24 @@ def eval_spring_forces(
     particle_f_out: wp.array(dtype=wp.vec3),
 ):
     """F = k (|l| - l0) l/|l| + c (v_j - v_i) on i, the opposite on j (eq. 7 and 10) [N]; ``k`` [N/m]
-    per spring; springs of a world that is not stepping (diverged or settled) are skipped."""
+    per spring; springs of a world that is not stepping (diverged or settled) are skipped. A spring's
+    two indices and its (l0, k, c) are one vector load each (as three float arrays and a 2-D index
+    array, the pass took 1.4x as long on the CPU: benchmarks/README.md, twenty-fourth session)."""
     s = active[wp.tid()]
     if s < 0:
         return
-    i = spring_indices[s, 0]
-    j = spring_indices[s, 1]
+    ij = spring_indices[s]
+    i = ij[0]
+    j = ij[1]
     if world_status[particle_world[i]] != 0:
         return
     d = particle_q[j] - particle_q[i]
     l = wp.length(d)
     if l < 1.0e-12:
         return
-    k = spring_stiffness[s]
-    fs = d * (k * (l - spring_rest[s]) / l) + (particle_qd[j] - particle_qd[i]) * spring_damping[s]
+    par = spring_params[s]  # l0, k, c
+    k = par[1]
+    fs = d * (k * (l - par[0]) / l) + (particle_qd[j] - particle_qd[i]) * par[2]
     wp.atomic_add(particle_f_out, i, fs)
     wp.atomic_sub(particle_f_out, j, fs)
 
@@ -276,8 +278,8 @@ def launch_eval_spring_forces(model, state, particle_f_out, world_status, active
     m = model
     act = active or full_set(m)
     launch(eval_spring_forces, act.count["spring"], m.device, active=act.index["spring"],
-           spring_indices=m.spring_indices, spring_rest=m.spring_rest, spring_stiffness=m.spring_stiffness,
-           spring_damping=m.spring_damping, particle_world=m.particle_world, particle_q=state.particle_q,
+           spring_indices=m.spring_indices, spring_params=m.spring_params, particle_world=m.particle_world,
+           particle_q=state.particle_q,
            particle_qd=state.particle_qd, world_status=world_status, particle_f_out=particle_f_out)
 
 
@@ -370,7 +372,7 @@ def launch_eval_tether_forces(model, state, world_status, bone_alpha, tether_fro
 def eval_world_volume(
     active: wp.array(dtype=wp.int32),
     # Model:
-    tri_indices: wp.array(dtype=wp.int32, ndim=2),
+    tri_indices: wp.array(dtype=wp.vec3i),
     tri_world: wp.array(dtype=wp.int32),
     # State in:
     particle_q: wp.array(dtype=wp.vec3),
@@ -382,9 +384,10 @@ def eval_world_volume(
     t = active[wp.tid()]
     if t < 0:
         return
-    x0 = particle_q[tri_indices[t, 0]]
-    x1 = particle_q[tri_indices[t, 1]]
-    x2 = particle_q[tri_indices[t, 2]]
+    tri = tri_indices[t]
+    x0 = particle_q[tri[0]]
+    x1 = particle_q[tri[1]]
+    x2 = particle_q[tri[2]]
     wp.atomic_add(world_volume_out, tri_world[t], tri_signed_volume(x0, x1, x2))
 
 
@@ -405,7 +408,7 @@ def launch_eval_world_volume(model, particle_q, world_volume_out, active=None):
 def eval_pressure_forces(
     active: wp.array(dtype=wp.int32),
     # Model:
-    tri_indices: wp.array(dtype=wp.int32, ndim=2),
+    tri_indices: wp.array(dtype=wp.vec3i),
     tri_world: wp.array(dtype=wp.int32),
     world_rest_volume: wp.array(dtype=float),
     world_volume_stiffness: wp.array(dtype=float),
@@ -427,9 +430,10 @@ def eval_pressure_forces(
         return
     v0 = world_rest_volume[w % world_rest_volume.shape[0]]
     p = world_volume_stiffness[w % world_volume_stiffness.shape[0]] * (v0 - world_volume[w]) / v0
-    i0 = tri_indices[t, 0]
-    i1 = tri_indices[t, 1]
-    i2 = tri_indices[t, 2]
+    tri = tri_indices[t]
+    i0 = tri[0]
+    i1 = tri[1]
+    i2 = tri[2]
     n = tri_area_normal(particle_q[i0], particle_q[i1], particle_q[i2]) * (p / 6.0)
     wp.atomic_add(particle_f_out, i0, n)
     wp.atomic_add(particle_f_out, i1, n)
@@ -528,6 +532,93 @@ def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bon
            particle_local=m.particle_local, world_gravity=m.world_gravity, world_node_damping=m.world_node_damping,
            world_dt_scale=m.world_dt_scale, particle_q=state_in.particle_q, particle_qd=state_in.particle_qd,
            particle_f=state_in.particle_f, world_status=world_status, bone_X=bone_X, dt=float(dt),
+           particle_q_out=state_out.particle_q, particle_qd_out=state_out.particle_qd)
+
+
+@wp.kernel
+def advance_semi_implicit(
+    active: wp.array(dtype=wp.int32),
+    # Model:
+    particle_inv_inertia: wp.array(dtype=float),
+    particle_gravity_scale: wp.array(dtype=float),
+    particle_world: wp.array(dtype=wp.int32),
+    particle_bone: wp.array(dtype=wp.int32),
+    particle_local: wp.array(dtype=wp.vec3),
+    world_gravity: wp.array(dtype=wp.vec3),
+    world_node_damping: wp.array(dtype=float),
+    world_dt_scale: wp.array(dtype=float),
+    # State in:
+    particle_q: wp.array(dtype=wp.vec3),
+    particle_qd: wp.array(dtype=wp.vec3),
+    particle_f: wp.array(dtype=wp.vec3),
+    world_status: wp.array(dtype=wp.int32),
+    substep: wp.array(dtype=wp.int32),
+    # Control:
+    bone_X: wp.array(dtype=wp.transform),
+    dt: float,
+    ramp: int,
+    carry: int,
+    particle_carry: wp.array(dtype=wp.vec3),
+    world_damping_factor: wp.array(dtype=float),
+    # Out:
+    particle_q_out: wp.array(dtype=wp.vec3),
+    particle_qd_out: wp.array(dtype=wp.vec3),
+):
+    """One substep's particle update in one pass: :func:`integrate_semi_implicit`, then (``carry``
+    != 0) :func:`apply_carry` and :func:`apply_global_damping` on its result, exactly as the three
+    kernels one after the other compute it (bit for bit; read before :func:`count_substep`, so the
+    frame's substep is ``substep[0] + 1`` of ``apply_carry``'s). Each of the three passes read and
+    wrote every particle; one pass instead saves about 5% of a substep on the CPU."""
+    i = active[wp.tid()]
+    if i < 0:
+        return
+    w = particle_world[i]
+    if world_status[w] != 0:
+        particle_q_out[i] = particle_q[i]
+        particle_qd_out[i] = particle_qd[i]
+        return
+    h = dt * world_dt_scale[w % world_dt_scale.shape[0]]
+    factor = world_damping_factor[w % world_damping_factor.shape[0]]
+    b = particle_bone[i]
+    if b >= 0:
+        x = wp.transform_point(bone_X[b], particle_local[i])
+        particle_qd_out[i] = ((x - particle_q[i]) / h) * factor
+        particle_q_out[i] = x
+        return
+    im = particle_inv_inertia[i]
+    c = world_node_damping[w % world_node_damping.shape[0]]
+    g = world_gravity[w % world_gravity.shape[0]]
+    gs = particle_gravity_scale[i]
+    if gs != 1.0:  # (as integrate_semi_implicit)
+        g = g * gs
+    v = particle_qd[i] + h * (particle_f[i] * im + g - particle_qd[i] * (c * im))
+    x = particle_q[i] + h * v
+    if carry != 0:
+        s = substep[0] + 1  # the count after this substep, as apply_carry reads it
+        da = ramp_alpha(s - 1, ramp) - ramp_alpha(s - 2, ramp)
+        if da != 0.0:
+            x = x + particle_carry[i] * da
+    particle_q_out[i] = x
+    particle_qd_out[i] = v * factor
+
+
+def launch_advance_semi_implicit(model, state_in, state_out, world_status, substep, bone_X, dt, ramp: int,
+                                 particle_carry, world_damping_factor, active=None):
+    """:func:`launch_integrate_semi_implicit`, then :func:`launch_apply_carry` (with
+    ``particle_carry``; None: none) and :func:`launch_apply_global_damping` on ``state_out``, in one
+    launch (the same result bit for bit)."""
+    m = model
+    act = active or full_set(m)
+    inv_inertia, gravity_scale = inertia_arrays(m)
+    launch(advance_semi_implicit, act.count["particle"], m.device, active=act.index["particle"],
+           particle_inv_inertia=inv_inertia, particle_gravity_scale=gravity_scale,
+           particle_world=m.particle_world, particle_bone=m.particle_bone,
+           particle_local=m.particle_local, world_gravity=m.world_gravity, world_node_damping=m.world_node_damping,
+           world_dt_scale=m.world_dt_scale, particle_q=state_in.particle_q, particle_qd=state_in.particle_qd,
+           particle_f=state_in.particle_f, world_status=world_status, substep=substep, bone_X=bone_X,
+           dt=float(dt), ramp=int(ramp), carry=int(particle_carry is not None),
+           particle_carry=particle_carry if particle_carry is not None else state_in.particle_f,
+           world_damping_factor=world_damping_factor,
            particle_q_out=state_out.particle_q, particle_qd_out=state_out.particle_qd)
 
 
@@ -905,9 +996,8 @@ def launch_integrate_predict(model, state_in, world_status, bone_X, dt, particle
 @wp.kernel
 def solve_springs_xpbd(
     # Model:
-    spring_indices: wp.array(dtype=wp.int32, ndim=2),
-    spring_rest: wp.array(dtype=float),
-    spring_stiffness: wp.array(dtype=float),
+    spring_indices: wp.array(dtype=wp.vec2i),
+    spring_params: wp.array(dtype=wp.vec3),
     spring_world: wp.array(dtype=wp.int32),
     particle_inv_mass: wp.array(dtype=float),
     particle_constraint_count: wp.array(dtype=float),
@@ -930,8 +1020,9 @@ def solve_springs_xpbd(
     w = spring_world[s]
     if world_status[w] != 0:
         return
-    i = spring_indices[s, 0]
-    j = spring_indices[s, 1]
+    ij = spring_indices[s]
+    i = ij[0]
+    j = ij[1]
     wi = particle_inv_mass[i]
     wj = particle_inv_mass[j]
     if wi + wj == 0.0:
@@ -941,9 +1032,10 @@ def solve_springs_xpbd(
     if l < 1.0e-12:
         return
     n = d / l
-    k = spring_stiffness[s]
+    par = spring_params[s]  # l0, k, c
+    k = par[1]
     at = 1.0 / (k * dt * dt)
-    C = l - spring_rest[s]
+    C = l - par[0]
     sc = relaxation / wp.max(wp.max(particle_constraint_count[i], particle_constraint_count[j]), 1.0)
     dl = sc * (-C - at * spring_lambda_out[s]) / (wi + wj + at)
     spring_lambda_out[s] = spring_lambda_out[s] + dl
@@ -955,8 +1047,7 @@ def launch_solve_springs_xpbd(model, particle_q, world_status, dt, relaxation, s
     """One Jacobi pass over every spring constraint (corrections into ``particle_dq_out``)."""
     m = model
     launch(solve_springs_xpbd, m.spring_count, m.device,
-           spring_indices=m.spring_indices, spring_rest=m.spring_rest, spring_stiffness=m.spring_stiffness,
-           spring_world=m.spring_world, particle_inv_mass=m.particle_inv_mass,
+           spring_indices=m.spring_indices, spring_params=m.spring_params, spring_world=m.spring_world, particle_inv_mass=m.particle_inv_mass,
            particle_constraint_count=m.particle_constraint_count, particle_q=particle_q, world_status=world_status,
            dt=float(dt), relaxation=float(relaxation), spring_lambda_out=spring_lambda_out,
            particle_dq_out=particle_dq_out)
@@ -1022,7 +1113,7 @@ def launch_solve_anchors_xpbd(model, particle_q, world_status, bone_X, dt, relax
 @wp.kernel
 def solve_volume_xpbd(
     # Model:
-    tri_indices: wp.array(dtype=wp.int32, ndim=2),
+    tri_indices: wp.array(dtype=wp.vec3i),
     tri_world: wp.array(dtype=wp.int32),
     world_rest_volume: wp.array(dtype=float),
     particle_inv_mass: wp.array(dtype=float),
@@ -1044,9 +1135,10 @@ def solve_volume_xpbd(
     if den <= 0.0:
         return
     s = -(world_volume[w] - world_rest_volume[w % world_rest_volume.shape[0]]) / den
-    i0 = tri_indices[t, 0]
-    i1 = tri_indices[t, 1]
-    i2 = tri_indices[t, 2]
+    tri = tri_indices[t]
+    i0 = tri[0]
+    i1 = tri[1]
+    i2 = tri[2]
     g0, g1, g2 = tri_volume_gradient(particle_q[i0], particle_q[i1], particle_q[i2])
     wp.atomic_add(particle_dq_out, i0, g0 * (s * particle_inv_mass[i0] / 6.0))
     wp.atomic_add(particle_dq_out, i1, g1 * (s * particle_inv_mass[i1] / 6.0))
@@ -1067,7 +1159,7 @@ def launch_solve_volume_xpbd(model, particle_q, world_volume, world_volume_denom
 @wp.kernel
 def eval_volume_gradient(
     # Model:
-    tri_indices: wp.array(dtype=wp.int32, ndim=2),
+    tri_indices: wp.array(dtype=wp.vec3i),
     # State in:
     particle_q: wp.array(dtype=wp.vec3),
     # Out:
@@ -1075,9 +1167,10 @@ def eval_volume_gradient(
 ):
     """Accumulate dV/dx per particle (sum of (x_j x x_k) / 6 over its triangles) [m^2]."""
     t = wp.tid()
-    i0 = tri_indices[t, 0]
-    i1 = tri_indices[t, 1]
-    i2 = tri_indices[t, 2]
+    tri = tri_indices[t]
+    i0 = tri[0]
+    i1 = tri[1]
+    i2 = tri[2]
     g0, g1, g2 = tri_volume_gradient(particle_q[i0], particle_q[i1], particle_q[i2])
     wp.atomic_add(particle_grad_out, i0, g0 / 6.0)
     wp.atomic_add(particle_grad_out, i1, g1 / 6.0)

@@ -210,6 +210,46 @@ def test_batched_equals_looped_bit_for_bit():
     np.testing.assert_array_equal(qb, qb2)
 
 
+@pytest.mark.parametrize("carry", [True, False])
+def test_advance_equals_step_carry_and_damping_bit_for_bit(carry):
+    """The semi-implicit solver's one-pass substep (``advance``: integration, the warm start's carry
+    and global damping in one kernel) gives exactly the three passes one after the other, through
+    the bones' ramp and past it, with mass scaling on, bone-attached particles and one world
+    settled (skipped by both)."""
+    from warpmuscle.kernels import softbody as K
+    from warpmuscle.sim.solvers import _Solver, scale_inertia
+
+    model = _build(VARIANTS)
+    assert scale_inertia(model, 0.9)["scaled"][0] > 0
+    disp = np.random.default_rng(3).normal(0.0, 1e-3, (model.particle_count, 3))
+    out = []
+    for one_pass in (True, False):
+        solver = SolverSemiImplicit(model)
+        c = _moving_control(model, 0.3)
+        solver.set_carry(disp if carry else None)
+        if not carry:
+            solver.particle_carry = None
+        status = solver.world_status.numpy()
+        status[1] = K.STATUS_SETTLED
+        solver.world_status.assign(status)
+        s0, s1 = model.state(), model.state()
+        for _ in range(150):
+            solver.ramp(c, 100)
+            if one_pass:
+                solver.advance(s0, s1, c, 1e-4, 100)
+            else:
+                _Solver.advance(solver, s0, s1, c, 1e-4, 100)  # step, carry, damp: three passes
+            s0, s1 = s1, s0
+        out.append((s0.particle_q.numpy(), s0.particle_qd.numpy()))
+    (qa, va), (qb, vb) = out
+    np.testing.assert_array_equal(qa, qb)
+    np.testing.assert_array_equal(va, vb)
+    a, b = model.particle_world_start[1], model.particle_world_start[2]
+    np.testing.assert_array_equal(qa[a:b], model.particle_q0.numpy()[a:b])  # the settled world stood still
+    moved = np.abs(qa - model.particle_q0.numpy()).max()
+    assert moved > 1e-4, moved
+
+
 def test_a_world_with_too_large_a_step_diverges_alone():
     """A world stepping with 60x the time step is flagged diverged, with its step and reason; its
     neighbours finish normally and match their own separate runs."""

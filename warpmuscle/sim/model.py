@@ -91,10 +91,11 @@ class Model:
     particle_attach_bone: wp.array
     particle_kind: wp.array  #: (particle_count,) int32: 0 surface vertex, 1 fibre node, 2 other (tests)
     particle_world_start: np.ndarray  #: (world_count + 1,) host
-    spring_indices: wp.array  #: (spring_count, 2) int32
-    spring_rest: wp.array  #: (spring_count,) [m]
-    spring_stiffness: wp.array  #: (spring_count,) [N/m] (coefficient x its world's stiffness scale)
-    spring_damping: wp.array  #: (spring_count,) [N s/m]
+    spring_indices: wp.array  #: (spring_count,) vec2i: the two particles of each spring (``numpy()``: (n, 2))
+    #: (spring_count,) vec3: each spring's rest length [m], stiffness [N/m] (coefficient x its world's
+    #: stiffness scale) and damping [N s/m], in one row: the force pass loads one vector per spring
+    #: instead of three arrays (``spring_rest``, ``spring_stiffness``, ``spring_damping``: host copies)
+    spring_params: wp.array
     spring_world: wp.array  #: (spring_count,) int32
     spring_world_start: np.ndarray  #: host
     spring_kind: np.ndarray  #: host (spring_count,) int8: 0 surface, 1 bending, 2 fibre, 3 slice, 4 mesh
@@ -102,7 +103,7 @@ class Model:
     anchor_bone: wp.array
     anchor_local: wp.array
     anchor_stiffness: wp.array  #: [N/m]
-    tri_indices: wp.array  #: (tri_count, 3) int32, surface triangles of every world
+    tri_indices: wp.array  #: (tri_count,) vec3i, surface triangles of every world (``numpy()``: (n, 3))
     tri_world: wp.array
     world_rest_volume: wp.array  #: (world_count,) [m^3] (one row per world, read by the same rule)
     world_stiffness_scale: wp.array  #: (1 or world_count,) [N/m] per unit coefficient (already in spring_stiffness)
@@ -144,6 +145,25 @@ class Model:
     @property
     def spring_count(self) -> int:
         return int(self.spring_indices.shape[0])
+
+    def _spring_column(self, k: int) -> wp.array:
+        return wp.array(np.ascontiguousarray(self.spring_params.numpy().reshape(-1, 3)[:, k]), dtype=float,
+                        device=self.device)
+
+    @property
+    def spring_rest(self) -> wp.array:
+        """(spring_count,) rest lengths [m] (a copy of ``spring_params[:, 0]``)."""
+        return self._spring_column(0)
+
+    @property
+    def spring_stiffness(self) -> wp.array:
+        """(spring_count,) stiffness [N/m] (a copy of ``spring_params[:, 1]``)."""
+        return self._spring_column(1)
+
+    @property
+    def spring_damping(self) -> wp.array:
+        """(spring_count,) damping [N s/m] (a copy of ``spring_params[:, 2]``)."""
+        return self._spring_column(2)
 
     def state(self) -> "State":
         """A state at rest: positions ``particle_q0``, zero velocities."""

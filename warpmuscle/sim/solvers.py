@@ -472,6 +472,14 @@ class _Solver:
         K.launch_apply_global_damping(self.model, state, self.world_status, self.damping_factor(dt),
                                       active=self.active)
 
+    def advance(self, state_in: State, state_out: State, control: Control, dt: float, ramp: int) -> None:
+        """One substep of a sweep: :meth:`step` from ``state_in`` to ``state_out``, then :meth:`carry`
+        and :meth:`damp` on ``state_out`` (a solver may do the three in fewer passes, the same
+        result bit for bit)."""
+        self.step(state_in, state_out, control, dt)
+        self.carry(state_out, ramp)
+        self.damp(state_out, dt)
+
     def _forces(self, state: State, control: Control) -> None:
         """Accumulate spring, anchor and pressure forces into ``state.particle_f``."""
         m = self.model
@@ -506,6 +514,14 @@ class SolverSemiImplicit(_Solver):
         self._forces(state_in, control)
         K.launch_integrate_semi_implicit(self.model, state_in, state_out, self.world_status, self.bone_X, dt,
                                          active=self.active)
+        self._count()
+
+    def advance(self, state_in: State, state_out: State, control: Control, dt: float, ramp: int) -> None:
+        """:meth:`step`, carry and damping in one particle pass (``advance_semi_implicit``)."""
+        self.bones(control)
+        self._forces(state_in, control)
+        K.launch_advance_semi_implicit(self.model, state_in, state_out, self.world_status, self.substep, self.bone_X,
+                                       dt, ramp, self.particle_carry, self.damping_factor(dt), active=self.active)
         self._count()
 
 

@@ -299,10 +299,8 @@ class SweepLoop:
         dt = self._modes[fine][1]
         for k in range(count):
             sol.ramp(c, st.ramp)
-            sol.step(a, b, c, dt)
+            sol.advance(a, b, c, dt, st.ramp)  # step, carry, damping
             a, b = b, a
-            sol.carry(a, st.ramp)
-            sol.damp(a, dt)
             if (k + 1) % st.contact_interval == 0:
                 sol.collide(a, c)
 
