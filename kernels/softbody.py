@@ -6,7 +6,8 @@ element comes from ``*_world`` arrays, and a world whose ``world_status`` is non
 skipped, so it stops while the others go on.
 
 Indexing rule (one for every per-world *parameter* array ``world_*`` of the Model): it is read as
-``arr[w % arr.shape[0]]``, so one row serves all worlds and one row per world varies it. Offsets
+``arr[w % arr.shape[0]]`` (:func:`row`, which skips the integer division where the array has one row
+or one per world), so one row serves all worlds and one row per world varies it. Offsets
 (``world_contact_start``) and the solver's per-world state (``world_status``, ``world_volume``, ...)
 always have one row per world and are read ``arr[w]``.
 
@@ -59,7 +60,8 @@ class ActiveSet:
     lists only the stepping worlds' elements, in their order (so every sum is taken in the same
     order: results are bit for bit those of the full launch), padded with -1 up to a size from a
     short geometric series (so a captured block is reused until the set shrinks past a size, not
-    re-captured at every change). :attr:`key` names the sizes (one captured graph per key)."""
+    re-captured at every change). :attr:`key` names the sizes and which kinds are whole (one captured
+    graph per key: a set padded up to every element's count is not the whole set)."""
 
     KINDS = ("particle", "spring", "tri", "anchor")
 
@@ -74,6 +76,8 @@ class ActiveSet:
         self.index = {k: wp.array(np.arange(n, dtype=np.int32) if n else np.full(1, -1, np.int32),
                                   dtype=wp.int32, device=m.device) for k, n in self.total.items()}
         self.count = dict(self.total)
+        #: per kind 1 where the set holds every element, in order (the kernels then skip the list)
+        self.full = {k: 1 for k in self.KINDS}
         self.mask = np.ones(m.world_count, bool)
 
     @staticmethod
@@ -98,11 +102,12 @@ class ActiveSet:
             buf[:len(idx)] = idx
             self.index[k].assign(buf)
             self.count[k] = n
+            self.full[k] = int(len(idx) == self.total[k])  # every element: the list is 0, 1, 2, ...
         return True
 
     @property
     def key(self) -> tuple:
-        return tuple(self.count[k] for k in self.KINDS)
+        return tuple(self.count[k] for k in self.KINDS) + tuple(self.full[k] for k in self.KINDS)
 
 
 _FULL: dict = {}  #: id(model) -> (weak reference to the model, its full ActiveSet)
@@ -116,6 +121,27 @@ def full_set(model) -> ActiveSet:
         _FULL[id(model)] = got
         weakref.finalize(model, _FULL.pop, id(model), None)
     return got[1]
+
+
+@wp.func
+def row(w: int, n: int):
+    """``w % n``, the row of world ``w`` in a per-world array of ``n`` rows (the indexing rule above),
+    without the integer division (tens of cycles per element on the CPU) where ``n`` is 1 or more than ``w``."""
+    if n == 1:
+        return 0
+    if w < n:
+        return w
+    return w % n
+
+
+@wp.func
+def element(active: wp.array(dtype=wp.int32), full: int, t: int):
+    """The element thread ``t`` visits: its own index where the :class:`ActiveSet` holds every
+    element (``full`` != 0: the list would be 0, 1, 2, ...; one load per element saved), else the
+    ``t``-th of the list (-1: none)."""
+    if full != 0:
+        return t
+    return active[t]
 
 
 @wp.func
@@ -235,13 +261,41 @@ def launch_begin_frame(model, substep_out, world_status_out):
 # ----------------------------------------------------------------------------- forces
 
 
+@wp.func
+def add_spring_force(
+    s: int,
+    spring_indices: wp.array(dtype=wp.vec2i),
+    spring_params: wp.array(dtype=wp.vec3),
+    spring_world: wp.array(dtype=wp.int32),
+    particle_q: wp.array(dtype=wp.vec3),
+    particle_qd: wp.array(dtype=wp.vec3),
+    world_status: wp.array(dtype=wp.int32),
+    particle_f_out: wp.array(dtype=wp.vec3),
+):
+    """Spring ``s``'s force into ``particle_f_out`` (:func:`eval_spring_forces`)."""
+    if world_status[spring_world[s]] != 0:
+        return
+    ij = spring_indices[s]
+    i = ij[0]
+    j = ij[1]
+    d = particle_q[j] - particle_q[i]
+    l = wp.length(d)
+    if l < 1.0e-12:
+        return
+    par = spring_params[s]  # l0, k, c
+    k = par[1]
+    fs = d * (k * (l - par[0]) / l) + (particle_qd[j] - particle_qd[i]) * par[2]
+    wp.atomic_add(particle_f_out, i, fs)
+    wp.atomic_sub(particle_f_out, j, fs)
+
+
 @wp.kernel
 def eval_spring_forces(
     active: wp.array(dtype=wp.int32),
     # Model:
     spring_indices: wp.array(dtype=wp.vec2i),
     spring_params: wp.array(dtype=wp.vec3),
-    particle_world: wp.array(dtype=wp.int32),
+    spring_world: wp.array(dtype=wp.int32),
     # State in:
     particle_q: wp.array(dtype=wp.vec3),
     particle_qd: wp.array(dtype=wp.vec3),
@@ -254,22 +308,28 @@ def eval_spring_forces(
     two indices and its (l0, k, c) are one vector load each (as three float arrays and a 2-D index
     array, the pass took 1.4x as long on the CPU: benchmarks/README.md, twenty-fourth session)."""
     s = active[wp.tid()]
-    if s < 0:
-        return
-    ij = spring_indices[s]
-    i = ij[0]
-    j = ij[1]
-    if world_status[particle_world[i]] != 0:
-        return
-    d = particle_q[j] - particle_q[i]
-    l = wp.length(d)
-    if l < 1.0e-12:
-        return
-    par = spring_params[s]  # l0, k, c
-    k = par[1]
-    fs = d * (k * (l - par[0]) / l) + (particle_qd[j] - particle_qd[i]) * par[2]
-    wp.atomic_add(particle_f_out, i, fs)
-    wp.atomic_sub(particle_f_out, j, fs)
+    if s >= 0:
+        add_spring_force(s, spring_indices, spring_params, spring_world, particle_q, particle_qd, world_status,
+                         particle_f_out)
+
+
+@wp.kernel
+def eval_spring_forces_all(
+    # Model:
+    spring_indices: wp.array(dtype=wp.vec2i),
+    spring_params: wp.array(dtype=wp.vec3),
+    spring_world: wp.array(dtype=wp.int32),
+    # State in:
+    particle_q: wp.array(dtype=wp.vec3),
+    particle_qd: wp.array(dtype=wp.vec3),
+    world_status: wp.array(dtype=wp.int32),
+    # Out:
+    particle_f_out: wp.array(dtype=wp.vec3),
+):
+    """:func:`eval_spring_forces` over every spring, without the active list (the one pass of a
+    substep where the list's load and branch cost 10%; the same sums in the same order)."""
+    add_spring_force(wp.tid(), spring_indices, spring_params, spring_world, particle_q, particle_qd, world_status,
+                     particle_f_out)
 
 
 def launch_eval_spring_forces(model, state, particle_f_out, world_status, active=None):
@@ -277,15 +337,19 @@ def launch_eval_spring_forces(model, state, particle_f_out, world_status, active
     :class:`ActiveSet` to visit, default every element)."""
     m = model
     act = active or full_set(m)
-    launch(eval_spring_forces, act.count["spring"], m.device, active=act.index["spring"],
-           spring_indices=m.spring_indices, spring_params=m.spring_params, particle_world=m.particle_world,
-           particle_q=state.particle_q,
-           particle_qd=state.particle_qd, world_status=world_status, particle_f_out=particle_f_out)
+    args = dict(spring_indices=m.spring_indices, spring_params=m.spring_params, spring_world=m.spring_world,
+                particle_q=state.particle_q, particle_qd=state.particle_qd, world_status=world_status,
+                particle_f_out=particle_f_out)
+    if act.full["spring"]:
+        launch(eval_spring_forces_all, act.count["spring"], m.device, **args)
+    else:
+        launch(eval_spring_forces, act.count["spring"], m.device, active=act.index["spring"], **args)
 
 
 @wp.kernel
 def eval_anchor_forces(
     active: wp.array(dtype=wp.int32),
+    full: int,
     # Model:
     anchor_particle: wp.array(dtype=wp.int32),
     anchor_bone: wp.array(dtype=wp.int32),
@@ -301,7 +365,7 @@ def eval_anchor_forces(
     particle_f_out: wp.array(dtype=wp.vec3),
 ):
     """Zero-length spring from a particle to its bone-fixed target: F = k (target - x) [N]."""
-    a = active[wp.tid()]
+    a = element(active, full, wp.tid())
     if a < 0:
         return
     i = anchor_particle[a]
@@ -319,7 +383,7 @@ def launch_eval_anchor_forces(model, state, world_status, bone_X, particle_f_out
     if m.anchor_particle.shape[0] == 0:
         return
     act = active or full_set(m)
-    launch(eval_anchor_forces, act.count["anchor"], m.device, active=act.index["anchor"],
+    launch(eval_anchor_forces, act.count["anchor"], m.device, active=act.index["anchor"], full=act.full["anchor"],
            anchor_particle=m.anchor_particle, anchor_bone=m.anchor_bone, anchor_local=m.anchor_local,
            anchor_stiffness=m.anchor_stiffness, particle_world=m.particle_world, particle_q=state.particle_q,
            world_status=world_status, bone_X=bone_X, particle_f_out=particle_f_out)
@@ -328,6 +392,7 @@ def launch_eval_anchor_forces(model, state, world_status, bone_X, particle_f_out
 @wp.kernel
 def eval_tether_forces(
     active: wp.array(dtype=wp.int32),
+    full: int,
     # Model:
     particle_world: wp.array(dtype=wp.int32),
     particle_inv_mass: wp.array(dtype=float),
@@ -344,11 +409,11 @@ def eval_tether_forces(
 ):
     """Zero-length spring from a free particle to its tether target, which moves from ``tether_from``
     to ``tether_to`` with the bones (alpha): F = k_w (target - x) [N] with its world's k_w."""
-    i = active[wp.tid()]
+    i = element(active, full, wp.tid())
     if i < 0:
         return
     w = particle_world[i]
-    k = world_tether_stiffness[w % world_tether_stiffness.shape[0]]
+    k = world_tether_stiffness[row(w, world_tether_stiffness.shape[0])]
     if k == 0.0 or world_status[w] != 0 or particle_inv_mass[i] == 0.0:
         return
     a = bone_alpha[0]
@@ -362,7 +427,7 @@ def launch_eval_tether_forces(model, state, world_status, bone_alpha, tether_fro
     ``tether_to`` at the bones' alpha) to ``particle_f_out`` (nothing in a world without tethers)."""
     m = model
     act = active or full_set(m)
-    launch(eval_tether_forces, act.count["particle"], m.device, active=act.index["particle"],
+    launch(eval_tether_forces, act.count["particle"], m.device, active=act.index["particle"], full=act.full["particle"],
            particle_world=m.particle_world, particle_inv_mass=m.particle_inv_mass,
            world_tether_stiffness=m.world_tether_stiffness, particle_q=state.particle_q, world_status=world_status,
            bone_alpha=bone_alpha, tether_from=tether_from, tether_to=tether_to, particle_f_out=particle_f_out)
@@ -371,6 +436,7 @@ def launch_eval_tether_forces(model, state, world_status, bone_alpha, tether_fro
 @wp.kernel
 def eval_world_volume(
     active: wp.array(dtype=wp.int32),
+    full: int,
     # Model:
     tri_indices: wp.array(dtype=wp.vec3i),
     tri_world: wp.array(dtype=wp.int32),
@@ -381,7 +447,7 @@ def eval_world_volume(
 ):
     """V_w = sum over the world's surface triangles of x0 . (x1 x x2) / 6 [m^3] (accumulated: zero
     ``world_volume_out`` first)."""
-    t = active[wp.tid()]
+    t = element(active, full, wp.tid())
     if t < 0:
         return
     tri = tri_indices[t]
@@ -399,7 +465,7 @@ def launch_eval_world_volume(model, particle_q, world_volume_out, active=None):
     if m.tri_indices.shape[0] == 0:
         return
     act = active or full_set(m)
-    launch(eval_world_volume, act.count["tri"], m.device, active=act.index["tri"], tri_indices=m.tri_indices,
+    launch(eval_world_volume, act.count["tri"], m.device, active=act.index["tri"], full=act.full["tri"], tri_indices=m.tri_indices,
            tri_world=m.tri_world,
            particle_q=particle_q, world_volume_out=world_volume_out)
 
@@ -407,6 +473,7 @@ def launch_eval_world_volume(model, particle_q, world_volume_out, active=None):
 @wp.kernel
 def eval_pressure_forces(
     active: wp.array(dtype=wp.int32),
+    full: int,
     # Model:
     tri_indices: wp.array(dtype=wp.vec3i),
     tri_world: wp.array(dtype=wp.int32),
@@ -422,14 +489,14 @@ def eval_pressure_forces(
     """Pressure p = K (V0 - V) / V0 [Pa] pushing each triangle along its area normal, a third per
     vertex: f = p (x1 - x0) x (x2 - x0) / 6 [N] (the triangle's volume gradient, shared equally by
     its vertices; summed over the surface it is the gradient of the volume energy)."""
-    t = active[wp.tid()]
+    t = element(active, full, wp.tid())
     if t < 0:
         return
     w = tri_world[t]
     if world_status[w] != 0:
         return
-    v0 = world_rest_volume[w % world_rest_volume.shape[0]]
-    p = world_volume_stiffness[w % world_volume_stiffness.shape[0]] * (v0 - world_volume[w]) / v0
+    v0 = world_rest_volume[row(w, world_rest_volume.shape[0])]
+    p = world_volume_stiffness[row(w, world_volume_stiffness.shape[0])] * (v0 - world_volume[w]) / v0
     tri = tri_indices[t]
     i0 = tri[0]
     i1 = tri[1]
@@ -446,7 +513,7 @@ def launch_eval_pressure_forces(model, state, world_volume, world_status, partic
     if m.tri_indices.shape[0] == 0:
         return
     act = active or full_set(m)
-    launch(eval_pressure_forces, act.count["tri"], m.device, active=act.index["tri"],
+    launch(eval_pressure_forces, act.count["tri"], m.device, active=act.index["tri"], full=act.full["tri"],
            tri_indices=m.tri_indices, tri_world=m.tri_world, world_rest_volume=m.world_rest_volume,
            world_volume_stiffness=m.world_volume_stiffness, particle_q=state.particle_q, world_volume=world_volume,
            world_status=world_status, particle_f_out=particle_f_out)
@@ -458,6 +525,7 @@ def launch_eval_pressure_forces(model, state, world_volume, world_status, partic
 @wp.kernel
 def integrate_semi_implicit(
     active: wp.array(dtype=wp.int32),
+    full: int,
     # Model:
     particle_inv_inertia: wp.array(dtype=float),
     particle_gravity_scale: wp.array(dtype=float),
@@ -483,7 +551,7 @@ def integrate_semi_implicit(
     particles follow their bone rigidly, their velocity the finite difference. A world's step is
     dt x world_dt_scale [s]. ``m`` is the particle's inertia (its mass unless mass scaling raised
     it); gravity's pull stays its own mass's: g x mass / inertia (``particle_gravity_scale``)."""
-    i = active[wp.tid()]
+    i = element(active, full, wp.tid())
     if i < 0:
         return
     w = particle_world[i]
@@ -491,7 +559,7 @@ def integrate_semi_implicit(
         particle_q_out[i] = particle_q[i]
         particle_qd_out[i] = particle_qd[i]
         return
-    h = dt * world_dt_scale[w % world_dt_scale.shape[0]]
+    h = dt * world_dt_scale[row(w, world_dt_scale.shape[0])]
     b = particle_bone[i]
     if b >= 0:
         x = wp.transform_point(bone_X[b], particle_local[i])
@@ -499,8 +567,8 @@ def integrate_semi_implicit(
         particle_q_out[i] = x
         return
     im = particle_inv_inertia[i]
-    c = world_node_damping[w % world_node_damping.shape[0]]
-    g = world_gravity[w % world_gravity.shape[0]]
+    c = world_node_damping[row(w, world_node_damping.shape[0])]
+    g = world_gravity[row(w, world_gravity.shape[0])]
     gs = particle_gravity_scale[i]
     if gs != 1.0:  # (a branch, not g * gs: an unscaled particle steps exactly as without scaling)
         g = g * gs
@@ -526,7 +594,7 @@ def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bon
     m = model
     act = active or full_set(m)
     inv_inertia, gravity_scale = inertia_arrays(m)
-    launch(integrate_semi_implicit, act.count["particle"], m.device, active=act.index["particle"],
+    launch(integrate_semi_implicit, act.count["particle"], m.device, active=act.index["particle"], full=act.full["particle"],
            particle_inv_inertia=inv_inertia, particle_gravity_scale=gravity_scale,
            particle_world=m.particle_world, particle_bone=m.particle_bone,
            particle_local=m.particle_local, world_gravity=m.world_gravity, world_node_damping=m.world_node_damping,
@@ -538,6 +606,7 @@ def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bon
 @wp.kernel
 def advance_semi_implicit(
     active: wp.array(dtype=wp.int32),
+    full: int,
     # Model:
     particle_inv_inertia: wp.array(dtype=float),
     particle_gravity_scale: wp.array(dtype=float),
@@ -569,7 +638,7 @@ def advance_semi_implicit(
     kernels one after the other compute it (bit for bit; read before :func:`count_substep`, so the
     frame's substep is ``substep[0] + 1`` of ``apply_carry``'s). Each of the three passes read and
     wrote every particle; one pass instead saves about 5% of a substep on the CPU."""
-    i = active[wp.tid()]
+    i = element(active, full, wp.tid())
     if i < 0:
         return
     w = particle_world[i]
@@ -577,8 +646,8 @@ def advance_semi_implicit(
         particle_q_out[i] = particle_q[i]
         particle_qd_out[i] = particle_qd[i]
         return
-    h = dt * world_dt_scale[w % world_dt_scale.shape[0]]
-    factor = world_damping_factor[w % world_damping_factor.shape[0]]
+    h = dt * world_dt_scale[row(w, world_dt_scale.shape[0])]
+    factor = world_damping_factor[row(w, world_damping_factor.shape[0])]
     b = particle_bone[i]
     if b >= 0:
         x = wp.transform_point(bone_X[b], particle_local[i])
@@ -586,8 +655,8 @@ def advance_semi_implicit(
         particle_q_out[i] = x
         return
     im = particle_inv_inertia[i]
-    c = world_node_damping[w % world_node_damping.shape[0]]
-    g = world_gravity[w % world_gravity.shape[0]]
+    c = world_node_damping[row(w, world_node_damping.shape[0])]
+    g = world_gravity[row(w, world_gravity.shape[0])]
     gs = particle_gravity_scale[i]
     if gs != 1.0:  # (as integrate_semi_implicit)
         g = g * gs
@@ -610,7 +679,7 @@ def launch_advance_semi_implicit(model, state_in, state_out, world_status, subst
     m = model
     act = active or full_set(m)
     inv_inertia, gravity_scale = inertia_arrays(m)
-    launch(advance_semi_implicit, act.count["particle"], m.device, active=act.index["particle"],
+    launch(advance_semi_implicit, act.count["particle"], m.device, active=act.index["particle"], full=act.full["particle"],
            particle_inv_inertia=inv_inertia, particle_gravity_scale=gravity_scale,
            particle_world=m.particle_world, particle_bone=m.particle_bone,
            particle_local=m.particle_local, world_gravity=m.world_gravity, world_node_damping=m.world_node_damping,
@@ -637,6 +706,7 @@ def without_inward(v: wp.vec3, n: wp.vec3):
 @wp.kernel
 def solve_bone_contacts(
     active: wp.array(dtype=wp.int32),
+    full: int,
     # Model:
     particle_world: wp.array(dtype=wp.int32),
     particle_bone: wp.array(dtype=wp.int32),
@@ -685,15 +755,15 @@ def solve_bone_contacts(
     step (``bones_moved[0] == 0``, :func:`eval_bones_moved`) one test per particle comes first:
     where it was at its last contact step (``particle_ref``) and a lower bound of its distance from
     every bone there (``particle_free``, -1 if a bone pushed it), the same test for all its bones."""
-    i = active[wp.tid()]
+    i = element(active, full, wp.tid())
     if i < 0:
         return
     w = particle_world[i]
     if world_status[w] != 0 or particle_bone[i] >= 0 or particle_collide[i] == 0:
         return
     x = particle_q_out[i]
-    margin = world_margin[w % world_margin.shape[0]]
-    band = world_band[w % world_band.shape[0]]
+    margin = world_margin[row(w, world_margin.shape[0])]
+    band = world_band[row(w, world_band.shape[0])]
     if skip != 0 and bones_moved[0] == 0:
         free_all = particle_free_out[i]
         if free_all > margin:
@@ -843,7 +913,7 @@ def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, b
            bones_moved_out=bones_moved)
     act = active or full_set(m)
     (ref1, ref2), (free1, free2) = particle_contact_ref_out, particle_contact_free_out
-    launch(solve_bone_contacts, act.count["particle"], m.device, active=act.index["particle"],
+    launch(solve_bone_contacts, act.count["particle"], m.device, active=act.index["particle"], full=act.full["particle"],
            particle_world=m.particle_world, particle_bone=m.particle_bone, particle_collide=m.particle_collide,
            particle_attach_bone=m.particle_attach_bone,
            world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
@@ -897,7 +967,7 @@ def eval_divergence(
     bad = int(0)
     if not (wp.isfinite(x) and wp.isfinite(v)):
         bad = 1
-    elif sp > world_max_speed[w % world_max_speed.shape[0]]:
+    elif sp > world_max_speed[row(w, world_max_speed.shape[0])]:
         bad = 2
     if bad != 0:
         old = wp.atomic_max(world_status_out, w, bad)
@@ -919,6 +989,7 @@ def launch_eval_divergence(model, state, substep, world_status_out, world_status
 @wp.kernel
 def apply_global_damping(
     active: wp.array(dtype=wp.int32),
+    full: int,
     # Model:
     particle_world: wp.array(dtype=wp.int32),
     # State in:
@@ -930,19 +1001,19 @@ def apply_global_damping(
 ):
     """v <- v * factor_w (viscous settling of the quasi-static sweep; factor = exp(-rate dt), one
     value per row of ``world_global_damping`` and this dt)."""
-    i = active[wp.tid()]
+    i = element(active, full, wp.tid())
     if i < 0:
         return
     w = particle_world[i]
     if world_status[w] == 0:
-        particle_qd_out[i] = particle_qd_out[i] * world_damping_factor[w % world_damping_factor.shape[0]]
+        particle_qd_out[i] = particle_qd_out[i] * world_damping_factor[row(w, world_damping_factor.shape[0])]
 
 
 def launch_apply_global_damping(model, state, world_status, world_damping_factor, active=None):
     """Scale every live particle's velocity by its world's damping factor (in place)."""
     m = model
     act = active or full_set(m)
-    launch(apply_global_damping, act.count["particle"], m.device, active=act.index["particle"],
+    launch(apply_global_damping, act.count["particle"], m.device, active=act.index["particle"], full=act.full["particle"],
            particle_world=m.particle_world,
            world_status=world_status, world_damping_factor=world_damping_factor, particle_qd_out=state.particle_qd)
 
@@ -979,7 +1050,7 @@ def integrate_predict(
     if b >= 0:
         particle_q_out[i] = wp.transform_point(bone_X[b], particle_local[i])
         return
-    a = particle_f[i] * particle_inv_mass[i] + world_gravity[w % world_gravity.shape[0]]
+    a = particle_f[i] * particle_inv_mass[i] + world_gravity[row(w, world_gravity.shape[0])]
     particle_q_out[i] = particle_q[i] + dt * particle_qd[i] + (dt * dt) * a
 
 
@@ -1134,7 +1205,7 @@ def solve_volume_xpbd(
     den = world_volume_denominator[w]
     if den <= 0.0:
         return
-    s = -(world_volume[w] - world_rest_volume[w % world_rest_volume.shape[0]]) / den
+    s = -(world_volume[w] - world_rest_volume[row(w, world_rest_volume.shape[0])]) / den
     tri = tri_indices[t]
     i0 = tri[0]
     i1 = tri[1]
@@ -1253,7 +1324,7 @@ def update_velocity_xpbd(
     if world_status[w] != 0:
         return
     v = (particle_q[i] - particle_q_prev[i]) / dt
-    c = world_node_damping[w % world_node_damping.shape[0]]
+    c = world_node_damping[row(w, world_node_damping.shape[0])]
     particle_qd_out[i] = v / (1.0 + dt * c * particle_inv_mass[i])
 
 
@@ -1344,7 +1415,7 @@ def eval_surface_residual(
     i = wp.tid()
     x = particle_q[i]
     w = particle_world[i]
-    sp = wp.length(x - particle_q_ref_out[i]) / (window_time * world_dt_scale[w % world_dt_scale.shape[0]])
+    sp = wp.length(x - particle_q_ref_out[i]) / (window_time * world_dt_scale[row(w, world_dt_scale.shape[0])])
     if particle_kind[i] == 0:
         wp.atomic_max(world_residual_surface_out, w, sp)
     if particle_touched_out[i] == 0:
@@ -1372,7 +1443,7 @@ def eval_fibre_residual_rate(
         n = world_fibre_count[w]
         if n > 0.0:
             r = wp.sqrt(r / n)
-    world_residual_out[w] = r / (window_time * world_dt_scale[w % world_dt_scale.shape[0]])
+    world_residual_out[w] = r / (window_time * world_dt_scale[row(w, world_dt_scale.shape[0])])
 
 
 @wp.kernel
@@ -1555,6 +1626,7 @@ def launch_eval_clearance(model, state, bone_X_inv, max_dist, world_clearance_ou
 @wp.kernel
 def apply_carry(
     active: wp.array(dtype=wp.int32),
+    full: int,
     # Model:
     particle_world: wp.array(dtype=wp.int32),
     particle_bone: wp.array(dtype=wp.int32),
@@ -1571,7 +1643,7 @@ def apply_carry(
     (``particle_carry`` [m]) by the share of the bones' move made in the substep just taken
     (alpha(s - 1) - alpha(s - 2), s the frame's substep count after it): the whole displacement
     by the time the bones arrive, nothing after."""
-    i = active[wp.tid()]
+    i = element(active, full, wp.tid())
     if i < 0:
         return
     w = particle_world[i]
@@ -1587,7 +1659,7 @@ def launch_apply_carry(model, state, world_status, substep, ramp, particle_carry
     """Move ``state``'s free particles by their share of ``particle_carry`` for this substep (in place)."""
     m = model
     act = active or full_set(m)
-    launch(apply_carry, act.count["particle"], m.device, active=act.index["particle"],
+    launch(apply_carry, act.count["particle"], m.device, active=act.index["particle"], full=act.full["particle"],
            particle_world=m.particle_world, particle_bone=m.particle_bone,
            world_status=world_status, substep=substep, ramp=int(ramp), particle_carry=particle_carry,
            particle_q_out=state.particle_q)

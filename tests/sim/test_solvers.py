@@ -250,6 +250,36 @@ def test_advance_equals_step_carry_and_damping_bit_for_bit(carry):
     assert moved > 1e-4, moved
 
 
+def test_an_active_set_padded_to_every_element_is_not_the_whole_set(monkeypatch):
+    """The substep kernels skip the active list where the set holds every element in order; a set
+    of fewer worlds padded up to as many entries (its size series can reach the total) still reads
+    the list, and its captured-graph key differs from the whole set's: the force pass of such a set
+    leaves the dropped world's springs out, as the list says."""
+    from warpmuscle.kernels import softbody as K
+
+    model = _build(VARIANTS)
+    act = K.ActiveSet(model)
+    whole = act.key
+    assert all(act.full[k] for k in act.KINDS)
+    monkeypatch.setattr(K.ActiveSet, "_size", staticmethod(lambda n, total: total))  # padded to the total
+    assert act.select(np.array([True, False, True]))
+    assert act.count["spring"] == act.total["spring"] and act.full["spring"] == 0 and act.key != whole
+    s = model.state()
+    q = s.particle_q.numpy()
+    q[:, 0] *= 1.01  # every spring stretched
+    s.particle_q.assign(q)
+    ws = wp.zeros(model.world_count, dtype=wp.int32)
+    f_list, f_all = wp.zeros_like(s.particle_f), wp.zeros_like(s.particle_f)
+    K.launch_eval_spring_forces(model, s, f_list, ws, active=act)
+    K.launch_eval_spring_forces(model, s, f_all, ws)
+    a, b = model.particle_world_start[1], model.particle_world_start[2]
+    fl, fa = f_list.numpy(), f_all.numpy()
+    assert np.abs(fa[a:b]).max() > 0 and np.abs(fl[a:b]).max() == 0  # the dropped world: no force
+    keep = np.r_[0:a, b:model.particle_count]
+    np.testing.assert_array_equal(fl[keep], fa[keep])
+    assert act.select(np.ones(3, bool)) and act.key == whole and act.full["spring"] == 1
+
+
 def test_a_world_with_too_large_a_step_diverges_alone():
     """A world stepping with 60x the time step is flagged diverged, with its step and reason; its
     neighbours finish normally and match their own separate runs."""
