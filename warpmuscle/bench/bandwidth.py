@@ -88,7 +88,9 @@ def spring_pass_time(model, target_s: float) -> float:
 
 def kernel_breakdown(model, dt: float, target_s: float) -> dict:
     """Seconds per launch of each stage of ``SolverSemiImplicit.step`` (the launchers that
-    ``_Solver._forces`` and ``step`` call, one by one) and of the whole step."""
+    ``_Solver._forces`` and ``step`` call, one by one), of the sweep's one-pass particle update
+    (``advance_semi_implicit``: integration, carry and damping, what ``warpmuscle run`` launches in
+    place of ``integrate_semi_implicit``) and of the whole step."""
     m = model
     solver = SolverSemiImplicit(m)
     s, s1 = m.state(), m.state()
@@ -104,6 +106,8 @@ def kernel_breakdown(model, dt: float, target_s: float) -> dict:
         "eval_world_volume": lambda: K.launch_eval_world_volume(m, s.particle_q, vol),
         "eval_pressure_forces": lambda: K.launch_eval_pressure_forces(m, s, vol, ws, s.particle_f),
         "integrate_semi_implicit": lambda: K.launch_integrate_semi_implicit(m, s, s1, ws, bx, dt),
+        "advance_semi_implicit": lambda: K.launch_advance_semi_implicit(m, s, s1, ws, solver.substep, bx, dt, 100,
+                                                                        None, solver.damping_factor(dt)),
         "whole step": lambda: solver.step(s, s1, c, dt),
     }
     solver.step(s, s1, c, dt)
