@@ -280,6 +280,28 @@ def test_an_active_set_padded_to_every_element_is_not_the_whole_set(monkeypatch)
     assert act.select(np.ones(3, bool)) and act.key == whole and act.full["spring"] == 1
 
 
+def test_spring_parameter_columns_are_views_the_force_pass_reads():
+    """``Model.spring_rest`` / ``spring_stiffness`` / ``spring_damping`` are the columns of the one
+    ``spring_params`` array the kernels read: their values are the built ones, and a write through
+    one (doubling k) doubles the spring's force rather than being lost in a copy."""
+    k, L, stretch = 100.0, 0.1, 0.01
+    model = _spring_model(k=k, L=L, stretch=stretch)
+    np.testing.assert_allclose(model.spring_rest.numpy(), [L])
+    np.testing.assert_allclose(model.spring_stiffness.numpy(), [k], rtol=1e-6)
+    np.testing.assert_array_equal(model.spring_params.numpy().reshape(-1, 3)[:, 2], model.spring_damping.numpy())
+    solver = SolverSemiImplicit(model)
+
+    def force():
+        s = model.state()
+        solver._forces(s, model.control())
+        return s.particle_f.numpy()[1, 0]
+
+    np.testing.assert_allclose(force(), -k * stretch, rtol=1e-4)
+    model.spring_stiffness.assign(np.array([2 * k], np.float32))
+    np.testing.assert_allclose(model.spring_params.numpy().reshape(-1, 3)[0, 1], 2 * k)
+    np.testing.assert_allclose(force(), -2 * k * stretch, rtol=1e-4)
+
+
 def test_a_world_with_too_large_a_step_diverges_alone():
     """A world stepping with 60x the time step is flagged diverged, with its step and reason; its
     neighbours finish normally and match their own separate runs."""

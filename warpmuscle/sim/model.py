@@ -94,7 +94,7 @@ class Model:
     spring_indices: wp.array  #: (spring_count,) vec2i: the two particles of each spring (``numpy()``: (n, 2))
     #: (spring_count,) vec3: each spring's rest length [m], stiffness [N/m] (coefficient x its world's
     #: stiffness scale) and damping [N s/m], in one row: the force pass loads one vector per spring
-    #: instead of three arrays (``spring_rest``, ``spring_stiffness``, ``spring_damping``: host copies)
+    #: instead of three arrays (``spring_rest``, ``spring_stiffness``, ``spring_damping``: views of its columns)
     spring_params: wp.array
     spring_world: wp.array  #: (spring_count,) int32
     spring_world_start: np.ndarray  #: host
@@ -147,22 +147,28 @@ class Model:
         return int(self.spring_indices.shape[0])
 
     def _spring_column(self, k: int) -> wp.array:
-        return wp.array(np.ascontiguousarray(self.spring_params.numpy().reshape(-1, 3)[:, k]), dtype=float,
-                        device=self.device)
+        """Column ``k`` of ``spring_params`` as a strided float array over the same memory (a write
+        through it, e.g. ``.assign``, changes what the kernels read; it keeps the storage alive)."""
+        p = self.spring_params
+        if p.shape[0] == 0:
+            return wp.zeros(0, dtype=float, device=p.device)
+        col = wp.array(ptr=p.ptr + 4 * k, shape=p.shape, strides=(12,), dtype=float, device=p.device)
+        col._storage = p
+        return col
 
     @property
     def spring_rest(self) -> wp.array:
-        """(spring_count,) rest lengths [m] (a copy of ``spring_params[:, 0]``)."""
+        """(spring_count,) rest lengths [m]: ``spring_params``' first column (a view)."""
         return self._spring_column(0)
 
     @property
     def spring_stiffness(self) -> wp.array:
-        """(spring_count,) stiffness [N/m] (a copy of ``spring_params[:, 1]``)."""
+        """(spring_count,) stiffness [N/m]: ``spring_params``' second column (a view)."""
         return self._spring_column(1)
 
     @property
     def spring_damping(self) -> wp.array:
-        """(spring_count,) damping [N s/m] (a copy of ``spring_params[:, 2]``)."""
+        """(spring_count,) damping [N s/m]: ``spring_params``' third column (a view)."""
         return self._spring_column(2)
 
     def state(self) -> "State":
