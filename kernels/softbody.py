@@ -522,61 +522,6 @@ def launch_eval_pressure_forces(model, state, world_volume, world_status, partic
 # ----------------------------------------------------------------------------- semi-implicit Euler
 
 
-@wp.kernel
-def integrate_semi_implicit(
-    active: wp.array(dtype=wp.int32),
-    full: int,
-    # Model:
-    particle_inv_inertia: wp.array(dtype=float),
-    particle_gravity_scale: wp.array(dtype=float),
-    particle_world: wp.array(dtype=wp.int32),
-    particle_bone: wp.array(dtype=wp.int32),
-    particle_local: wp.array(dtype=wp.vec3),
-    world_gravity: wp.array(dtype=wp.vec3),
-    world_node_damping: wp.array(dtype=float),
-    world_dt_scale: wp.array(dtype=float),
-    # State in:
-    particle_q: wp.array(dtype=wp.vec3),
-    particle_qd: wp.array(dtype=wp.vec3),
-    particle_f: wp.array(dtype=wp.vec3),
-    world_status: wp.array(dtype=wp.int32),
-    # Control:
-    bone_X: wp.array(dtype=wp.transform),
-    dt: float,
-    # Out:
-    particle_q_out: wp.array(dtype=wp.vec3),
-    particle_qd_out: wp.array(dtype=wp.vec3),
-):
-    """Symplectic Euler: v' = v + dt (f/m + g - c_d v / m) (eq. 8, 9, 11), x' = x + dt v'; bone-attached
-    particles follow their bone rigidly, their velocity the finite difference. A world's step is
-    dt x world_dt_scale [s]. ``m`` is the particle's inertia (its mass unless mass scaling raised
-    it); gravity's pull stays its own mass's: g x mass / inertia (``particle_gravity_scale``)."""
-    i = element(active, full, wp.tid())
-    if i < 0:
-        return
-    w = particle_world[i]
-    if world_status[w] != 0:
-        particle_q_out[i] = particle_q[i]
-        particle_qd_out[i] = particle_qd[i]
-        return
-    h = dt * world_dt_scale[row(w, world_dt_scale.shape[0])]
-    b = particle_bone[i]
-    if b >= 0:
-        x = wp.transform_point(bone_X[b], particle_local[i])
-        particle_qd_out[i] = (x - particle_q[i]) / h
-        particle_q_out[i] = x
-        return
-    im = particle_inv_inertia[i]
-    c = world_node_damping[row(w, world_node_damping.shape[0])]
-    g = world_gravity[row(w, world_gravity.shape[0])]
-    gs = particle_gravity_scale[i]
-    if gs != 1.0:  # (a branch, not g * gs: an unscaled particle steps exactly as without scaling)
-        g = g * gs
-    v = particle_qd[i] + h * (particle_f[i] * im + g - particle_qd[i] * (c * im))
-    particle_qd_out[i] = v
-    particle_q_out[i] = particle_q[i] + h * v
-
-
 def inertia_arrays(model) -> tuple:
     """(inverse inertia, gravity scale) of every particle, as the semi-implicit step reads them:
     ``particle_inv_inertia`` and ``particle_gravity_scale``, or without mass scaling the inverse masses
@@ -586,21 +531,6 @@ def inertia_arrays(model) -> tuple:
         m.particle_gravity_scale = wp.ones(m.particle_count, dtype=float, device=m.device)
     inv = m.particle_inv_inertia if m.particle_inv_inertia is not None else m.particle_inv_mass
     return inv, m.particle_gravity_scale
-
-
-def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bone_X, dt, active=None):
-    """One symplectic Euler step from ``state_in`` (forces in ``state_in.particle_f``) to ``state_out``
-    (with ``active``, of its worlds only: the others' particles in ``state_out`` are left as they are)."""
-    m = model
-    act = active or full_set(m)
-    inv_inertia, gravity_scale = inertia_arrays(m)
-    launch(integrate_semi_implicit, act.count["particle"], m.device, active=act.index["particle"], full=act.full["particle"],
-           particle_inv_inertia=inv_inertia, particle_gravity_scale=gravity_scale,
-           particle_world=m.particle_world, particle_bone=m.particle_bone,
-           particle_local=m.particle_local, world_gravity=m.world_gravity, world_node_damping=m.world_node_damping,
-           world_dt_scale=m.world_dt_scale, particle_q=state_in.particle_q, particle_qd=state_in.particle_qd,
-           particle_f=state_in.particle_f, world_status=world_status, bone_X=bone_X, dt=float(dt),
-           particle_q_out=state_out.particle_q, particle_qd_out=state_out.particle_qd)
 
 
 @wp.kernel
@@ -633,11 +563,18 @@ def advance_semi_implicit(
     particle_q_out: wp.array(dtype=wp.vec3),
     particle_qd_out: wp.array(dtype=wp.vec3),
 ):
-    """One substep's particle update in one pass: :func:`integrate_semi_implicit`, then (``carry``
-    != 0) :func:`apply_carry` and :func:`apply_global_damping` on its result, exactly as the three
-    kernels one after the other compute it (bit for bit; read before :func:`count_substep`, so the
-    frame's substep is ``substep[0] + 1`` of ``apply_carry``'s). Each of the three passes read and
-    wrote every particle; one pass instead saves about 5% of a substep on the CPU."""
+    """Symplectic Euler: v' = v + dt (f/m + g - c_d v / m) (eq. 8, 9, 11), x' = x + dt v'; bone-attached
+    particles follow their bone rigidly, their velocity the finite difference. A world's step is
+    dt x world_dt_scale [s]. ``m`` is the particle's inertia (its mass unless mass scaling raised
+    it); gravity's pull stays its own mass's: g x mass / inertia (``particle_gravity_scale``).
+
+    In the same pass (a sweep's substep, :meth:`SolverSemiImplicit.advance`): with ``carry`` != 0
+    the free particle is carried by its share of the frame's predicted displacement, as
+    :func:`apply_carry` does after the step (read before :func:`count_substep`, so the frame's
+    substep is ``substep[0] + 1`` of ``apply_carry``'s), and every velocity is multiplied by its
+    world's global damping factor, as :func:`apply_global_damping` does; bit for bit the three
+    passes one after the other (tested), in one pass over the particles instead of three. The plain
+    step (:func:`launch_integrate_semi_implicit`) is this kernel without carry and with factor 1."""
     i = element(active, full, wp.tid())
     if i < 0:
         return
@@ -658,7 +595,7 @@ def advance_semi_implicit(
     c = world_node_damping[row(w, world_node_damping.shape[0])]
     g = world_gravity[row(w, world_gravity.shape[0])]
     gs = particle_gravity_scale[i]
-    if gs != 1.0:  # (as integrate_semi_implicit)
+    if gs != 1.0:  # (a branch, not g * gs: an unscaled particle steps exactly as without scaling)
         g = g * gs
     v = particle_qd[i] + h * (particle_f[i] * im + g - particle_qd[i] * (c * im))
     x = particle_q[i] + h * v
@@ -671,11 +608,29 @@ def advance_semi_implicit(
     particle_qd_out[i] = v * factor
 
 
+def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bone_X, dt, active=None):
+    """One symplectic Euler step from ``state_in`` (forces in ``state_in.particle_f``) to ``state_out``
+    (with ``active``, of its worlds only: the others' particles in ``state_out`` are left as they are):
+    :func:`advance_semi_implicit` without carry and with damping factor 1 (v x 1 is v, bit for bit)."""
+    m = model
+    ones = _UNIT.get(id(m))
+    if ones is None or ones[0]() is not m:
+        ones = (weakref.ref(m), wp.ones(1, dtype=float, device=m.device), wp.zeros(2, dtype=wp.int32, device=m.device))
+        _UNIT[id(m)] = ones
+        weakref.finalize(m, _UNIT.pop, id(m), None)
+    launch_advance_semi_implicit(m, state_in, state_out, world_status, ones[2], bone_X, dt, 1, None, ones[1],
+                                 active=active)
+
+
+_UNIT: dict = {}  #: id(model) -> (weak reference, a damping factor of 1, a substep counter): the plain step's
+
+
 def launch_advance_semi_implicit(model, state_in, state_out, world_status, substep, bone_X, dt, ramp: int,
                                  particle_carry, world_damping_factor, active=None):
-    """:func:`launch_integrate_semi_implicit`, then :func:`launch_apply_carry` (with
-    ``particle_carry``; None: none) and :func:`launch_apply_global_damping` on ``state_out``, in one
-    launch (the same result bit for bit)."""
+    """The symplectic step of :func:`launch_integrate_semi_implicit`, then what
+    :func:`launch_apply_carry` (with ``particle_carry``; None: none) and
+    :func:`launch_apply_global_damping` (``world_damping_factor``) do to ``state_out``, in one launch
+    (the same result bit for bit)."""
     m = model
     act = active or full_set(m)
     inv_inertia, gravity_scale = inertia_arrays(m)
