@@ -110,23 +110,31 @@ class ActiveSet:
         return tuple(self.count[k] for k in self.KINDS) + tuple(self.full[k] for k in self.KINDS)
 
 
-_FULL: dict = {}  #: id(model) -> (weak reference to the model, its full ActiveSet)
+_PER_MODEL: dict = {}  #: (id(model), what) -> (weak reference to the model, the value made for it)
+
+
+def per_model(model, what: str, make):
+    """``make(model)``, made once per model and kept while the model lives (a sweep grid builds many
+    models: nothing outlives its model)."""
+    key = (id(model), what)
+    got = _PER_MODEL.get(key)
+    if got is None or got[0]() is not model:
+        got = (weakref.ref(model), make(model))
+        _PER_MODEL[key] = got
+        weakref.finalize(model, _PER_MODEL.pop, key, None)
+    return got[1]
 
 
 def full_set(model) -> ActiveSet:
-    """Every element of ``model`` (cached while the model lives: a sweep grid builds many models)."""
-    got = _FULL.get(id(model))
-    if got is None or got[0]() is not model:
-        got = (weakref.ref(model), ActiveSet(model))
-        _FULL[id(model)] = got
-        weakref.finalize(model, _FULL.pop, id(model), None)
-    return got[1]
+    """Every element of ``model`` (one per model, :func:`per_model`)."""
+    return per_model(model, "full set", ActiveSet)
 
 
 @wp.func
 def row(w: int, n: int):
     """``w % n``, the row of world ``w`` in a per-world array of ``n`` rows (the indexing rule above),
-    without the integer division (tens of cycles per element on the CPU) where ``n`` is 1 or more than ``w``."""
+    without the integer division (tens of cycles per element on the CPU) where ``n`` is 1 or more
+    than ``w``."""
     if n == 1:
         return 0
     if w < n:
@@ -465,9 +473,8 @@ def launch_eval_world_volume(model, particle_q, world_volume_out, active=None):
     if m.tri_indices.shape[0] == 0:
         return
     act = active or full_set(m)
-    launch(eval_world_volume, act.count["tri"], m.device, active=act.index["tri"], full=act.full["tri"], tri_indices=m.tri_indices,
-           tri_world=m.tri_world,
-           particle_q=particle_q, world_volume_out=world_volume_out)
+    launch(eval_world_volume, act.count["tri"], m.device, active=act.index["tri"], full=act.full["tri"],
+           tri_indices=m.tri_indices, tri_world=m.tri_world, particle_q=particle_q, world_volume_out=world_volume_out)
 
 
 @wp.kernel
@@ -612,17 +619,10 @@ def launch_integrate_semi_implicit(model, state_in, state_out, world_status, bon
     """One symplectic Euler step from ``state_in`` (forces in ``state_in.particle_f``) to ``state_out``
     (with ``active``, of its worlds only: the others' particles in ``state_out`` are left as they are):
     :func:`advance_semi_implicit` without carry and with damping factor 1 (v x 1 is v, bit for bit)."""
-    m = model
-    ones = _UNIT.get(id(m))
-    if ones is None or ones[0]() is not m:
-        ones = (weakref.ref(m), wp.ones(1, dtype=float, device=m.device), wp.zeros(2, dtype=wp.int32, device=m.device))
-        _UNIT[id(m)] = ones
-        weakref.finalize(m, _UNIT.pop, id(m), None)
-    launch_advance_semi_implicit(m, state_in, state_out, world_status, ones[2], bone_X, dt, 1, None, ones[1],
+    one, counter = per_model(model, "plain step", lambda m: (wp.ones(1, dtype=float, device=m.device),
+                                                              wp.zeros(2, dtype=wp.int32, device=m.device)))
+    launch_advance_semi_implicit(model, state_in, state_out, world_status, counter, bone_X, dt, 1, None, one,
                                  active=active)
-
-
-_UNIT: dict = {}  #: id(model) -> (weak reference, a damping factor of 1, a substep counter): the plain step's
 
 
 def launch_advance_semi_implicit(model, state_in, state_out, world_status, substep, bone_X, dt, ramp: int,
@@ -634,7 +634,8 @@ def launch_advance_semi_implicit(model, state_in, state_out, world_status, subst
     m = model
     act = active or full_set(m)
     inv_inertia, gravity_scale = inertia_arrays(m)
-    launch(advance_semi_implicit, act.count["particle"], m.device, active=act.index["particle"], full=act.full["particle"],
+    launch(advance_semi_implicit, act.count["particle"], m.device, active=act.index["particle"],
+           full=act.full["particle"],
            particle_inv_inertia=inv_inertia, particle_gravity_scale=gravity_scale,
            particle_world=m.particle_world, particle_bone=m.particle_bone,
            particle_local=m.particle_local, world_gravity=m.world_gravity, world_node_damping=m.world_node_damping,
@@ -868,7 +869,8 @@ def launch_solve_bone_contacts(model, state, world_status, bone_X, bone_X_inv, b
            bones_moved_out=bones_moved)
     act = active or full_set(m)
     (ref1, ref2), (free1, free2) = particle_contact_ref_out, particle_contact_free_out
-    launch(solve_bone_contacts, act.count["particle"], m.device, active=act.index["particle"], full=act.full["particle"],
+    launch(solve_bone_contacts, act.count["particle"], m.device, active=act.index["particle"],
+           full=act.full["particle"],
            particle_world=m.particle_world, particle_bone=m.particle_bone, particle_collide=m.particle_collide,
            particle_attach_bone=m.particle_attach_bone,
            world_contact_start=m.world_contact_start, contact_bone=m.contact_bone, bone_mesh=m.bone_mesh,
@@ -968,7 +970,8 @@ def launch_apply_global_damping(model, state, world_status, world_damping_factor
     """Scale every live particle's velocity by its world's damping factor (in place)."""
     m = model
     act = active or full_set(m)
-    launch(apply_global_damping, act.count["particle"], m.device, active=act.index["particle"], full=act.full["particle"],
+    launch(apply_global_damping, act.count["particle"], m.device, active=act.index["particle"],
+           full=act.full["particle"],
            particle_world=m.particle_world,
            world_status=world_status, world_damping_factor=world_damping_factor, particle_qd_out=state.particle_qd)
 
@@ -1073,7 +1076,8 @@ def launch_solve_springs_xpbd(model, particle_q, world_status, dt, relaxation, s
     """One Jacobi pass over every spring constraint (corrections into ``particle_dq_out``)."""
     m = model
     launch(solve_springs_xpbd, m.spring_count, m.device,
-           spring_indices=m.spring_indices, spring_params=m.spring_params, spring_world=m.spring_world, particle_inv_mass=m.particle_inv_mass,
+           spring_indices=m.spring_indices, spring_params=m.spring_params, spring_world=m.spring_world,
+           particle_inv_mass=m.particle_inv_mass,
            particle_constraint_count=m.particle_constraint_count, particle_q=particle_q, world_status=world_status,
            dt=float(dt), relaxation=float(relaxation), spring_lambda_out=spring_lambda_out,
            particle_dq_out=particle_dq_out)
