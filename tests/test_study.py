@@ -291,3 +291,22 @@ def test_parallel_units_are_every_sweep_muscle_pair_once_costliest_first(leg):
         if cost[units.index(a)] == cost[units.index(b)]:
             key = lambda u: (list(leg.sweeps).index(u[0]), muscles.index(u[1]))  # noqa: E731
             assert key(a) < key(b)
+
+
+def test_a_warmed_worker_holds_the_scene_its_units_would_load():
+    """While the parent preprocesses, each worker of a parallel run is warmed up: a scene that does
+    not pickle (lower_limb's builder closures) is loaded there under the run's key, the one its
+    units then find instead of loading it again; one that pickles comes with the units, so
+    the warm-up leaves it alone."""
+    import warpmuscle.study as S
+
+    base = {"scene": "lower_limb", "scene_overrides": None, "key": "warm-test", "config": StudyConfig()}
+    S._WORKER_SCENE.clear()
+    try:
+        S._warm_worker({**base, "scene_blob": b"not unpickled"})
+        assert S._WORKER_SCENE == {}
+        S._warm_worker({**base, "scene_blob": None})
+        sc = S._WORKER_SCENE["warm-test"]
+        assert sc.name == "lower_limb" and S._worker_scene({**base, "scene_blob": None}) is sc
+    finally:
+        S._WORKER_SCENE.clear()

@@ -284,6 +284,7 @@ class Scene:
     _muscle_cache: dict = field(default_factory=dict, repr=False)
     _settings: dict = field(default_factory=dict, repr=False)
     _reach_cache: dict = field(default_factory=dict, repr=False)
+    _hull_cache: dict = field(default_factory=dict, repr=False)  #: body -> its bone's convex-hull vertices
     _bones_digest: dict = field(default_factory=dict, repr=False)  #: {"rest": _rest_bones_key()}
 
     # -- meshes
@@ -488,6 +489,21 @@ class Scene:
         self._landmark_cache["all"] = out
         return out
 
+    def _hull_vertices(self, body: str) -> np.ndarray:
+        """The vertices of ``body``'s bone mesh on its convex hull: a rigid motion's bounding box of
+        the mesh is theirs (the extremes of a linear function of the points lie on the hull), at a
+        few percent of the vertices (the LHDL femur: 43k). All of them where the hull is
+        degenerate."""
+        if body not in self._hull_cache:
+            from scipy.spatial import ConvexHull, QhullError
+
+            v = self.bone_mesh(body).vertices
+            try:
+                self._hull_cache[body] = v[np.sort(ConvexHull(v).vertices)]
+            except (QhullError, ValueError):  # flat or too few points
+                self._hull_cache[body] = v
+        return self._hull_cache[body]
+
     def reachable_bones(self, muscle: str, margin: float = 0.01) -> dict:
         """Bones the muscle may touch during any sweep it crosses: those whose bounding box meets
         the muscle's swept bounding box (its rest box carried by its origin and its insertion body),
@@ -513,7 +529,7 @@ class Scene:
             for body, bs in self.bodies.items():
                 if bs.mesh is None or body in out:
                     continue
-                bw = poses[body].apply(self.bone_mesh(body).vertices)
+                bw = poses[body].apply(self._hull_vertices(body))
                 blo, bhi = bw.min(axis=1), bw.max(axis=1)
                 if ((blo <= mhi) & (bhi >= mlo)).all(axis=1).any():
                     out[body] = sw

@@ -264,6 +264,17 @@ def _scene_blob(sc: Scene):
         return None
 
 
+def _warm_worker(payload: dict) -> None:
+    """In a worker process, while the parent preprocesses: Warp initialised and, where the scene is
+    loaded again by name in each worker (``payload["scene_blob"]`` None: it does not pickle), the
+    scene loaded, so that the worker's first unit starts simulating at once."""
+    import warp as wp
+
+    wp.init()
+    if payload.get("scene_blob") is None:
+        _worker_scene(payload)
+
+
 def _unit_job(payload: dict) -> StudyResult:
     """In a worker process: the study of one (sweep, muscle) unit, checkpointed like a whole run's
     sweep."""
@@ -334,25 +345,34 @@ def _run_parallel(sc: Scene, config: StudyConfig, source: tuple, checkpoint, wor
     t0 = time.perf_counter()
     if config.cache_dir:
         sc.use_mesh_cache(mesh_cache_dir(config))
-    cb, bar = P.callback("preprocess", "muscle", quiet=not progress)
+    base = {"scene": source[0], "scene_overrides": source[1], "key": checkpoint.key,
+            "folder": str(checkpoint.folder), "config": config}
+    # the workers start (spawned: Python, the package and Warp, about 1.5 s each) and, where the
+    # scene does not pickle, load it, while this process preprocesses; the units go after
+    n = min(workers, sum(sc.crosses(m, s) for s in sweeps for m in muscles))
+    pool = process_pool(n)
+    bar = None
     try:
-        fibres = preprocess_scene(sc, muscles, cache_dir=config.cache_dir, progress=cb)
-    finally:
-        bar.close()
-    units = work_units(sc, fibres, muscles, sweeps)
-    blob = _scene_blob(sc)  # the loaded scene, so that no worker loads it again
-    jobs = [{"scene": source[0], "scene_overrides": source[1], "scene_blob": blob, "key": checkpoint.key,
-             "folder": str(checkpoint.folder), "config": config, "unit": u} for u in units]
-    bar = P.bar(len(jobs), "parts", "part", quiet=not progress)
-    pool = process_pool(min(workers, len(jobs)))
-    try:
+        warm = {**base, "scene_blob": _scene_blob(sc)}
+        for _ in range(n):
+            pool.submit(_warm_worker, warm)
+        cb, bar = P.callback("preprocess", "muscle", quiet=not progress)
+        try:
+            fibres = preprocess_scene(sc, muscles, cache_dir=config.cache_dir, progress=cb)
+        finally:
+            bar.close()
+        units = work_units(sc, fibres, muscles, sweeps)
+        blob = _scene_blob(sc)  # the loaded scene, so that no worker loads it again
+        jobs = [{**base, "scene_blob": blob, "unit": u} for u in units]
+        bar = P.bar(len(jobs), "parts", "part", quiet=not progress)
         futures = [pool.submit(_unit_job, j) for j in jobs]  # taken in this order by whichever worker is free
         for f in as_completed(futures):  # the bar as they finish; the first failure raises here
             f.result()
             bar.update(1)
         parts = [f.result() for f in futures]  # merged in one order, whichever worker ran what
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         pool.shutdown(wait=True, cancel_futures=True)
     res = _canonical(_merge(parts), sc, muscles, sweeps)
     res.timings["total_s"] = time.perf_counter() - t0

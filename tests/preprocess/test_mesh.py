@@ -124,3 +124,25 @@ def test_missing_and_unsupported_files(tmp_path):
     empty.write_text("# nothing\n")
     with pytest.raises(MeshError, match="empty.obj"):
         load_mesh(empty, units="mm")
+
+
+@pytest.mark.parametrize("dtype, lo, hi", [(np.int64, 0, 40), (np.int32, -30, 25), (np.int16, -5, 6),
+                                           (np.uint8, 0, 7), (np.int64, -2 ** 40, 2 ** 40)])
+def test_unique_rows_returns_what_np_unique_along_axis_0_does(dtype, lo, hi):
+    """The fast row uniquing of the mesh intake gives np.unique(axis=0)'s arrays exactly, dtypes
+    included: rows packed into one int64 key and, where the rows span too much for that (the last
+    case, like the vertex merge's millimetre-quantised coordinates), a lexsort of the columns."""
+    from warpmuscle.preprocess.mesh import unique_rows
+
+    rng = np.random.default_rng(7)
+    for n, c in [(1, 1), (2, 3), (500, 2), (3000, 3)]:
+        a = rng.integers(lo, hi, (n, c)).astype(dtype)
+        a[rng.integers(0, n, n // 3)] = a[0]  # repeated rows, also where the values span 2**41
+        for kw in [{}, {"return_index": True}, {"return_inverse": True}, {"return_counts": True},
+                   {"return_index": True, "return_inverse": True, "return_counts": True}]:
+            want, got = np.unique(a, axis=0, **kw), unique_rows(a, **kw)
+            want, got = (want if isinstance(want, tuple) else (want,)), (got if isinstance(got, tuple) else (got,))
+            assert len(want) == len(got)
+            for x, y in zip(want, got):
+                assert x.dtype == y.dtype and x.shape == y.shape
+                np.testing.assert_array_equal(x, y)

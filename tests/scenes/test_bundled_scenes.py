@@ -303,3 +303,24 @@ def test_a_finer_default_surface_keeps_the_springs_of_the_builders(lower_limb):
     assert over["muscles.bfsh_r.generator"] == {"n_around": 48, "n_along": 192}
     assert over["muscles.psoas_r.generator"] == {"n_around": 48, "n_along": 96}
     assert generated_resolution(lower_limb, (24, 48))["muscles.sart_r.generator"] == {"n_around": 48, "n_along": 192}
+
+
+@pytest.mark.parametrize("name", ["lower_limb", "bp3d_knee"])
+def test_reach_boxes_from_the_bones_hulls_equal_those_of_every_vertex(name):
+    """``Scene.reachable_bones`` carries only each bone's convex-hull vertices through the sweeps:
+    their bounding box at every frame is the one of all the mesh's vertices, float for float (a
+    rigid motion's extremes lie on the hull), at a fraction of the points."""
+    s = load_scene(name)
+    checked = 0
+    for body, b in s.bodies.items():
+        if b.mesh is None:
+            continue
+        v, h = s.bone_mesh(body).vertices, s._hull_vertices(body)
+        assert len(h) < len(v)
+        for sw in s.sweeps:
+            pose = s.skeleton.poses(s.sweep_q(sw))[body]
+            full, hull = pose.apply(v), pose.apply(h)
+            np.testing.assert_array_equal(full.min(axis=1), hull.min(axis=1))
+            np.testing.assert_array_equal(full.max(axis=1), hull.max(axis=1))
+            checked += 1
+    assert checked >= 4
