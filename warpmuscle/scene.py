@@ -359,7 +359,7 @@ class Scene:
         spec = self.muscle(muscle)
         if muscle not in self._muscle_cache:
             if spec.generator is not None:
-                self._muscle_cache[muscle] = generate_muscle_mesh(self, spec)
+                self._muscle_cache[muscle] = self._generated(spec)
             else:
                 m = read_mesh(spec.mesh, units=spec.units, keep_largest=spec.keep_largest,
                               require_closed=not spec.repair, name=muscle)
@@ -371,6 +371,37 @@ class Scene:
                     m = self._clear_loaded(muscle, m, spec.clear_bones)
                 self._muscle_cache[muscle] = m
         return self._muscle_cache[muscle]
+
+    def _generated(self, spec) -> Mesh:
+        """:func:`generate_muscle_mesh` of ``spec``, kept in the mesh cache (kind ``generated``)
+        under the bones' rest geometry and code version, the generator's options and the rest path:
+        the 11 tubes of lower_limb take 1.2 s to make, each worker of a run made its own again."""
+        import json
+
+        from .preprocess.mesh import IntakeReport
+
+        made = {}
+
+        def build():
+            m = made["mesh"] = generate_muscle_mesh(self, spec)
+            facts = self.generated[spec.name]
+            exact = json.loads(json.dumps(facts)) == facts and all(
+                type(v) in (str, int, float, bool) for v in facts.values())
+            return {"vertices": m.vertices, "faces": m.faces, "report": json.dumps(m.report.as_dict()),
+                    "facts": json.dumps(facts) if exact else ""}
+
+        key = [_rest_bones_key(self), spec.name, str(spec.source), json.dumps(spec.generator, sort_keys=True,
+               default=repr), self.path_world(spec.name)[0], SMOOTHING_REFERENCE]
+        z = cached_arrays(self._settings.get("mesh_cache"), "generated", key, build)
+        if "mesh" in made:
+            return made["mesh"]
+        if not z["facts"]:  # facts that JSON does not keep as they are: made again, never approximated
+            return generate_muscle_mesh(self, spec)
+        self.generated[spec.name] = json.loads(z["facts"])
+        d = json.loads(z["report"])
+        d.pop("genus", None)
+        return Mesh(np.asarray(z["vertices"], np.float64), np.asarray(z["faces"], np.int64), spec.name,
+                    IntakeReport(**d))
 
     def _clear_loaded(self, muscle: str, m: Mesh, clearance: float) -> Mesh:
         """Resolve segmentation overlaps at rest: vertices inside a bone (or closer than
