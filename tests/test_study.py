@@ -303,9 +303,9 @@ def test_a_warmed_worker_holds_the_scene_its_units_would_load():
     base = {"scene": "lower_limb", "scene_overrides": None, "key": "warm-test", "config": StudyConfig()}
     S._WORKER_SCENE.clear()
     try:
-        S._warm_worker({**base, "scene_blob": b"not unpickled"})
+        S._warm_worker({**base, "load_scene": False})
         assert S._WORKER_SCENE == {}
-        S._warm_worker({**base, "scene_blob": None})
+        S._warm_worker({**base, "load_scene": True})
         sc = S._WORKER_SCENE["warm-test"]
         assert sc.name == "lower_limb" and S._worker_scene({**base, "scene_blob": None}) is sc
     finally:

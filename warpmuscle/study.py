@@ -266,13 +266,14 @@ def _scene_blob(sc: Scene):
 
 def _warm_worker(payload: dict) -> None:
     """In a worker process, while the parent preprocesses: Warp initialised and, where the scene is
-    loaded again by name in each worker (``payload["scene_blob"]`` None: it does not pickle), the
-    scene loaded, so that the worker's first unit starts simulating at once."""
+    loaded again by name in each worker (``payload["load_scene"]``: it does not pickle), the scene
+    loaded, so that the worker's first unit starts simulating at once. A scene that pickles comes
+    with the units, preprocessed."""
     import warp as wp
 
     wp.init()
-    if payload.get("scene_blob") is None:
-        _worker_scene(payload)
+    if payload["load_scene"]:
+        _worker_scene({**payload, "scene_blob": None})
 
 
 def _unit_job(payload: dict) -> StudyResult:
@@ -353,7 +354,7 @@ def _run_parallel(sc: Scene, config: StudyConfig, source: tuple, checkpoint, wor
     pool = process_pool(n)
     bar = None
     try:
-        warm = {**base, "scene_blob": _scene_blob(sc)}
+        warm = {**base, "load_scene": _scene_blob(sc) is None}
         for _ in range(n):
             pool.submit(_warm_worker, warm)
         cb, bar = P.callback("preprocess", "muscle", quiet=not progress)
