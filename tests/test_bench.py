@@ -542,3 +542,21 @@ def test_body_contact_counts_fibre_nodes_near_a_body_in_its_own_frame(tmp_path):
     assert [r["nodes_within"] for r in rows] == [2, 1] and rows[0]["slices"] == [0]
     with pytest.raises(SystemExit, match="no body 'patella'.*pat"):
         bc.contact_rows(str(f), "m", "knee", "patella")
+
+
+def test_the_run_timeline_times_each_phase_of_a_real_run(tmp_path, capsys):
+    """benchmarks/run_timeline.py runs ``warpmuscle run`` with its phases wrapped in every process:
+    the scene load, preprocessing, sweep, lines and file writing of a small run are on its clock,
+    summed per phase, with when the first sweep started; a run that fails is passed through."""
+    tl = _settle_check("run_timeline")
+    out = tmp_path / "t.h5"
+    assert tl.main(["--", "--muscles", "gem_r", "--sweeps", "hip_flexion", "--thresholds", "5", "-q", "-j", "1",
+                    "--allow-unsettled", "--cache-dir", str(tmp_path / "c"), "--set", "scene.muscles.gem_r.n_fibres=9",
+                    "--set", "scene.sweeps.hip_flexion.step_deg=45", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert out.is_file() and "exit 0" in text
+    for phase in ("load_scene", "preprocess_scene", "build_scene_model", "run_sweep", "analyse_muscle", "write_run"):
+        assert f"parent    {phase} (" in text and f"  {phase} " in text.split("summed over processes")[1]
+    assert "the first sweep started" in text
+    assert tl.main(["--scene", "no_such_scene", "-o", str(tmp_path / "x.h5")]) == 2
+    assert "no_such_scene" in capsys.readouterr().err
