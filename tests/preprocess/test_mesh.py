@@ -130,8 +130,8 @@ def test_missing_and_unsupported_files(tmp_path):
                                            (np.uint8, 0, 7), (np.int64, -2 ** 40, 2 ** 40)])
 def test_unique_rows_returns_what_np_unique_along_axis_0_does(dtype, lo, hi):
     """The fast row uniquing of the mesh intake gives np.unique(axis=0)'s arrays exactly, dtypes
-    included: rows packed into one int64 key and, where the rows span too much for that (the last
-    case, like the vertex merge's millimetre-quantised coordinates), a lexsort of the columns."""
+    included, with repeated rows, negative values and rows spanning 2**41 (the last case, like the
+    vertex merge's quantised coordinates)."""
     from warpmuscle.preprocess.mesh import unique_rows
 
     rng = np.random.default_rng(7)

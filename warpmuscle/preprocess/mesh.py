@@ -130,29 +130,16 @@ class Mesh:
 def unique_rows(a: np.ndarray, return_index: bool = False, return_inverse: bool = False,
                 return_counts: bool = False):
     """``np.unique(a, axis=0, ...)`` for a 2-D integer array, the same arrays (rows in signed
-    lexicographic order; ``index`` the first occurrence of each), by one stable sort of the rows
-    packed into one int64 each (or a ``np.lexsort`` of the columns where they do not fit) instead of
-    sorting them as opaque records (3-10x faster on a bone's 250k edges)."""
+    lexicographic order; ``index`` the first occurrence of each), by one stable ``np.lexsort`` of
+    the columns instead of sorting the rows as opaque records (3x faster on a bone's 250k edges)."""
     a = np.asarray(a)
-    if a.ndim != 2 or not (a.dtype.kind == "i" or (a.dtype.kind == "u" and a.dtype.itemsize < 8)) or len(a) == 0:
+    if a.ndim != 2 or a.dtype.kind not in "iu" or len(a) == 0:
         return np.unique(a, axis=0, return_index=return_index, return_inverse=return_inverse,
                          return_counts=return_counts)
-    lo, hi = a.min(axis=0).astype(np.int64), a.max(axis=0).astype(np.int64)
-    if float(np.prod(hi.astype(float) - lo.astype(float) + 1.0)) < 2.0 ** 62:  # rows packed in one int64 each
-        span = hi - lo + 1
-        key = np.zeros(len(a), np.int64)
-        for c in range(a.shape[1]):
-            key = key * span[c] + (a[:, c].astype(np.int64) - lo[c])
-        order = np.argsort(key, kind="stable")
-        s = a[order]
-        k = key[order]
-        start = np.ones(len(s), bool)
-        start[1:] = k[1:] != k[:-1]
-    else:
-        order = np.lexsort(a.T[::-1])  # stable: equal rows keep their order, so each group starts at its first
-        s = a[order]
-        start = np.ones(len(s), bool)
-        start[1:] = (s[1:] != s[:-1]).any(axis=1)
+    order = np.lexsort(a.T[::-1])  # stable: equal rows keep their order, so each group starts at its first
+    s = a[order]
+    start = np.ones(len(s), bool)
+    start[1:] = (s[1:] != s[:-1]).any(axis=1)
     out = [s[start]]
     if return_index:
         out.append(order[start])
