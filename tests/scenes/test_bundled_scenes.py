@@ -326,20 +326,29 @@ def test_reach_boxes_from_the_bones_hulls_equal_those_of_every_vertex(name):
     assert checked >= 4
 
 
-def test_a_generated_muscle_read_from_the_mesh_cache_is_the_one_made(tmp_path):
-    """lower_limb's tubes are kept in the mesh cache: the second scene reads them, and gets the
-    surface, its intake report and the generator's facts (attachment radii among them) of the
-    first, float for float; another generator option is another entry."""
+def test_a_generated_muscle_read_from_the_mesh_cache_is_the_one_made(tmp_path, monkeypatch):
+    """lower_limb's tubes are kept in the mesh cache: the second scene reads them (without making
+    them again), and gets the surface, its intake report and the generator's facts (attachment
+    radii among them) of the first, float for float; another generator option is another entry."""
+    import warpmuscle.scene as S
+
     made = load_scene("lower_limb", mesh_cache=tmp_path)
     want = {m: made.muscle_mesh(m) for m in ("gem_r", "sart_r")}
     assert len(list(tmp_path.glob("generated-*.npz"))) == 2
     read = load_scene("lower_limb", mesh_cache=tmp_path)
+    generate = S.generate_muscle_mesh
+
+    def not_again(scene, spec):
+        raise AssertionError(f"{spec.name} made again instead of read from the cache")
+
+    monkeypatch.setattr(S, "generate_muscle_mesh", not_again)
     for m, a in want.items():
         b = read.muscle_mesh(m)
         assert b.vertices.tobytes() == a.vertices.tobytes() and b.faces.tobytes() == a.faces.tobytes()
         assert b.report == a.report and b.name == a.name
         assert read.generated[m] == made.generated[m]
         assert [type(v) for v in read.generated[m].values()] == [type(v) for v in made.generated[m].values()]
+    monkeypatch.setattr(S, "generate_muscle_mesh", generate)
     other = load_scene("lower_limb", {"muscles.gem_r.generator.clearance": 0.002}, mesh_cache=tmp_path)
     assert other.muscle_mesh("gem_r").vertices.tobytes() != want["gem_r"].vertices.tobytes()
     assert len(list(tmp_path.glob("generated-*.npz"))) == 3
