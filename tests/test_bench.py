@@ -560,3 +560,32 @@ def test_the_run_timeline_times_each_phase_of_a_real_run(tmp_path, capsys):
     assert "the first sweep started" in text
     assert tl.main(["--scene", "no_such_scene", "-o", str(tmp_path / "x.h5")]) == 2
     assert "no_such_scene" in capsys.readouterr().err
+
+
+def test_the_sweep_kernel_profile_times_each_kernel_of_a_real_run(tmp_path, capsys):
+    """benchmarks/sweep_kernels.py runs ``warpmuscle run`` in-process, uncaptured, each launch
+    timed apart from its argument packing: the substep kernels are listed with their launches (one
+    spring pass and one particle update per substep), per substep, and the run file is the one the
+    captured run writes; a run that fails is passed through with its exit status."""
+    sk = _settle_check("sweep_kernels")
+    args = ["--muscles", "gem_r", "--sweeps", "hip_flexion", "--thresholds", "5", "-q", "--allow-unsettled",
+            "--cache-dir", str(tmp_path / "c"), "--set", "scene.muscles.gem_r.n_fibres=9",
+            "--set", "scene.sweeps.hip_flexion.step_deg=45"]
+    assert sk.main(["--", *args, "-o", str(tmp_path / "k.h5")]) == 0
+    text = capsys.readouterr().out
+    head, table = text.split("us/substep")
+    n = int(head.split(" substeps")[0].rsplit(" ", 1)[1])
+    assert n > 0
+    rows = {line.split()[0]: line.split() for line in table.strip().splitlines()}
+    for kernel in ("eval_spring_forces_all", "advance_semi_implicit", "solve_bone_contacts", "count_substep"):
+        assert kernel in rows, kernel
+    assert int(rows["advance_semi_implicit"][1]) == n and int(rows["eval_spring_forces_all"][1]) == n
+    assert 0.0 < float(rows["eval_spring_forces_all"][5]) < 1e5  # us per substep
+    from warpmuscle.cli import main as cli
+
+    assert cli(["run", *args, "-j", "1", "-o", str(tmp_path / "c.h5")]) == 0
+    cr = _settle_check("compare_runs")
+    assert cr.main([str(tmp_path / "c.h5"), str(tmp_path / "k.h5")]) == 0
+    capsys.readouterr()
+    assert sk.main(["--", "--scene", "no_such_scene", "-o", str(tmp_path / "x.h5")]) == 2
+    assert "no_such_scene" in capsys.readouterr().err
