@@ -136,6 +136,7 @@ _CHECKS = {
     "sweep.max_substeps": (lambda v: v >= 1, "must be >= 1"),
     "sweep.settle_speed": (_pos, "must be positive"),
     "sweep.settle_fibres": (lambda v: v in ("rms", "max"), "must be 'rms' or 'max'"),
+    "sweep.stability_bound": (lambda v: v in ("spectral", "gershgorin"), "must be 'spectral' or 'gershgorin'"),
     "sweep.direction": (lambda v: v in ("up", "down"), "must be 'up' (from the first angle) or 'down' (from the last)"),
     "sweep.ramp_fraction": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
     "sweep.contact_interval": (lambda v: v >= 1, "must be >= 1"),

@@ -567,3 +567,52 @@ def test_mass_scaling_rejects_a_quantile_out_of_range():
         SweepSettings(mass_scaling=1.5)
     with pytest.raises(ParameterError, match="quantile must be in"):
         scale_inertia(_stiff_link_chain(), -0.1)
+
+
+@pytest.mark.parametrize("damping", [0.0, 0.3])
+def test_the_spectral_bound_is_the_chains_own_stability_limit(damping):
+    """A chain hanging from its top node, no gravity (no tension): its stiffest mode is the
+    fixed-free chain's, lambda = 4 k / m sin^2((2n - 1) pi / (4n + 2)), and its springs' damping
+    (the same Laplacian) pairs with that very mode, so the spectral bound, h^2 lambda = 4 - 2 h mu,
+    is semi-implicit Euler's exact limit here: the chain stepped at 0.98 of it stays bounded, at
+    1.03 of it blows up. Gershgorin's row sums are tight on a straight undamped chain; with damping
+    its separate spring and damping bounds (the smaller of the two) lie above the true limit."""
+    from warpmuscle.sim.solvers import spectral_stability_bounds, world_stability_bounds
+
+    n, k, m, L = 12, 50.0, 0.002, 0.02
+    b = ModelBuilder()
+    bone = _anchor_bone(b)
+    p = SimParams(stiffness_frequency=None, stiffness_scale=k, gravity=(0, 0, 0), global_damping=0.0)
+    b.add_world(WorldSpec("chain", NO_VERTS, NO_FACES, attachments=[([0], bone, (np.eye(3), np.zeros(3)))],
+                          params=p, extra_particles=np.array([[0, 0, -L * i] for i in range(n + 1)], float),
+                          extra_springs=np.array([[i, i + 1] for i in range(n)]), extra_rest=np.full(n, L),
+                          extra_stiffness=np.ones(n), particle_mass=m, spring_damping_ratio=damping,
+                          node_damping_ratio=0.0))
+    model = b.finalize("cpu")
+    lam = 4 * k / m * np.sin((2 * n - 1) * np.pi / (4 * n + 2)) ** 2
+    c = float(model.spring_damping.numpy()[0])
+    mu = c / k * lam
+    exact = (np.sqrt(mu * mu + 4 * lam) - mu) / lam
+    h = float(spectral_stability_bounds(model)[0])
+    assert (c > 0) == (damping > 0)
+    assert h == pytest.approx(exact, rel=1e-4)
+    gershgorin = float(world_stability_bounds(model)[0])
+    if damping:  # its separate spring and damping bounds miss their pairing: above the true limit
+        assert gershgorin > 1.2 * h
+    else:  # a straight chain is Gershgorin's tight case
+        assert 0.98 * h < gershgorin <= h
+
+    def amplitude(dt, steps=3000):
+        s0, s1 = model.state(), model.state()
+        q = s0.particle_q.numpy()
+        q[1:, 2] += 1e-4 * np.sin(np.arange(1, n + 1) * 2.0)  # every mode a little
+        s0.particle_q.assign(q)
+        solver, ctl = SolverSemiImplicit(model), model.control()
+        for _ in range(steps):
+            solver.step(s0, s1, ctl, dt)
+            s0, s1 = s1, s0
+        d = s0.particle_q.numpy()[1:, 2] + L * np.arange(1, n + 1)
+        return float(np.abs(d).max()) if np.isfinite(d).all() else np.inf
+
+    assert amplitude(0.98 * h) < 2e-3
+    assert amplitude(1.03 * h) > 1e-1

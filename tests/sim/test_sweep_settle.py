@@ -1,5 +1,7 @@
 """The sweep loop: settling measured on what the study uses, captured blocks, clearance per frame."""
 
+import warnings
+
 import numpy as np
 import pytest
 import trimesh
@@ -422,6 +424,31 @@ def test_each_world_steps_at_a_fraction_of_its_own_stability_bound():
     assert (r.world_dt < bounds).all() and r.settled.all()
     assert all(s["status"] == "ok" for s in r.status), r.status
     assert r.inertia["scaled"] == [0, 0, 0]
+
+
+def test_the_spectral_bound_steps_each_world_further_and_still_settles():
+    """``stability_bound = "spectral"``: each world of a batch at 0.9 x its own spectral bound
+    (larger than Gershgorin's, which bounds it from above), stable, settled; an unknown bound is
+    refused by name."""
+    from warpmuscle.errors import ParameterError
+    from warpmuscle.sim.solvers import spectral_stability_bounds, world_stability_bounds
+
+    from .test_solvers import _build
+
+    model = _build([SimParams(), SimParams(stiffness_frequency=2000.0)])
+    gersh, spec = world_stability_bounds(model), spectral_stability_bounds(model)
+    assert (spec > gersh).all()
+    st = SweepSettings(dt=4e-4, dt_bound_fraction=0.9, max_substeps=3000, mass_scaling=1.0, stability_bound="spectral")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "exceeds the explicit stability bound": it is the spectral one
+        r = run_sweep(model, _frames(model, [0, 5]), st)
+    np.testing.assert_allclose(r.world_dt, np.minimum(st.dt, 0.9 * spec), rtol=1e-5)
+    assert r.stability.kind == "spectral" and r.stability.stable
+    np.testing.assert_array_equal(spectral_stability_bounds(model), spec)  # the same every time
+    assert (r.world_dt > 0.9 * gersh).all() and r.settled.all()
+    assert all(s["status"] == "ok" for s in r.status), r.status
+    with pytest.raises(ParameterError, match="stability_bound must be 'spectral' or 'gershgorin'"):
+        SweepSettings(stability_bound="eigen")
 
 
 def test_mass_scaling_lets_a_world_step_further_to_the_same_equilibrium():

@@ -17,7 +17,7 @@ from ..errors import ParameterError
 from ..kernels import softbody as K
 from .model import Control, Model, State
 
-__all__ = ["SolverSemiImplicit", "SolverXPBD", "stability_bound", "world_stability_bounds", "StabilityReport", "make_solver",
+__all__ = ["SolverSemiImplicit", "SolverXPBD", "stability_bound", "world_stability_bounds", "spectral_stability_bounds", "StabilityReport", "make_solver",
            "STATUS_NAMES", "scale_inertia"]
 
 STATUS_NAMES = {K.STATUS_OK: "ok", K.STATUS_NAN: "NaN or inf", K.STATUS_VELOCITY: "runaway velocity",
@@ -30,15 +30,20 @@ class StabilityReport:
     """Explicit stability bound of the stiffest node: dt < 2 / omega_max (Gershgorin)."""
 
     dt: float
-    dt_max: float  #: 2 / sqrt(max_i 2 sum_k k / m_i) [s]
-    dt_damping: float  #: max_i m_i / sum_k c [s], the explicit damping bound
-    node: int  #: particle with the largest bound-setting sum
+    dt_max: float  #: 2 / sqrt(max_i 2 sum_k k / m_i) [s] (``kind`` "spectral": the spectral bound)
+    dt_damping: float  #: max_i m_i / sum_k c [s], the explicit damping bound (inf: in dt_max)
+    node: int  #: particle with the largest bound-setting sum (-1: a world's spectrum sets it)
+    kind: str = "gershgorin"  #: which bound: "gershgorin" or "spectral" (:func:`spectral_stability_bounds`)
 
     @property
     def stable(self) -> bool:
         return self.dt < min(self.dt_max, self.dt_damping)
 
     def message(self) -> str:
+        if self.kind == "spectral":
+            return (f"dt = {self.dt:.3g} s exceeds the explicit stability bound {self.dt_max:.3g} s (from the "
+                    "stiffest and most damped modes at rest); semi-implicit Euler will likely diverge: lower dt or "
+                    "use XPBD")
         return (f"dt = {self.dt:.3g} s exceeds the explicit stability bound {min(self.dt_max, self.dt_damping):.3g} s "
                 f"(springs: 2/omega_max = {self.dt_max:.3g} s, damping: m/sum(c) = {self.dt_damping:.3g} s, "
                 f"at particle {self.node}); semi-implicit Euler will likely diverge: lower dt or use XPBD")
@@ -155,10 +160,20 @@ def scale_inertia(model: Model, quantile: float) -> dict:
     return out
 
 
-def stability_bound(model: Model, dt: float, world: int | None = None) -> StabilityReport:
+def stability_bound(model: Model, dt: float, world: int | None = None, kind: str = "gershgorin") -> StabilityReport:
     """Gershgorin bound omega^2 <= 2 sum(k) / m per free particle, over springs and anchors, plus
     its world's volume mode omega_p^2 (:func:`~warpmuscle.sim.builder.volume_frequency`; on small
-    muscles it is of the springs' order), with each world's own dt (``dt x dt_scale``)."""
+    muscles it is of the springs' order), with each world's own dt (``dt x dt_scale``). ``kind``
+    "spectral": each world's :func:`spectral_stability_bounds` instead (dt_max: the dt at which the
+    first world reaches its own)."""
+    if kind == "spectral":
+        h = spectral_stability_bounds(model)
+        dts = model.world_dt_scale.numpy().astype(float)
+        scale = np.broadcast_to(dts, model.world_count) if len(dts) == 1 else dts
+        lim = h / scale
+        if world is not None:
+            lim = lim[world:world + 1]
+        return StabilityReport(dt, float(lim.min()) if len(lim) else np.inf, np.inf, -1, "spectral")
     w2, dmp, free, pw = _particle_bounds(model)
     if world is not None:
         free &= pw == world
@@ -187,6 +202,108 @@ def world_stability_bounds(model: Model) -> np.ndarray:
     with np.errstate(divide="ignore"):
         spring = np.where(w2max > 0, 2.0 / np.sqrt(np.maximum(w2max, 1e-300)), np.inf)
     return np.minimum(spring, dmin)
+
+
+def spectral_stability_bounds(model: Model) -> np.ndarray:
+    """(world_count,) each world's explicit bound on its own time step [s] from its spectrum at
+    rest, what :func:`world_stability_bounds` bounds from above: lambda, the largest eigenvalue of
+    M^-1 K over its free particles, K the stiffness of its springs (their tangent at rest,
+    k n n^T + max(tension, 0) / l (I - n n^T)), anchors, tether and volume mode (the rank-one
+    (K_v / V0) g g^T of :func:`~warpmuscle.sim.builder.volume_frequency`), M their inertia (mass
+    scaling's, if any); and mu, the largest of M^-1 C, C the damping of its springs and nodes.
+    Semi-implicit Euler with damping is stable on a mode of stiffness lambda and damping mu for
+    h^2 lambda < 4 - 2 h mu; taking both at their largest (the worst pairing, so a bound below the
+    true one), h = (sqrt(mu^2 + 4 lambda) - mu) / lambda. Lanczos (``scipy.sparse.linalg.eigsh``)
+    per world on matrix-free products (no matrix is assembled); 0.1-0.6 s on the bundled muscles;
+    inf for a world with no free particle.
+
+    Gershgorin's row sums overstate the springs' lambda 2.2x on ``lhdl_hip``'s iliacus, where the
+    volume mode (nearly orthogonal to the springs' stiffest modes) sets it: a 1.2x larger step at
+    the same fraction; the default study at those steps moves its iliacus, psoas and quadratus
+    femoris 0.06-0.13 cm from a half-step reference (0.004-0.06 at Gershgorin's) for 7% fewer
+    substeps, so it is ``sweep.stability_bound = "spectral"``, not the default (benchmarks/README.md,
+    twenty-sixth session). On a damped chain, Gershgorin's separate spring and damping bounds lie
+    above the true limit; this one is exact there (tested)."""
+    from scipy.sparse.linalg import LinearOperator, eigsh
+
+    N, W = model.particle_count, model.world_count
+    q = model.particle_q0.numpy().astype(float)
+    m = _inertia(model)
+    free = model.particle_inv_mass.numpy() > 0
+    pw = model.particle_world.numpy()
+    ij = model.spring_indices.numpy().astype(np.int64).reshape(-1, 2)
+    k = model.spring_stiffness.numpy().astype(float)
+    c = model.spring_damping.numpy().astype(float)
+    l0 = model.spring_rest.numpy().astype(float)
+    kdiag = np.zeros(N)
+    np.add.at(kdiag, model.anchor_particle.numpy(), model.anchor_stiffness.numpy().astype(float))
+    kt = model.world_tether_stiffness.numpy().astype(float)
+    kdiag += kt[pw % len(kt)]
+    cd = model.world_node_damping.numpy().astype(float)
+    cdiag = cd[pw % len(cd)]
+    g = np.zeros_like(q)  # the volume modes' gradients dV/dx at rest
+    tri = model.tri_indices.numpy().astype(np.int64).reshape(-1, 3)
+    if len(tri):
+        area = np.cross(q[tri[:, 1]] - q[tri[:, 0]], q[tri[:, 2]] - q[tri[:, 0]]) / 6.0
+        for j in range(3):
+            np.add.at(g, tri[:, j], area)
+    Kv = model.world_volume_stiffness.numpy().astype(float)
+    V0 = model.world_rest_volume.numpy().astype(float)
+    sw = pw[ij[:, 0]] if len(ij) else np.zeros(0, np.int64)
+    out = np.full(W, np.inf)
+    for w in range(W):
+        sel = np.flatnonzero(free & (pw == w))
+        if not len(sel):
+            continue
+        local = np.full(N, -1, np.int64)
+        local[sel] = np.arange(len(sel))
+        mine = sw == w
+        a, b = local[ij[mine, 0]], local[ij[mine, 1]]  # -1: a fixed end (moves nothing)
+        d = q[ij[mine, 1]] - q[ij[mine, 0]]
+        ln = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
+        n = d / ln[:, None]
+        kw, cw = k[mine], c[mine]
+        tension = np.maximum(kw * (ln - l0[mine]), 0.0) / ln
+        s = 1.0 / np.sqrt(m[sel])
+        n_free = len(sel)
+
+        def pair(y, axial, lateral, diag):
+            """M^-1/2 (sum over the world's springs of axial n n^T + lateral (I - n n^T) on x_j - x_i,
+            plus diag) M^-1/2 y."""
+            x = np.zeros((n_free + 1, 3))  # the last row: a fixed particle, at rest
+            x[:-1] = y.reshape(-1, 3) * s[:, None]
+            dx = x[b] - x[a]
+            along = np.einsum("ij,ij->i", n, dx)
+            f = lateral[:, None] * dx + ((axial - lateral) * along)[:, None] * n
+            r = np.zeros((n_free + 1, 3))
+            for j in range(3):
+                r[:, j] = np.bincount(b, f[:, j], n_free + 1) - np.bincount(a, f[:, j], n_free + 1)
+            r = r[:-1] + diag[sel][:, None] * x[:-1]
+            return (r * s[:, None]).ravel()
+
+        a = np.where(a < 0, n_free, a)
+        b = np.where(b < 0, n_free, b)
+        gv = (g[sel] * s[:, None]).ravel()
+        kv = float(Kv[w % len(Kv)]) / float(V0[w]) if len(tri) and V0[w] > 0 else 0.0
+        shape = (3 * n_free, 3 * n_free)
+        stiff = LinearOperator(shape, dtype=float,
+                               matvec=lambda y: pair(y, kw, tension, kdiag) + kv * gv * (gv @ y))
+        damp = LinearOperator(shape, dtype=float, matvec=lambda y: pair(y, cw, cw, cdiag))
+        if 3 * n_free > 8:  # a fixed start: ARPACK's own is random, and the step must be the same every run
+            v0 = np.random.default_rng(0).standard_normal(3 * n_free)
+            lam = float(eigsh(stiff, k=1, which="LA", return_eigenvectors=False, tol=1e-6, v0=v0)[0])
+            mu = float(eigsh(damp, k=1, which="LA", return_eigenvectors=False, tol=1e-6, v0=v0)[0]) \
+                if (cw.any() or cdiag[sel].any()) else 0.0
+        else:  # a tiny world: dense
+            eye = np.eye(3 * n_free)
+            lam = float(np.linalg.eigvalsh(np.stack([stiff @ e for e in eye], axis=1)).max())
+            mu = float(np.linalg.eigvalsh(np.stack([damp @ e for e in eye], axis=1)).max())
+        mu = max(mu, 0.0)
+        if lam > 0:
+            out[w] = (np.sqrt(mu * mu + 4.0 * lam) - mu) / lam
+        elif mu > 0:
+            out[w] = 2.0 / mu
+    return out
 
 
 def _volume_omega2(model: Model) -> np.ndarray:
@@ -266,8 +383,8 @@ class _Solver:
         self.tether_from = self.tether_to = None
         self.tethered = bool(np.any(m.world_tether_stiffness.numpy() > 0))
 
-    def check_stability(self, dt: float, warn: bool = True) -> StabilityReport:
-        rep = stability_bound(self.model, dt)
+    def check_stability(self, dt: float, warn: bool = True, kind: str = "gershgorin") -> StabilityReport:
+        rep = stability_bound(self.model, dt, kind=kind)
         if warn and not rep.stable and self.explicit:
             warnings.warn(rep.message(), RuntimeWarning, stacklevel=2)
         return rep

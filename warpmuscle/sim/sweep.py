@@ -48,9 +48,16 @@ class SweepSettings:
     integrator: str = "semi_implicit"  #: "semi_implicit" or "xpbd"
     dt: float = 2.0e-4  #: [s] the time step; with ``dt_bound_fraction`` the largest one
     #: > 0: a world steps at min(dt x its sim.dt_scale, this x its explicit stability bound)
-    #: (:func:`~warpmuscle.sim.solvers.world_stability_bounds`), so each muscle steps as far as it
-    #: safely can and no further than dt; 0: every world at dt x its dt_scale (semi-implicit only)
+    #: (``stability_bound``), so each muscle steps as far as it safely can and no further than dt;
+    #: 0: every world at dt x its dt_scale (semi-implicit only)
     dt_bound_fraction: float = 0.9
+    #: the explicit bound ``dt_bound_fraction`` scales: "gershgorin", the row-sum bound per
+    #: particle (:func:`~warpmuscle.sim.solvers.world_stability_bounds`), or "spectral", from each
+    #: world's largest stiffness and damping eigenvalues at rest
+    #: (:func:`~warpmuscle.sim.solvers.spectral_stability_bounds`): 1.03-1.29x larger steps on the
+    #: bundled muscles, 7% fewer substeps on the default study, but its iliacus, psoas and
+    #: quadratus femoris 0.06-0.13 cm from a half-step run against 0.004-0.06 (docs/simulator.md)
+    stability_bound: str = "gershgorin"
     #: with ``dt_bound_fraction``: the stiffest particles of each world, all but this quantile of
     #: its particles' own explicit bounds, step with the inertia that brings theirs up to it, so the
     #: world's step is that quantile's (mass scaling; forces and weights unchanged, so the same
@@ -125,6 +132,8 @@ class SweepSettings:
                                  f"false (1), got {lev!r}")
         if self.direction not in ("up", "down"):
             raise ParameterError(f"direction must be 'up' or 'down', got {self.direction!r}")
+        if self.stability_bound not in ("spectral", "gershgorin"):
+            raise ParameterError(f"stability_bound must be 'spectral' or 'gershgorin', got {self.stability_bound!r}")
         if self.settle_fibres not in ("rms", "max"):
             raise ParameterError(f"settle_fibres must be 'rms' or 'max', got {self.settle_fibres!r}")
         if self.refine_substeps < 0:
@@ -207,24 +216,27 @@ def poses_array(poses: dict, bodies: list) -> np.ndarray:
     return out
 
 
-def _bounded_steps(model: Model, dt: float, fraction: float) -> tuple:
+def _bounded_steps(model: Model, dt: float, fraction: float, bound: str = "gershgorin") -> tuple:
     """(steps, scales), both (world_count,): min(dt x each world's dt_scale, ``fraction`` x its
     explicit stability bound) [s], and the dt_scale each world had."""
-    from .solvers import world_stability_bounds
+    from .solvers import spectral_stability_bounds, world_stability_bounds
 
     scale = np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64), model.world_count)
-    return np.minimum(dt * scale, fraction * world_stability_bounds(model)), scale
+    bounds = spectral_stability_bounds(model) if bound == "spectral" else world_stability_bounds(model)
+    return np.minimum(dt * scale, fraction * bounds), scale
 
 
-def bound_steps(model: Model, dt: float, fraction: float) -> np.ndarray:
+def bound_steps(model: Model, dt: float, fraction: float, bound: str = "gershgorin") -> np.ndarray:
     """Set each world's ``dt_scale`` so that it steps at min(dt x its dt_scale, ``fraction`` x its
     explicit stability bound) (``Model.world_dt_scale`` becomes one value per world: the model keeps
     it, so a later fixed-dt loop on the same model steps with these scales); returns the
-    (world_count,) steps [s]. The bound is Gershgorin's (:func:`world_stability_bounds`), an upper
-    bound of the stiffest mode, so a fraction below 1 keeps every world stable."""
+    (world_count,) steps [s]. ``bound``: "gershgorin" (:func:`~warpmuscle.sim.solvers.world_stability_bounds`,
+    an upper bound of the stiffest mode) or "spectral" (:func:`~warpmuscle.sim.solvers.spectral_stability_bounds`,
+    from the largest eigenvalues at rest, the worst pairing of stiffness and damping); a fraction
+    below 1 leaves the room the muscle's deformation takes."""
     import warp as wp
 
-    h, _ = _bounded_steps(model, dt, fraction)
+    h, _ = _bounded_steps(model, dt, fraction, bound)
     model.world_dt_scale = wp.array((h / dt).astype(np.float32), dtype=float, device=model.device)
     return dt * model.world_dt_scale.numpy().astype(np.float64)
 
@@ -237,7 +249,7 @@ def fixed_step(settings: SweepSettings, model: Model, world: int = 0) -> SweepSe
     if settings.dt_bound_fraction <= 0 or settings.integrator != "semi_implicit":
         return settings
     scale_inertia(model, 1.0)  # a fixed dt steps the physical masses: their bound
-    h, scale = _bounded_steps(model, settings.dt, settings.dt_bound_fraction)
+    h, scale = _bounded_steps(model, settings.dt, settings.dt_bound_fraction, settings.stability_bound)
     return dataclasses.replace(settings, dt=float(h[world] / scale[world]), dt_bound_fraction=0.0, mass_scaling=1.0)
 
 
@@ -256,7 +268,7 @@ class SweepLoop:
         bounded = settings.dt_bound_fraction > 0 and solver.explicit
         self.inertia = scale_inertia(model, settings.mass_scaling if bounded else 1.0)
         if bounded:
-            self.world_dt = bound_steps(model, settings.dt, settings.dt_bound_fraction)
+            self.world_dt = bound_steps(model, settings.dt, settings.dt_bound_fraction, settings.stability_bound)
         else:
             self.world_dt = settings.dt * np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64),
                                                           model.world_count).copy()
@@ -425,7 +437,7 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
     t0 = time.perf_counter()
     loop = SweepLoop(model, settings, solver)
     solver = loop.solver
-    stab = solver.check_stability(settings.dt)
+    stab = solver.check_stability(settings.dt, kind=settings.stability_bound if solver.explicit else "gershgorin")
     frames, W = len(frame_poses), model.world_count
     q_out = np.zeros((frames, model.particle_count, 3), np.float32)
     steps = np.zeros(frames, np.int64)
