@@ -248,6 +248,44 @@ def test_real_mesh_scene_runs_end_to_end(tmp_path):
     assert (knee.mean(axis=1) < 0).all()  # a knee extensor: negative flexion moment arm (OpenSim sign)
 
 
+def test_the_spectral_step_keeps_bp3d_legs_quadratus_femoris_stable(tmp_path):
+    """``sweep.stability_bound = "spectral"`` on the muscle that diverged with the rest state's
+    tension in the bound (bp3d_leg's quadratus femoris, NaN at substep 16.1k of its hip sweep): with
+    the springs' geometric stiffness at its ceiling the whole sweep runs, every frame settles, and
+    it steps further than Gershgorin's bound allows (bundled data only)."""
+    import json
+
+    import h5py
+
+    from warpmuscle.cli import main
+    from warpmuscle.sim.solvers import spectral_stability_bounds, world_stability_bounds
+
+    out = tmp_path / "qf.h5"
+    assert main(["run", "--scene", "bp3d_leg", "--muscles", "quadratus_femoris", "--sweeps", "hip_flexion",
+                 "--thresholds", "5", "-j", "1", "-q", "--cache-dir", str(tmp_path / "c"),
+                 "--set", 'sweep.stability_bound="spectral"', "-o", str(out)]) == 0
+    with h5py.File(out) as f:
+        sim = f["muscles/quadratus_femoris/hip_flexion/simulation"]
+        assert json.loads(sim.attrs["status"])["status"] == "ok"
+        assert sim["settled"][()].all() and len(sim["settled"][()]) == 26
+        dt = json.loads(sim.attrs["stats"])["dt_s"]
+    # the same muscle's model: Gershgorin's step is smaller
+    from warpmuscle.scene import load_scene
+    from warpmuscle.setup import build_scene_model, resolve_bones, resolve_muscle
+    from warpmuscle.sim import SimParams
+    from warpmuscle.sim.sweep import SweepLoop, SweepSettings
+    from warpmuscle.simulate import preprocess_scene
+
+    sc = load_scene("bp3d_leg")
+    fib = preprocess_scene(sc, ["quadratus_femoris"], cache_dir=str(tmp_path / "c"))
+    model, _ = build_scene_model(resolve_bones(sc), [(resolve_muscle(sc, "quadratus_femoris"),
+                                                      fib["quadratus_femoris"], SimParams(), "qf")],
+                                 device="cpu", collision="mesh")
+    SweepLoop(model, SweepSettings())  # its mass scaling, as the run had it
+    gersh, spec = float(world_stability_bounds(model)[0]), float(spectral_stability_bounds(model)[0])
+    assert dt == pytest.approx(min(2e-4, 0.9 * spec), rel=1e-5) and dt > 1.05 * 0.9 * gersh
+
+
 def test_run_on_one_or_two_workers_writes_the_same_datasets(tmp_path):
     """`warpmuscle run --workers 2` (the hip sweep's muscles split between two processes, the knee
     sweep in one of them) equals one process bit for bit, and shares the preprocessing cache."""

@@ -207,23 +207,25 @@ def world_stability_bounds(model: Model) -> np.ndarray:
 def spectral_stability_bounds(model: Model) -> np.ndarray:
     """(world_count,) each world's explicit bound on its own time step [s] from its spectrum at
     rest, what :func:`world_stability_bounds` bounds from above: lambda, the largest eigenvalue of
-    M^-1 K over its free particles, K the stiffness of its springs (their tangent at rest,
-    k n n^T + max(tension, 0) / l (I - n n^T)), anchors, tether and volume mode (the rank-one
+    M^-1 K over its free particles, K the stiffness of its springs (k n n^T along a spring and, across
+    it, the geometric stiffness tension / l at its ceiling k, which a stretched spring approaches:
+    k I; with the rest state's tension instead, ``bp3d_leg``'s quadratus femoris diverged at 16.1k
+    substeps, its deformed state stiffer than its rest), anchors, tether and volume mode (the rank-one
     (K_v / V0) g g^T of :func:`~warpmuscle.sim.builder.volume_frequency`), M their inertia (mass
     scaling's, if any); and mu, the largest of M^-1 C, C the damping of its springs and nodes.
     Semi-implicit Euler with damping is stable on a mode of stiffness lambda and damping mu for
     h^2 lambda < 4 - 2 h mu; taking both at their largest (the worst pairing, so a bound below the
     true one), h = (sqrt(mu^2 + 4 lambda) - mu) / lambda. Lanczos (``scipy.sparse.linalg.eigsh``)
-    per world on matrix-free products (no matrix is assembled); 0.1-0.6 s on the bundled muscles;
+    per world on matrix-free products (no matrix is assembled); 0.1-0.9 s on the bundled muscles;
     inf for a world with no free particle.
 
     Gershgorin's row sums overstate the springs' lambda 2.2x on ``lhdl_hip``'s iliacus, where the
-    volume mode (nearly orthogonal to the springs' stiffest modes) sets it: a 1.2x larger step at
-    the same fraction; the default study at those steps moves its iliacus, psoas and quadratus
-    femoris 0.06-0.13 cm from a half-step reference (0.004-0.06 at Gershgorin's) for 7% fewer
-    substeps, so it is ``sweep.stability_bound = "spectral"``, not the default (benchmarks/README.md,
-    twenty-sixth session). On a damped chain, Gershgorin's separate spring and damping bounds lie
-    above the true limit; this one is exact there (tested)."""
+    volume mode (nearly orthogonal to the springs' stiffest modes) sets it: 1.09-1.30x larger steps
+    at the same fraction on the bundled muscles; the default study at those steps moves its iliacus,
+    psoas and quadratus femoris 0.065-0.13 cm from a half-step reference (0.004-0.06 at
+    Gershgorin's) for 8% fewer substeps, so it is ``sweep.stability_bound = "spectral"``, not the
+    default (docs/simulator.md). On a damped chain, Gershgorin's separate spring and damping
+    bounds lie above the true limit; this one is exact there (tested)."""
     from scipy.sparse.linalg import LinearOperator, eigsh
 
     N, W = model.particle_count, model.world_count
@@ -234,7 +236,6 @@ def spectral_stability_bounds(model: Model) -> np.ndarray:
     ij = model.spring_indices.numpy().astype(np.int64).reshape(-1, 2)
     k = model.spring_stiffness.numpy().astype(float)
     c = model.spring_damping.numpy().astype(float)
-    l0 = model.spring_rest.numpy().astype(float)
     kdiag = np.zeros(N)
     np.add.at(kdiag, model.anchor_particle.numpy(), model.anchor_stiffness.numpy().astype(float))
     kt = model.world_tether_stiffness.numpy().astype(float)
@@ -263,7 +264,9 @@ def spectral_stability_bounds(model: Model) -> np.ndarray:
         ln = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
         n = d / ln[:, None]
         kw, cw = k[mine], c[mine]
-        tension = np.maximum(kw * (ln - l0[mine]), 0.0) / ln
+        # the lateral (geometric) stiffness at its ceiling, tension / l -> k as the spring stretches:
+        # with the rest state's tension / l instead, bp3d_leg's quadratus femoris diverged mid-sweep
+        lateral = kw
         s = 1.0 / np.sqrt(m[sel])
         n_free = len(sel)
 
@@ -287,7 +290,7 @@ def spectral_stability_bounds(model: Model) -> np.ndarray:
         kv = float(Kv[w % len(Kv)]) / float(V0[w]) if len(tri) and V0[w] > 0 else 0.0
         shape = (3 * n_free, 3 * n_free)
         stiff = LinearOperator(shape, dtype=float,
-                               matvec=lambda y: pair(y, kw, tension, kdiag) + kv * gv * (gv @ y))
+                               matvec=lambda y: pair(y, kw, lateral, kdiag) + kv * gv * (gv @ y))
         damp = LinearOperator(shape, dtype=float, matvec=lambda y: pair(y, cw, cw, cdiag))
         if 3 * n_free > 8:  # a fixed start: ARPACK's own is random, and the step must be the same every run
             v0 = np.random.default_rng(0).standard_normal(3 * n_free)

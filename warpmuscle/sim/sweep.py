@@ -54,9 +54,9 @@ class SweepSettings:
     #: the explicit bound ``dt_bound_fraction`` scales: "gershgorin", the row-sum bound per
     #: particle (:func:`~warpmuscle.sim.solvers.world_stability_bounds`), or "spectral", from each
     #: world's largest stiffness and damping eigenvalues at rest
-    #: (:func:`~warpmuscle.sim.solvers.spectral_stability_bounds`): 1.03-1.29x larger steps on the
-    #: bundled muscles, 7% fewer substeps on the default study, but its iliacus, psoas and
-    #: quadratus femoris 0.06-0.13 cm from a half-step run against 0.004-0.06 (docs/simulator.md)
+    #: (:func:`~warpmuscle.sim.solvers.spectral_stability_bounds`): 1.09-1.30x larger steps on the
+    #: bundled muscles, 8% fewer substeps on the default study, but its iliacus, psoas and
+    #: quadratus femoris 0.065-0.13 cm from a half-step run against 0.004-0.06 (docs/simulator.md)
     stability_bound: str = "gershgorin"
     #: with ``dt_bound_fraction``: the stiffest particles of each world, all but this quantile of
     #: its particles' own explicit bounds, step with the inertia that brings theirs up to it, so the
