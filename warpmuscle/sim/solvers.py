@@ -260,24 +260,18 @@ def spectral_stability_bounds(model: Model) -> np.ndarray:
         local[sel] = np.arange(len(sel))
         mine = sw == w
         a, b = local[ij[mine, 0]], local[ij[mine, 1]]  # -1: a fixed end (moves nothing)
-        d = q[ij[mine, 1]] - q[ij[mine, 0]]
-        ln = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
-        n = d / ln[:, None]
         kw, cw = k[mine], c[mine]
-        # the lateral (geometric) stiffness at its ceiling, tension / l -> k as the spring stretches:
-        # with the rest state's tension / l instead, bp3d_leg's quadratus femoris diverged mid-sweep
-        lateral = kw
         s = 1.0 / np.sqrt(m[sel])
         n_free = len(sel)
 
-        def pair(y, axial, lateral, diag):
-            """M^-1/2 (sum over the world's springs of axial n n^T + lateral (I - n n^T) on x_j - x_i,
-            plus diag) M^-1/2 y."""
+        def pair(y, coef, diag):
+            """M^-1/2 (sum over the world's springs of coef I on x_j - x_i, plus diag) M^-1/2 y: a
+            spring's stiffness k n n^T along it and, across it, its geometric stiffness tension / l
+            at its ceiling k, which a stretched spring approaches (with the rest state's tension / l,
+            bp3d_leg's quadratus femoris diverged mid-sweep); its damping c I."""
             x = np.zeros((n_free + 1, 3))  # the last row: a fixed particle, at rest
             x[:-1] = y.reshape(-1, 3) * s[:, None]
-            dx = x[b] - x[a]
-            along = np.einsum("ij,ij->i", n, dx)
-            f = lateral[:, None] * dx + ((axial - lateral) * along)[:, None] * n
+            f = coef[:, None] * (x[b] - x[a])
             r = np.zeros((n_free + 1, 3))
             for j in range(3):
                 r[:, j] = np.bincount(b, f[:, j], n_free + 1) - np.bincount(a, f[:, j], n_free + 1)
@@ -290,8 +284,8 @@ def spectral_stability_bounds(model: Model) -> np.ndarray:
         kv = float(Kv[w % len(Kv)]) / float(V0[w]) if len(tri) and V0[w] > 0 else 0.0
         shape = (3 * n_free, 3 * n_free)
         stiff = LinearOperator(shape, dtype=float,
-                               matvec=lambda y: pair(y, kw, lateral, kdiag) + kv * gv * (gv @ y))
-        damp = LinearOperator(shape, dtype=float, matvec=lambda y: pair(y, cw, cw, cdiag))
+                               matvec=lambda y: pair(y, kw, kdiag) + kv * gv * (gv @ y))
+        damp = LinearOperator(shape, dtype=float, matvec=lambda y: pair(y, cw, cdiag))
         if 3 * n_free > 8:  # a fixed start: ARPACK's own is random, and the step must be the same every run
             v0 = np.random.default_rng(0).standard_normal(3 * n_free)
             lam = float(eigsh(stiff, k=1, which="LA", return_eigenvectors=False, tol=1e-6, v0=v0)[0])
