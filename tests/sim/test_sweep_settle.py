@@ -426,10 +426,11 @@ def test_each_world_steps_at_a_fraction_of_its_own_stability_bound():
     assert r.inertia["scaled"] == [0, 0, 0]
 
 
-def test_the_spectral_bound_steps_each_world_further_and_still_settles():
+def test_the_spectral_bound_steps_each_world_further_and_still_settles(monkeypatch):
     """``stability_bound = "spectral"``: each world of a batch at 0.9 x its own spectral bound
-    (larger than Gershgorin's, which bounds it from above), stable, settled; an unknown bound is
-    refused by name."""
+    (larger than Gershgorin's, which bounds it from above), stable, settled, the bounds computed
+    once per sweep (the stability report reads the loop's); an unknown bound is refused by name."""
+    import warpmuscle.sim.solvers as solvers
     from warpmuscle.errors import ParameterError
     from warpmuscle.sim.solvers import spectral_stability_bounds, world_stability_bounds
 
@@ -439,9 +440,13 @@ def test_the_spectral_bound_steps_each_world_further_and_still_settles():
     gersh, spec = world_stability_bounds(model), spectral_stability_bounds(model)
     assert (spec > gersh).all()
     st = SweepSettings(dt=4e-4, dt_bound_fraction=0.9, max_substeps=3000, mass_scaling=1.0, stability_bound="spectral")
+    calls = []
+    monkeypatch.setattr(solvers, "spectral_stability_bounds", lambda m: calls.append(1) or spectral_stability_bounds(m))
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no "exceeds the explicit stability bound": it is the spectral one
         r = run_sweep(model, _frames(model, [0, 5]), st)
+    assert len(calls) == 1
+    monkeypatch.undo()
     np.testing.assert_allclose(r.world_dt, np.minimum(st.dt, 0.9 * spec), rtol=1e-5)
     assert r.stability.kind == "spectral" and r.stability.stable
     np.testing.assert_array_equal(spectral_stability_bounds(model), spec)  # the same every time

@@ -17,8 +17,8 @@ from ..errors import ParameterError
 from ..kernels import softbody as K
 from .model import Control, Model, State
 
-__all__ = ["SolverSemiImplicit", "SolverXPBD", "stability_bound", "world_stability_bounds", "spectral_stability_bounds", "StabilityReport", "make_solver",
-           "STATUS_NAMES", "scale_inertia"]
+__all__ = ["SolverSemiImplicit", "SolverXPBD", "stability_bound", "world_stability_bounds", "spectral_stability_bounds",
+           "StabilityReport", "make_solver", "STATUS_NAMES", "scale_inertia"]
 
 STATUS_NAMES = {K.STATUS_OK: "ok", K.STATUS_NAN: "NaN or inf", K.STATUS_VELOCITY: "runaway velocity",
                 K.STATUS_SETTLED: "ok"}
@@ -160,14 +160,15 @@ def scale_inertia(model: Model, quantile: float) -> dict:
     return out
 
 
-def stability_bound(model: Model, dt: float, world: int | None = None, kind: str = "gershgorin") -> StabilityReport:
+def stability_bound(model: Model, dt: float, world: int | None = None, kind: str = "gershgorin",
+                    bounds=None) -> StabilityReport:
     """Gershgorin bound omega^2 <= 2 sum(k) / m per free particle, over springs and anchors, plus
     its world's volume mode omega_p^2 (:func:`~warpmuscle.sim.builder.volume_frequency`; on small
     muscles it is of the springs' order), with each world's own dt (``dt x dt_scale``). ``kind``
     "spectral": each world's :func:`spectral_stability_bounds` instead (dt_max: the dt at which the
-    first world reaches its own)."""
+    first world reaches its own; ``bounds``: those bounds, if already computed)."""
     if kind == "spectral":
-        h = spectral_stability_bounds(model)
+        h = spectral_stability_bounds(model) if bounds is None else np.asarray(bounds, float)
         dts = model.world_dt_scale.numpy().astype(float)
         scale = np.broadcast_to(dts, model.world_count) if len(dts) == 1 else dts
         lim = h / scale
@@ -265,10 +266,8 @@ def spectral_stability_bounds(model: Model) -> np.ndarray:
         n_free = len(sel)
 
         def pair(y, coef, diag):
-            """M^-1/2 (sum over the world's springs of coef I on x_j - x_i, plus diag) M^-1/2 y: a
-            spring's stiffness k n n^T along it and, across it, its geometric stiffness tension / l
-            at its ceiling k, which a stretched spring approaches (with the rest state's tension / l,
-            bp3d_leg's quadratus femoris diverged mid-sweep); its damping c I."""
+            """M^-1/2 (sum over the world's springs of coef I on x_j - x_i, plus diag) M^-1/2 y (a
+            spring's stiffness k I, its geometric stiffness at the ceiling: see above; its damping c I)."""
             x = np.zeros((n_free + 1, 3))  # the last row: a fixed particle, at rest
             x[:-1] = y.reshape(-1, 3) * s[:, None]
             f = coef[:, None] * (x[b] - x[a])
@@ -380,8 +379,8 @@ class _Solver:
         self.tether_from = self.tether_to = None
         self.tethered = bool(np.any(m.world_tether_stiffness.numpy() > 0))
 
-    def check_stability(self, dt: float, warn: bool = True, kind: str = "gershgorin") -> StabilityReport:
-        rep = stability_bound(self.model, dt, kind=kind)
+    def check_stability(self, dt: float, warn: bool = True, kind: str = "gershgorin", bounds=None) -> StabilityReport:
+        rep = stability_bound(self.model, dt, kind=kind, bounds=bounds)
         if warn and not rep.stable and self.explicit:
             warnings.warn(rep.message(), RuntimeWarning, stacklevel=2)
         return rep

@@ -40,7 +40,8 @@ from ..errors import ParameterError
 from .model import Model
 from .solvers import make_solver, scale_inertia
 
-__all__ = ["SweepSettings", "SweepResult", "run_sweep", "run_order", "settle_scales", "poses_array", "SweepLoop", "bound_steps", "fixed_step"]
+__all__ = ["SweepSettings", "SweepResult", "run_sweep", "run_order", "settle_scales", "poses_array", "SweepLoop", "bound_steps", "stability_bounds",
+           "fixed_step"]
 
 
 @dataclass(frozen=True)
@@ -216,27 +217,37 @@ def poses_array(poses: dict, bodies: list) -> np.ndarray:
     return out
 
 
-def _bounded_steps(model: Model, dt: float, fraction: float, bound: str = "gershgorin") -> tuple:
-    """(steps, scales), both (world_count,): min(dt x each world's dt_scale, ``fraction`` x its
-    explicit stability bound) [s], and the dt_scale each world had."""
+def stability_bounds(model: Model, bound: str = "gershgorin") -> np.ndarray:
+    """(world_count,) each world's explicit bound [s]: ``bound`` "gershgorin"
+    (:func:`~warpmuscle.sim.solvers.world_stability_bounds`) or "spectral"
+    (:func:`~warpmuscle.sim.solvers.spectral_stability_bounds`)."""
     from .solvers import spectral_stability_bounds, world_stability_bounds
 
+    return spectral_stability_bounds(model) if bound == "spectral" else world_stability_bounds(model)
+
+
+def _bounded_steps(model: Model, dt: float, fraction: float, bound: str = "gershgorin", bounds=None) -> tuple:
+    """(steps, scales), both (world_count,): min(dt x each world's dt_scale, ``fraction`` x its
+    explicit stability bound) [s], and the dt_scale each world had (``bounds``: the bounds, if
+    already computed)."""
     scale = np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64), model.world_count)
-    bounds = spectral_stability_bounds(model) if bound == "spectral" else world_stability_bounds(model)
+    if bounds is None:
+        bounds = stability_bounds(model, bound)
     return np.minimum(dt * scale, fraction * bounds), scale
 
 
-def bound_steps(model: Model, dt: float, fraction: float, bound: str = "gershgorin") -> np.ndarray:
+def bound_steps(model: Model, dt: float, fraction: float, bound: str = "gershgorin", bounds=None) -> np.ndarray:
     """Set each world's ``dt_scale`` so that it steps at min(dt x its dt_scale, ``fraction`` x its
     explicit stability bound) (``Model.world_dt_scale`` becomes one value per world: the model keeps
     it, so a later fixed-dt loop on the same model steps with these scales); returns the
     (world_count,) steps [s]. ``bound``: "gershgorin" (:func:`~warpmuscle.sim.solvers.world_stability_bounds`,
     an upper bound of the stiffest mode) or "spectral" (:func:`~warpmuscle.sim.solvers.spectral_stability_bounds`,
     from the largest eigenvalues at rest, the worst pairing of stiffness and damping); a fraction
-    below 1 leaves the room the muscle's deformation takes."""
+    below 1 leaves the room the muscle's deformation takes. ``bounds``: the bounds, if already
+    computed."""
     import warp as wp
 
-    h, _ = _bounded_steps(model, dt, fraction, bound)
+    h, _ = _bounded_steps(model, dt, fraction, bound, bounds)
     model.world_dt_scale = wp.array((h / dt).astype(np.float32), dtype=float, device=model.device)
     return dt * model.world_dt_scale.numpy().astype(np.float64)
 
@@ -267,8 +278,12 @@ class SweepLoop:
         #: (world_count,) each world's step [s]; the mass scaling of its stiffest particles
         bounded = settings.dt_bound_fraction > 0 and solver.explicit
         self.inertia = scale_inertia(model, settings.mass_scaling if bounded else 1.0)
+        #: (world_count,) the explicit bounds the steps were set from (None: a fixed dt); the spectral
+        #: ones take 0.1-0.9 s a muscle, so the stability report reads these rather than make them again
+        self.bounds = stability_bounds(model, settings.stability_bound) if bounded else None
         if bounded:
-            self.world_dt = bound_steps(model, settings.dt, settings.dt_bound_fraction, settings.stability_bound)
+            self.world_dt = bound_steps(model, settings.dt, settings.dt_bound_fraction, settings.stability_bound,
+                                        self.bounds)
         else:
             self.world_dt = settings.dt * np.broadcast_to(model.world_dt_scale.numpy().astype(np.float64),
                                                           model.world_count).copy()
@@ -437,7 +452,9 @@ def run_sweep(model: Model, frame_poses: np.ndarray, settings: SweepSettings = S
     t0 = time.perf_counter()
     loop = SweepLoop(model, settings, solver)
     solver = loop.solver
-    stab = solver.check_stability(settings.dt, kind=settings.stability_bound if solver.explicit else "gershgorin")
+    spectral = solver.explicit and settings.stability_bound == "spectral"
+    stab = solver.check_stability(settings.dt, kind="spectral" if spectral else "gershgorin",
+                                  bounds=loop.bounds if spectral else None)
     frames, W = len(frame_poses), model.world_count
     q_out = np.zeros((frames, model.particle_count, 3), np.float32)
     steps = np.zeros(frames, np.int64)
