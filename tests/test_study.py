@@ -251,8 +251,9 @@ def test_real_mesh_scene_runs_end_to_end(tmp_path):
 def test_the_spectral_step_keeps_bp3d_legs_quadratus_femoris_stable(tmp_path):
     """``sweep.stability_bound = "spectral"`` on the muscle that diverged with the rest state's
     tension in the bound (bp3d_leg's quadratus femoris, NaN at substep 16.1k of its hip sweep): with
-    the springs' geometric stiffness at its ceiling the whole sweep runs, every frame settles, and
-    it steps further than Gershgorin's bound allows (bundled data only)."""
+    the springs' geometric stiffness at its ceiling the whole sweep runs, every frame settles, no
+    particle ends a frame inside a bone, and it steps further than Gershgorin's bound allows
+    (bundled data only)."""
     import json
 
     import h5py
@@ -268,6 +269,7 @@ def test_the_spectral_step_keeps_bp3d_legs_quadratus_femoris_stable(tmp_path):
         sim = f["muscles/quadratus_femoris/hip_flexion/simulation"]
         assert json.loads(sim.attrs["status"])["status"] == "ok"
         assert sim["settled"][()].all() and len(sim["settled"][()]) == 26
+        assert sim["clearance_fibres"][()].min() > 0.0 and sim["clearance_surface"][()].min() > 0.0  # out of the bones
         dt = json.loads(sim.attrs["stats"])["dt_s"]
     # the same muscle's model: Gershgorin's step is smaller
     from warpmuscle.scene import load_scene
